@@ -1,0 +1,126 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctxpose_jax import geometry
+
+
+def random_quaternions(n, seed=0):
+    return np.random.default_rng(seed).standard_normal((n, 4)).astype(np.float32)
+
+
+def test_quaternion_matrix_round_trip_batched_and_jitted():
+    q = random_quaternions(64).reshape(8, 8, 4)
+    R = jax.jit(geometry.quaternion_to_matrix)(q)
+    assert R.shape == (8, 8, 3, 3)
+    eye = np.broadcast_to(np.eye(3), R.shape)
+    np.testing.assert_allclose(R @ jnp.swapaxes(R, -1, -2), eye, atol=1e-5)
+    np.testing.assert_allclose(jnp.linalg.det(R), 1.0, atol=1e-5)
+    q_back = jax.jit(geometry.matrix_to_quaternion)(R)
+    q_unit = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q_unit = np.where(q_unit[..., :1] < 0, -q_unit, q_unit)
+    np.testing.assert_allclose(q_back, q_unit, atol=1e-5)
+
+
+def test_matrix_to_quaternion_handles_half_turns():
+    # Half turns about each axis and a diagonal: the branches with w ~ 0.
+    for axis in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]):
+        R = geometry.axis_angle_to_matrix(jnp.array(axis, jnp.float32), jnp.pi)
+        q = geometry.matrix_to_quaternion(R)
+        np.testing.assert_allclose(geometry.quaternion_to_matrix(q), R, atol=1e-6)
+
+
+def test_quaternion_convention_is_scalar_first():
+    # A rotation of 90 degrees about z maps x to y.
+    q = jnp.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])
+    np.testing.assert_allclose(geometry.quaternion_to_matrix(q) @ jnp.array([1.0, 0, 0]), [0, 1, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("q", [np.zeros(4), np.array([1e-20, 0, 0, 0]), np.array([0, 1e-9, -1e-9, 0])])
+def test_quaternion_gradient_finite_near_zero(q):
+    f = lambda q: jnp.sum(geometry.quaternion_to_matrix(q) @ jnp.array([0.3, -0.2, 0.5]))
+    g = jax.grad(f)(jnp.asarray(q, jnp.float32))
+    assert np.all(np.isfinite(g))
+    assert np.all(np.isfinite(geometry.quaternion_to_matrix(jnp.asarray(q, jnp.float32))))
+
+
+def test_zero_quaternion_is_identity():
+    np.testing.assert_allclose(geometry.quaternion_to_matrix(jnp.zeros(4)), np.eye(3))
+
+
+def test_compose_and_invert():
+    R = geometry.quaternion_to_matrix(random_quaternions(5))
+    t = jnp.arange(15.0).reshape(5, 3)
+    Ri, ti = geometry.invert_pose(R, t)
+    R0, t0 = geometry.compose_poses(R, t, Ri, ti)
+    np.testing.assert_allclose(R0, np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-5)
+    np.testing.assert_allclose(t0, 0.0, atol=1e-4)
+    pts = jnp.ones((5, 7, 3))
+    Rc, tc = geometry.compose_poses(R, t, Ri, ti + 1.0)
+    np.testing.assert_allclose(
+        geometry.transform_points(Rc, tc, pts),
+        geometry.transform_points(R, t, geometry.transform_points(Ri, ti + 1.0, pts)),
+        atol=1e-4,
+    )
+
+
+def test_transform_points_rejects_wrong_shapes():
+    with pytest.raises(ValueError, match="R must have shape"):
+        geometry.transform_points(jnp.eye(4), jnp.zeros(3), jnp.zeros((2, 3)))
+    with pytest.raises(ValueError, match="points must have shape"):
+        geometry.transform_points(jnp.eye(3), jnp.zeros(3), jnp.zeros((2, 4)))
+    with pytest.raises(ValueError, match="q must have shape"):
+        geometry.quaternion_to_matrix(jnp.zeros(3))
+
+
+K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]], np.float32)
+
+
+def test_backproject_follows_densefusion_and_inverts_projection():
+    rows = jnp.array([0, 100, 479])
+    cols = jnp.array([0, 325, 639])
+    z = jnp.array([0.5, 1.0, 1.5])
+    pts = jax.jit(geometry.backproject)(z, rows, cols, K)
+    expected_x = (np.array([0, 325, 639]) - K[0, 2]) * np.array([0.5, 1.0, 1.5]) / K[0, 0]
+    np.testing.assert_allclose(pts[:, 0], expected_x, rtol=1e-6)
+    np.testing.assert_allclose(pts[:, 2], z)
+    uv = geometry.project_points(pts, K)
+    np.testing.assert_allclose(uv, np.stack([cols, rows], -1), atol=1e-3)
+
+
+def test_depth_to_points_of_a_crop():
+    depth = jnp.full((2, 4, 5), 0.8)
+    pts = geometry.depth_to_points(depth, K, origin=(10, 20))
+    assert pts.shape == (2, 4, 5, 3)
+    ref = geometry.backproject(jnp.array([0.8]), jnp.array([13]), jnp.array([24]), K)[0]
+    np.testing.assert_allclose(pts[1, 3, 4], ref, rtol=1e-6)
+
+
+def brute_force_nearest(query, ref):
+    d = np.linalg.norm(query[..., :, None, :] - ref[..., None, :, :], axis=-1)
+    return d.argmin(-1), d.min(-1)
+
+
+@pytest.mark.parametrize("n_ref", [1, 7, 500, 5000])
+def test_nearest_neighbors_match_brute_force(n_ref):
+    rng = np.random.default_rng(n_ref)
+    # Far from the origin, as camera-frame points are: the search must centre them.
+    query = (rng.standard_normal((3, 50, 3)) * 0.05 + [0.1, -0.2, 1.2]).astype(np.float32)
+    ref = (rng.standard_normal((3, n_ref, 3)) * 0.05 + [0.1, -0.2, 1.2]).astype(np.float32)
+    idx = jax.jit(geometry.nearest_neighbor_indices)(query, ref)
+    dist = geometry.nearest_neighbor_distances(query, ref)
+    ref_idx, ref_dist = brute_force_nearest(query.astype(np.float64), ref.astype(np.float64))
+    np.testing.assert_allclose(dist, ref_dist, rtol=1e-4, atol=1e-6)
+    assert np.mean(np.asarray(idx) == ref_idx) > 0.98
+
+
+def test_nearest_neighbors_broadcast_and_gradient():
+    rng = np.random.default_rng(0)
+    query = jnp.asarray(rng.standard_normal((4, 20, 3)), jnp.float32)
+    ref = jnp.asarray(rng.standard_normal((30, 3)), jnp.float32)
+    assert geometry.nearest_neighbor_indices(query, ref).shape == (4, 20)
+    # Identical points: zero distance with a finite gradient.
+    g = jax.grad(lambda q: geometry.nearest_neighbor_distances(q, ref).sum())(ref[:5])
+    assert np.all(np.isfinite(g))
+    np.testing.assert_allclose(geometry.nearest_neighbor_distances(ref[:5], ref), 0.0, atol=1e-6)

@@ -1,0 +1,131 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctxpose_jax import geometry, losses
+
+CASES = [("nonsym", False), ("sym", True)]
+
+
+def case_arrays(vectors, case):
+    return lambda key: jnp.asarray(vectors[f"{case}_{key}"])
+
+
+@pytest.mark.parametrize("case,symmetric", CASES)
+@pytest.mark.parametrize("traced", [False, True])
+def test_estimator_loss_matches_reference(parity_vectors, case, symmetric, traced):
+    g = case_arrays(parity_vectors, case)
+    sym = jnp.array(symmetric) if traced else symmetric
+    fn = jax.jit(losses.estimator_loss, static_argnums=() if traced else (7,))
+    out = fn(g("pred_r"), g("pred_t"), g("pred_c")[:, 0], g("points"), g("model_points"),
+             g("target"), float(parity_vectors[f"{case}_loss_w"]), sym)
+    np.testing.assert_allclose(out.loss, parity_vectors[f"{case}_loss"], atol=1e-5)
+    np.testing.assert_allclose(out.distance, parity_vectors[f"{case}_loss_dis"], atol=1e-5)
+    np.testing.assert_allclose(out.new_points, g("loss_new_points"), atol=1e-5)
+    np.testing.assert_allclose(out.new_target, g("loss_new_target"), atol=1e-5)
+
+
+@pytest.mark.parametrize("case,symmetric", CASES)
+def test_refiner_loss_matches_reference(parity_vectors, case, symmetric):
+    g = case_arrays(parity_vectors, case)
+    out = jax.jit(losses.refiner_loss, static_argnums=(5,))(
+        g("refiner_raw_r"), g("refiner_raw_t"), g("loss_new_points"), g("model_points"),
+        g("loss_new_target"), symmetric)
+    np.testing.assert_allclose(out.distance, parity_vectors[f"{case}_loss_refine_dis"], atol=1e-5)
+    np.testing.assert_allclose(out.new_points, g("loss_refine_new_points"), atol=1e-5)
+    np.testing.assert_allclose(out.new_target, g("loss_refine_new_target"), atol=1e-5)
+
+
+def random_sample(rng, n=64, m=80):
+    model = rng.standard_normal((m, 3)).astype(np.float32) * 0.05
+    R = geometry.quaternion_to_matrix(jnp.asarray(rng.standard_normal(4), jnp.float32))
+    t = jnp.array([0.05, -0.02, 0.8])
+    target = geometry.transform_points(R, t, jnp.asarray(model))
+    points = target[:n] + 0.002 * jnp.asarray(rng.standard_normal((n, 3)), jnp.float32)
+    return dict(
+        pred_r=jnp.asarray(rng.standard_normal((n, 4)), jnp.float32),
+        pred_t=jnp.asarray(rng.standard_normal((n, 3)), jnp.float32) * 0.01,
+        pred_c=jax.nn.sigmoid(jnp.asarray(rng.standard_normal(n), jnp.float32)),
+        points=points, model_points=jnp.asarray(model), target=target, R_gt=R, t_gt=t,
+    )
+
+
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_gradients_finite_for_degenerate_inputs(symmetric):
+    s = random_sample(np.random.default_rng(1))
+    s["pred_r"] = s["pred_r"].at[:4].set(0.0)  # zero quaternions
+    s["pred_c"] = s["pred_c"].at[4].set(0.0).at[5].set(1.0).at[6].set(1e-30)
+    s["points"] = s["points"].at[7:10].set(s["points"][7])  # identical points
+    s["pred_t"] = s["pred_t"].at[7:10].set(0.0)
+    target = s["target"].at[:5].set(s["target"][0])
+
+    def objective(pred_r, pred_t, pred_c):
+        return losses.estimator_loss(pred_r, pred_t, pred_c, s["points"], s["model_points"],
+                                     target, 0.015, symmetric).loss
+
+    grads = jax.jit(jax.grad(objective, argnums=(0, 1, 2)))(s["pred_r"], s["pred_t"], s["pred_c"])
+    for g in grads:
+        assert np.all(np.isfinite(g))
+    # A prediction exactly on the target: ADD is 0 with a finite gradient.
+    zero = jax.grad(lambda t: losses.add_distance(jnp.eye(3), t, s["model_points"], s["model_points"]))(jnp.zeros(3))
+    assert np.all(np.isfinite(zero))
+
+
+def test_batched_with_vmap_and_mixed_symmetry():
+    rng = np.random.default_rng(2)
+    samples = [random_sample(rng) for _ in range(4)]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *samples)
+    symmetric = jnp.array([True, False, True, False])
+    fn = jax.jit(jax.vmap(losses.estimator_loss, in_axes=(0, 0, 0, 0, 0, 0, None, 0)))
+    out = fn(batch["pred_r"], batch["pred_t"], batch["pred_c"], batch["points"],
+             batch["model_points"], batch["target"], 0.015, symmetric)
+    assert out.loss.shape == (4,) and out.new_points.shape == (4, 64, 3)
+    for i, s in enumerate(samples):
+        single = losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"], s["points"],
+                                       s["model_points"], s["target"], 0.015, bool(symmetric[i]))
+        np.testing.assert_allclose(out.loss[i], single.loss, rtol=1e-5)
+
+
+def test_nearest_point_distance_never_exceeds_add():
+    s = random_sample(np.random.default_rng(3))
+    R, t = losses.hypothesis_poses(s["pred_r"], s["pred_t"], s["points"])
+    mp, tg = s["model_points"][None], s["target"][None]
+    add = losses.add_distance(R, t, mp, tg)
+    nearest = losses.nearest_point_distance(R, t, mp, tg)
+    assert add.shape == nearest.shape == (64,)
+    assert np.all(np.asarray(nearest) <= np.asarray(add) + 1e-6)
+
+
+def test_symmetry_aware_add_is_exact_for_symmetric_twins():
+    s = random_sample(np.random.default_rng(4))
+    # A 2-fold symmetry: half turn about the model's z axis.
+    sym_R = jnp.stack([jnp.eye(3), jnp.diag(jnp.array([-1.0, -1.0, 1.0]))])
+    sym_t = jnp.zeros((2, 3))
+    targets = losses.symmetric_targets(s["R_gt"], s["t_gt"], s["model_points"], sym_R, sym_t)
+    assert targets.shape == (2, 80, 3)
+    twin_R, twin_t = geometry.compose_poses(s["R_gt"], s["t_gt"], sym_R[1], sym_t[1])
+    twin = losses.symmetry_aware_add_distance(twin_R, twin_t, s["model_points"], targets)
+    assert float(twin) < 1e-6
+    assert float(losses.add_distance(twin_R, twin_t, s["model_points"], s["target"])) > 0.01
+    # Batched hypotheses: equals the minimum over symmetries of ADD.
+    R, t = losses.hypothesis_poses(s["pred_r"], s["pred_t"], s["points"])
+    got = losses.symmetry_aware_add_distance(R, t, s["model_points"][None], targets[None])
+    manual = jnp.min(jnp.stack([losses.add_distance(R, t, s["model_points"][None], targets[k][None]) for k in range(2)]), 0)
+    np.testing.assert_allclose(got, manual, rtol=1e-6)
+    out = losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"], s["points"], s["model_points"],
+                                s["target"], 0.015, True, sym_targets=targets)
+    assert np.isfinite(float(out.loss))
+
+
+def test_confidence_objective_and_shape_errors():
+    d = jnp.array([[0.1, 0.2], [0.3, 0.4]])
+    c = jnp.array([[0.5, 1.0], [0.25, 0.75]])
+    expected = np.mean(np.asarray(d * c - 0.015 * np.log(c)), axis=-1)
+    np.testing.assert_allclose(losses.confidence_weighted_objective(d, c, 0.015), expected, rtol=1e-6)
+    s = random_sample(np.random.default_rng(5))
+    with pytest.raises(ValueError, match="pred_c must have shape"):
+        losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"][:, None], s["points"],
+                              s["model_points"], s["target"], 0.015, False)
+    with pytest.raises(ValueError, match="pred_r, pred_t and points"):
+        losses.hypothesis_poses(s["pred_r"][:10], s["pred_t"], s["points"])
