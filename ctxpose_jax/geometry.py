@@ -17,6 +17,8 @@ broadcasts over leading batch dimensions.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -293,6 +295,16 @@ def nearest_neighbor_indices(query: jax.Array, ref: jax.Array) -> jax.Array:
     ref = jax.lax.stop_gradient(jnp.asarray(ref))
     batch = jnp.broadcast_shapes(query.shape[:-2], ref.shape[:-2])
     n_q, n_r = query.shape[-2], ref.shape[-2]
+    if math.prod(ref.shape[:-2]) == 1:
+        # One reference set for every query (a target shared by all hypotheses):
+        # search it for cache-sized chunks of all the queries at once.
+        flat = jnp.broadcast_to(query, batch + (n_q, 3)).reshape((-1, 3))
+        chunk = max(1, min(flat.shape[0], _PAIRS_PER_STEP // (4 * n_r)))
+        pad = -flat.shape[0] % chunk
+        flat = jnp.concatenate([flat, jnp.zeros((pad, 3), flat.dtype)])
+        r = ref.reshape((n_r, 3))
+        idx = jax.lax.map(lambda q: _nearest_indices_one(q, r), flat.reshape((-1, chunk, 3)))
+        return idx.reshape(-1)[: flat.shape[0] - pad].reshape(batch + (n_q,))
     q = jnp.broadcast_to(query, batch + (n_q, 3)).reshape((-1, n_q, 3))
     r = jnp.broadcast_to(ref, batch + (n_r, 3)).reshape((-1, n_r, 3))
     group = max(1, min(q.shape[0], _PAIRS_PER_STEP // max(1, n_q * n_r)))

@@ -116,8 +116,9 @@ def symmetry_aware_add_distance(R, t, model_points, sym_targets) -> jax.Array:
 
     Exact for objects with known symmetries, where the nearest-point distance is
     only a proxy (it also rewards poses that no symmetry explains), and O(S M)
-    instead of O(M^2). Symmetries are scanned one at a time, so memory does not
-    grow with ``S``.
+    instead of O(M^2). Symmetries are scanned one at a time without gradient to
+    find the best one, so memory does not grow with ``S``; the gradient is that
+    of the chosen symmetry's ADD.
 
     Args:
       R, t, model_points: as :func:`add_distance`.
@@ -127,14 +128,23 @@ def symmetry_aware_add_distance(R, t, model_points, sym_targets) -> jax.Array:
       ``(...)`` distances.
     """
     pred = geometry.transform_points(R, t, model_points)
-    by_symmetry = jnp.moveaxis(sym_targets, -3, 0)
     batch = jnp.broadcast_shapes(pred.shape[:-2], sym_targets.shape[:-3])
+    no_grad_pred = jax.lax.stop_gradient(pred)
 
-    def step(best, target):
-        return jnp.minimum(best, jnp.mean(geometry.safe_norm(pred - target), axis=-1)), None
+    def step(carry, target):
+        best, best_s, s = carry
+        d = jnp.mean(geometry.safe_norm(no_grad_pred - target), axis=-1)
+        better = d < best
+        return (jnp.where(better, d, best), jnp.where(better, s, best_s), s + 1), None
 
-    best, _ = jax.lax.scan(step, jnp.full(batch, jnp.inf, pred.dtype), by_symmetry)
-    return best
+    init = (jnp.full(batch, jnp.inf, pred.dtype), jnp.zeros(batch, jnp.int32), jnp.int32(0))
+    by_symmetry = jax.lax.stop_gradient(jnp.moveaxis(sym_targets, -3, 0))
+    (_, best_s, _), _ = jax.lax.scan(step, init, by_symmetry)
+    # The minimum's gradient is that of the chosen symmetry's ADD: recompute it
+    # for that symmetry only, so the backward pass stores nothing per symmetry.
+    targets = jnp.broadcast_to(sym_targets, batch + sym_targets.shape[-3:])
+    chosen = jnp.take_along_axis(targets, best_s[..., None, None, None], axis=-3)[..., 0, :, :]
+    return jnp.mean(geometry.safe_norm(pred - chosen), axis=-1)
 
 
 def confidence_weighted_objective(distances, confidence, w) -> jax.Array:
