@@ -1,0 +1,32 @@
+"""Networks of ctxpose-jax, one file per part:
+
+* :mod:`.colour_encoder` - PSPNet / light colour encoders (image -> 32-d per pixel)
+* :mod:`.geometry_encoder` - PointNet-like point branch
+* :mod:`.fusion` - dense fusion of colour and geometry, global features
+* :mod:`.heads` - estimator and refiner heads (symmetric / non-symmetric depths)
+* :mod:`.estimator`, :mod:`.refiner` - the two networks, both modes
+* :mod:`.pose_model` - pure functions ``init``, ``estimate``, ``refine``, ``estimate_pose``
+* :mod:`.densefusion_import` - parameters from reference DenseFusion weights
+"""
+
+from ctxpose_jax.models.pose_model import (
+    EstimatorOutput,
+    ModelConfig,
+    PoseBatch,
+    PoseEstimate,
+    PoseModel,
+    most_confident,
+    pose_model,
+    refinement_loop,
+)
+
+__all__ = [
+    "EstimatorOutput",
+    "ModelConfig",
+    "PoseBatch",
+    "PoseEstimate",
+    "PoseModel",
+    "most_confident",
+    "pose_model",
+    "refinement_loop",
+]

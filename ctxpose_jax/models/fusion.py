@@ -1,0 +1,68 @@
+"""Dense fusion of colour and geometry (DenseFusion's ``PoseNetFeat`` and
+``PoseRefineNetFeat``).
+
+The colour embedding gathered at the chosen pixels, ``(B, N, 32)``, goes through
+its own per-point layers (32 -> 64 -> 128) beside the geometry encoder's; the two
+are concatenated at both levels, a per-point MLP (-> 512 -> 1024) with average
+pooling over the points gives a global feature, and:
+
+* the estimator's :class:`DenseFusion` returns per point
+  ``[geometry64, colour64, geometry128, colour128, global1024]`` (1408 features);
+* the refiner's :class:`GlobalFusion` returns the global feature only (1024).
+
+Average pooling makes the result independent of the point order; the reference
+requires exactly ``num_points`` points, here any ``N`` works.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from ctxpose_jax.models.geometry_encoder import PointEncoder
+
+FUSED_FEATURES = 1408
+GLOBAL_FEATURES = 1024
+
+
+def gather_embedding(embedding, choose):
+    """Per-point colour features: ``embedding`` ``(B, H, W, C)`` at the flat
+    row-major pixel indices ``choose`` ``(B, N)`` -> ``(B, N, C)``."""
+    b, h, w, c = embedding.shape
+    if choose.ndim != 2 or choose.shape[0] != b:
+        raise ValueError(f"choose must be (B, N) with B = {b}, got {choose.shape}")
+    return jnp.take_along_axis(embedding.reshape(b, h * w, c), choose[..., None].astype(jnp.int32), axis=1)
+
+
+class _TwoLevelFeatures(nn.Module):
+    @nn.compact
+    def __call__(self, points, colour):
+        if colour.shape[:2] != points.shape[:2]:
+            raise ValueError(f"colour features {colour.shape} and points {points.shape} disagree on (B, N)")
+        g1, g2 = PointEncoder(name="geometry")(points)
+        c1 = nn.relu(nn.Dense(64, name="e_conv1")(colour))
+        c2 = nn.relu(nn.Dense(128, name="e_conv2")(c1))
+        return jnp.concatenate([g1, c1], -1), jnp.concatenate([g2, c2], -1)
+
+
+class DenseFusion(nn.Module):
+    """``(B, N, 3)`` points and ``(B, N, 32)`` colour -> ``(B, N, 1408)``."""
+
+    @nn.compact
+    def __call__(self, points, colour):
+        level1, level2 = _TwoLevelFeatures(name="levels")(points, colour)
+        x = nn.relu(nn.Dense(512, name="conv5")(level2))
+        x = nn.relu(nn.Dense(GLOBAL_FEATURES, name="conv6")(x))
+        pooled = jnp.broadcast_to(jnp.mean(x, axis=1, keepdims=True), x.shape)
+        return jnp.concatenate([level1, level2, pooled], axis=-1)
+
+
+class GlobalFusion(nn.Module):
+    """``(B, N, 3)`` points and ``(B, N, 32)`` colour -> ``(B, 1024)``."""
+
+    @nn.compact
+    def __call__(self, points, colour):
+        level1, level2 = _TwoLevelFeatures(name="levels")(points, colour)
+        x = nn.relu(nn.Dense(512, name="conv5")(jnp.concatenate([level1, level2], -1)))
+        x = nn.relu(nn.Dense(GLOBAL_FEATURES, name="conv6")(x))
+        return jnp.mean(x, axis=1)
