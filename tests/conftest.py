@@ -30,3 +30,30 @@ def parity_vectors():
 @pytest.fixture(scope="session")
 def lmo_path():
     return _shared_path("data", "lmo")
+
+
+def seeded_state_dict(entries):
+    """Reference weights made by the seeded rule of ``shared/vectors/README.md``."""
+    import zlib
+
+    state = {}
+    for name, shape in entries:
+        rng = np.random.default_rng(zlib.crc32(name.encode()))
+        shape = tuple(shape)
+        if shape == (1,):
+            value = np.full(shape, 0.25)
+        elif len(shape) == 1:
+            value = rng.standard_normal(shape) * 0.05
+        else:
+            value = rng.standard_normal(shape) * np.sqrt(1.0 / np.prod(shape[1:]))
+        state[name] = value.astype(np.float32)
+    return state
+
+
+@pytest.fixture(scope="session")
+def reference_weights():
+    """``(PoseNet state dict, PoseRefineNet state dict)`` by the seeded rule."""
+    import json
+
+    keys = json.loads(_shared_path("vectors", "densefusion_keys.json").read_text())
+    return seeded_state_dict(keys["PoseNet"]), seeded_state_dict(keys["PoseRefineNet"])

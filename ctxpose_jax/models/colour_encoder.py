@@ -5,8 +5,8 @@
   decoder with PReLU, and a log-softmax over the 32 embedding channels. Layer by
   layer as the reference (``shared/reference/densefusion.md`` section 1), so its
   weights load unchanged.
-* :class:`LightEncoder` - the same interface with about 1 % of the FLOPs, for fast
-  training on CPUs.
+* :class:`LightEncoder` - the same interface with about 3 % of the FLOPs (0.35 vs
+  12.0 GFLOP for a 120x120 crop, as XLA counts them), for fast training on CPUs.
 
 ``H`` and ``W`` must be multiples of 8. Dropout (channel-wise, as PyTorch's
 ``Dropout2d``) needs a ``'dropout'`` rng when ``train`` is True.
@@ -122,7 +122,7 @@ class LightEncoder(nn.Module):
     three strided 3x3 conv stages to 1/8 resolution, a global-context term, and a
     bilinear decoder with skip connections back to full resolution."""
 
-    widths: tuple[int, ...] = (32, 64, 96)
+    widths: tuple[int, ...] = (16, 32, 64)
 
     @nn.compact
     def __call__(self, image, train: bool = False):

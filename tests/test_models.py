@@ -1,0 +1,191 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctxpose_jax import geometry
+from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, layers, pose_model
+
+
+def random_batch(b=3, h=40, w=48, n=64, num_objects=5, seed=0):
+    rng = np.random.default_rng(seed)
+    return PoseBatch(
+        image=jnp.asarray(rng.standard_normal((b, h, w, 3)), jnp.float32),
+        points=jnp.asarray(rng.standard_normal((b, n, 3)) * 0.03 + [0, 0, 0.8], jnp.float32),
+        choose=jnp.asarray(rng.integers(0, h * w, (b, n)), jnp.int32),
+        obj=jnp.asarray(rng.integers(0, num_objects, b), jnp.int32),
+        symmetric=jnp.asarray(np.arange(b) % 2 == 1),
+    )
+
+
+def test_adaptive_pool_bins_overlap_like_pytorch():
+    m = layers.adaptive_pool_matrix(15, 2)
+    np.testing.assert_allclose(m[0, :8], 1 / 8)
+    np.testing.assert_allclose(m[1, 7:], 1 / 8)
+    assert m[0, 8] == 0 and m[1, 6] == 0
+    six = layers.adaptive_pool_matrix(15, 6)
+    assert [tuple(np.flatnonzero(r)[[0, -1]]) for r in six] == [(0, 2), (2, 4), (5, 7), (7, 9), (10, 12), (12, 14)]
+
+
+def test_bilinear_matrices():
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((1, 5, 7, 2)), jnp.float32)
+    # align_corners=False upsampling is jax.image.resize's half-pixel convention.
+    np.testing.assert_allclose(layers.resize_bilinear(x, 10, 14, align_corners=False),
+                               jax.image.resize(x, (1, 10, 14, 2), "linear"), atol=1e-5)
+    # align_corners=True keeps the corners and interpolates linearly between them.
+    m = layers.bilinear_matrix(3, 5, align_corners=True)
+    np.testing.assert_allclose(m @ np.array([0.0, 1.0, 4.0]), [0, 0.5, 1, 2.5, 4], atol=1e-6)
+
+
+def test_reference_parity(parity_vectors, reference_weights, mode):
+    estimator_state, refiner_state = reference_weights
+    config, params = densefusion_import.from_densefusion(estimator_state, refiner_state, mode, image_hw=(120, 160))
+    model = pose_model(config)
+    estimate = jax.jit(model.estimate)
+    estimate_pose = jax.jit(model.estimate_pose, static_argnums=2)
+    encoder = jax.jit(colour_encoder.PSPNetEncoder().apply)
+    for case in ("nonsym", "sym"):
+        g = lambda key: parity_vectors[f"{case}_{key}"]
+        batch = PoseBatch(jnp.asarray(g("img").transpose(1, 2, 0))[None], jnp.asarray(g("points"))[None],
+                          jnp.asarray(g("choose"))[None], jnp.asarray(g("obj"))[None], jnp.asarray([case == "sym"]))
+        cnn = encoder({"params": params["estimator"]["params"]["encoder"]}, batch.image)
+        np.testing.assert_allclose(np.asarray(cnn[0]).transpose(2, 0, 1), g("cnn_out"), atol=1e-4)
+        out = estimate(params, batch)
+        np.testing.assert_allclose(out.colour[0].T, g("emb"), atol=1e-4)
+        np.testing.assert_allclose(out.pred_r[0], g("pred_r"), atol=1e-4)
+        np.testing.assert_allclose(out.pred_t[0], g("pred_t"), atol=1e-4)
+        np.testing.assert_allclose(out.pred_c[0], g("pred_c")[:, 0], atol=1e-4)
+        for i in range(4):
+            q, t = model.refine(params, jnp.asarray(g("refiner_in")[i])[None], out.colour, batch.obj, batch.symmetric)
+            np.testing.assert_allclose(q[0] / jnp.linalg.norm(q[0]), g("refiner_r")[i], atol=1e-4)
+            np.testing.assert_allclose(t[0], g("refiner_t")[i], atol=1e-4)
+        poses = estimate_pose(params, batch, 4)
+        expected_R = geometry.quaternion_to_matrix(jnp.asarray(g("pose_iter")[:, :4], jnp.float32))
+        np.testing.assert_allclose(poses.rotations[:, 0], expected_R, atol=1e-4)
+        np.testing.assert_allclose(poses.translations[:, 0], g("pose_iter")[:, 4:], atol=1e-4)
+
+
+@pytest.fixture(params=["densefusion", "context-aware"])
+def mode(request):
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def light_model():
+    model = pose_model(ModelConfig(num_objects=5, encoder="light", mode="context-aware"))
+    return model, model.init(jax.random.key(0), random_batch())
+
+
+def test_mixed_batch_routes_each_sample_through_its_head(light_model):
+    model, params = light_model
+    batch = random_batch()
+    out = jax.jit(model.estimate)(params, batch)
+    assert out.pred_r.shape == (3, 64, 4) and out.pred_c.shape == (3, 64) and out.colour.shape == (3, 64, 32)
+    # Each sample alone gives the same result as inside the mixed batch.
+    for i in range(3):
+        single = model.estimate(params, jax.tree.map(lambda x: x[i:i + 1], batch))
+        np.testing.assert_allclose(single.pred_r[0], out.pred_r[i], atol=1e-5)
+    # Changing the non-symmetric head changes only the non-symmetric samples.
+    p2 = jax.tree.map(lambda x: x, params)
+    head = p2["estimator"]["params"]["nonsymmetric_head"]
+    head["r_out"] = dict(head["r_out"], bias=head["r_out"]["bias"] + 1.0)
+    out2 = model.estimate(p2, batch)
+    sym = np.asarray(batch.symmetric)
+    np.testing.assert_allclose(out2.pred_r[sym], out.pred_r[sym], atol=1e-6)
+    assert np.all(np.abs(np.asarray(out2.pred_r[~sym] - out.pred_r[~sym])) > 0.5)
+    # The non-symmetric head is deeper: two more layers per branch.
+    assert "r_hidden4" in head and "r_hidden3" not in params["estimator"]["params"]["symmetric_head"]
+
+
+@pytest.mark.parametrize("iterations", [0, 2, 10])
+def test_estimate_pose_scans_refinement(light_model, iterations):
+    model, params = light_model
+    poses = jax.jit(model.estimate_pose, static_argnums=2)(params, random_batch(), iterations)
+    assert poses.rotations.shape == (iterations + 1, 3, 3, 3)
+    assert poses.translations.shape == (iterations + 1, 3, 3) and poses.confidence.shape == (3,)
+    R = poses.rotations
+    np.testing.assert_allclose(R @ jnp.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-4)
+
+
+def test_refinement_composes_on_the_right(light_model):
+    model, params = light_model
+    batch = random_batch()
+    poses = model.estimate_pose(params, batch, 1)
+    out = model.estimate(params, batch)
+    R0, t0 = poses.rotations[0], poses.translations[0]
+    local = (batch.points - t0[:, None]) @ R0
+    dq, dt = model.refine(params, local, out.colour, batch.obj, batch.symmetric)
+    R1, t1 = geometry.compose_poses(R0, t0, geometry.quaternion_to_matrix(dq), dt)
+    np.testing.assert_allclose(poses.rotations[1], R1, atol=1e-5)
+    np.testing.assert_allclose(poses.translations[1], t1, atol=1e-5)
+
+
+def test_vmap_and_grad(light_model):
+    model, params = light_model
+    batches = jax.tree.map(lambda a, b: jnp.stack([a, b]), random_batch(seed=1), random_batch(seed=2))
+    stacked = jax.vmap(model.estimate, in_axes=(None, 0))(params, batches)
+    single = model.estimate(params, random_batch(seed=2))
+    np.testing.assert_allclose(stacked.pred_t[1], single.pred_t, atol=1e-5)
+
+    def loss(p):
+        out = model.estimate(p, random_batch(), train=True, rng=jax.random.key(1))
+        return jnp.mean(out.pred_t ** 2) + jnp.mean(out.pred_c)
+
+    grads = jax.jit(jax.grad(loss))(params)
+    assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
+    # The loss reaches the encoder and the fusion through the t and c branches.
+    used = {k: v for k, v in grads["estimator"]["params"].items() if k in ("encoder", "fusion")}
+    assert all(float(jnp.abs(g).sum()) > 0 for g in jax.tree.leaves(used))
+
+
+def test_dropout_needs_an_explicit_rng(light_model):
+    model, params = light_model
+    batch = random_batch()
+    with pytest.raises(ValueError, match="explicit rng"):
+        model.estimate(params, batch, train=True)
+    a = model.estimate(params, batch, train=True, rng=jax.random.key(1))
+    b = model.estimate(params, batch, train=True, rng=jax.random.key(2))
+    c = model.estimate(params, batch)
+    d = model.estimate(params, batch)
+    assert not np.allclose(a.pred_t, b.pred_t)
+    np.testing.assert_array_equal(c.pred_t, d.pred_t)
+
+
+def test_wrong_shapes_are_rejected(light_model):
+    model, params = light_model
+    batch = random_batch()
+    with pytest.raises(ValueError, match="multiples of 8"):
+        model.estimate(params, batch._replace(image=batch.image[:, :36]))
+    with pytest.raises(ValueError, match="points must be"):
+        model.estimate(params, batch._replace(points=batch.points[..., :2]))
+    with pytest.raises(ValueError, match="choose must be"):
+        model.estimate(params, batch._replace(choose=batch.choose[0]))
+    with pytest.raises(ValueError, match="mode must be"):
+        pose_model(ModelConfig(5, "light", "separate"))
+
+
+def test_light_encoder_is_far_cheaper():
+    image = jnp.zeros((1, 120, 120, 3))
+    flops = {}
+    for name, cls in colour_encoder.ENCODERS.items():
+        module = cls()
+        variables = jax.eval_shape(module.init, jax.random.key(0), image)
+        cost = jax.jit(module.apply).lower(variables, image).compile().cost_analysis()
+        flops[name] = (cost[0] if isinstance(cost, list) else cost)["flops"]
+    # The reference counts 16.9 GFLOP for the whole PoseNet, about 12 of them in the encoder.
+    assert flops["pspnet"] > 10e9
+    assert flops["light"] < 0.05 * flops["pspnet"], flops
+
+
+def test_import_rejects_bad_state_dicts(reference_weights):
+    estimator_state, refiner_state = reference_weights
+    bad = dict(estimator_state)
+    bad.pop("feat.conv5.bias")
+    with pytest.raises(densefusion_import.DenseFusionImportError, match="lacks parameters"):
+        densefusion_import.from_densefusion(bad, refiner_state)
+    bad = dict(estimator_state, **{"conv1_r.weight": np.zeros((640, 1400, 1), np.float32)})
+    with pytest.raises(densefusion_import.DenseFusionImportError, match="'conv1_r.weight' has shape"):
+        densefusion_import.from_densefusion(bad, refiner_state)
+    bad = dict(refiner_state, **{"extra.weight": np.zeros(3, np.float32)})
+    with pytest.raises(densefusion_import.DenseFusionImportError, match="unexpected parameter 'extra.weight'"):
+        densefusion_import.from_densefusion(estimator_state, bad)
