@@ -59,5 +59,5 @@ def test_convert_reads_pth_with_torch(reference_weights, tmp_path):
     assert convert.main(["--estimator", str(tmp_path / "est.pth"), "--refiner", str(tmp_path / "ref.pth"),
                          "--out", str(tmp_path / "m")]) == 0
     _, params, _ = checkpoints.load_model(tmp_path / "m")
-    np.testing.assert_array_equal(params["estimator"]["params"]["fusion"]["conv5"]["bias"],
+    np.testing.assert_array_equal(params["trunk"]["params"]["fusion"]["conv5"]["bias"],
                                   estimator_state["feat.conv5.bias"])

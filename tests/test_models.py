@@ -48,7 +48,7 @@ def test_reference_parity(parity_vectors, reference_weights, mode):
         g = lambda key: parity_vectors[f"{case}_{key}"]
         batch = PoseBatch(jnp.asarray(g("img").transpose(1, 2, 0))[None], jnp.asarray(g("points"))[None],
                           jnp.asarray(g("choose"))[None], jnp.asarray(g("obj"))[None], jnp.asarray([case == "sym"]))
-        cnn = encoder({"params": params["estimator"]["params"]["encoder"]}, batch.image)
+        cnn = encoder({"params": params["trunk"]["params"]["encoder"]}, batch.image)
         np.testing.assert_allclose(np.asarray(cnn[0]).transpose(2, 0, 1), g("cnn_out"), atol=1e-4)
         out = estimate(params, batch)
         np.testing.assert_allclose(out.colour[0].T, g("emb"), atol=1e-4)
@@ -87,14 +87,14 @@ def test_mixed_batch_routes_each_sample_through_its_head(light_model):
         np.testing.assert_allclose(single.pred_r[0], out.pred_r[i], atol=1e-5)
     # Changing the non-symmetric head changes only the non-symmetric samples.
     p2 = jax.tree.map(lambda x: x, params)
-    head = p2["estimator"]["params"]["nonsymmetric_head"]
+    head = p2["heads"]["nonsymmetric"]["params"]
     head["r_out"] = dict(head["r_out"], bias=head["r_out"]["bias"] + 1.0)
     out2 = model.estimate(p2, batch)
     sym = np.asarray(batch.symmetric)
     np.testing.assert_allclose(out2.pred_r[sym], out.pred_r[sym], atol=1e-6)
     assert np.all(np.abs(np.asarray(out2.pred_r[~sym] - out.pred_r[~sym])) > 0.5)
     # The non-symmetric head is deeper: two more layers per branch.
-    assert "r_hidden4" in head and "r_hidden3" not in params["estimator"]["params"]["symmetric_head"]
+    assert "r_hidden4" in head and "r_hidden3" not in params["heads"]["symmetric"]["params"]
 
 
 @pytest.mark.parametrize("iterations", [0, 2, 10])
@@ -134,7 +134,7 @@ def test_vmap_and_grad(light_model):
     grads = jax.jit(jax.grad(loss))(params)
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
     # The loss reaches the encoder and the fusion through the t and c branches.
-    used = {k: v for k, v in grads["estimator"]["params"].items() if k in ("encoder", "fusion")}
+    used = grads["trunk"]
     assert all(float(jnp.abs(g).sum()) > 0 for g in jax.tree.leaves(used))
 
 

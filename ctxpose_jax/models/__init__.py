@@ -15,7 +15,6 @@ from ctxpose_jax.models.pose_model import (
     PoseBatch,
     PoseEstimate,
     PoseModel,
-    most_confident,
     pose_model,
     refinement_loop,
 )
@@ -26,7 +25,6 @@ __all__ = [
     "PoseBatch",
     "PoseEstimate",
     "PoseModel",
-    "most_confident",
     "pose_model",
     "refinement_loop",
 ]

@@ -78,26 +78,26 @@ def _map_estimator_key(key: str):
         for pattern, path, convert in _ESTIMATOR_RULES:
             m = re.fullmatch(pattern, rest)
             if m:
-                return path(m), convert
+                return f"trunk/params/{path(m)}", convert
         return None
     m = re.fullmatch(r"feat\.(\w+)\.(weight|bias)", key)
     if m and m[1] in _FEAT:
-        return f"fusion/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
+        return f"trunk/params/fusion/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
     m = re.fullmatch(r"conv(\d)_([rtc])\.(weight|bias)", key)
     if m:
         layer = f"{m[2]}_out" if m[1] == "4" else f"{m[2]}_hidden{int(m[1]) - 1}"
-        return f"head/{layer}/{_LEAF[m[3]]}", _conv1d if m[3] == "weight" else _identity
+        return f"heads/shared/params/{layer}/{_LEAF[m[3]]}", _conv1d if m[3] == "weight" else _identity
     return None
 
 
 def _map_refiner_key(key: str):
     m = re.fullmatch(r"feat\.(\w+)\.(weight|bias)", key)
     if m and m[1] in _FEAT:
-        return f"refiner/fusion/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
+        return f"refiners/shared/params/fusion/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
     m = re.fullmatch(r"conv(\d)_([rt])\.(weight|bias)", key)
     if m:
         layer = f"{m[2]}_out" if m[1] == "3" else f"{m[2]}_hidden{int(m[1]) - 1}"
-        return f"refiner/head/{layer}/{_LEAF[m[3]]}", _linear if m[3] == "weight" else _identity
+        return f"refiners/shared/params/head/{layer}/{_LEAF[m[3]]}", _linear if m[3] == "weight" else _identity
     return None
 
 
@@ -108,8 +108,7 @@ def num_objects_of(estimator_state: Mapping) -> int:
     return int(np.shape(estimator_state["conv4_r.weight"])[0]) // 4
 
 
-def _convert(state: Mapping, mapper, template: dict, what: str) -> dict:
-    flat_template = traverse_util.flatten_dict(template, sep="/")
+def _convert(state: Mapping, mapper, flat_template: dict, what: str) -> dict:
     out = {}
     for key, value in state.items():
         if what == "estimator" and _UNUSED.fullmatch(key):
@@ -125,21 +124,22 @@ def _convert(state: Mapping, mapper, template: dict, what: str) -> dict:
                 f"{what} state dict: '{key}' has shape {np.shape(value)}, which does not fit {path} "
                 f"{None if expected is None else expected.shape}")
         out[path] = array
-    missing = sorted(set(flat_template) - set(out))
+    prefixes = ("refiners/",) if what == "refiner" else ("trunk/", "heads/")
+    missing = sorted(p for p in flat_template if p.startswith(prefixes) and p not in out)
     if missing:
         raise DenseFusionImportError(f"{what} state dict lacks parameters for {missing[:5]}{' ...' if len(missing) > 5 else ''}")
-    return traverse_util.unflatten_dict(out, sep="/")
+    return out
 
 
-def _deepen(head: dict, branches: str, first_extra: int) -> dict:
-    """Copies a DenseFusion head into a deeper one whose extra layers are identities."""
-    head = dict(head)
+def _deepen(variables: dict, branches: str, first_extra: int) -> dict:
+    """Copies a DenseFusion head's variables into a deeper head whose extra layers
+    are identities."""
+    head = dict(variables["params"])
     for b in branches:
-        for k in range(len(heads.EXTRA_LAYERS)):
-            width = heads.EXTRA_LAYERS[k]
+        for k, width in enumerate(heads.EXTRA_LAYERS):
             head[f"{b}_hidden{first_extra + k}"] = {"kernel": np.eye(width, dtype=np.float32),
                                                     "bias": np.zeros(width, np.float32)}
-    return head
+    return {"params": head}
 
 
 def from_densefusion(estimator_state: Mapping, refiner_state: Mapping, mode: str = "densefusion",
@@ -151,22 +151,23 @@ def from_densefusion(estimator_state: Mapping, refiner_state: Mapping, mode: str
     reference's shape (the unused ``classifier`` is dropped); anything else raises
     :class:`DenseFusionImportError` naming it.
     """
+    if mode not in ("densefusion", "context-aware"):
+        raise ValueError(f"mode must be 'densefusion' or 'context-aware', got {mode!r}")
     num_objects = num_objects_of(estimator_state)
     df_config = ModelConfig(num_objects, "pspnet", "densefusion")
     batch = PoseBatch(np.zeros((1, *image_hw, 3), np.float32), np.zeros((1, num_points, 3), np.float32),
                       np.zeros((1, num_points), np.int32), np.zeros((1,), np.int32), np.zeros((1,), bool))
     template = jax.eval_shape(lambda: pose_model(df_config).init(jax.random.key(0), batch))
-    estimator = _convert(estimator_state, _map_estimator_key, template["estimator"]["params"], "estimator")
-    refiner = _convert(refiner_state, _map_refiner_key, template["refiner"]["params"], "refiner")
+    flat_template = traverse_util.flatten_dict(template, sep="/")
+    flat = _convert(estimator_state, _map_estimator_key, flat_template, "estimator")
+    flat.update(_convert(refiner_state, _map_refiner_key, flat_template, "refiner"))
+    params = traverse_util.unflatten_dict(flat, sep="/")
     if mode == "densefusion":
-        return df_config, {"estimator": {"params": estimator}, "refiner": {"params": refiner}}
-    if mode != "context-aware":
-        raise ValueError(f"mode must be 'densefusion' or 'context-aware', got {mode!r}")
-    head = estimator.pop("head")
-    estimator["symmetric_head"] = head
-    estimator["nonsymmetric_head"] = _deepen(head, "rtc", len(heads.ESTIMATOR_HIDDEN))
-    ref = refiner.pop("refiner")
-    deep_ref = dict(ref, head=_deepen(ref["head"], "rt", len(heads.REFINER_HIDDEN)))
-    refiner = {"symmetric_refiner": ref, "nonsymmetric_refiner": deep_ref}
-    config = ModelConfig(num_objects, "pspnet", "context-aware")
-    return config, {"estimator": {"params": estimator}, "refiner": {"params": refiner}}
+        return df_config, params
+    head, refiner = params["heads"]["shared"], params["refiners"]["shared"]
+    params["heads"] = {"symmetric": head, "nonsymmetric": _deepen(head, "rtc", len(heads.ESTIMATOR_HIDDEN))}
+    deep_refiner = {"params": dict(refiner["params"],
+                                   head=_deepen({"params": refiner["params"]["head"]}, "rt",
+                                                len(heads.REFINER_HIDDEN))["params"])}
+    params["refiners"] = {"symmetric": refiner, "nonsymmetric": deep_refiner}
+    return ModelConfig(num_objects, "pspnet", "context-aware"), params

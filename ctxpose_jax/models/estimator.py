@@ -2,20 +2,27 @@
 
 Modes:
 
-* ``"context-aware"`` (the paper): one shared encoder and fusion, and two heads,
-  DenseFusion's for symmetric objects and a deeper one for non-symmetric objects.
-  Every sample of a batch goes through the head of its type.
+* ``"context-aware"`` (the paper): one shared trunk (encoder and fusion) and two
+  heads, DenseFusion's for symmetric objects and a deeper one for non-symmetric
+  objects;
 * ``"densefusion"``: one head for all objects (the baseline).
+
+In a batch that mixes object types, :func:`route_by_type` runs each sample
+through its own type's network only (``lax.map`` over samples with ``lax.cond``),
+so a mixed batch costs what its samples cost, not both networks for everyone.
 """
 
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from ctxpose_jax.models import colour_encoder, fusion, heads
 
 MODES = ("context-aware", "densefusion")
+#: Network names per mode; "shared" serves every object in densefusion mode.
+TYPES = {"context-aware": ("symmetric", "nonsymmetric"), "densefusion": ("shared",)}
 
 
 def check_mode(mode: str) -> None:
@@ -23,43 +30,55 @@ def check_mode(mode: str) -> None:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
-def select_by_type(symmetric, sym_out, nonsym_out):
-    """Per sample, the symmetric or the non-symmetric head's outputs."""
-    return tuple(
-        jnp.where(symmetric.reshape(symmetric.shape + (1,) * (s.ndim - 1)), s, n)
-        for s, n in zip(sym_out, nonsym_out)
-    )
+def route_by_type(symmetric, sym_fn, nonsym_fn, *args):
+    """``sym_fn`` or ``nonsym_fn`` per sample of batched ``args`` (leading axis B).
+
+    Both functions take and return batches (here of one sample). Differentiable;
+    under an outer ``vmap`` the choice becomes a select that runs both.
+    """
+
+    def one(sample):
+        s, rest = sample
+        rest = jax.tree.map(lambda x: x[None], rest)
+        out = jax.lax.cond(s, sym_fn, nonsym_fn, *rest)
+        return jax.tree.map(lambda x: x[0], out)
+
+    return jax.lax.map(one, (symmetric, args))
 
 
-class PoseEstimator(nn.Module):
-    """Inputs (``B`` samples, ``N`` points, crop ``H x W``):
+class EstimatorTrunk(nn.Module):
+    """Shared part of the estimator. Inputs (``B`` samples, ``N`` points, crop ``H x W``):
 
     * ``image`` ``(B, H, W, 3)`` normalised colour crop;
     * ``points`` ``(B, N, 3)`` observed cloud, camera frame, metres;
-    * ``choose`` ``(B, N)`` flat row-major indices of the points' pixels in the crop;
-    * ``obj`` ``(B,)`` object indices; ``symmetric`` ``(B,)`` booleans.
+    * ``choose`` ``(B, N)`` flat row-major indices of the points' pixels in the crop.
 
-    Returns ``(pred_r (B, N, 4), pred_t (B, N, 3), pred_c (B, N), colour (B, N, 32))``:
-    per-point quaternions, translation offsets (hypothesis ``i`` translates by
-    ``points[i] + pred_t[i]``), confidences and the gathered colour embedding that
-    the refiner reuses.
+    Returns ``(features (B, N, 1408), colour (B, N, 32))``: the fused per-point
+    features and the colour embedding at the points (which the refiner reuses).
     """
 
-    num_objects: int
     encoder: str = "pspnet"
-    mode: str = "context-aware"
 
     @nn.compact
-    def __call__(self, image, points, choose, obj, symmetric, train: bool = False):
-        check_mode(self.mode)
+    def __call__(self, image, points, choose, train: bool = False):
+        if self.encoder not in colour_encoder.ENCODERS:
+            raise ValueError(f"encoder must be one of {sorted(colour_encoder.ENCODERS)}, got {self.encoder!r}")
         embedding = colour_encoder.ENCODERS[self.encoder](name="encoder")(image, train=train)
         colour = fusion.gather_embedding(embedding, choose)
-        features = fusion.DenseFusion(name="fusion")(points, colour)
-        if self.mode == "densefusion":
-            out = heads.EstimatorHead(self.num_objects, name="head")(features, obj)
-        else:
-            sym = heads.EstimatorHead(self.num_objects, heads.ESTIMATOR_HIDDEN, name="symmetric_head")(features, obj)
-            nonsym = heads.EstimatorHead(self.num_objects, heads.ESTIMATOR_HIDDEN + heads.EXTRA_LAYERS,
-                                         name="nonsymmetric_head")(features, obj)
-            out = select_by_type(symmetric, sym, nonsym)
-        return (*out, colour)
+        return fusion.DenseFusion(name="fusion")(points, colour), colour
+
+
+def estimator_heads(num_objects: int, mode: str, branches: str = "rtc") -> dict[str, heads.EstimatorHead]:
+    """The heads of a mode by type name; the non-symmetric one is deeper."""
+    check_mode(mode)
+    deep = heads.ESTIMATOR_HIDDEN + heads.EXTRA_LAYERS
+    hidden = {"symmetric": heads.ESTIMATOR_HIDDEN, "shared": heads.ESTIMATOR_HIDDEN, "nonsymmetric": deep}
+    return {name: heads.EstimatorHead(num_objects, hidden[name], branches) for name in TYPES[mode]}
+
+
+def apply_heads(mode, head_modules, head_params, features, obj, symmetric):
+    """Each sample's head outputs (a dict of branches), routed by type."""
+    call = {name: (lambda f, o, name=name: head_modules[name].apply(head_params[name], f, o)) for name in head_modules}
+    if mode == "densefusion":
+        return call["shared"](features, obj)
+    return route_by_type(symmetric, call["symmetric"], call["nonsymmetric"], features, obj)

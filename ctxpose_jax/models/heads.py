@@ -37,18 +37,30 @@ def _select(out, obj, k):
 
 
 class EstimatorHead(nn.Module):
-    """``(B, N, F)`` fused features, ``(B,)`` object indices -> per point
-    quaternion ``(B, N, 4)``, translation offset ``(B, N, 3)``, confidence ``(B, N)``."""
+    """``(B, N, F)`` fused features, ``(B,)`` object indices -> a dict with the
+    requested ``branches`` of: ``"r"`` quaternions ``(B, N, 4)``, ``"t"`` translation
+    offsets ``(B, N, 3)``, ``"c"`` confidences ``(B, N)``.
+
+    Branches are independent: inference evaluates ``"c"`` on every point and ``"rt"``
+    only on the most confident one, with the same parameters.
+    """
 
     num_objects: int
     hidden: tuple[int, ...] = ESTIMATOR_HIDDEN
+    branches: str = "rtc"
 
     @nn.compact
     def __call__(self, features, obj):
-        r = _select(_branch(features, self.hidden, 4 * self.num_objects, "r"), obj, 4)
-        t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t"), obj, 3)
-        c = _select(_branch(features, self.hidden, self.num_objects, "c"), obj, 1)[..., 0]
-        return r, t, jax.nn.sigmoid(c)
+        out = {}
+        for b in self.branches:
+            k = _ESTIMATOR_OUTPUTS[b]
+            out[b] = _select(_branch(features, self.hidden, k * self.num_objects, b), obj, k)
+        if "c" in out:
+            out["c"] = jax.nn.sigmoid(out["c"][..., 0])
+        return out
+
+
+_ESTIMATOR_OUTPUTS = {"r": 4, "t": 3, "c": 1}
 
 
 class RefinerHead(nn.Module):

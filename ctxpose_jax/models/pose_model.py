@@ -20,12 +20,12 @@ import jax
 import jax.numpy as jnp
 
 from ctxpose_jax import geometry
-from ctxpose_jax.models.estimator import PoseEstimator, check_mode
-from ctxpose_jax.models.refiner import PoseRefiner
+from ctxpose_jax.models.estimator import EstimatorTrunk, apply_heads, check_mode, estimator_heads
+from ctxpose_jax.models.refiner import apply_refiners, refiners
 
 
 class PoseBatch(NamedTuple):
-    """Network inputs for ``B`` object instances (see :class:`PoseEstimator`)."""
+    """Network inputs for ``B`` object instances (see :class:`~ctxpose_jax.models.estimator.EstimatorTrunk`)."""
 
     image: jax.Array  #: (B, H, W, 3) normalised colour crops
     points: jax.Array  #: (B, N, 3) observed clouds, camera frame, metres
@@ -60,16 +60,6 @@ class PoseModel(NamedTuple):
     estimate_pose: Callable[..., PoseEstimate]
 
 
-def most_confident(out: EstimatorOutput, points: jax.Array):
-    """The most confident hypothesis per sample: ``(R (B, 3, 3), t (B, 3), c (B,))``."""
-    best = jnp.argmax(out.pred_c, axis=1)
-    pick = lambda x: jnp.take_along_axis(x, best[:, None, None], axis=1)[:, 0]
-    q = pick(out.pred_r)
-    t = pick(points) + pick(out.pred_t)
-    c = jnp.take_along_axis(out.pred_c, best[:, None], axis=1)[:, 0]
-    return geometry.quaternion_to_matrix(q), t, c
-
-
 def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
     """Applies the refiner ``iterations`` times with ``lax.scan``, composing each
     residual on the right (``T <- T @ dT``, as DenseFusion). Returns every pose,
@@ -86,37 +76,65 @@ def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
     return jnp.concatenate([R[None], Rs]), jnp.concatenate([t[None], ts])
 
 
+def _at(x, index):
+    """``x[b, index[b]]`` for ``x`` ``(B, N, ...)`` and ``index`` ``(B,)``, keeping the N axis."""
+    return jnp.take_along_axis(x, index.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)
+
+
 def pose_model(config: ModelConfig) -> PoseModel:
-    """Builds the pure functions of a model (see the module docstring)."""
+    """Builds the pure functions of a model (see the module docstring).
+
+    ``params`` is ``{"trunk": ..., "heads": {type: ...}, "refiners": {type: ...}}``
+    with types ``"symmetric"`` and ``"nonsymmetric"`` (context-aware) or
+    ``"shared"`` (densefusion).
+    """
     check_mode(config.mode)
-    estimator = PoseEstimator(config.num_objects, config.encoder, config.mode)
-    refiner = PoseRefiner(config.num_objects, config.mode)
+    trunk = EstimatorTrunk(config.encoder)
+    head_modules = estimator_heads(config.num_objects, config.mode)
+    confidence_heads = estimator_heads(config.num_objects, config.mode, branches="c")
+    pose_heads = estimator_heads(config.num_objects, config.mode, branches="rt")
+    refiner_modules = refiners(config.num_objects, config.mode)
 
     def init(rng, batch: PoseBatch):
         """Random parameters for inputs shaped like ``batch``."""
-        k_est, k_ref = jax.random.split(rng)
-        est_vars = estimator.init(k_est, *batch)
-        out = EstimatorOutput(*estimator.apply(est_vars, *batch))
-        ref_vars = refiner.init(k_ref, batch.points, out.colour, batch.obj, batch.symmetric)
-        return {"estimator": est_vars, "refiner": ref_vars}
+        keys = iter(jax.random.split(rng, 1 + 2 * len(head_modules)))
+        trunk_vars = trunk.init(next(keys), batch.image, batch.points, batch.choose)
+        features, colour = trunk.apply(trunk_vars, batch.image, batch.points, batch.choose)
+        return {
+            "trunk": trunk_vars,
+            "heads": {n: m.init(next(keys), features, batch.obj) for n, m in head_modules.items()},
+            "refiners": {n: m.init(next(keys), batch.points, colour, batch.obj) for n, m in refiner_modules.items()},
+        }
 
     def estimate(params, batch: PoseBatch, train: bool = False, rng: Optional[jax.Array] = None):
-        """Per-point hypotheses. ``train=True`` enables dropout, which needs ``rng``."""
+        """Per-point hypotheses of every point. ``train=True`` enables dropout,
+        which needs ``rng``."""
         if train and rng is None:
             raise ValueError("train=True needs an explicit rng for dropout")
         rngs = {"dropout": rng} if train else {}
-        return EstimatorOutput(*estimator.apply(params["estimator"], *batch, train=train, rngs=rngs))
+        features, colour = trunk.apply(params["trunk"], batch.image, batch.points, batch.choose, train=train, rngs=rngs)
+        out = apply_heads(config.mode, head_modules, params["heads"], features, batch.obj, batch.symmetric)
+        return EstimatorOutput(out["r"], out["t"], out["c"], colour)
 
     def refine(params, points, colour, obj, symmetric):
         """One refiner call: residual ``(quaternion (B, 4), translation (B, 3))``."""
-        return refiner.apply(params["refiner"], points, colour, obj, symmetric)
+        return apply_refiners(config.mode, refiner_modules, params["refiners"], points, colour, obj, symmetric)
 
     def estimate_pose(params, batch: PoseBatch, iterations: int = 2) -> PoseEstimate:
-        """Estimator, best hypothesis, then ``iterations`` refinement steps."""
-        out = estimate(params, batch)
-        R, t, c = most_confident(out, batch.points)
+        """Estimator, most confident hypothesis, then ``iterations`` refinement steps.
+
+        Computes the same poses as :func:`estimate` followed by an argmax of the
+        confidences, but evaluates the rotation and translation branches at the
+        chosen point only (a third of the heads' work).
+        """
+        features, colour = trunk.apply(params["trunk"], batch.image, batch.points, batch.choose)
+        c = apply_heads(config.mode, confidence_heads, params["heads"], features, batch.obj, batch.symmetric)["c"]
+        best = jnp.argmax(c, axis=1)
+        rt = apply_heads(config.mode, pose_heads, params["heads"], _at(features, best), batch.obj, batch.symmetric)
+        R = geometry.quaternion_to_matrix(rt["r"][:, 0])
+        t = _at(batch.points, best)[:, 0] + rt["t"][:, 0]
         refine_fn = lambda local, colour: refine(params, local, colour, batch.obj, batch.symmetric)
-        Rs, ts = refinement_loop(refine_fn, R, t, batch.points, out.colour, iterations)
-        return PoseEstimate(Rs, ts, c)
+        Rs, ts = refinement_loop(refine_fn, R, t, batch.points, colour, iterations)
+        return PoseEstimate(Rs, ts, _at(c, best)[:, 0])
 
     return PoseModel(init, estimate, refine, estimate_pose)

@@ -11,12 +11,20 @@ from __future__ import annotations
 import flax.linen as nn
 
 from ctxpose_jax.models import fusion, heads
-from ctxpose_jax.models.estimator import check_mode, select_by_type
+from ctxpose_jax.models.estimator import TYPES, check_mode, route_by_type
 
 
-class _Refiner(nn.Module):
+class Refiner(nn.Module):
+    """Inputs: ``points`` ``(B, N, 3)`` - the cloud expressed in the current pose
+    estimate's frame, ``(points_cam - t) @ R``; ``colour`` ``(B, N, 32)`` from the
+    estimator; ``obj`` ``(B,)``.
+
+    Returns the residual pose ``(quaternion (B, 4), translation (B, 3))``, which
+    composes on the right of the current estimate: ``T <- T @ dT``.
+    """
+
     num_objects: int
-    hidden: tuple[int, ...]
+    hidden: tuple[int, ...] = heads.REFINER_HIDDEN
 
     @nn.compact
     def __call__(self, points, colour, obj):
@@ -24,24 +32,17 @@ class _Refiner(nn.Module):
         return heads.RefinerHead(self.num_objects, self.hidden, name="head")(features, obj)
 
 
-class PoseRefiner(nn.Module):
-    """Inputs: ``points`` ``(B, N, 3)`` - the cloud expressed in the current pose
-    estimate's frame, ``(points_cam - t) @ R``; ``colour`` ``(B, N, 32)`` from the
-    estimator; ``obj`` ``(B,)``; ``symmetric`` ``(B,)``.
+def refiners(num_objects: int, mode: str) -> dict[str, Refiner]:
+    """The refiners of a mode by type name; the non-symmetric one is deeper."""
+    check_mode(mode)
+    hidden = {"symmetric": heads.REFINER_HIDDEN, "shared": heads.REFINER_HIDDEN,
+              "nonsymmetric": heads.REFINER_HIDDEN + heads.EXTRA_LAYERS}
+    return {name: Refiner(num_objects, hidden[name]) for name in TYPES[mode]}
 
-    Returns the residual pose ``(quaternion (B, 4), translation (B, 3))``, which
-    composes on the right of the current estimate: ``T <- T @ dT``.
-    """
 
-    num_objects: int
-    mode: str = "context-aware"
-
-    @nn.compact
-    def __call__(self, points, colour, obj, symmetric):
-        check_mode(self.mode)
-        if self.mode == "densefusion":
-            return _Refiner(self.num_objects, heads.REFINER_HIDDEN, name="refiner")(points, colour, obj)
-        sym = _Refiner(self.num_objects, heads.REFINER_HIDDEN, name="symmetric_refiner")(points, colour, obj)
-        nonsym = _Refiner(self.num_objects, heads.REFINER_HIDDEN + heads.EXTRA_LAYERS,
-                          name="nonsymmetric_refiner")(points, colour, obj)
-        return select_by_type(symmetric, sym, nonsym)
+def apply_refiners(mode, modules, params, points, colour, obj, symmetric):
+    """Each sample's residual pose from its type's refiner."""
+    call = {name: (lambda p, c, o, name=name: modules[name].apply(params[name], p, c, o)) for name in modules}
+    if mode == "densefusion":
+        return call["shared"](points, colour, obj)
+    return route_by_type(symmetric, call["symmetric"], call["nonsymmetric"], points, colour, obj)
