@@ -4,7 +4,7 @@ and the light encoder (context-aware mode, symmetric and non-symmetric objects
 mixed). The reference DenseFusion takes 137 ms for one object on the project's
 2-core machine. Also reports the achieved GFLOP/s (XLA's count of the compiled
 program over its median time) against this machine's measured float32
-matrix-multiply rate.
+matrix-multiply rate (2048 x 2048 float32).
 
     python benchmarks/inference_benchmark.py
 """
@@ -15,16 +15,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+from ctxpose_jax.models import ModelConfig, PoseBatch, estimator, pose_model, refiner
 
 import common
 
 REFERENCE_ONE_OBJECT_MS = 137.0
 
 
-def flops_of(compiled) -> float:
-    cost = compiled.cost_analysis()
+def flops_of(fn, *args) -> float:
+    """XLA's FLOP count of ``fn(*args)`` (a loop-free program)."""
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
     return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+
+def model_flops(config: ModelConfig, params, batch: PoseBatch, iterations: int) -> float:
+    """FLOPs of ``estimate_pose``, counted part by part: XLA's cost analysis counts
+    a loop body once, and the model loops over samples and iterations."""
+    trunk = estimator.EstimatorTrunk(config.encoder)
+    total = flops_of(trunk.apply, params["trunk"], batch.image, batch.points, batch.choose)
+    features, colour = trunk.apply(params["trunk"], batch.image, batch.points, batch.choose)
+    c_heads = estimator.estimator_heads(config.num_objects, config.mode, "c")
+    rt_heads = estimator.estimator_heads(config.num_objects, config.mode, "rt")
+    refiner_modules = refiner.refiners(config.num_objects, config.mode)
+    for i in range(batch.obj.shape[0]):
+        name = "shared" if config.mode == "densefusion" else ("symmetric" if batch.symmetric[i] else "nonsymmetric")
+        one = lambda x: x[i:i + 1]
+        total += flops_of(c_heads[name].apply, params["heads"][name], one(features), one(batch.obj))
+        total += flops_of(rt_heads[name].apply, params["heads"][name], one(features)[:, :1], one(batch.obj))
+        total += iterations * flops_of(refiner_modules[name].apply, params["refiners"][name], one(batch.points),
+                                       one(colour), one(batch.obj))
+    return total
 
 
 def matmul_peak(n: int = 2048) -> dict:
@@ -49,14 +69,15 @@ def main():
     peak = matmul_peak()
     results = {}
     for encoder in ("pspnet", "light"):
-        model = pose_model(ModelConfig(num_objects=8, encoder=encoder, mode="context-aware"))
+        config = ModelConfig(num_objects=8, encoder=encoder, mode="context-aware")
+        model = pose_model(config)
         params = model.init(jax.random.key(0), batch_of(1))
         for k in (1, 4, 8):
             batch = batch_of(k)
             fn = jax.jit(model.estimate_pose, static_argnums=2)
             compiled = fn.lower(params, batch, 2).compile()
             timing = common.time_call(lambda p, b: compiled(p, b), params, batch, repeats=10)
-            flops = flops_of(compiled)
+            flops = model_flops(config, params, batch, 2)
             entry = {
                 **timing,
                 "per_object_ms": timing["median_ms"] / k,
