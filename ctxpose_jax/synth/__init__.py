@@ -1,0 +1,1 @@
+"""Synthetic RGB-D data: object catalogues, a scene renderer and a BOP writer."""

@@ -1,0 +1,38 @@
+"""Renders a synthetic RGB-D dataset in the BOP format.
+
+    python -m ctxpose_jax.synth --objects builtin --scenes 50 --frames-per-scene 20 \
+        --out data/synth --seed 0 [--split train] [--workers 2]
+
+``--objects`` is ``builtin`` (the built-in catalogue) or a BOP models directory
+(PLY in mm with vertex colours and models_info.json), e.g. LineMOD's. Rerunning
+the same command keeps the frames already rendered.
+"""
+
+import argparse
+
+from ctxpose_jax.synth.writer import GenerationConfig, generate
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m ctxpose_jax.synth", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--objects", default="builtin", help="'builtin' or a BOP models directory")
+    parser.add_argument("--scenes", type=int, default=50, help="number of scenes")
+    parser.add_argument("--frames-per-scene", type=int, default=20, help="views per scene")
+    parser.add_argument("--out", required=True, help="output dataset directory")
+    parser.add_argument("--seed", type=int, default=0, help="base random seed")
+    parser.add_argument("--split", default="train", help="split directory name (train, test, ...)")
+    parser.add_argument("--first-scene", type=int, default=0, help="id of the first scene")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    args = parser.parse_args(argv)
+    config = GenerationConfig(objects=args.objects, scenes=args.scenes, frames_per_scene=args.frames_per_scene,
+                              seed=args.seed, split=args.split, first_scene=args.first_scene,
+                              width=args.width, height=args.height)
+    result = generate(args.out, config, workers=args.workers)
+    print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,234 @@
+"""Random tabletop scenes and their RGB-D frames.
+
+A scene is a set of catalogue objects and distractor primitives resting on a
+textured table (world frame: z up, table at z = 0) without interpenetration
+(their footprint circles do not overlap). A frame is one view of it from a
+random viewpoint on the upper hemisphere, 0.4 to 1.5 m away (LineMOD's range),
+under random lighting, with a depth-sensor model and colour noise.
+
+Everything is deterministic given the rng passed in.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import trimesh
+
+from ctxpose_jax.synth import render
+from ctxpose_jax.synth.catalogue import CatalogueObject
+
+__all__ = ["LINEMOD_K", "Placement", "Scene", "Frame", "sample_scene", "sample_camera", "look_at", "render_frame",
+           "gt_info"]
+
+LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+class Placement(NamedTuple):
+    mesh: trimesh.Trimesh
+    R: np.ndarray  #: model to world
+    t: np.ndarray
+    obj_id: int  #: catalogue id; 0 for distractors and the table
+
+
+class Scene(NamedTuple):
+    objects: list[Placement]  #: annotated catalogue objects
+    clutter: list[Placement]  #: distractors and the table (not annotated)
+    centre: np.ndarray  #: (3,) world point the cameras look at
+    table_hues: np.ndarray  #: (2,) hues of the table's texture
+    background_seed: int
+    world: render.SceneMesh  #: objects, then clutter, merged in the world frame
+
+
+class Frame(NamedTuple):
+    rgb: np.ndarray  #: (H, W, 3) uint8
+    depth: np.ndarray  #: (H, W) uint16 millimetres, 0 = no measurement
+    clean_depth: np.ndarray  #: (H, W) float metres before the sensor model
+    gt: list[dict]  #: per annotated object: obj_id, R, t (metres, model to camera)
+    masks_visib: list[np.ndarray]  #: (H, W) bool per annotated object
+    masks_full: list[np.ndarray]  #: (H, W) bool per annotated object (amodal)
+
+
+def _rotation_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _distractor(rng) -> trimesh.Trimesh:
+    kind = rng.integers(0, 4)
+    size = rng.uniform(0.03, 0.09)
+    if kind == 0:
+        mesh = trimesh.creation.box(rng.uniform(0.4, 1.0, 3) * size * 1.5)
+    elif kind == 1:
+        mesh = trimesh.creation.cylinder(size * 0.4, size * rng.uniform(0.8, 2.0), sections=20)
+    elif kind == 2:
+        mesh = trimesh.creation.icosphere(2, size * 0.5)
+    else:
+        mesh = trimesh.creation.cone(size * 0.5, size * 1.2, sections=20)
+    hue = rng.uniform()
+    rgb = np.array(cv2.cvtColor(np.uint8([[[hue * 179, rng.uniform(80, 255), rng.uniform(80, 255)]]]), cv2.COLOR_HSV2RGB)[0, 0])
+    mesh.visual.vertex_colors = np.tile(np.append(rgb, 255), (len(mesh.vertices), 1)).astype(np.uint8)
+    return mesh
+
+
+def _rest_on_table(mesh, rest: np.ndarray, yaw: float, xy: np.ndarray):
+    """Model-to-world pose that rests ``mesh`` on z = 0 at ``xy`` after ``rest``."""
+    R = _rotation_z(yaw) @ rest[:3, :3]
+    v = mesh.vertices @ R.T
+    t = np.array([xy[0], xy[1], 0.0]) - np.array([*v[:, :2].mean(0), v[:, 2].min()])
+    return R, t
+
+
+def _footprint(mesh, R):
+    v = (mesh.vertices @ R.T)[:, :2]
+    return float(np.max(np.linalg.norm(v - v.mean(0), axis=1)))
+
+
+def sample_scene(catalogue: list[CatalogueObject], rng: np.random.Generator, min_objects: int = 3,
+                 max_objects: int = 6, distractors: tuple[int, int] = (2, 6)) -> Scene:
+    """Chooses objects and distractors and places them on the table."""
+    n = int(rng.integers(min(min_objects, len(catalogue)), min(max_objects, len(catalogue)) + 1))
+    chosen = [catalogue[i] for i in rng.choice(len(catalogue), n, replace=False)]
+    items = []
+    for o in chosen:
+        rest = o.rest_poses[rng.choice(len(o.rest_poses), p=o.rest_probabilities)]
+        items.append((o.mesh, rest, o.obj_id))
+    for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
+        items.append((_distractor(rng), np.eye(4), 0))
+    placed, circles, radius = [], [], 0.12
+    for mesh, rest, obj_id in items:
+        yaw = rng.uniform(0, 2 * np.pi)
+        R0 = _rotation_z(yaw) @ rest[:3, :3]
+        r = _footprint(mesh, R0)
+        for attempt in range(200):
+            xy = rng.uniform(-radius, radius, 2)
+            if all(np.linalg.norm(xy - c) > r + rc + 0.005 for c, rc in circles):
+                break
+            radius *= 1.01  # the table area grows until the object fits
+        circles.append((xy, r))
+        R, t = _rest_on_table(mesh, rest, yaw, xy)
+        placed.append(Placement(mesh, R, t, obj_id))
+    table = trimesh.creation.box((3.0, 3.0, 0.02))
+    table.apply_translation((0, 0, -0.01))
+    table.visual.vertex_colors = np.tile([255, 255, 255, 255], (len(table.vertices), 1)).astype(np.uint8)
+    clutter = [p for p in placed if p.obj_id == 0] + [Placement(table, np.eye(3), np.zeros(3), -1)]
+    objects = [p for p in placed if p.obj_id > 0]
+    centre = np.append(np.mean([c for c, _ in circles], axis=0), 0.04)
+    everything = objects + clutter
+    world = render.SceneMesh([p.mesh for p in everything], [(p.R, p.t) for p in everything],
+                             flat=[p.obj_id == -1 for p in everything])
+    return Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
+    """World-to-camera ``(R, t)`` of an OpenCV camera at ``eye`` looking at ``target``
+    (world z up; image y points down)."""
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    c, s = np.cos(roll), np.sin(roll)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ R
+    return R, -R @ eye
+
+
+def sample_camera(scene: Scene, rng: np.random.Generator, distance=(0.4, 1.5), elevation_deg=(15.0, 80.0)):
+    """A random viewpoint on the upper hemisphere around the scene."""
+    d = rng.uniform(*distance)
+    elev = np.radians(rng.uniform(*elevation_deg))
+    azim = rng.uniform(0, 2 * np.pi)
+    eye = scene.centre + d * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    target = scene.centre + rng.normal(0, 0.03, 3)
+    return look_at(eye, target, roll=rng.normal(0, np.radians(8)))
+
+
+def _table_texture(points_world: np.ndarray, hues: np.ndarray) -> np.ndarray:
+    x, y = points_world[..., 0], points_world[..., 1]
+    grain = 0.5 + 0.5 * np.sin(40 * x + 3 * np.sin(7 * y)) * np.sin(9 * y)
+    tiles = ((np.floor(x / 0.15) + np.floor(y / 0.15)) % 2)[..., None]
+    a = _hue_rgb(hues[0], 0.35, 0.75)
+    b = _hue_rgb(hues[1], 0.25, 0.55)
+    return (tiles * a + (1 - tiles) * b) * (0.75 + 0.25 * grain)[..., None]
+
+
+def _hue_rgb(h, s, v):
+    hsv = np.uint8([[[h * 179, s * 255, v * 255]]])
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(np.float64) / 255.0
+
+
+def _background(seed: int, height: int, width: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    low = rng.uniform(0.1, 0.9, (6, 8, 3)).astype(np.float32)
+    smooth = cv2.resize(low, (width, height), interpolation=cv2.INTER_CUBIC)
+    fine = cv2.resize(rng.uniform(0, 1, (60, 80, 3)).astype(np.float32), (width, height))
+    return np.clip(0.8 * smooth + 0.2 * fine, 0, 1).astype(np.float64)
+
+
+def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
+                 K: np.ndarray = LINEMOD_K, width: int = 640, height: int = 480, noise: bool = True,
+                 intersectors: dict | None = None) -> Frame:
+    """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
+
+    ``intersectors`` caches the per-object intersectors used for the amodal masks
+    (keyed by object id) between frames.
+    """
+    R_wc, t_wc = camera
+    placements = scene.objects + scene.clutter
+    poses = [(R_wc @ p.R, R_wc @ p.t + t_wc) for p in placements]
+    rendered = scene.world.render(R_wc, t_wc, K, width, height)
+    on_table = rendered.instance == len(placements) - 1
+    hit = rendered.instance >= 0
+    albedo = rendered.colour.copy()
+    world = (rendered.point - t_wc) @ R_wc
+    albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
+    light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0])
+    shaded = render.shade(rendered, albedo, light, intensity=rng.uniform(0.5, 1.0), ambient=rng.uniform(0.15, 0.45))
+    rgb = np.where(hit[..., None], shaded, _background(scene.background_seed, height, width))
+    if noise:
+        gain = rng.uniform(0.85, 1.15, 3) * rng.uniform(0.8, 1.2)
+        rgb = rgb * gain + rng.uniform(-0.05, 0.05)
+        rgb = rgb + rng.normal(0, rng.uniform(0.005, 0.02), rgb.shape)
+        depth = render.sensor_depth(rendered, rng)
+    else:
+        depth = np.clip(np.round(rendered.depth * 1000.0), 0, 65535).astype(np.uint16)
+    rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
+
+    gt, visib, full = [], [], []
+    intersectors = {} if intersectors is None else intersectors
+    for k, (p, (R, t)) in enumerate(zip(scene.objects, poses)):
+        if p.obj_id not in intersectors:
+            intersectors[p.obj_id] = render.intersector(p.mesh)
+        gt.append({"obj_id": p.obj_id, "R": R, "t": t})
+        visib.append(rendered.instance == k)
+        full.append(render.full_mask(intersectors[p.obj_id], R, t, p.mesh, K, width, height) | visib[-1])
+    return Frame(rgb8, depth, rendered.depth, gt, visib, full)
+
+
+def _bbox(mask: np.ndarray) -> list[int]:
+    """BOP ``[x, y, width, height]`` of a mask, ``[-1, -1, -1, -1]`` when empty."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return [-1, -1, -1, -1]
+    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+
+
+def gt_info(frame: Frame) -> list[dict]:
+    """``scene_gt_info.json`` entries of a frame, as the BOP toolkit defines them."""
+    valid = frame.depth > 0
+    info = []
+    for visib, full in zip(frame.masks_visib, frame.masks_full):
+        all_px = int(full.sum())
+        visib_px = int(visib.sum())
+        info.append({
+            "bbox_obj": _bbox(full),
+            "bbox_visib": _bbox(visib),
+            "px_count_all": all_px,
+            "px_count_valid": int((full & valid).sum()),
+            "px_count_visib": visib_px,
+            "visib_fract": float(visib_px / all_px) if all_px else 0.0,
+        })
+    return info

@@ -1,0 +1,173 @@
+"""Generating a synthetic dataset in the BOP format, in parallel and resumably.
+
+Layout (as the BOP toolkit documents it; lengths in mm, depth_scale 1.0)::
+
+    OUT/models/obj_XXXXXX.ply, models_info.json
+    OUT/<split>/<scene:06d>/rgb/<im:06d>.png          8-bit RGB
+                           depth/<im:06d>.png        uint16 mm, 0 = no measurement
+                           mask/<im>_<gt:06d>.png    amodal mask of each annotated object
+                           mask_visib/<im>_<gt>.png  visible part
+                           scene_gt.json, scene_camera.json, scene_gt_info.json
+
+Scene ``s`` and frame ``f`` are drawn from ``numpy.random.default_rng([seed, s])``
+and ``default_rng([seed, s, f])``: the output does not depend on the number of
+workers or on interruptions. Each frame's annotations are first written beside
+its images (``.frames/<im>.json``, last, atomically); a rerun keeps every
+complete frame and renders only the missing ones, then assembles the scene files.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import pathlib
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ctxpose_jax.checkpoints import write_json_atomically
+from ctxpose_jax.synth import catalogue as catalogue_lib
+from ctxpose_jax.synth import scenes
+
+__all__ = ["GenerationConfig", "generate", "frame_dir"]
+
+
+class GenerationConfig(NamedTuple):
+    objects: str = "builtin"  #: "builtin" or a BOP models directory
+    scenes: int = 50  #: number of scenes
+    frames_per_scene: int = 20  #: views of each scene
+    seed: int = 0  #: base seed of scenes and frames
+    split: str = "train"  #: split directory name
+    first_scene: int = 0  #: id of the first scene (to add scenes to a split)
+    width: int = 640
+    height: int = 480
+    min_objects: int = 3  #: annotated objects per scene, at least
+    max_objects: int = 6  #: and at most
+
+
+def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
+    return pathlib.Path(out) / config.split / f"{scene_id:06d}"
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(objects: str) -> None:
+    _WORKER["catalogue"] = catalogue_lib.load_catalogue(objects)
+    _WORKER["scenes"] = {}
+    _WORKER["intersectors"] = {}
+
+
+def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
+    cache = _WORKER["scenes"]
+    if scene_id not in cache:
+        cache.clear()
+        rng = np.random.default_rng([config.seed, scene_id])
+        cache[scene_id] = scenes.sample_scene(_WORKER["catalogue"], rng, config.min_objects, config.max_objects)
+    return cache[scene_id]
+
+
+def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    if not cv2.imwrite(str(tmp), image):
+        raise OSError(f"{path}: cannot write image")
+    os.replace(tmp, path)
+
+
+def _render_task(task) -> tuple[int, int]:
+    out, config, scene_id, im_id = task
+    scene = _scene(config, scene_id)
+    rng = np.random.default_rng([config.seed, scene_id, im_id])
+    camera = scenes.sample_camera(scene, rng)
+    frame = scenes.render_frame(scene, camera, rng, width=config.width, height=config.height,
+                                intersectors=_WORKER["intersectors"])
+    d = frame_dir(out, config, scene_id)
+    _write_png(d / "rgb" / f"{im_id:06d}.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+    _write_png(d / "depth" / f"{im_id:06d}.png", frame.depth)
+    for k, (full, visib) in enumerate(zip(frame.masks_full, frame.masks_visib)):
+        _write_png(d / "mask" / f"{im_id:06d}_{k:06d}.png", full.astype(np.uint8) * 255)
+        _write_png(d / "mask_visib" / f"{im_id:06d}_{k:06d}.png", visib.astype(np.uint8) * 255)
+    R_wc, t_wc = camera
+    record = {
+        "camera": {"cam_K": scenes.LINEMOD_K.ravel().tolist(), "depth_scale": 1.0,
+                   "cam_R_w2c": R_wc.ravel().tolist(), "cam_t_w2c": (t_wc * 1000.0).tolist()},
+        "gt": [{"cam_R_m2c": g["R"].ravel().tolist(), "cam_t_m2c": (g["t"] * 1000.0).tolist(), "obj_id": g["obj_id"]}
+               for g in frame.gt],
+        "gt_info": scenes.gt_info(frame),
+    }
+    write_json_atomically(d / ".frames" / f"{im_id:06d}.json", record)
+    return scene_id, im_id
+
+
+def _assemble_scene(d: pathlib.Path, frames: int) -> None:
+    records = {im: json.loads((d / ".frames" / f"{im:06d}.json").read_text()) for im in range(frames)}
+    write_json_atomically(d / "scene_camera.json", {str(im): r["camera"] for im, r in records.items()})
+    write_json_atomically(d / "scene_gt.json", {str(im): r["gt"] for im, r in records.items()})
+    write_json_atomically(d / "scene_gt_info.json", {str(im): r["gt_info"] for im, r in records.items()})
+
+
+def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
+    """Refuses to mix frames of different generator settings in one directory."""
+    path = out / ".synth_settings.json"
+    settings = {"objects": str(config.objects), "seed": config.seed, "width": config.width, "height": config.height,
+                "min_objects": config.min_objects, "max_objects": config.max_objects}
+    if path.is_file():
+        old = json.loads(path.read_text())
+        changed = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+        if changed:
+            raise ValueError(f"{out} was generated with other settings {changed} (old, new); "
+                             "use another output directory")
+    else:
+        write_json_atomically(path, settings)
+
+
+def generate(out, config: GenerationConfig = GenerationConfig(), workers: int | None = None,
+             progress: bool = True) -> dict:
+    """Renders the missing frames of ``config`` into ``out`` (see the module docstring).
+
+    Args:
+      workers: processes (default: one per available core; 1 renders in-process).
+      progress: show a progress bar.
+
+    Returns:
+      ``{"rendered": frames rendered now, "kept": frames found complete}``.
+    """
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_same_generator(out, config)
+    models = out / "models"
+    if not (models / "models_info.json").is_file():
+        objects = catalogue_lib.load_catalogue(config.objects)
+        catalogue_lib.write_bop_models(objects, models)
+    tasks, kept = [], 0
+    scene_ids = range(config.first_scene, config.first_scene + config.scenes)
+    for scene_id in scene_ids:
+        d = frame_dir(out, config, scene_id)
+        for sub in ("rgb", "depth", "mask", "mask_visib", ".frames"):
+            (d / sub).mkdir(parents=True, exist_ok=True)
+        for im_id in range(config.frames_per_scene):
+            if (d / ".frames" / f"{im_id:06d}.json").is_file():
+                kept += 1
+            else:
+                tasks.append((str(out), config, scene_id, im_id))
+    workers = workers or len(os.sched_getaffinity(0))
+    bar = tqdm(total=len(tasks), desc="rendering", unit="frame", disable=not progress or not tasks)
+    if workers <= 1 or len(tasks) <= 1:
+        _init_worker(config.objects)
+        for task in tasks:
+            _render_task(task)
+            bar.update()
+    else:
+        # Spawned, not forked: the parent may hold JAX's threads.
+        ctx = multiprocessing.get_context("spawn")
+        chunk = max(1, min(config.frames_per_scene, len(tasks) // (4 * workers) or 1))
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(config.objects,)) as pool:
+            for _ in pool.imap_unordered(_render_task, tasks, chunksize=chunk):
+                bar.update()
+    bar.close()
+    for scene_id in scene_ids:
+        _assemble_scene(frame_dir(out, config, scene_id), config.frames_per_scene)
+    return {"rendered": len(tasks), "kept": kept}
