@@ -6,10 +6,10 @@ centres, the convention of OpenCV and of DenseFusion's back-projection; the BOP
 toolkit's renderer uses ``(col + 0.5, row + 0.5)``, half a pixel away, under 1 mm
 at 1 m). Lengths are metres; poses map model to camera.
 
-Ray casting uses Embree through ``embreex`` when it is installed (a dependency of
-ctxpose-jax; about 0.1 s for a 640x480 frame); without it trimesh falls back to
-its pure-Python intersector, which is about 2000 times slower: usable for small
-images only.
+Ray casting uses Embree through ``embreex`` (a dependency of ctxpose-jax; a few
+tens of ms for a 640x480 frame). Where embreex cannot be installed, trimesh's
+pure-NumPy intersector is used instead (it needs the ``rtree`` package); it is
+about 2000 times slower and needs far more memory: usable for small images only.
 """
 
 from __future__ import annotations
@@ -21,17 +21,21 @@ import cv2
 import numpy as np
 import trimesh
 
-__all__ = ["HAS_EMBREE", "RayHits", "pixel_rays", "intersector", "SceneMesh", "SceneRender", "render_depth",
+__all__ = ["HAS_EMBREE", "RayHits", "pixel_rays", "RayTracer", "SceneMesh", "SceneRender", "render_depth",
            "shade", "sensor_depth", "full_mask"]
 
 try:
-    from trimesh.ray.ray_pyembree import RayMeshIntersector as _Intersector
+    from embreex import rtcore_scene as _rtcs
+    from embreex.mesh_construction import TriangleMesh as _EmbreeMesh
 
     HAS_EMBREE = True
 except ImportError:  # pragma: no cover - depends on the installation
-    from trimesh.ray.ray_triangle import RayMeshIntersector as _Intersector
-
     HAS_EMBREE = False
+
+
+# Rendering arithmetic runs in float32 (Embree's own precision): 0.1 um at 1 m,
+# and half the memory traffic of float64.
+_FLOAT = np.float32
 
 
 class RayHits(NamedTuple):
@@ -43,9 +47,46 @@ class RayHits(NamedTuple):
     barycentric: np.ndarray  #: (H, 3) barycentric coordinates of the hit point
 
 
-def intersector(mesh: trimesh.Trimesh):
-    """A reusable ray intersector for ``mesh`` (Embree where available)."""
-    return _Intersector(mesh)
+class RayTracer:
+    """First-hit ray queries against one mesh, reusable across many ray sets.
+
+    With Embree, hit distances and barycentric coordinates come from Embree
+    itself; without it, trimesh's intersector finds the triangles and the hit
+    points are computed from the triangles' planes.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self.mesh = mesh
+        # Coordinates relative to a corner of the mesh keep float32 precise.
+        self.shift = mesh.vertices.min(axis=0)
+        if HAS_EMBREE:
+            self._scene = _rtcs.EmbreeScene()
+            _EmbreeMesh(scene=self._scene, vertices=(mesh.vertices - self.shift).astype(np.float32),
+                        indices=np.ascontiguousarray(mesh.faces, np.int32))
+        else:
+            from trimesh.ray.ray_triangle import RayMeshIntersector
+
+            self._fallback = RayMeshIntersector(mesh)
+            self._faces = _FaceTable(mesh)
+
+    def first_hits(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
+        """First hit of each ray; ``origins`` (3,) or (N, 3), unit ``directions`` (N, 3)."""
+        directions = np.ascontiguousarray(directions, _FLOAT)
+        o = np.broadcast_to(np.asarray(origins, np.float64) - self.shift, directions.shape)
+        if not HAS_EMBREE:
+            tri = np.asarray(self._fallback.intersects_first(o + self.shift, directions), np.int64)
+            return _hits_on_faces(self._faces, tri, np.asarray(origins, _FLOAT), directions)
+        out = self._scene.run(np.ascontiguousarray(o, _FLOAT), directions, output=1)
+        ray = np.flatnonzero(out["primID"] >= 0)
+        u, v = out["u"][ray], out["v"][ray]
+        loc = (o[ray] + out["tfar"][ray, None] * directions[ray] + self.shift).astype(_FLOAT)
+        return RayHits(ray, out["primID"][ray].astype(np.int64), loc, np.stack([1 - u - v, u, v], -1))
+
+    def any_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Whether each ray hits the mesh."""
+        hit = np.zeros(len(directions), bool)
+        hit[self.first_hits(origins, directions).ray] = True
+        return hit
 
 
 def pixel_rays(K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -68,7 +109,7 @@ def _interpolate(weights: np.ndarray, values: np.ndarray) -> np.ndarray:
 def _camera_rays(K_bytes: bytes, width: int, height: int) -> np.ndarray:
     K = np.frombuffer(K_bytes).reshape(3, 3)
     rows, cols = np.mgrid[0:height, 0:width]
-    rays = pixel_rays(K, rows.ravel().astype(np.float64), cols.ravel().astype(np.float64))
+    rays = pixel_rays(K, rows.ravel().astype(np.float64), cols.ravel().astype(np.float64)).astype(_FLOAT)
     rays.setflags(write=False)
     return rays
 
@@ -82,7 +123,7 @@ class _FaceTable:
     """
 
     def __init__(self, mesh: trimesh.Trimesh):
-        tri = mesh.vertices[mesh.faces]
+        tri = mesh.vertices[mesh.faces].astype(_FLOAT)
         self.a = tri[:, 0]
         self.v0, self.v1 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
         self.normal = np.cross(self.v0, self.v1)
@@ -142,37 +183,34 @@ class SceneMesh:
             owner.append(np.full(len(m.faces), k))
             offset += len(m.vertices)
         self.mesh = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
-        self.vertex_normals = np.concatenate(normals)
-        self.vertex_colours = np.concatenate(colours)
+        self.vertex_normals = np.concatenate(normals).astype(_FLOAT)
+        self.vertex_colours = np.concatenate(colours).astype(_FLOAT)
         self.face_owner = np.concatenate(owner)
         self.face_flat = np.asarray(flat, bool)[self.face_owner]
-        self.faces = _FaceTable(self.mesh)
-        unit = self.faces.normal / np.maximum(np.linalg.norm(self.faces.normal, axis=-1, keepdims=True), 1e-12)
-        self.face_normals = unit
-        self.intersector = intersector(self.mesh)
+        self.face_normals = self.mesh.face_normals.astype(_FLOAT)
+        self.tracer = RayTracer(self.mesh)
 
     def render(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int) -> SceneRender:
         """Renders from the camera whose pose maps scene to camera frame, ``x_c = R x + t``."""
         dirs_cam = _camera_rays(np.ascontiguousarray(K, np.float64).tobytes(), width, height)
         origin = -R.T @ t
-        dirs = dirs_cam @ R
-        tri = np.asarray(self.intersector.intersects_first(np.broadcast_to(origin, dirs.shape), dirs), np.int64)
-        hits = _hits_on_faces(self.faces, tri, origin, dirs)
+        dirs = dirs_cam @ R.astype(_FLOAT)
+        hits = self.tracer.first_hits(origin, dirs)
         n = height * width
-        depth, instance = np.zeros(n), np.full(n, -1, np.int64)
-        normal, colour, point = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        depth, instance = np.zeros(n, _FLOAT), np.full(n, -1, np.int64)
+        normal, colour, point = (np.zeros((n, 3), _FLOAT) for _ in range(3))
         if len(hits.ray):
-            cam = hits.location @ R.T + t
+            cam = hits.location @ R.T.astype(_FLOAT) + t.astype(_FLOAT)
             depth[hits.ray] = cam[:, 2]
             instance[hits.ray] = self.face_owner[hits.triangle]
             point[hits.ray] = cam
             flat = self.face_flat[hits.triangle]
-            normal[hits.ray[flat]] = self.face_normals[hits.triangle[flat]] @ R.T
+            normal[hits.ray[flat]] = self.face_normals[hits.triangle[flat]] @ R.T.astype(_FLOAT)
             colour[hits.ray[flat]] = 1.0
             smooth = ~flat
             tris = self.mesh.faces[hits.triangle[smooth]]
             w = hits.barycentric[smooth]
-            vn = _interpolate(w, self.vertex_normals[tris]) @ R.T
+            vn = _interpolate(w, self.vertex_normals[tris]) @ R.T.astype(_FLOAT)
             vn /= np.maximum(np.sqrt(_dot(vn, vn)), 1e-12)[:, None]
             normal[hits.ray[smooth]] = vn
             colour[hits.ray[smooth]] = _interpolate(w, self.vertex_colours[tris])
@@ -188,11 +226,11 @@ def render_depth(meshes: Sequence[trimesh.Trimesh], poses: Sequence[tuple[np.nda
     return SceneMesh(meshes, poses).render(np.eye(3), np.zeros(3), K, width, height)
 
 
-def full_mask(inter, R: np.ndarray, t: np.ndarray, mesh: trimesh.Trimesh, K: np.ndarray,
+def full_mask(tracer: RayTracer, R: np.ndarray, t: np.ndarray, mesh: trimesh.Trimesh, K: np.ndarray,
               width: int, height: int) -> np.ndarray:
     """The amodal (unoccluded) mask of one object: rays inside its projected
     bounding box cast against the object alone, in its model frame (so the
-    intersector ``inter`` of the model is built once and reused)."""
+    model's ``tracer`` is built once and reused)."""
     mask = np.zeros((height, width), bool)
     cam = mesh.vertices @ R.T + t
     front = cam[:, 2] > 1e-6
@@ -206,15 +244,14 @@ def full_mask(inter, R: np.ndarray, t: np.ndarray, mesh: trimesh.Trimesh, K: np.
     rows, cols = np.mgrid[r0:r1 + 1, c0:c1 + 1]
     dirs_cam = pixel_rays(K, rows.ravel().astype(np.float64), cols.ravel().astype(np.float64))
     origin = -R.T @ t
-    hit = inter.intersects_any(np.broadcast_to(origin, dirs_cam.shape).copy(), dirs_cam @ R)
-    mask[r0:r1 + 1, c0:c1 + 1] = np.asarray(hit, bool).reshape(rows.shape)
+    mask[r0:r1 + 1, c0:c1 + 1] = tracer.any_hit(origin, dirs_cam @ R).reshape(rows.shape)
     return mask
 
 
 def shade(render: SceneRender, albedo: np.ndarray, light_dir: np.ndarray, intensity: float, ambient: float,
           specular: float = 0.15, shininess: float = 20.0) -> np.ndarray:
     """Lambertian shading with a Blinn-Phong highlight; ``albedo`` (H, W, 3) in [0, 1]."""
-    light = light_dir / np.linalg.norm(light_dir)
+    light = (light_dir / np.linalg.norm(light_dir)).astype(render.normal.dtype)
     dot = lambda a, b: a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
     view = -render.point / np.maximum(np.sqrt(dot(render.point, render.point)), 1e-9)[..., None]
     n = render.normal
@@ -241,12 +278,13 @@ def sensor_depth(render: SceneRender, rng: np.random.Generator, holes: int | Non
     z = render.depth
     valid = z > 0
     sigma = 0.0012 + 0.0019 * (np.clip(z, 0.4, None) - 0.4) ** 2
-    noisy = z + rng.standard_normal(z.shape) * sigma
-    padded = np.pad(np.where(valid, z, 10.0), 1, mode="edge")
+    noisy = z + rng.standard_normal(z.shape, dtype=np.float32) * sigma
+    far = np.where(valid, z, np.float32(10.0))
+    padded = np.pad(far, 1, mode="edge")
     jump = np.zeros_like(z)
     for dr, dc in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        jump = np.maximum(jump, np.abs(padded[dr:dr + z.shape[0], dc:dc + z.shape[1]] - np.where(valid, z, 10.0)))
-    edge = (jump > 0.02) & (rng.random(z.shape) < 0.5)
+        jump = np.maximum(jump, np.abs(padded[dr:dr + z.shape[0], dc:dc + z.shape[1]] - far))
+    edge = (jump > 0.02) & (rng.random(z.shape, dtype=np.float32) < 0.5)
     view = -render.point / np.maximum(np.linalg.norm(render.point, axis=-1, keepdims=True), 1e-9)
     grazing = np.abs(np.sum(render.normal * view, -1)) < np.cos(np.radians(80))
     keep = valid & ~edge & ~grazing

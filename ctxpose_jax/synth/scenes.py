@@ -87,7 +87,7 @@ def _footprint(mesh, R):
 
 
 def sample_scene(catalogue: list[CatalogueObject], rng: np.random.Generator, min_objects: int = 3,
-                 max_objects: int = 6, distractors: tuple[int, int] = (2, 6)) -> Scene:
+                 max_objects: int = 6, distractors: tuple[int, int] = (3, 8)) -> Scene:
     """Chooses objects and distractors and places them on the table."""
     n = int(rng.integers(min(min_objects, len(catalogue)), min(max_objects, len(catalogue)) + 1))
     chosen = [catalogue[i] for i in rng.choice(len(catalogue), n, replace=False)]
@@ -97,14 +97,14 @@ def sample_scene(catalogue: list[CatalogueObject], rng: np.random.Generator, min
         items.append((o.mesh, rest, o.obj_id))
     for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
         items.append((_distractor(rng), np.eye(4), 0))
-    placed, circles, radius = [], [], 0.12
+    placed, circles, radius = [], [], 0.06
     for mesh, rest, obj_id in items:
         yaw = rng.uniform(0, 2 * np.pi)
         R0 = _rotation_z(yaw) @ rest[:3, :3]
         r = _footprint(mesh, R0)
         for attempt in range(200):
             xy = rng.uniform(-radius, radius, 2)
-            if all(np.linalg.norm(xy - c) > r + rc + 0.005 for c, rc in circles):
+            if all(np.linalg.norm(xy - c) > r + rc + 0.002 for c, rc in circles):
                 break
             radius *= 1.01  # the table area grows until the object fits
         circles.append((xy, r))
@@ -136,7 +136,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
     return R, -R @ eye
 
 
-def sample_camera(scene: Scene, rng: np.random.Generator, distance=(0.4, 1.5), elevation_deg=(15.0, 80.0)):
+def sample_camera(scene: Scene, rng: np.random.Generator, distance=(0.4, 1.5), elevation_deg=(10.0, 70.0)):
     """A random viewpoint on the upper hemisphere around the scene."""
     d = rng.uniform(*distance)
     elev = np.radians(rng.uniform(*elevation_deg))
@@ -147,11 +147,11 @@ def sample_camera(scene: Scene, rng: np.random.Generator, distance=(0.4, 1.5), e
 
 
 def _table_texture(points_world: np.ndarray, hues: np.ndarray) -> np.ndarray:
-    x, y = points_world[..., 0], points_world[..., 1]
+    x, y = points_world[..., 0].astype(np.float32), points_world[..., 1].astype(np.float32)
     grain = 0.5 + 0.5 * np.sin(40 * x + 3 * np.sin(7 * y)) * np.sin(9 * y)
     tiles = ((np.floor(x / 0.15) + np.floor(y / 0.15)) % 2)[..., None]
-    a = _hue_rgb(hues[0], 0.35, 0.75)
-    b = _hue_rgb(hues[1], 0.25, 0.55)
+    a = _hue_rgb(hues[0], 0.35, 0.75).astype(np.float32)
+    b = _hue_rgb(hues[1], 0.25, 0.55).astype(np.float32)
     return (tiles * a + (1 - tiles) * b) * (0.75 + 0.25 * grain)[..., None]
 
 
@@ -165,7 +165,7 @@ def _background(seed: int, height: int, width: int) -> np.ndarray:
     low = rng.uniform(0.1, 0.9, (6, 8, 3)).astype(np.float32)
     smooth = cv2.resize(low, (width, height), interpolation=cv2.INTER_CUBIC)
     fine = cv2.resize(rng.uniform(0, 1, (60, 80, 3)).astype(np.float32), (width, height))
-    return np.clip(0.8 * smooth + 0.2 * fine, 0, 1).astype(np.float64)
+    return np.clip(0.8 * smooth + 0.2 * fine, 0, 1)
 
 
 def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
@@ -173,8 +173,8 @@ def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.ra
                  intersectors: dict | None = None) -> Frame:
     """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
 
-    ``intersectors`` caches the per-object intersectors used for the amodal masks
-    (keyed by object id) between frames.
+    ``intersectors`` caches the per-object :class:`~ctxpose_jax.synth.render.RayTracer`
+    used for the amodal masks (keyed by object id) between frames.
     """
     R_wc, t_wc = camera
     placements = scene.objects + scene.clutter
@@ -185,13 +185,14 @@ def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.ra
     albedo = rendered.colour.copy()
     world = (rendered.point - t_wc) @ R_wc
     albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
-    light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0])
-    shaded = render.shade(rendered, albedo, light, intensity=rng.uniform(0.5, 1.0), ambient=rng.uniform(0.15, 0.45))
+    light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0], np.float32)
+    shaded = render.shade(rendered, albedo, light, intensity=np.float32(rng.uniform(0.5, 1.0)),
+                          ambient=np.float32(rng.uniform(0.15, 0.45)))
     rgb = np.where(hit[..., None], shaded, _background(scene.background_seed, height, width))
     if noise:
-        gain = rng.uniform(0.85, 1.15, 3) * rng.uniform(0.8, 1.2)
-        rgb = rgb * gain + rng.uniform(-0.05, 0.05)
-        rgb = rgb + rng.normal(0, rng.uniform(0.005, 0.02), rgb.shape)
+        gain = (rng.uniform(0.85, 1.15, 3) * rng.uniform(0.8, 1.2)).astype(np.float32)
+        rgb = rgb * gain + np.float32(rng.uniform(-0.05, 0.05))
+        rgb = rgb + rng.uniform(0.005, 0.02) * rng.standard_normal(rgb.shape, dtype=np.float32)
         depth = render.sensor_depth(rendered, rng)
     else:
         depth = np.clip(np.round(rendered.depth * 1000.0), 0, 65535).astype(np.uint16)
@@ -201,7 +202,7 @@ def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.ra
     intersectors = {} if intersectors is None else intersectors
     for k, (p, (R, t)) in enumerate(zip(scene.objects, poses)):
         if p.obj_id not in intersectors:
-            intersectors[p.obj_id] = render.intersector(p.mesh)
+            intersectors[p.obj_id] = render.RayTracer(p.mesh)
         gt.append({"obj_id": p.obj_id, "R": R, "t": t})
         visib.append(rendered.instance == k)
         full.append(render.full_mask(intersectors[p.obj_id], R, t, p.mesh, K, width, height) | visib[-1])

@@ -72,7 +72,8 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
 
 def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
     tmp = path.with_name(f".{path.name}.tmp.png")
-    if not cv2.imwrite(str(tmp), image):
+    # Fast compression: PNG level 1 writes 2-3x faster than the default for ~10 % more bytes.
+    if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"{path}: cannot write image")
     os.replace(tmp, path)
 

@@ -1,0 +1,224 @@
+import json
+import pathlib
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from ctxpose_jax import geometry
+from ctxpose_jax.datasets import bop
+from ctxpose_jax.synth import catalogue, render, scenes, writer
+
+K = scenes.LINEMOD_K
+
+
+@pytest.fixture(scope="module")
+def builtin():
+    return catalogue.builtin_catalogue()
+
+
+def test_builtin_catalogue_matches_the_spec(builtin):
+    assert len(builtin) >= 8
+    symmetric = [o for o in builtin if "symmetries_discrete" in o.info or "symmetries_continuous" in o.info]
+    assert len(symmetric) >= 3 and len(builtin) - len(symmetric) >= 5
+    assert any("symmetries_continuous" in o.info for o in symmetric)
+    assert any(len(o.info.get("symmetries_discrete", [])) == 1 for o in symmetric)
+    for o in builtin:
+        assert 80 <= o.info["diameter"] <= 300, o.name
+        assert o.mesh.visual.kind == "vertex"
+        assert len(o.rest_poses) >= 1 and np.isclose(o.rest_probabilities.sum(), 1)
+    names = {o.name for o in builtin}
+    assert len(names) == len(builtin)
+
+
+def test_symmetric_objects_look_the_same_under_their_symmetry(builtin):
+    from ctxpose_jax import metrics
+
+    for o in builtin:
+        if "symmetries_discrete" not in o.info and "symmetries_continuous" not in o.info:
+            continue
+        sym_R, sym_t = metrics.symmetry_transformations(o.info, max_sym_disc_step=0.2, unit_scale=1e-3)
+        rng = np.random.default_rng(0)
+        pick = rng.choice(len(o.mesh.vertices), 500, replace=False)
+        v, colours = o.mesh.vertices[pick], o.mesh.visual.vertex_colors[pick, :3].astype(float)
+        surface, _ = trimesh.sample.sample_surface(o.mesh, 40000, seed=0)
+        for R, t in zip(sym_R[1:4], sym_t[1:4]):
+            moved = v @ R.T + t
+            dist = np.asarray(geometry.nearest_neighbor_distances(moved, surface))
+            assert np.percentile(dist, 95) < 0.003, o.name  # the shape maps onto itself
+            idx = np.asarray(geometry.nearest_neighbor_indices(moved, o.mesh.vertices))
+            colour_change = np.abs(o.mesh.visual.vertex_colors[idx, :3].astype(float) - colours).max(-1)
+            assert np.median(colour_change) < 25, o.name  # and so do the colours
+
+
+def test_bop_models_round_trip(builtin, tmp_path):
+    catalogue.write_bop_models(builtin[:2], tmp_path)
+    infos = bop.load_models_info(tmp_path)
+    assert set(infos) == {1, 2} and infos[1].symmetric
+    pts = bop.load_model_points(tmp_path, 1)
+    np.testing.assert_allclose(pts.max(0), builtin[0].mesh.vertices.max(0), atol=1e-6)
+    again = catalogue.load_bop_catalogue(tmp_path)
+    assert again[0].mesh.visual.kind == "vertex"
+
+
+def analytic_scene_depth(rows, cols):
+    """Depth of a plane z = 1 m behind a sphere of radius 0.1 m at (0.05, -0.02, 0.7)."""
+    d = render.pixel_rays(K, rows, cols)
+    c, r = np.array([0.05, -0.02, 0.7]), 0.1
+    b = d @ c
+    disc = b ** 2 - (c @ c - r * r)
+    hit = disc > 0
+    t = np.where(hit, b - np.sqrt(np.where(hit, disc, 0)), np.inf)
+    z_sphere = t * d[:, 2]
+    normal = (t[:, None] * d - c) / r
+    cos = np.abs(np.sum(normal * d, axis=1))
+    return np.where(hit, z_sphere, 1.0), hit, cos
+
+
+def test_rendered_depth_matches_analytic_scene():
+    plane = trimesh.creation.box((3.0, 3.0, 0.01))
+    sphere = trimesh.creation.icosphere(6, 0.1)
+    out = render.render_depth([plane, sphere], [(np.eye(3), np.array([0, 0, 1.005])),
+                                                (np.eye(3), np.array([0.05, -0.02, 0.7]))], K, 640, 480)
+    rows, cols = np.mgrid[0:480, 0:640]
+    expected, on_sphere, cos = analytic_scene_depth(rows.ravel().astype(float), cols.ravel().astype(float))
+    got = out.depth.ravel()
+    assert np.mean((out.instance.ravel() == 1) == on_sphere) > 0.995
+    # The polygonal sphere departs from the true one only where rays graze it.
+    compare = ((out.instance.ravel() == 1) == on_sphere) & (~on_sphere | (cos > 0.2))
+    assert compare.mean() > 0.99 and on_sphere.sum() > 1000
+    assert np.abs(got[compare] - expected[compare]).max() < 0.5e-3
+    # Planar faces are exact: a box in front of the plane.
+    box = trimesh.creation.box((0.2, 0.2, 0.2))
+    out = render.render_depth([plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.6]))],
+                              K, 640, 480)
+    on_box = out.instance == 1
+    np.testing.assert_allclose(out.depth[on_box], 0.5, atol=1e-6)
+    np.testing.assert_allclose(out.depth[out.instance == 0], 1.0, atol=1e-6)
+
+
+def test_sensor_model():
+    plane = trimesh.creation.box((3.0, 3.0, 0.01))
+    near = render.render_depth([plane], [(np.eye(3), np.array([0, 0, 0.505]))], K, 160, 120)
+    far = render.render_depth([plane], [(np.eye(3), np.array([0, 0, 1.505]))], K, 160, 120)
+    rng = np.random.default_rng(0)
+    dn = render.sensor_depth(near, rng, holes=0).astype(float)
+    df = render.sensor_depth(far, rng, holes=0).astype(float)
+    assert dn.dtype == np.float64 and np.all(dn > 0)
+    assert 0.5 < dn.std() < 3.0 and df.std() > 1.5 * dn.std()  # mm, noise grows with depth
+    assert abs(np.median(df) - 1500) <= 1
+    # A step in depth loses measurements along the edge; holes are zeros.
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    step = render.render_depth([plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.7]))],
+                               K, 160, 120)
+    d = render.sensor_depth(step, rng, holes=3)
+    assert (d == 0).sum() > 20
+
+
+def test_real_frame_depth_agrees_with_rendered_gt(lmo_path):
+    """Our pose, camera and unit conventions are those of real BOP data."""
+    objects = {o.obj_id: o for o in catalogue.load_bop_catalogue(lmo_path / "models")}
+    scene = lmo_path / "test" / "000002"
+    gt = bop.load_scene_gt(scene)[3]
+    cam = bop.load_scene_camera(scene)[3]
+    info = json.loads((scene / "scene_gt_info.json").read_text())["3"]
+    out = render.render_depth([objects[g["obj_id"]].mesh for g in gt], [(g["R"], g["t"]) for g in gt],
+                              cam["K"], 640, 480)
+    real = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(float) * cam["depth_scale"]
+    checked = 0
+    for k, g in enumerate(gt):
+        if info[k]["visib_fract"] < 0.8:
+            continue
+        both = (out.instance == k) & (real > 0)
+        median = np.median(np.abs(out.depth[both] * 1000 - real[both]))
+        assert median < 10, (g["obj_id"], median)
+        checked += 1
+    assert checked >= 5
+
+
+def small_config(**kw):
+    base = dict(scenes=1, frames_per_scene=2, seed=3, split="train", min_objects=3, max_objects=4)
+    base.update(kw)
+    return writer.GenerationConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    writer.generate(out, small_config(), workers=1, progress=False)
+    return out
+
+
+def test_output_is_bop_and_consistent(generated):
+    scene = generated / "train" / "000000"
+    gt = bop.load_scene_gt(scene)
+    cams = bop.load_scene_camera(scene)
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    infos = bop.load_models_info(generated / "models")
+    assert set(gt) == {0, 1} and len(gt[0]) >= 3
+    for im, instances in gt.items():
+        depth = cv2.imread(str(scene / "depth" / f"{im:06d}.png"), cv2.IMREAD_UNCHANGED)
+        rgb = cv2.imread(str(scene / "rgb" / f"{im:06d}.png"))
+        assert depth.dtype == np.uint16 and depth.shape == (480, 640) and rgb.shape == (480, 640, 3)
+        for k, inst in enumerate(instances):
+            assert inst["obj_id"] in infos
+            full = cv2.imread(str(scene / "mask" / f"{im:06d}_{k:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            visib = cv2.imread(str(scene / "mask_visib" / f"{im:06d}_{k:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            entry = info[str(im)][k]
+            assert entry["px_count_all"] == full.sum() and entry["px_count_visib"] == visib.sum()
+            assert entry["px_count_valid"] == (full & (depth > 0)).sum()
+            assert not np.any(visib & ~full)
+            if full.any():
+                rows, cols = np.flatnonzero(full.any(1)), np.flatnonzero(full.any(0))
+                assert entry["bbox_obj"] == [cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1]
+                # Model vertices under the stored pose fall inside the stored full mask.
+                pts = bop.load_model_points(generated / "models", inst["obj_id"])
+                uv = np.asarray(geometry.project_points(pts @ inst["R"].T + inst["t"], cams[im]["K"]))
+                c, r = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+                inside = (c >= 0) & (c < 640) & (r >= 0) & (r < 480)
+                # Silhouette vertices fall on the boundary between covered and
+                # uncovered pixel centres: within one pixel of the mask.
+                grown = cv2.dilate(full.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                assert grown[r[inside], c[inside]].mean() >= 0.99
+            assert np.isclose(entry["visib_fract"], visib.sum() / max(full.sum(), 1))
+
+
+def test_generation_is_deterministic_and_resumable(generated, tmp_path):
+    result = writer.generate(tmp_path, small_config(), workers=1, progress=False)
+    assert result == {"rendered": 2, "kept": 0}
+    for name in ("rgb/000001.png", "depth/000000.png", "scene_gt.json", "scene_gt_info.json"):
+        assert (tmp_path / "train/000000" / name).read_bytes() == (generated / "train/000000" / name).read_bytes()
+    # Interrupted run: frame 1 lost its annotations (the last file written).
+    (tmp_path / "train/000000/.frames/000001.json").unlink()
+    (tmp_path / "train/000000/rgb/000001.png").unlink()
+    assert writer.generate(tmp_path, small_config(), workers=1, progress=False) == {"rendered": 1, "kept": 1}
+    assert (tmp_path / "train/000000/rgb/000001.png").read_bytes() == (generated / "train/000000/rgb/000001.png").read_bytes()
+    with pytest.raises(ValueError, match="other settings"):
+        writer.generate(tmp_path, small_config(seed=4), workers=1, progress=False)
+
+
+def test_cli_with_two_workers(tmp_path):
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "ctxpose_jax.synth", "--scenes", "2", "--frames-per-scene", "1",
+                          "--out", str(tmp_path), "--width", "320", "--height", "240", "--workers", "2"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "2 frames rendered" in run.stdout
+    assert (tmp_path / "train/000001/scene_gt_info.json").is_file()
+
+
+def test_fallback_without_embree_gives_the_same_depth(monkeypatch):
+    pytest.importorskip("rtree", reason="trimesh's own intersector needs rtree")
+    plane = trimesh.creation.box((3.0, 3.0, 0.01))
+    sphere = trimesh.creation.icosphere(3, 0.1)
+    poses = [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0.05, -0.02, 0.7]))]
+    small_K = K * np.array([[0.125], [0.125], [1.0]])
+    with_embree = render.render_depth([plane, sphere], poses, small_K, 80, 60)
+    monkeypatch.setattr(render, "HAS_EMBREE", False)
+    without = render.render_depth([plane, sphere], poses, small_K, 80, 60)
+    same = with_embree.instance == without.instance
+    assert same.mean() > 0.99
+    np.testing.assert_allclose(with_embree.depth[same], without.depth[same], atol=1e-5)
