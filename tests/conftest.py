@@ -57,3 +57,14 @@ def reference_weights():
 
     keys = json.loads(_shared_path("vectors", "densefusion_keys.json").read_text())
     return seeded_state_dict(keys["PoseNet"]), seeded_state_dict(keys["PoseRefineNet"])
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory):
+    """A small synthetic BOP dataset: 2 scenes x 3 frames of the built-in objects."""
+    from ctxpose_jax.synth import writer
+
+    out = tmp_path_factory.mktemp("synthetic")
+    writer.generate(out, writer.GenerationConfig(scenes=2, frames_per_scene=3, seed=11, min_objects=4, max_objects=5),
+                    workers=1, progress=False)
+    return out

@@ -16,6 +16,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ctxpose_jax import metrics
+from ctxpose_jax.datasets.base import PoseDataset, bbox_of, ensure_ids, read_image
+from ctxpose_jax.input_pipeline import Frame, Instance
 
 __all__ = [
     "BopFormatError",
@@ -26,6 +28,8 @@ __all__ = [
     "load_scene_gt",
     "Estimate",
     "load_results_csv",
+    "load_scene_gt_info",
+    "BopDataset",
 ]
 
 MM = 1e-3  # BOP millimetres to library metres
@@ -149,3 +153,131 @@ def load_results_csv(path) -> list[Estimate]:
             except ValueError as err:
                 raise BopFormatError(f"{path}: line {line}: {err}") from err
     return estimates
+
+
+def load_scene_gt_info(scene_dir) -> dict[int, list[dict]] | None:
+    """``scene_gt_info.json`` (boxes, pixel counts, visible fractions), or None if absent."""
+    path = pathlib.Path(scene_dir) / "scene_gt_info.json"
+    if not path.is_file():
+        return None
+    return {int(k): v for k, v in _read_json(path).items()}
+
+
+class BopDataset(PoseDataset):
+    """Object instances of a BOP dataset split (lm, lmo, ycbv, tless, or our
+    synthetic output), in metres.
+
+    Args:
+      root: dataset root (with ``models/`` or ``models_eval/``).
+      split: split directory (``train``, ``test``, ``train_pbr``, ...).
+      models: models subdirectory.
+      object_ids: objects to use (default: every object of ``models_info.json``);
+        instances of other objects are left out.
+      symmetric_ids: objects treated as symmetric (default: those with any
+        symmetry in ``models_info.json``).
+      min_visib_fract: leave out instances less visible than this (needs
+        ``scene_gt_info.json``).
+      render_missing_masks: where ``mask_visib/`` is absent, render the visible
+        masks from the GT poses with the synthetic renderer instead of failing.
+      cached_frames: decoded frames kept in memory.
+    """
+
+    def __init__(self, root, split: str = "test", models: str = "models", object_ids=None, symmetric_ids=None,
+                 min_visib_fract: float = 0.0, render_missing_masks: bool = False, cached_frames: int = 2048):
+        self.root = pathlib.Path(root)
+        models_dir = self.root / models
+        infos = load_models_info(models_dir)
+        self.object_ids = ensure_ids(object_ids, list(infos), str(models_dir / "models_info.json"))
+        self.symmetric_ids = set(o for o in self.object_ids if infos[o].symmetric) if symmetric_ids is None \
+            else set(ensure_ids(symmetric_ids, self.object_ids, "symmetric_ids"))
+        raw_info = _read_json(models_dir / "models_info.json")
+        self.symmetry_info = {o: raw_info[str(o)] for o in self.object_ids}
+        self.diameters = {o: infos[o].diameter for o in self.object_ids}
+        self.model_vertices = {o: load_model_points(models_dir, o) for o in self.object_ids}
+        self._models_dir = models_dir
+        self.render_missing_masks = render_missing_masks
+        split_dir = self.root / split
+        if not split_dir.is_dir():
+            raise BopFormatError(f"{split_dir}: split directory not found")
+        self._scenes, self._instances = {}, []
+        for scene_dir in sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit()):
+            gt, cameras, info = load_scene_gt(scene_dir), load_scene_camera(scene_dir), load_scene_gt_info(scene_dir)
+            self._scenes[scene_dir] = (gt, cameras, info)
+            for im_id, entries in sorted(gt.items()):
+                if im_id not in cameras:
+                    raise BopFormatError(f"{scene_dir / 'scene_camera.json'}: no camera for image {im_id}")
+                for k, e in enumerate(entries):
+                    if e["obj_id"] not in infos:
+                        raise BopFormatError(f"{scene_dir / 'scene_gt.json'}: image {im_id} has object {e['obj_id']}, "
+                                             f"which {models_dir / 'models_info.json'} does not list")
+                    if e["obj_id"] not in self.object_ids:
+                        continue
+                    if min_visib_fract > 0:
+                        if info is None:
+                            raise BopFormatError(f"{scene_dir}: min_visib_fract needs scene_gt_info.json")
+                        if info[im_id][k]["visib_fract"] < min_visib_fract:
+                            continue
+                    self._instances.append((scene_dir, im_id, k))
+        self._init_cache(cached_frames)
+
+    def __len__(self) -> int:
+        return len(self._instances)
+
+    def _image_path(self, scene_dir, sub, im_id):
+        for ext in (".png", ".jpg", ".tif"):
+            p = scene_dir / sub / f"{im_id:06d}{ext}"
+            if p.is_file():
+                return p
+        raise FileNotFoundError(f"{scene_dir / sub / f'{im_id:06d}.png'}: missing image")
+
+    def _read_frame(self, scene_dir, im_id):
+        import cv2
+
+        gt, cameras, _ = self._scenes[scene_dir]
+        bgr = read_image(self._image_path(scene_dir, "rgb", im_id), cv2.IMREAD_COLOR)
+        raw = read_image(self._image_path(scene_dir, "depth", im_id), cv2.IMREAD_UNCHANGED)
+        cam = cameras[im_id]
+        depth = raw.astype(np.float32) * np.float32(cam["depth_scale"] * MM)
+        frame = Frame(np.ascontiguousarray(bgr[..., ::-1]), depth, cam["K"], f"{scene_dir.name}/{im_id:06d}")
+        masks = None
+        if not (scene_dir / "mask_visib").is_dir():
+            if not self.render_missing_masks:
+                raise FileNotFoundError(f"{scene_dir / 'mask_visib'}: missing (pass render_missing_masks=True "
+                                        "to render masks from the GT poses)")
+            masks = self._render_masks(gt[im_id], cam["K"], depth.shape)
+        return frame, masks
+
+    def _render_masks(self, entries, K, shape):
+        from ctxpose_jax.synth import render
+        import trimesh
+
+        meshes, poses = [], []
+        for e in entries:
+            mesh = trimesh.load(self._models_dir / f"obj_{e['obj_id']:06d}.ply", process=False)
+            mesh.apply_scale(MM)
+            meshes.append(mesh)
+            poses.append((e["R"], e["t"]))
+        out = render.render_depth(meshes, poses, K, shape[1], shape[0])
+        return [out.instance == k for k in range(len(entries))]
+
+    def instance(self, i: int):
+        import cv2
+
+        scene_dir, im_id, k = self._instances[i]
+        frame, rendered = self.cached_frame(scene_dir, im_id)
+        gt, _, info = self._scenes[scene_dir]
+        e = gt[im_id][k]
+        if rendered is not None:
+            mask = rendered[k]
+        else:
+            mask = read_image(scene_dir / "mask_visib" / f"{im_id:06d}_{k:06d}.png", cv2.IMREAD_UNCHANGED) > 0
+        if mask.shape != frame.depth.shape:
+            raise ValueError(f"{scene_dir}/mask_visib/{im_id:06d}_{k:06d}.png: mask {mask.shape} and depth "
+                             f"{frame.depth.shape} differ in size")
+        bbox = tuple(info[im_id][k]["bbox_visib"]) if info is not None and rendered is None else bbox_of(mask)
+        return frame, Instance(e["obj_id"], mask, bbox, e["R"], e["t"])
+
+    def key(self, i: int) -> tuple[int, int, int]:
+        """``(scene_id, im_id, gt_index)`` of instance ``i``."""
+        scene_dir, im_id, k = self._instances[i]
+        return int(scene_dir.name), im_id, k

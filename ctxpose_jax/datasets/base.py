@@ -1,0 +1,106 @@
+"""What every pose dataset offers the input pipeline."""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import numpy as np
+
+from ctxpose_jax import input_pipeline, metrics
+
+__all__ = ["PoseDataset"]
+
+
+class PoseDataset:
+    """Annotated object instances of RGB-D frames.
+
+    Subclasses fill :attr:`object_ids`, :attr:`model_vertices`, :attr:`diameters`,
+    :attr:`symmetric_ids`, :attr:`symmetry_info` and implement ``__len__`` and
+    :meth:`instance`. The object index of an object (the networks' ``obj``) is its
+    position in :attr:`object_ids`.
+    """
+
+    object_ids: list[int]
+    model_vertices: dict[int, np.ndarray]  # metres
+    diameters: dict[int, float]  # metres
+    symmetric_ids: set[int]
+    symmetry_info: dict[int, dict]  # BOP models_info entries (mm), for symmetry transformations
+
+    def __len__(self) -> int:
+        raise NotImplementedError
+
+    def instance(self, i: int) -> tuple[input_pipeline.Frame, input_pipeline.Instance]:
+        raise NotImplementedError
+
+    def _init_cache(self, frames: int):
+        self._frames = functools.lru_cache(maxsize=frames)(self._read_frame)
+
+    def cached_frame(self, *key):
+        """The frame for ``key`` (decoded once while it stays in the cache)."""
+        return self._frames(*key)
+
+    def index_of(self, obj_id: int) -> int:
+        try:
+            return self.object_ids.index(obj_id)
+        except ValueError:
+            raise ValueError(f"unknown object id {obj_id}; this dataset has {self.object_ids}") from None
+
+    def sample(self, i: int, config: input_pipeline.PipelineConfig, rng: np.random.Generator):
+        """The network sample of instance ``i`` (or a :class:`Lost` with the reason)."""
+        frame, inst = self.instance(i)
+        input_pipeline.check_frame(frame)
+        return input_pipeline.prepare_sample(frame, inst, self.model_vertices[inst.obj_id], self.index_of(inst.obj_id),
+                                             inst.obj_id in self.symmetric_ids, config, rng)
+
+    def loader(self, config: input_pipeline.PipelineConfig, batch_size: int, seed: int = 0, position: int = 0,
+               workers: int = 2) -> input_pipeline.Loader:
+        """Training batches (see :class:`~ctxpose_jax.input_pipeline.Loader`)."""
+        return input_pipeline.Loader(lambda i, rng: self.sample(i, config, rng), len(self), batch_size, config,
+                                     seed=seed, position=position, workers=workers)
+
+    def symmetric_flags(self) -> np.ndarray:
+        """``(O,)`` whether each object index is symmetric."""
+        return np.array([o in self.symmetric_ids for o in self.object_ids])
+
+    def symmetry_arrays(self, max_sym_disc_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+        """``(O, S, 3, 3)`` and ``(O, S, 3)`` symmetry transformations per object index
+        (metres), padded with identities to the largest ``S``; the identity alone for
+        objects without known symmetries."""
+        per_object = [metrics.symmetry_transformations(self.symmetry_info.get(o, {}), max_sym_disc_step, 1e-3)
+                      for o in self.object_ids]
+        s = max(len(R) for R, _ in per_object)
+        sym_R = np.tile(np.eye(3), (len(per_object), s, 1, 1))
+        sym_t = np.zeros((len(per_object), s, 3))
+        for k, (R, t) in enumerate(per_object):
+            sym_R[k, :len(R)], sym_t[k, :len(t)] = R, t
+        return sym_R.astype(np.float32), sym_t.astype(np.float32)
+
+    def describe(self) -> str:
+        names = ", ".join(f"{o}{'*' if o in self.symmetric_ids else ''}" for o in self.object_ids)
+        return f"{type(self).__name__}: {len(self)} instances of objects {names} (* symmetric)"
+
+
+def bbox_of(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return (0, 0, 0, 0)
+    return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
+
+
+def read_image(path, flags) -> np.ndarray:
+    import cv2
+
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise FileNotFoundError(f"{path}: missing or unreadable image")
+    return image
+
+
+def ensure_ids(ids: Sequence[int] | None, available: Sequence[int], what: str) -> list[int]:
+    if ids is None:
+        return sorted(available)
+    unknown = sorted(set(ids) - set(available))
+    if unknown:
+        raise ValueError(f"unknown object ids {unknown} in {what}; available: {sorted(available)}")
+    return list(ids)

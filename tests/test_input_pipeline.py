@@ -1,0 +1,217 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from ctxpose_jax import geometry
+from ctxpose_jax import input_pipeline as ip
+from ctxpose_jax.datasets import bop, linemod
+
+K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
+
+
+def test_crop_window_follows_the_reference():
+    assert ip.crop_window((100, 50, 45, 70)) == (45, 125, 82, 162)
+    assert ip.crop_window((100, 50, 80, 80)) == (50, 130, 100, 180)  # on the list: unchanged
+    assert ip.crop_window((600, 450, 30, 25)) == (440, 480, 595, 635)  # shifted back inside
+    rmin, rmax, cmin, cmax = ip.crop_window((0, 0, 639, 479))
+    assert (rmin, rmax, cmin, cmax) == (0, 480, 0, 640)
+
+
+def synthetic_frame(mask_pixels=None, depth_value=0.8):
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (480, 640, 3)).astype(np.uint8)
+    depth = np.full((480, 640), depth_value, np.float32)
+    mask = np.zeros((480, 640), bool)
+    if mask_pixels is None:
+        mask[200:260, 300:380] = True
+    else:
+        mask.flat[mask_pixels] = True
+    rows, cols = np.nonzero(mask) if mask.any() else (np.array([0]), np.array([0]))
+    bbox = (int(cols.min()), int(rows.min()), int(np.ptp(cols) + 1), int(np.ptp(rows) + 1)) if mask.any() else (0, 0, 0, 0)
+    frame = ip.Frame(rgb, depth, K, "synthetic")
+    inst = ip.Instance(1, mask, bbox, np.eye(3), np.array([0.0, 0.0, 0.8]))
+    return frame, inst
+
+
+MODEL = np.random.default_rng(1).standard_normal((800, 3)) * 0.03
+
+
+def test_prepare_sample_geometry_and_shapes():
+    frame, inst = synthetic_frame()
+    cfg = ip.PipelineConfig(num_points=500, crop_size=80)
+    s = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(0))
+    assert s.image.shape == (80, 80, 3) and s.points.shape == (500, 3) and s.choose.shape == (500,)
+    assert s.choose.min() >= 0 and s.choose.max() < 80 * 80
+    # Points are the back-projection of mask pixels at their depth.
+    rmin, rmax, cmin, cmax = ip.crop_window(inst.bbox)
+    u, v = np.asarray(geometry.project_points(s.points, K)).T
+    assert np.all(inst.mask[np.round(v).astype(int), np.round(u).astype(int)])
+    np.testing.assert_allclose(s.points[:, 2], 0.8, atol=1e-6)
+    np.testing.assert_allclose(s.target, s.model_points + [0, 0, 0.8], atol=1e-6)
+    # A random subset, in image order.
+    flat = (np.round(v).astype(int) - rmin) * (cmax - cmin) + (np.round(u).astype(int) - cmin)
+    assert np.all(np.diff(flat) > 0)
+
+
+def test_fewer_points_are_repeated_cyclically_and_too_few_are_lost():
+    pixels = np.ravel_multi_index((np.full(60, 240), np.arange(300, 360)), (480, 640))
+    frame, inst = synthetic_frame(pixels)
+    s = ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0))
+    np.testing.assert_array_equal(s.points[:60], s.points[60:120])
+    assert s.obj == 2 and s.symmetric
+    frame, inst = synthetic_frame(pixels[:30])
+    lost = ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0))
+    assert isinstance(lost, ip.Lost) and lost.kind == "too few points" and "30 valid points" in lost.detail
+    frame, inst = synthetic_frame(np.array([], int))
+    assert ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0)).kind == "empty mask"
+    frame, inst = synthetic_frame()
+    frame = frame._replace(depth=np.where(inst.mask, 0, frame.depth).astype(np.float32))
+    assert ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0)).kind == "too few points"
+
+
+def test_normalisation_switch():
+    frame, inst = synthetic_frame()
+    proper = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(), np.random.default_rng(0))
+    ref = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(reference_normalisation=True),
+                            np.random.default_rng(0))
+    assert -2.2 < proper.image.min() and proper.image.max() < 2.7
+    assert ref.image.max() > 100  # mean/std applied to 0..255, as the reference
+    np.testing.assert_allclose(ref.image * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406],
+                               255 * (proper.image * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406]), atol=1e-3)
+
+
+def test_augmentation_moves_cloud_and_target_together():
+    frame, inst = synthetic_frame()
+    plain = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(), np.random.default_rng(5))
+    cfg = ip.PipelineConfig(augment=True, occlusion_probability=0.0)
+    aug = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(5))
+    noise = aug.t_gt - np.array([0, 0, 0.8])
+    assert np.all(np.abs(noise) <= 0.03) and np.any(noise != 0)
+    np.testing.assert_allclose(aug.target, aug.model_points @ aug.R_gt.T + aug.t_gt, atol=1e-6)
+    np.testing.assert_allclose(aug.points[:, 2].mean(), 0.8 + noise[2], atol=1e-5)
+    assert not np.allclose(aug.image, plain.image)  # colour jitter
+    occluded = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(augment=True, occlusion_probability=1.0),
+                                 np.random.default_rng(5))
+    assert isinstance(occluded, ip.Sample)
+
+
+def test_check_frame_rejects_bad_frames():
+    frame, _ = synthetic_frame()
+    with pytest.raises(ValueError, match="differ in size"):
+        ip.check_frame(frame._replace(depth=frame.depth[:-1]))
+    with pytest.raises(ValueError, match="camera matrix K"):
+        ip.check_frame(frame._replace(K=np.full((3, 3), np.nan)))
+    with pytest.raises(ValueError, match="no valid"):
+        ip.check_frame(frame._replace(depth=np.zeros_like(frame.depth)))
+    with pytest.raises(ValueError, match="uint8"):
+        ip.check_frame(frame._replace(rgb=frame.rgb.astype(np.float32)))
+
+
+def test_bop_dataset_reads_synthetic_output(synthetic_dataset):
+    ds = bop.BopDataset(synthetic_dataset, "train")
+    assert len(ds) >= 8 and ds.symmetric_ids == {1, 2, 3}
+    cfg = ip.PipelineConfig()
+    samples = [ds.sample(i, cfg, np.random.default_rng(i)) for i in range(len(ds))]
+    good = [s for s in samples if isinstance(s, ip.Sample)]
+    assert len(good) >= len(ds) // 2
+    for s in good[:5]:
+        # The cloud lies on the GT-posed model: within 1 cm (sensor noise is a few mm).
+        posed = ds.model_vertices[ds.object_ids[s.obj]] @ s.R_gt.T + s.t_gt
+        assert np.median(np.asarray(geometry.nearest_neighbor_distances(s.points, posed))) < 0.01
+    sym_R, sym_t = ds.symmetry_arrays(0.1)
+    assert sym_R.shape[0] == len(ds.object_ids) and sym_R.shape[1] > 2
+    np.testing.assert_allclose(sym_R[ds.index_of(4), 1], np.eye(3))  # padding of a non-symmetric object
+
+
+def test_real_frame_clouds_lie_on_the_gt_models(lmo_path):
+    ds = bop.BopDataset(lmo_path, "test", render_missing_masks=True)
+    info = json.loads((lmo_path / "test" / "000002" / "scene_gt_info.json").read_text())["3"]
+    checked = 0
+    for i in range(len(ds)):
+        _, _, k = ds.key(i)
+        if info[k]["visib_fract"] < 0.8:
+            continue
+        s = ds.sample(i, ip.PipelineConfig(), np.random.default_rng(0))
+        posed = ds.model_vertices[ds.object_ids[s.obj]] @ s.R_gt.T + s.t_gt
+        assert np.median(np.asarray(geometry.nearest_neighbor_distances(s.points, posed))) < 0.01
+        checked += 1
+    assert checked >= 5
+    with pytest.raises(FileNotFoundError, match="mask_visib"):
+        bop.BopDataset(lmo_path, "test").instance(0)
+
+
+def test_bad_datasets_name_the_problem(synthetic_dataset, tmp_path):
+    with pytest.raises(ValueError, match="unknown object ids \\[99\\]"):
+        bop.BopDataset(synthetic_dataset, "train", object_ids=[99])
+    broken = tmp_path / "broken"
+    shutil.copytree(synthetic_dataset, broken)
+    (broken / "train/000000/rgb/000001.png").unlink()
+    ds = bop.BopDataset(broken, "train")
+    scene_ids = [ds.key(i) for i in range(len(ds))]
+    i = scene_ids.index(next(k for k in scene_ids if k[:2] == (0, 1)))
+    with pytest.raises(FileNotFoundError, match="000000/rgb/000001.png"):
+        ds.instance(i)
+    gt_path = broken / "train/000001/scene_gt.json"
+    gt = json.loads(gt_path.read_text())
+    gt["0"][0]["obj_id"] = 42
+    gt_path.write_text(json.dumps(gt))
+    with pytest.raises(bop.BopFormatError, match="has object 42"):
+        bop.BopDataset(broken, "train")
+
+
+def test_loader_is_deterministic_resumable_and_counts_lost(synthetic_dataset):
+    ds = bop.BopDataset(synthetic_dataset, "train")
+    cfg = ip.PipelineConfig(augment=True)
+    first = ds.loader(cfg, batch_size=4, seed=3, workers=1)
+    batches = [b for _, b in zip(range(3), first)]
+    assert batches[0].image.shape == (4, 80, 80, 3) and batches[0].obj.dtype == np.int32
+    assert all(b.valid.all() for b in batches)
+    other = ds.loader(cfg, batch_size=4, seed=3, workers=3)
+    for a, b in zip(batches, other):
+        np.testing.assert_array_equal(a.points, b.points)
+    resumed = ds.loader(cfg, batch_size=4, seed=3, position=first.position, workers=2)
+    fresh = ds.loader(cfg, batch_size=4, seed=3, workers=2)
+    after = [b for _, b in zip(range(4), fresh)][3]
+    np.testing.assert_array_equal(next(iter(resumed)).points, after.points)
+    # Lost samples are skipped and counted.
+    strict = ds.loader(cfg._replace(min_points=10**6), batch_size=2, seed=0, workers=1)
+    with pytest.raises(RuntimeError, match="a whole epoch of instances is unusable"):
+        next(iter(strict))
+    assert strict.lost["too few points"] >= len(ds)
+    with pytest.raises(ValueError, match="no instances"):
+        ip.Loader(lambda i, rng: None, 0, 2, cfg)
+
+
+def test_stack_marks_lost_samples():
+    frame, inst = synthetic_frame()
+    cfg = ip.PipelineConfig()
+    s = ip.prepare_sample(frame, inst, MODEL, 1, False, cfg, np.random.default_rng(0))
+    batch = ip.stack_samples([s, ip.Lost(3, "empty mask")], cfg)
+    np.testing.assert_array_equal(batch.valid, [True, False])
+    np.testing.assert_array_equal(batch.obj, [1, 3])
+
+
+def test_linemod_layout_round_trip(synthetic_dataset, tmp_path):
+    counts = linemod.export_linemod(synthetic_dataset, tmp_path / "lm")
+    assert sum(counts.values()) >= 8
+    train = linemod.LinemodDataset(tmp_path / "lm", "train", symmetric_ids=(1, 2, 3))
+    test = linemod.LinemodDataset(tmp_path / "lm", "test", symmetric_ids=(1, 2, 3))
+    evaluation = linemod.LinemodDataset(tmp_path / "lm", "eval", symmetric_ids=(1, 2, 3))
+    assert len(train) + len(test) == sum(counts.values()) and len(evaluation) == len(test)
+    # The pose of every sequence frame is that object's GT (gt.yml lists several objects).
+    bop_ds = bop.BopDataset(synthetic_dataset, "train")
+    bop_poses = {(bop_ds.instance(i)[1].obj_id, tuple(np.round(bop_ds.instance(i)[1].t, 6))) for i in range(len(bop_ds))}
+    for i in range(len(train)):
+        _, inst = train.instance(i)
+        assert (inst.obj_id, tuple(np.round(inst.t, 6))) in bop_poses
+    s = train.sample(0, ip.PipelineConfig(), np.random.default_rng(0))
+    assert isinstance(s, ip.Sample) or s.kind in ("empty mask", "too few points")
+    frame, inst = evaluation.instance(0)
+    x, y, w, h = inst.bbox
+    assert inst.mask[y:y + h, x:x + w].any()
+    with pytest.raises(ValueError, match="split must be"):
+        linemod.LinemodDataset(tmp_path / "lm", "val")
+    with pytest.raises(FileNotFoundError, match="Linemod_preprocessed"):
+        linemod.LinemodDataset(tmp_path, "train")
