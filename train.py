@@ -1,26 +1,53 @@
-"""Main job of ctxpose-jax.
+"""Trains and evaluates ctxpose-jax.
 
-    python train.py [--workdir WORKDIR] [--cases N] [--steps N] [--seed N]
+    python train.py [--config demo|lmo8_synth|linemod|path/to/config.py] [--workdir DIR]
+                    [--set FIELD=VALUE ...]
 
-Until the synthetic dataset and the network training loop land, this runs the
-library's end-to-end geometric job (ctxpose_jax.fitting_demo): random poses of
-procedural objects, partial noisy clouds, pose fitting with the differentiable
-losses, and an ADD(-S) < 0.1 d report in WORKDIR/report.md.
+With no arguments: the `demo` experiment (built-in synthetic data, generated on the
+first run) in workdir/demo. Fields of ctxpose_jax.config.TrainConfig can be
+overridden, e.g. --set steps=500 --set mode=densefusion. Rerunning the same
+command resumes from the latest checkpoint.
+
+Multi-host: call with the same arguments on every host after setting
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID (see README.md).
 """
 
 import argparse
+import importlib.util
+import os
+import pathlib
 
-from ctxpose_jax import fitting_demo
+from ctxpose_jax import config as config_lib
+from ctxpose_jax import train
+
+
+def load_config(name: str) -> config_lib.TrainConfig:
+    path = pathlib.Path(name)
+    if not path.suffix:
+        path = pathlib.Path(__file__).resolve().parent / "configs" / f"{name}.py"
+    if not path.is_file():
+        raise SystemExit(f"no config {name!r} (looked for {path})")
+    spec = importlib.util.spec_from_file_location(f"configs.{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config()
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--workdir", default="workdir", help="where report.md and results.json go")
-    parser.add_argument("--cases", type=int, default=100, help="poses per object")
-    parser.add_argument("--steps", type=int, default=150, help="optimiser steps per pose")
-    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--config", default="demo", help="a name under configs/ or a path to a config file")
+    parser.add_argument("--workdir", default=None, help="output directory (default: workdir/<config name>)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = parser.parse_args(argv)
-    fitting_demo.run(args.workdir, n_cases=args.cases, steps=args.steps, seed=args.seed)
+    config = load_config(args.config)
+    for assignment in args.set:
+        config = config_lib.parse_override(config, assignment)
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        import jax
+
+        jax.distributed.initialize()
+    workdir = args.workdir or os.path.join("workdir", pathlib.Path(args.config).stem)
+    train.train_and_evaluate(config, workdir)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,1 @@
+"""Experiment configurations: each module's ``get_config()`` returns a TrainConfig."""

@@ -1,0 +1,34 @@
+"""The default experiment: built-in synthetic objects, light encoder, CPU.
+
+    python train.py                      # same as: python train.py --config demo
+
+Generates the built-in synthetic dataset into data/synth on the first run (about
+3 minutes on 2 cores; cached afterwards), trains the context-aware model and
+evaluates it on held-out synthetic scenes (same generator settings, new scenes).
+Result on the 2-core development machine: see README.md, "Results of the demo".
+"""
+
+from ctxpose_jax.config import TrainConfig
+
+
+def get_config() -> TrainConfig:
+    return TrainConfig(
+        data="synthetic",
+        objects="builtin",
+        data_dir="data/synth",
+        encoder="light",
+        mode="context-aware",
+        crop_size=64,
+        num_points=256,
+        num_model_points=256,
+        steps=2400,
+        batch_size=8,
+        learning_rate=1e-3,
+        lr_schedule="cosine",
+        decay_margin=0.016,
+        refine_margin=0.013,
+        refine_start_fraction=0.75,
+        eval_every=300,
+        checkpoint_every=300,
+        max_train_minutes=17.0,
+    )

@@ -1,0 +1,219 @@
+"""Pure training and evaluation steps (jit them; the state is donated).
+
+Parameter groups and curriculum. The parameters split into groups: the shared
+``trunk`` (encoder and fusion), one estimator head and one refiner per object
+type (``symmetric`` / ``nonsymmetric`` in context-aware mode, ``shared`` in
+densefusion mode). Each group has its own Adam (``optax.inject_hyperparams``, so
+its learning rate lives in the state and can change between steps without
+recompiling). Per type, the curriculum of :mod:`ctxpose_jax.train` switches the
+estimator phase (trunk and head learn) and the refiner phase (estimator frozen,
+refiner learns on iterated refinement inputs); a group whose phase is off keeps
+its parameters *and* its optimiser state unchanged.
+
+Each sample's loss goes through its own type's head: ADD for non-symmetric
+objects; for symmetric ones DenseFusion's nearest-point ADD-S or the
+symmetry-aware ADD (``symmetric_loss``). Gradients are the mean over the valid
+samples of the batch. The reference instead *sums* 8 single-sample gradients
+(its "batch_size" is gradient accumulation) at learning rate 1e-4; Adam is
+invariant to a constant gradient scale, so our batch mean at the same 1e-4 is the
+equivalent setting (up to Adam's epsilon).
+
+A step whose loss or gradients are not finite changes nothing (parameters and
+optimiser states are kept) and reports ``finite = False``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from ctxpose_jax import losses, metrics
+from ctxpose_jax.input_pipeline import Batch
+from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel
+from ctxpose_jax.models.estimator import TYPES
+
+__all__ = ["TrainState", "Phases", "StepMetrics", "param_groups", "make_optimiser", "init_state", "type_index",
+           "train_step", "eval_step", "set_learning_rates"]
+
+
+class TrainState(NamedTuple):
+    step: jax.Array  #: () int32
+    params: dict
+    opt_state: dict  #: group name -> optax state
+    rng: jax.Array  #: (2,) uint32 PRNG key
+
+
+class Phases(NamedTuple):
+    """Per object type (in :data:`TYPES` order), traced so phase changes do not recompile."""
+
+    w: jax.Array  #: (T,) confidence regulariser weight
+    estimator: jax.Array  #: (T,) bool: estimator phase on
+    refiner: jax.Array  #: (T,) bool: refiner phase on
+
+
+class StepMetrics(NamedTuple):
+    loss: jax.Array  #: objective of the batch (estimator + refiner parts)
+    estimator_distance: jax.Array  #: mean distance of the most confident hypotheses
+    refiner_distance: jax.Array  #: mean refined distance (0 when no refiner trains)
+    valid: jax.Array  #: number of valid samples
+    finite: jax.Array  #: whether the update was applied
+
+
+def param_groups(mode: str) -> list[str]:
+    return ["trunk"] + [f"heads/{t}" for t in TYPES[mode]] + [f"refiners/{t}" for t in TYPES[mode]]
+
+
+def _group(tree, name):
+    top, _, sub = name.partition("/")
+    return tree[top][sub] if sub else tree[top]
+
+
+def _with_group(tree, name, value):
+    top, _, sub = name.partition("/")
+    tree = dict(tree)
+    tree[top] = dict(tree[top], **{sub: value}) if sub else value
+    return tree
+
+
+def make_optimiser() -> optax.GradientTransformation:
+    """Adam with default betas and epsilon, learning rate as a hyper-parameter."""
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-4)
+
+
+def init_state(params, mode: str, seed: int) -> TrainState:
+    tx = make_optimiser()
+    opt = {g: tx.init(_group(params, g)) for g in param_groups(mode)}
+    return TrainState(jnp.zeros((), jnp.int32), params, opt, jax.random.PRNGKey(seed))
+
+
+def set_learning_rates(state: TrainState, rates: dict[str, float], reset: tuple[str, ...] = ()) -> TrainState:
+    """New learning rates per group; groups in ``reset`` get a fresh Adam state
+    (the reference builds a new optimiser when it decays and when the refiner starts)."""
+    tx = make_optimiser()
+    opt = dict(state.opt_state)
+    for g, rate in rates.items():
+        s = tx.init(_group(state.params, g)) if g in reset else opt[g]
+        hyper = dict(s.hyperparams, learning_rate=jnp.asarray(rate, jnp.float32))
+        opt[g] = s._replace(hyperparams=hyper)
+    return state._replace(opt_state=opt)
+
+
+def type_index(symmetric: jax.Array, mode: str) -> jax.Array:
+    """Index into :data:`TYPES` of each sample's type."""
+    if mode == "densefusion":
+        return jnp.zeros(symmetric.shape, jnp.int32)
+    return jnp.where(symmetric, 0, 1).astype(jnp.int32)
+
+
+def _pose_batch(batch: Batch) -> PoseBatch:
+    return PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+
+
+def _sym_targets(batch: Batch, sym_R, sym_t):
+    return losses.symmetric_targets(batch.R_gt, batch.t_gt, batch.model_points, sym_R[batch.obj], sym_t[batch.obj])
+
+
+def _per_sample(fn, *args):
+    """``fn`` over the batch one sample at a time (so ``lax.cond`` in it runs one branch)."""
+    return jax.lax.map(lambda a: fn(*a), args)
+
+
+def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phases: Phases, rng, sym_arrays,
+               symmetric_loss: str, train_estimator: bool, train_refiner: bool, refine_iterations: int):
+    kind = type_index(batch.symmetric, config.mode)
+    out = model.estimate(params, _pose_batch(batch), train=train_estimator, rng=rng if train_estimator else None)
+    targets = _sym_targets(batch, *sym_arrays) if symmetric_loss == "symmetry_aware" else None
+    w = phases.w[kind]
+
+    def estimator_one(pred_r, pred_t, pred_c, points, model_points, target, w, symmetric, sym_targets=None):
+        return losses.estimator_loss(pred_r, pred_t, pred_c, points, model_points, target, w, symmetric,
+                                     sym_targets=sym_targets)
+
+    args = (out.pred_r, out.pred_t, out.pred_c, batch.points, batch.model_points, batch.target, w, batch.symmetric)
+    est = _per_sample(estimator_one, *(args + ((targets,) if targets is not None else ())))
+    valid = batch.valid.astype(jnp.float32)
+    count = jnp.maximum(valid.sum(), 1.0)
+    est_weight = valid * phases.estimator[kind] if train_estimator else jnp.zeros_like(valid)
+    total = jnp.sum(est_weight * est.loss) / count
+    refined = jnp.zeros_like(valid)
+    if train_refiner:
+        points, target = est.new_points, est.new_target
+        colour = jax.lax.stop_gradient(out.colour)
+        ref_weight = valid * phases.refiner[kind]
+        for _ in range(refine_iterations):
+            dq, dt = model.refine(params, points, colour, batch.obj, batch.symmetric)
+            ref = _per_sample(lambda q, t_, p, m, tg, s: losses.refiner_loss(q, t_, p, m, tg, s),
+                              dq, dt, points, batch.model_points, target, batch.symmetric)
+            total = total + jnp.sum(ref_weight * ref.distance) / count
+            refined = ref.distance
+            points, target = ref.new_points, ref.new_target
+    aux = (est.distance, refined, valid)
+    return total, aux
+
+
+def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, model: PoseModel,
+               config: ModelConfig, symmetric_loss: str = "nearest", train_estimator: bool = True,
+               train_refiner: bool = False, refine_iterations: int = 2):
+    """One update on a batch. Bind the keyword arguments with ``functools.partial``
+    and jit with ``donate_argnums=0``; ``train_estimator`` and ``train_refiner``
+    are static (at most three compiled variants).
+
+    Args:
+      state: the training state (donated).
+      batch: a :class:`~ctxpose_jax.input_pipeline.Batch`.
+      phases: per-type phase switches and ``w``.
+      sym_arrays: ``(sym_R (O, S, 3, 3), sym_t (O, S, 3))`` per object index
+        (used by the symmetry-aware loss).
+
+    Returns:
+      ``(new_state, StepMetrics)``.
+    """
+    rng, step_rng = jax.random.split(state.rng)
+    grad_fn = jax.value_and_grad(_objective, has_aux=True)
+    (loss, (est_dist, ref_dist, valid)), grads = grad_fn(
+        state.params, model, config, batch, phases, step_rng, sym_arrays, symmetric_loss, train_estimator,
+        train_refiner, refine_iterations)
+    finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+    types = TYPES[config.mode]
+    active = {"trunk": jnp.any(phases.estimator) & train_estimator}
+    for k, t in enumerate(types):
+        active[f"heads/{t}"] = phases.estimator[k] & train_estimator
+        active[f"refiners/{t}"] = phases.refiner[k] & train_refiner
+    tx = make_optimiser()
+    params, opt = state.params, dict(state.opt_state)
+    for g in param_groups(config.mode):
+        p, s = _group(params, g), opt[g]
+        updates, new_s = tx.update(_group(grads, g), s, p)
+        new_p = optax.apply_updates(p, updates)
+        keep = active[g] & finite
+        params = _with_group(params, g, jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_p, p))
+        opt[g] = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_s, s)
+    n = jnp.maximum(valid.sum(), 1.0)
+    step_metrics = StepMetrics(loss, jnp.sum(valid * est_dist) / n, jnp.sum(valid * ref_dist) / n, valid.sum(), finite)
+    return TrainState(state.step + 1, params, opt, rng), step_metrics
+
+
+def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int):
+    """Poses after 0..``iterations`` refinement steps and their errors.
+
+    Returns a dict of ``(iterations + 1, B)`` arrays: ``add`` (ADD), ``adds``
+    (ADD-S, BOP direction) and ``train_distance`` (the reference's validation
+    distance: ADD, or for symmetric objects the nearest-point distance), all on the
+    batch's model points; and ``R``, ``t`` of the poses.
+    """
+    poses = model.estimate_pose(params, _pose_batch(batch), iterations)
+    R, t = poses.rotations, poses.translations
+    mp = batch.model_points
+
+    def errors(R_i, t_i):
+        add = jax.vmap(metrics.add)(R_i, t_i, batch.R_gt, batch.t_gt, mp)
+        adds = jax.vmap(metrics.adds)(R_i, t_i, batch.R_gt, batch.t_gt, mp)
+        nearest = jax.vmap(losses.nearest_point_distance)(R_i, t_i, mp, batch.target)
+        train = jnp.where(batch.symmetric, nearest, losses.add_distance(R_i, t_i, mp, batch.target))
+        return add, adds, train
+
+    add, adds, train = jax.lax.map(lambda p: errors(*p), (R, t))
+    return {"add": add, "adds": adds, "train_distance": train, "R": R, "t": t}
