@@ -1,14 +1,34 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import trimesh
 
-from ctxpose_jax import fitting, fitting_demo, geometry, metrics
+from ctxpose_jax import fitting, geometry, metrics
+
+
+def make_cases(n, rng):
+    mesh = trimesh.util.concatenate([trimesh.creation.box((0.12, 0.06, 0.04)),
+                                     trimesh.creation.box((0.03, 0.06, 0.08)).apply_translation((0.045, 0, 0.06))])
+    pts, faces = trimesh.sample.sample_surface(mesh, 3000, seed=0)
+    normals = mesh.face_normals[faces]
+    model = jnp.asarray(pts[:400], jnp.float32)
+    R = np.asarray(geometry.quaternion_to_matrix(jnp.asarray(rng.standard_normal((n, 4)), jnp.float32)))
+    t = np.stack([rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n), rng.uniform(0.5, 1.2, n)], -1)
+    clouds = []
+    for k in range(n):
+        cam = pts @ R[k].T + t[k]
+        visible = cam[np.einsum("ij,ij->i", normals @ R[k].T, cam) < 0]  # camera-facing surface only
+        clouds.append(visible[rng.choice(len(visible), 300)] + rng.normal(0, 0.001, (300, 3)))
+    dR = np.asarray(geometry.axis_angle_to_matrix(jnp.asarray(rng.standard_normal((n, 3)), jnp.float32),
+                                                  jnp.full(n, np.radians(15.0), jnp.float32)))
+    shift = rng.standard_normal((n, 3))
+    t0 = t + 0.02 * shift / np.linalg.norm(shift, axis=-1, keepdims=True)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return model, f32(R), f32(t), f32(np.stack(clouds)), f32(dR @ R), f32(t0)
 
 
 def test_fit_recovers_a_perturbed_pose_batched_under_jit():
-    rng = np.random.default_rng(0)
-    mesh, _ = fitting_demo.procedural_objects()["block"]
-    model, R, t, clouds, R0, t0 = fitting_demo.make_cases(mesh, 4, 300, rng, angle_deg=15.0, shift_m=0.02, noise_m=0.001)
+    model, R, t, clouds, R0, t0 = make_cases(4, np.random.default_rng(0))
     fit = jax.jit(jax.vmap(lambda a, b, c: fitting.fit_pose_to_cloud(a, b, c, model, 150)))
     out = fit(R0, t0, clouds)
     assert out.rotation.shape == (4, 3, 3) and out.losses.shape == (4, 150)
@@ -19,11 +39,3 @@ def test_fit_recovers_a_perturbed_pose_batched_under_jit():
     assert np.all(np.asarray(out.losses[:, -1]) < np.asarray(out.losses[:, 0]))
     np.testing.assert_allclose(out.rotation @ jnp.swapaxes(out.rotation, -1, -2),
                                np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5)
-
-
-def test_demo_job_writes_a_report(tmp_path):
-    results = fitting_demo.run(tmp_path, n_cases=8, steps=60, seed=1)
-    report = (tmp_path / "report.md").read_text()
-    assert any(line.startswith("mean ") for line in report.splitlines())
-    assert (tmp_path / "results.json").is_file()
-    assert results["objects"]["block"]["accuracy_after"] >= results["objects"]["block"]["accuracy_before"]

@@ -1,0 +1,212 @@
+"""Training end to end on tiny synthetic data: report, checkpoints, exact resume
+after SIGKILL, non-finite guard, data parallelism."""
+
+import functools
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctxpose_jax import config as config_lib
+from ctxpose_jax import input_pipeline as ip
+from ctxpose_jax import steps
+from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = [
+    "synth_train_scenes=2", "synth_val_scenes=1", "synth_test_scenes=1", "synth_frames_per_scene=2",
+    "crop_size=32", "num_points=64", "num_model_points=64", "batch_size=4", "eval_every=4",
+    "checkpoint_every=4", "refine_start_fraction=0.5", "progress=False", "max_train_minutes=0.0",
+    "test_iterations=(0, 2)", "learning_rate=0.001",
+]
+
+
+def run_train(workdir, data_dir, steps_, extra=(), wait=True):
+    args = [sys.executable, str(ROOT / "train.py"), "--workdir", str(workdir), "--set", f"data_dir={data_dir}",
+            "--set", f"steps={steps_}"]
+    for a in TINY + list(extra):
+        args += ["--set", a]
+    if not wait:
+        return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    run = subprocess.run(args, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return run
+
+
+def final_params(workdir):
+    from ctxpose_jax import checkpoints
+
+    _, params, _ = checkpoints.load_model(pathlib.Path(workdir) / "model")
+    return params
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("train_data")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, data_dir):
+    workdir = tmp_path_factory.mktemp("uninterrupted")
+    run_train(workdir, data_dir, 12)
+    return workdir
+
+
+def test_training_writes_report_checkpoints_and_curves(uninterrupted):
+    report = (uninterrupted / "report.md").read_text()
+    assert any(line.startswith("mean ") for line in report.splitlines())
+    results = json.loads((uninterrupted / "results.json").read_text())
+    assert set(results["mean"]) == {"0", "2"} and results["objects"]
+    records = [json.loads(line) for line in (uninterrupted / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == list(range(1, 13))
+    assert all(np.isfinite(r["loss"]) for r in records)
+    assert any("val_distance" in r for r in records)
+    # The forced refiner start at half the steps trained the refiner.
+    assert records[-1]["refiner_distance"] > 0
+    assert (uninterrupted / "curves.png").stat().st_size > 1000
+    assert (uninterrupted / "checkpoints" / "latest").is_dir() and (uninterrupted / "checkpoints" / "best").is_dir()
+
+
+def test_exact_resume_after_sigkill(uninterrupted, data_dir, tmp_path):
+    proc = run_train(tmp_path, data_dir, 12, wait=False)
+    latest = tmp_path / "checkpoints" / "latest"
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        done = [p for p in latest.glob("*") if p.name.isdigit()] if latest.is_dir() else []
+        if any(int(p.name) >= 4 for p in done) and proc.poll() is None:
+            break
+        if proc.poll() is not None:
+            pytest.fail("training ended before it could be killed: " + proc.stdout.read().decode()[-2000:])
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "model").exists()
+    run = run_train(tmp_path, data_dir, 12)
+    assert "resumed from step" in run.stdout
+    a, b = final_params(uninterrupted), final_params(tmp_path)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(x, y, atol=1e-6, rtol=1e-6)
+
+
+def tiny_setup(batch_size=4):
+    rng = np.random.default_rng(0)
+    cfg = ip.PipelineConfig(num_points=32, num_model_points=32, crop_size=16)
+    samples = []
+    for i in range(batch_size):
+        model = rng.standard_normal((32, 3)).astype(np.float32) * 0.05
+        t = np.array([0.0, 0.0, 0.7], np.float32)
+        samples.append(ip.Sample(rng.standard_normal((16, 16, 3)).astype(np.float32),
+                                 (model + t + rng.normal(0, 0.002, (32, 3))).astype(np.float32),
+                                 rng.integers(0, 256, 32).astype(np.int32), model, model + t,
+                                 np.eye(3, dtype=np.float32), t, i % 3, i % 2 == 0))
+    batch = ip.stack_samples(samples, cfg)
+    mc = ModelConfig(3, "light", "context-aware")
+    model = pose_model(mc)
+    params = model.init(jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj,
+                                                         batch.symmetric))
+    sym = (jnp.tile(jnp.eye(3), (3, 2, 1, 1)), jnp.zeros((3, 2, 3)))
+    phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([True, True]))
+    return mc, model, params, batch, sym, phases
+
+
+def test_nonfinite_batch_changes_nothing():
+    mc, model, params, batch, sym, phases = tiny_setup()
+    state = steps.init_state(params, mc.mode, 0)
+    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    good_state, good = step(state, batch, phases, sym)
+    assert bool(good.finite) and int(good_state.step) == 1
+    points = batch.points.copy()
+    points[0, 0, 0] = np.nan
+    bad_batch = batch._replace(points=points)
+    new_state, bad = step(good_state, bad_batch, phases, sym)
+    assert not bool(bad.finite)
+    for x, y in zip(jax.tree.leaves(new_state.params), jax.tree.leaves(good_state.params)):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(jax.tree.leaves(new_state.opt_state), jax.tree.leaves(good_state.opt_state)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_frozen_groups_keep_parameters_and_optimiser_state():
+    mc, model, params, batch, sym, phases = tiny_setup()
+    state = steps.init_state(params, mc.mode, 0)
+    # Symmetric type refining, non-symmetric type still in its estimator phase.
+    phases = steps.Phases(jnp.full(2, 0.015), jnp.array([False, True]), jnp.array([True, False]))
+    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    new_state, m = step(state, batch, phases, sym)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert same(new_state.params["heads"]["symmetric"], params["heads"]["symmetric"])
+    assert same(new_state.params["refiners"]["nonsymmetric"], params["refiners"]["nonsymmetric"])
+    assert not same(new_state.params["heads"]["nonsymmetric"], params["heads"]["nonsymmetric"])
+    assert not same(new_state.params["refiners"]["symmetric"], params["refiners"]["symmetric"])
+    assert not same(new_state.params["trunk"], params["trunk"])
+
+
+@pytest.mark.parametrize("symmetric_loss", ["nearest", "symmetry_aware"])
+def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss):
+    mc, model, params, batch, sym, phases = tiny_setup()
+    state = steps.init_state(params, mc.mode, 0)
+    state = steps.set_learning_rates(state, {g: 1e-3 for g in steps.param_groups(mc.mode)})
+    phases = phases._replace(refiner=jnp.array([False, False]))
+    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, symmetric_loss=symmetric_loss),
+                   donate_argnums=0)
+    losses = []
+    for _ in range(15):
+        state, m = step(state, batch, phases, sym)
+        losses.append(float(m.loss))
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+DATA_PARALLEL = textwrap.dedent("""
+    import functools, json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    sys.path.insert(0, {tests!r})
+    from test_train import tiny_setup
+    from ctxpose_jax import steps
+    mc, model, params, batch, sym, phases = tiny_setup()
+    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    out = {{}}
+    for n in (1, 2):
+        mesh = jax.make_mesh((n,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:n])
+        state = jax.device_put(steps.init_state(params, mc.mode, 0), NamedSharding(mesh, P()))
+        b = jax.device_put(batch, NamedSharding(mesh, P("data")))
+        new, m = step(state, b, phases, sym)
+        out[n] = [float(m.loss), float(jnp.sum(new.params["trunk"]["params"]["fusion"]["conv5"]["kernel"]))]
+        out[str(n) + "_devices"] = len(b.points.sharding.device_set)
+    print(json.dumps(out))
+""")
+
+
+def test_data_parallel_matches_one_device(tmp_path):
+    script = tmp_path / "dp.py"
+    script.write_text(DATA_PARALLEL.format(tests=str(ROOT / "tests")))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out["2_devices"] == 2 and out["1_devices"] == 1
+    np.testing.assert_allclose(out["1"], out["2"], rtol=1e-4)
+
+
+def test_config_overrides():
+    c = config_lib.TrainConfig()
+    c = config_lib.parse_override(c, "steps=10")
+    c = config_lib.parse_override(c, "mode=densefusion")
+    c = config_lib.parse_override(c, "learning_rate=1")
+    c = config_lib.parse_override(c, "test_iterations=(0, 4)")
+    assert (c.steps, c.mode, c.learning_rate, c.test_iterations) == (10, "densefusion", 1.0, (0, 4))
+    with pytest.raises(ValueError, match="unknown config field 'stepz'"):
+        config_lib.parse_override(c, "stepz=1")
+    with pytest.raises(ValueError, match="steps must be a int"):
+        config_lib.parse_override(c, "steps=ten")
+    with pytest.raises(ValueError, match="augment must be True or False"):
+        config_lib.parse_override(c, "augment=1")
