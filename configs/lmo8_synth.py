@@ -3,27 +3,22 @@
     python train.py --config lmo8_synth --set objects=../shared/data/lmo/models
 
 ``objects`` may be any BOP models directory (PLY in mm with vertex colours). The
-data are generated into data/lmo8_synth on the first run and cached.
+data are generated into data/lmo8_synth on the first run and cached. The same
+settings as ``demo`` otherwise, with a longer schedule. Not run to the end on
+this machine yet.
 """
 
 from ctxpose_jax.config import TrainConfig
 
+from configs import demo
+
 
 def get_config() -> TrainConfig:
-    return TrainConfig(
-        data="synthetic",
+    return demo.get_config()._replace(
         objects="../shared/data/lmo/models",
         data_dir="data/lmo8_synth",
-        encoder="light",
-        mode="context-aware",
-        crop_size=64,
-        num_points=256,
-        num_model_points=256,
         steps=4000,
-        batch_size=8,
-        learning_rate=1e-3,
-        lr_schedule="cosine",
-        refine_start_fraction=0.75,
+        max_train_minutes=0.0,
         eval_every=400,
         checkpoint_every=400,
     )

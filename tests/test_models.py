@@ -107,8 +107,22 @@ def test_estimate_pose_scans_refinement(light_model, iterations):
     np.testing.assert_allclose(R @ jnp.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-4)
 
 
+def test_untrained_refiner_is_the_identity(light_model):
+    model, params = light_model
+    poses = model.estimate_pose(params, random_batch(), 3)
+    for k in range(1, 4):
+        np.testing.assert_allclose(poses.rotations[k], poses.rotations[0], atol=1e-6)
+        np.testing.assert_allclose(poses.translations[k], poses.translations[0], atol=1e-6)
+
+
 def test_refinement_composes_on_the_right(light_model):
     model, params = light_model
+    # Move the refiners away from their identity start.
+    params = jax.tree.map(lambda x: x, params)
+    for name in params["refiners"]:
+        head = params["refiners"][name]["params"]["head"]
+        head["r_out"] = dict(head["r_out"], kernel=head["r_out"]["kernel"] + 0.01)
+        head["t_out"] = dict(head["t_out"], bias=head["t_out"]["bias"] + 0.01)
     batch = random_batch()
     poses = model.estimate_pose(params, batch, 1)
     out = model.estimate(params, batch)

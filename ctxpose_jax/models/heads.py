@@ -23,10 +23,17 @@ REFINER_HIDDEN = (512, 128)
 EXTRA_LAYERS = (128, 128)
 
 
-def _branch(x, hidden, outputs, name):
+def _branch(x, hidden, outputs, name, out_init=None):
     for i, f in enumerate(hidden):
         x = nn.relu(nn.Dense(f, name=f"{name}_hidden{i}")(x))
-    return nn.Dense(outputs, name=f"{name}_out")(x)
+    if out_init is None:
+        return nn.Dense(outputs, name=f"{name}_out")(x)
+    return nn.Dense(outputs, kernel_init=nn.initializers.zeros, bias_init=out_init, name=f"{name}_out")(x)
+
+
+def _identity_quaternions(key, shape, dtype=jnp.float32):
+    """Bias of ``shape (4 O,)`` that makes every object's quaternion (1, 0, 0, 0)."""
+    return jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0], dtype), shape[0] // 4)
 
 
 def _select(out, obj, k):
@@ -65,13 +72,19 @@ _ESTIMATOR_OUTPUTS = {"r": 4, "t": 3, "c": 1}
 
 class RefinerHead(nn.Module):
     """``(B, F)`` global feature, ``(B,)`` object indices -> residual quaternion
-    ``(B, 4)`` and translation ``(B, 3)`` (a global translation, not an offset)."""
+    ``(B, 4)`` and translation ``(B, 3)`` (a global translation, not an offset).
+
+    Unlike the reference, the output layers start at the identity residual (zero
+    kernels, biases ``(1, 0, 0, 0)`` and ``0``): a refiner that has not learnt yet
+    leaves the estimate as it is, where a randomly initialised one would scramble
+    it (the reference's refiner "first makes poses worse", its issues #108, #179).
+    """
 
     num_objects: int
     hidden: tuple[int, ...] = REFINER_HIDDEN
 
     @nn.compact
     def __call__(self, features, obj):
-        r = _select(_branch(features, self.hidden, 4 * self.num_objects, "r"), obj, 4)
-        t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t"), obj, 3)
+        r = _select(_branch(features, self.hidden, 4 * self.num_objects, "r", _identity_quaternions), obj, 4)
+        t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t", nn.initializers.zeros), obj, 3)
         return r, t
