@@ -284,8 +284,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         tree, meta = restored["state"], restored["meta"]
         state = steps.TrainState(tree["step"], tree["params"], tree["opt_state"], tree["rng"])
         curriculum.load(meta["curriculum"])
-        if config.progress:
-            print(f"resumed from step {int(state.step)}")
+        print(f"resumed from step {int(state.step)} of {workdir}", flush=True)
     state = steps.set_learning_rates(state, curriculum.learning_rates(config, int(state.step)))
     devices = jax.local_devices()
     if config.batch_size % len(devices):
