@@ -89,7 +89,7 @@ def loader_overhead(dataset_dir, steps_=30):
     sym = tuple(jnp.asarray(a) for a in ds.symmetry_arrays(0.05))
 
     def loop(next_batch):
-        state = steps.init_state(params, mc.mode, 0)
+        state = steps.init_state(jax.tree.map(jnp.copy, params), mc.mode, 0)  # the step donates its state
         state, m = fn(state, first, phases, sym)  # compiled and warm
         jax.block_until_ready(m.loss)
         start = time.perf_counter()

@@ -184,13 +184,18 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
         active[f"refiners/{t}"] = phases.refiner[k] & train_refiner
     tx = make_optimiser()
     params, opt = state.params, dict(state.opt_state)
+    def update(p, s, g):
+        updates, new_s = tx.update(g, s, p)
+        return optax.apply_updates(p, updates), new_s
+
     for g in param_groups(config.mode):
-        p, s = _group(params, g), opt[g]
-        updates, new_s = tx.update(_group(grads, g), s, p)
-        new_p = optax.apply_updates(p, updates)
-        keep = active[g] & finite
-        params = _with_group(params, g, jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_p, p))
-        opt[g] = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_s, s)
+        if g.startswith("refiners/") and not train_refiner or g.startswith(("trunk", "heads/")) and not train_estimator:
+            continue  # statically frozen in this compiled variant
+        # lax.cond runs Adam only for the groups that learn in this step.
+        new_p, new_s = jax.lax.cond(active[g] & finite, update, lambda p, s, g: (p, s),
+                                    _group(params, g), opt[g], _group(grads, g))
+        params = _with_group(params, g, new_p)
+        opt[g] = new_s
     n = jnp.maximum(valid.sum(), 1.0)
     step_metrics = StepMetrics(loss, jnp.sum(valid * est_dist) / n, jnp.sum(valid * ref_dist) / n, valid.sum(), finite)
     return TrainState(state.step + 1, params, opt, rng), step_metrics
