@@ -30,6 +30,7 @@ import functools
 import json
 import math
 import pathlib
+import shutil
 import time
 from typing import Any
 
@@ -376,13 +377,16 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     text, results = _report(test, test_ds, config, seconds)
     (workdir / "report.md").write_text(text)
     (workdir / "results.json").write_text(json.dumps(results, indent=2))
-    model_dir = workdir / "model"
-    if not (model_dir / "model.json").exists():
-        checkpoints.save_model(model_dir, model_config, jax.device_get(final_params), {
-            "object_ids": train_ds.object_ids, "symmetric_ids": sorted(train_ds.symmetric_ids),
-            "diameters": {str(k): v for k, v in train_ds.diameters.items()}, "crop_size": config.crop_size,
-            "num_points": config.num_points, "image_normalisation":
-                "reference" if config.reference_normalisation else "imagenet"})
+    # Written beside, then swapped in: a rerun with more steps replaces the model.
+    model_dir, staging = workdir / "model", workdir / ".model.new"
+    shutil.rmtree(staging, ignore_errors=True)
+    checkpoints.save_model(staging, model_config, jax.device_get(final_params), {
+        "object_ids": train_ds.object_ids, "symmetric_ids": sorted(train_ds.symmetric_ids),
+        "diameters": {str(k): v for k, v in train_ds.diameters.items()}, "crop_size": config.crop_size,
+        "num_points": config.num_points, "image_normalisation":
+            "reference" if config.reference_normalisation else "imagenet"})
+    shutil.rmtree(model_dir, ignore_errors=True)
+    staging.rename(model_dir)
     if config.progress:
         print(text)
     return results

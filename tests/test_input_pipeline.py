@@ -206,8 +206,8 @@ def test_linemod_layout_round_trip(synthetic_dataset, tmp_path):
     for i in range(len(train)):
         _, inst = train.instance(i)
         assert (inst.obj_id, tuple(np.round(inst.t, 6))) in bop_poses
-    s = train.sample(0, ip.PipelineConfig(), np.random.default_rng(0))
-    assert isinstance(s, ip.Sample) or s.kind in ("empty mask", "too few points")
+    samples = [train.sample(i, ip.PipelineConfig(), np.random.default_rng(i)) for i in range(len(train))]
+    assert sum(isinstance(s, ip.Sample) for s in samples) >= len(train) // 2
     frame, inst = evaluation.instance(0)
     x, y, w, h = inst.bbox
     assert inst.mask[y:y + h, x:x + w].any()
