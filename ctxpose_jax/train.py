@@ -97,6 +97,12 @@ def _batches_of(dataset, config: TrainConfig, batch_size: int, seed: int):
         yield idx, input_pipeline.stack_samples(samples, pipe)
 
 
+@functools.lru_cache(maxsize=8)
+def _jitted_eval(model, iterations: int):
+    """One compiled evaluation step per model and iteration count (validations reuse it)."""
+    return jax.jit(functools.partial(steps.eval_step, model=model, iterations=iterations))
+
+
 def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int, batch_size: int = 8) -> dict:
     """Errors of every instance after 0..``iterations`` refinement steps.
 
@@ -104,7 +110,7 @@ def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int,
     of shape ``(iterations + 1, n)``, and ``seconds_per_instance`` of the jitted call
     (batches after the first, which compiles; NaN with a single batch).
     """
-    fn = jax.jit(functools.partial(steps.eval_step, model=model, iterations=iterations))
+    fn = _jitted_eval(model, iterations)
     out = {"add": [], "adds": [], "train_distance": []}
     obj_ids, lost, seconds, timed = [], [], 0.0, 0
     for b, (idx, batch) in enumerate(_batches_of(dataset, config, batch_size, seed=config.seed + 7)):

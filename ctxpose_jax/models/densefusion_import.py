@@ -72,6 +72,14 @@ _FEAT = {"conv1": "levels/geometry/conv1", "conv2": "levels/geometry/conv2", "e_
 _LEAF = {"weight": "kernel", "bias": "bias"}
 
 
+def _map_fusion_key(key: str, prefix: str):
+    """``feat.*`` (PoseNetFeat / PoseRefineNetFeat, Conv1d) -> our fusion module under ``prefix``."""
+    m = re.fullmatch(r"feat\.(\w+)\.(weight|bias)", key)
+    if m and m[1] in _FEAT:
+        return f"{prefix}/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
+    return None
+
+
 def _map_estimator_key(key: str):
     if key.startswith(_ENCODER):
         rest = key[len(_ENCODER):]
@@ -80,9 +88,9 @@ def _map_estimator_key(key: str):
             if m:
                 return f"trunk/params/{path(m)}", convert
         return None
-    m = re.fullmatch(r"feat\.(\w+)\.(weight|bias)", key)
-    if m and m[1] in _FEAT:
-        return f"trunk/params/fusion/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
+    fusion = _map_fusion_key(key, "trunk/params/fusion")
+    if fusion:
+        return fusion
     m = re.fullmatch(r"conv(\d)_([rtc])\.(weight|bias)", key)
     if m:
         layer = f"{m[2]}_out" if m[1] == "4" else f"{m[2]}_hidden{int(m[1]) - 1}"
@@ -91,9 +99,9 @@ def _map_estimator_key(key: str):
 
 
 def _map_refiner_key(key: str):
-    m = re.fullmatch(r"feat\.(\w+)\.(weight|bias)", key)
-    if m and m[1] in _FEAT:
-        return f"refiners/shared/params/fusion/{_FEAT[m[1]]}/{_LEAF[m[2]]}", _conv1d if m[2] == "weight" else _identity
+    fusion = _map_fusion_key(key, "refiners/shared/params/fusion")
+    if fusion:
+        return fusion
     m = re.fullmatch(r"conv(\d)_([rt])\.(weight|bias)", key)
     if m:
         layer = f"{m[2]}_out" if m[1] == "3" else f"{m[2]}_hidden{int(m[1]) - 1}"
