@@ -2,8 +2,8 @@
 
     python train.py                      # same as: python train.py --config demo
 
-Generates the built-in synthetic dataset into data/synth on the first run (about
-3 minutes on 2 cores; cached afterwards), trains the context-aware model and
+Generates the built-in synthetic dataset into data/synth on the first run (612
+frames at about 4.7 frames/s on 2 cores; cached afterwards), trains the context-aware model and
 evaluates it on held-out synthetic scenes (same generator settings, new scenes).
 Result on the 2-core development machine: 17.0 min of training (1,600 steps),
 0.4 min of evaluation, 11.4 % mean ADD(-S) < 0.1 d after 2 refinement iterations
