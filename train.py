@@ -1,12 +1,16 @@
 """Trains and evaluates ctxpose-jax.
 
     python train.py [--config demo|lmo8_synth|linemod|path/to/config.py] [--workdir DIR]
-                    [--set FIELD=VALUE ...]
+                    [--stage pose|segmenter] [--set FIELD=VALUE ...]
 
 With no arguments: the `demo` experiment (built-in synthetic data, generated on the
 first run) in workdir/demo. Fields of ctxpose_jax.config.TrainConfig can be
 overridden, e.g. --set steps=500 --set mode=densefusion. Rerunning the same
 command resumes from the latest checkpoint.
+
+--stage segmenter trains the segmentation network of the same config's data
+instead (WORKDIR/segmenter/, used by ctxpose_jax.predict and evaluate.py next to
+WORKDIR/model/; fields segmenter_*).
 
 Multi-host: call with the same arguments on every host after setting
 JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID (see README.md).
@@ -37,6 +41,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="demo", help="a name under configs/ or a path to a config file")
     parser.add_argument("--workdir", default=None, help="output directory (default: workdir/<config name>)")
+    parser.add_argument("--stage", default="pose", choices=["pose", "segmenter"],
+                        help="train the pose networks (default) or the segmenter")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = parser.parse_args(argv)
     config = load_config(args.config)
@@ -47,7 +53,12 @@ def main(argv=None):
 
         jax.distributed.initialize()
     workdir = args.workdir or os.path.join("workdir", pathlib.Path(args.config).stem)
-    train.train_and_evaluate(config, workdir)
+    if args.stage == "segmenter":
+        from ctxpose_jax import train_segmenter
+
+        train_segmenter.train_and_evaluate_segmenter(config, workdir)
+    else:
+        train.train_and_evaluate(config, workdir)
 
 
 if __name__ == "__main__":

@@ -17,8 +17,8 @@ def get_config() -> TrainConfig:
     return demo.get_config()._replace(
         objects="../shared/data/lmo/models",
         data_dir="data/lmo8_synth",
-        steps=4000,
+        steps=2000,
         max_train_minutes=0.0,
-        eval_every=400,
-        checkpoint_every=400,
+        eval_every=250,
+        checkpoint_every=250,
     )

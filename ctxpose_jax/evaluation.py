@@ -13,13 +13,14 @@ from __future__ import annotations
 import pathlib
 from collections import defaultdict
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ctxpose_jax import metrics
 from ctxpose_jax.datasets import bop
 
-__all__ = ["score_estimates"]
+__all__ = ["score_estimates", "evaluate_predictor"]
 
 # BOP 2019+ thresholds: MSSD at 5 % .. 50 % of the diameter, MSPD at 5 .. 50 px
 # (for 640 px wide images).
@@ -113,3 +114,135 @@ def score_estimates(dataset, estimates: list[bop.Estimate], split: str = "test",
     everything = {key: float(sum(v[key] * n[o] for o, v in objects.items()) / max(total, 1)) for key in keys}
     everything.update(instances=total, lost=sum(v["lost"] for v in objects.values()))
     return {"objects": objects, "mean": mean, "all": everything}
+
+
+class _Rows:
+    """Per object, the GT and estimated poses of every instance at every iteration."""
+
+    def __init__(self):
+        self.rows = defaultdict(lambda: defaultdict(list))
+
+    def add(self, obj_id, R_gt, t_gt, K, lost, Rs, ts):
+        r = self.rows[obj_id]
+        r["R_gt"].append(R_gt)
+        r["t_gt"].append(t_gt)
+        r["K"].append(K)
+        r["lost"].append(lost)
+        r["Rs"].append(Rs)
+        r["ts"].append(ts)
+
+
+def _scores(rows, dataset, iterations, k, image_width) -> dict:
+    objects = {}
+    for obj_id, r in sorted(rows.items()):
+        sym = obj_id in dataset.symmetric_ids
+        pts = jnp.asarray(dataset.model_vertices[obj_id], jnp.float32)
+        sym_R, sym_t = metrics.symmetry_transformations(dataset.symmetry_info.get(obj_id, {}), 0.01, 1e-3)
+        sym_R, sym_t = jnp.asarray(sym_R, jnp.float32), jnp.asarray(sym_t, jnp.float32)
+        lost = np.asarray(r["lost"])
+        R_gt, t_gt = (jnp.asarray(np.stack(r[n]), jnp.float32) for n in ("R_gt", "t_gt"))
+        Rs, ts = np.stack(r["Rs"]), np.stack(r["ts"])  # (n, I, 3, 3), (n, I, 3)
+        diameter = dataset.diameters[obj_id]
+        per_iteration = {}
+        for j, it in enumerate(iterations):
+            R_est, t_est = jnp.asarray(Rs[:, j], jnp.float32), jnp.asarray(ts[:, j], jnp.float32)
+            fail = lambda e: np.where(lost, np.inf, np.asarray(e))
+            err = fail((metrics.adds if sym else metrics.add)(R_est, t_est, R_gt, t_gt, pts))
+            adds = fail(metrics.adds(R_est, t_est, R_gt, t_gt, pts))
+            mssd = fail(metrics.mssd(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t))
+            K = jnp.asarray(np.stack(r["K"]), jnp.float32)
+            mspd = fail(jax.vmap(metrics.mspd, in_axes=(0, 0, 0, 0, 0, None, None, None))(
+                R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t))
+            per_iteration[str(it)] = {
+                "add_accuracy": float(np.mean(err < k * diameter)),
+                "adds_auc": float(metrics.auc(jnp.asarray(adds), 0.1)),
+                "ar_mssd": float(np.mean([np.mean(mssd < f * diameter) for f in MSSD_FRACTIONS])),
+                "ar_mspd": float(np.mean([np.mean(mspd < p * image_width / 640) for p in MSPD_PIXELS])),
+                "median_error_m": float(np.median(err)) if np.isfinite(np.median(err)) else None,
+            }
+        objects[int(obj_id)] = {"symmetric": sym, "instances": int(len(lost)), "lost": int(lost.sum()),
+                                "iterations": per_iteration}
+    keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"]
+    mean = {str(it): {key: float(np.mean([v["iterations"][str(it)][key] for v in objects.values()])) if objects else 0.0
+                      for key in keys} for it in iterations}
+    return {"objects": objects, "mean": mean}
+
+
+def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "predicted", k: float = 0.1,
+                       overlay_dir=None, overlays: int = 0, progress: bool = True) -> dict:
+    """Runs a :class:`~ctxpose_jax.predict.Predictor` on every frame of ``dataset`` and scores it.
+
+    Per frame, the objects of its ground truth are looked for (``masks="predicted"``:
+    the predictor's segmenter; ``"gt"``: the dataset's visible masks); a ground
+    truth instance without a pose is a failure, and also counted as ``lost`` with
+    its reason. Errors use the dataset's full models, ADD for non-symmetric and
+    ADD-S for symmetric objects (< ``k`` diameters), ADD-S AUC up to 10 cm, and
+    BOP's MSSD / MSPD average recalls, after each number of refinement
+    ``iterations`` (one refinement run to the largest, scored at each).
+
+    Returns the ``results.json`` dictionary (see ``evaluate.py``).
+    """
+    from tqdm import tqdm
+
+    from ctxpose_jax import predict as predict_lib
+    from ctxpose_jax import visualization
+
+    if masks not in ("predicted", "gt"):
+        raise ValueError(f"masks must be 'predicted' or 'gt', got {masks!r}")
+    iterations = sorted(set(int(i) for i in iterations))
+    groups = dataset.frame_groups()
+    picked = set(np.linspace(0, len(groups) - 1, overlays).round().astype(int).tolist()) if overlays and groups else set()
+    rows, times, lost_reasons = _Rows(), [], defaultdict(int)
+    width = None
+    written = []
+    for g, group in enumerate(tqdm(groups, desc="evaluating", unit="frame", disable=not progress)):
+        frame, instances = dataset.frame_instances(group)
+        width = frame.rgb.shape[1]
+        ids = list(dict.fromkeys(i.obj_id for i in instances))
+        given = {i.obj_id: i.mask for i in instances} if masks == "gt" else None
+        try:
+            detections, stage = predictor.predict_with_times(frame.rgb, frame.depth, frame.K, ids, given,
+                                                             max(iterations))
+        except ValueError as err:  # an unusable frame: every instance is lost, with the reason
+            detections, stage = [predict_lib.Detection(o, None, None, None, None, f"frame unusable: {err}") for o in ids], None
+        if stage is not None:
+            times.append(stage)
+        by_id, used = {d.obj_id: d for d in detections}, set()
+        for inst in instances:
+            d = by_id[inst.obj_id]
+            reason = d.lost if inst.obj_id not in used else "another instance of the object took the estimate"
+            used.add(inst.obj_id)
+            if reason is not None:
+                lost_reasons[reason.split(" (")[0]] += 1
+                Rs, ts = np.tile(np.eye(3), (len(iterations), 1, 1)), np.zeros((len(iterations), 3))
+            else:
+                Rs, ts = d.rotations[iterations], d.translations[iterations]
+            rows.add(inst.obj_id, inst.R, inst.t, frame.K, reason is not None, Rs, ts)
+        if g in picked and overlay_dir is not None:
+            overlay_dir.mkdir(parents=True, exist_ok=True)
+            extents = {o: np.stack([v.min(0), v.max(0)]) for o, v in dataset.model_vertices.items()}
+            show = min(iterations, key=lambda i: (i != 2, i))
+            drawings = [visualization.PoseDrawing(i.R, i.t, (60, 255, 60), "", extents[i.obj_id],
+                                                  0.0, 1) for i in instances]
+            for k_, d in enumerate(detections):
+                if d.lost is None:
+                    drawings.append(visualization.PoseDrawing(d.rotations[show], d.translations[show],
+                                                              predict_lib._PALETTE[k_ % len(predict_lib._PALETTE)],
+                                                              str(d.obj_id), extents[d.obj_id],
+                                                              0.3 * dataset.diameters[d.obj_id]))
+            image = visualization.draw_poses(frame.rgb, frame.K, drawings)
+            path = overlay_dir / f"{g:05d}_{frame.source.replace('/', '_')}.png"
+            import cv2
+
+            cv2.imwrite(str(path), image[..., ::-1])
+            written.append(str(path))
+    result = _scores(rows.rows, dataset, iterations, k, width or 640)
+    stage_names = predict_lib.StageTimes._fields
+    median = {n: float(np.median([getattr(t, n) for t in times])) if times else float("nan") for n in stage_names}
+    median["total"] = float(np.median([t.total for t in times])) if times else float("nan")
+    result.update(
+        iterations=iterations, masks=masks, k=k, frames=len(groups),
+        instances=sum(v["instances"] for v in result["objects"].values()),
+        lost=sum(v["lost"] for v in result["objects"].values()), lost_reasons=dict(lost_reasons),
+        seconds_per_frame_median=median, refinement_iterations_timed=max(iterations), overlays=written)
+    return result

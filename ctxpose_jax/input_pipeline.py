@@ -213,7 +213,8 @@ def prepare_sample(frame: Frame, instance: Instance, model_vertices: np.ndarray,
     Args:
       frame: the RGB-D frame (checked with :func:`check_frame` by the caller).
       instance: the object's mask, box and ground-truth pose.
-      model_vertices: ``(V, 3)`` model points in metres.
+      model_vertices: ``(V, 3)`` model points in metres (None at inference: the
+        model points and target are zeros).
       obj_index, symmetric: the object's index and type.
       config: the pipeline settings; rng: randomness of this sample.
     """
@@ -247,9 +248,12 @@ def prepare_sample(frame: Frame, instance: Instance, model_vertices: np.ndarray,
         crop = _colour_jitter(crop, rng, config.colour_jitter)
     image = _normalise(cv2.resize(np.ascontiguousarray(crop), (s, s), interpolation=cv2.INTER_LINEAR),
                        config.reference_normalisation)
-    pick = rng.choice(len(model_vertices), config.num_model_points,
-                      replace=len(model_vertices) < config.num_model_points)
-    model_points = model_vertices[pick]
+    if model_vertices is None:  # inference: no targets
+        model_points = np.zeros((config.num_model_points, 3))
+    else:
+        pick = rng.choice(len(model_vertices), config.num_model_points,
+                          replace=len(model_vertices) < config.num_model_points)
+        model_points = model_vertices[pick]
     t = np.asarray(instance.t, np.float64)
     if config.augment and config.translation_noise > 0:
         noise = rng.uniform(-config.translation_noise, config.translation_noise, 3)

@@ -33,6 +33,22 @@ class PoseDataset:
     def instance(self, i: int) -> tuple[input_pipeline.Frame, input_pipeline.Instance]:
         raise NotImplementedError
 
+    def frame_key(self, i: int) -> tuple:
+        """A key shared by the instances of one frame."""
+        raise NotImplementedError
+
+    def frame_groups(self) -> list[list[int]]:
+        """Instance indices grouped by frame, frames in dataset order."""
+        groups: dict[tuple, list[int]] = {}
+        for i in range(len(self)):
+            groups.setdefault(self.frame_key(i), []).append(i)
+        return list(groups.values())
+
+    def frame_instances(self, group: Sequence[int]) -> tuple[input_pipeline.Frame, list[input_pipeline.Instance]]:
+        """The frame of a :meth:`frame_groups` entry and its annotated instances."""
+        pairs = [self.instance(i) for i in group]
+        return pairs[0][0], [inst for _, inst in pairs]
+
     def _init_cache(self, frames: int):
         self._frames = functools.lru_cache(maxsize=frames)(self._read_frame)
 
@@ -86,6 +102,19 @@ def bbox_of(mask: np.ndarray) -> tuple[int, int, int, int]:
     if len(rows) == 0:
         return (0, 0, 0, 0)
     return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
+
+
+def largest_region_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of the largest connected region of a mask (the reference's
+    ``mask_to_bbox`` on its largest contour); zeros for an empty mask."""
+    import cv2
+
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return (0, 0, 0, 0)
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = (int(v) for v in stats[best, :4])
+    return (x, y, w, h)
 
 
 def read_image(path, flags) -> np.ndarray:

@@ -277,6 +277,9 @@ class BopDataset(PoseDataset):
         bbox = tuple(info[im_id][k]["bbox_visib"]) if info is not None and rendered is None else bbox_of(mask)
         return frame, Instance(e["obj_id"], mask, bbox, e["R"], e["t"])
 
+    def frame_key(self, i: int) -> tuple[int, int]:
+        return self.key(i)[:2]
+
     def key(self, i: int) -> tuple[int, int, int]:
         """``(scene_id, im_id, gt_index)`` of instance ``i``."""
         scene_dir, im_id, k = self._instances[i]

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.datasets.base import PoseDataset, ensure_ids, read_image
+from ctxpose_jax.datasets.base import PoseDataset, ensure_ids, largest_region_bbox, read_image
 from ctxpose_jax.input_pipeline import Frame, Instance
 
 __all__ = ["LINEMOD_OBJECTS", "LINEMOD_SYMMETRIC", "LINEMOD_K", "LinemodDataset", "largest_region_bbox",
@@ -48,17 +48,6 @@ def _yaml_load(path: pathlib.Path):
         return yaml.load(path.read_text(), Loader=yaml.CSafeLoader if hasattr(yaml, "CSafeLoader") else yaml.SafeLoader)
     except yaml.YAMLError as err:
         raise bop.BopFormatError(f"{path}: cannot read YAML ({err})") from err
-
-
-def largest_region_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-    """``(x, y, w, h)`` of the largest connected region of a mask (the reference's
-    ``mask_to_bbox`` on its largest contour); zeros for an empty mask."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if count <= 1:
-        return (0, 0, 0, 0)
-    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    x, y, w, h = (int(v) for v in stats[best, :4])
-    return (x, y, w, h)
 
 
 class LinemodDataset(PoseDataset):
@@ -113,6 +102,10 @@ class LinemodDataset(PoseDataset):
 
     def __len__(self) -> int:
         return len(self._instances)
+
+    def frame_key(self, i: int) -> tuple[int, int]:
+        """``(obj_id, frame_id)``: LineMOD annotates one object per frame."""
+        return self._instances[i]
 
     def _read_frame(self, obj_id: int, frame_id: int) -> Frame:
         folder = self.root / "data" / f"{obj_id:02d}"

@@ -6,11 +6,14 @@
 * :mod:`.heads` - estimator and refiner heads (symmetric / non-symmetric depths)
 * :mod:`.estimator`, :mod:`.refiner` - the two networks, both modes
 * :mod:`.pose_model` - pure functions ``init``, ``estimate``, ``refine``, ``estimate_pose``
+  (= ``initial_pose`` then ``refine_pose``)
+* :mod:`.segmenter` - the encoder-decoder segmentation network
 * :mod:`.densefusion_import` - parameters from reference DenseFusion weights
 """
 
 from ctxpose_jax.models.pose_model import (
     EstimatorOutput,
+    InitialPose,
     ModelConfig,
     PoseBatch,
     PoseEstimate,
@@ -21,6 +24,7 @@ from ctxpose_jax.models.pose_model import (
 
 __all__ = [
     "EstimatorOutput",
+    "InitialPose",
     "ModelConfig",
     "PoseBatch",
     "PoseEstimate",

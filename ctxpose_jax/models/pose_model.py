@@ -1,7 +1,7 @@
 """The end-to-end model as a NamedTuple of pure functions of ``(params, inputs)``.
 
-``params`` is ``{"estimator": ..., "refiner": ...}`` (Flax variable dicts). Nothing
-here is jitted: wrap what you call in ``jax.jit`` (``iterations`` static).
+``params`` is ``{"trunk": ..., "heads": {type: ...}, "refiners": {type: ...}}``
+(Flax variable dicts). Nothing here is jitted: wrap what you call in ``jax.jit`` (``iterations`` static).
 
     model = pose_model(ModelConfig(num_objects=13, encoder="light"))
     params = model.init(jax.random.key(0), batch)
@@ -53,11 +53,20 @@ class PoseEstimate(NamedTuple):
     confidence: jax.Array  #: (B,) confidence of the chosen hypothesis
 
 
+class InitialPose(NamedTuple):
+    rotation: jax.Array  #: (B, 3, 3) of the most confident hypothesis
+    translation: jax.Array  #: (B, 3)
+    confidence: jax.Array  #: (B,)
+    colour: jax.Array  #: (B, N, 32) colour embedding at the points (the refiner's input)
+
+
 class PoseModel(NamedTuple):
     init: Callable[..., Any]
     estimate: Callable[..., EstimatorOutput]
     refine: Callable[..., tuple]
     estimate_pose: Callable[..., PoseEstimate]
+    initial_pose: Callable[..., InitialPose]
+    refine_pose: Callable[..., tuple]
 
 
 def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
@@ -120,8 +129,8 @@ def pose_model(config: ModelConfig) -> PoseModel:
         """One refiner call: residual ``(quaternion (B, 4), translation (B, 3))``."""
         return apply_refiners(config.mode, refiner_modules, params["refiners"], points, colour, obj, symmetric)
 
-    def estimate_pose(params, batch: PoseBatch, iterations: int = 2) -> PoseEstimate:
-        """Estimator, most confident hypothesis, then ``iterations`` refinement steps.
+    def initial_pose(params, batch: PoseBatch) -> InitialPose:
+        """The estimator's most confident hypothesis per sample.
 
         Computes the same poses as :func:`estimate` followed by an argmax of the
         confidences, but evaluates the rotation and translation branches at the
@@ -133,8 +142,19 @@ def pose_model(config: ModelConfig) -> PoseModel:
         rt = apply_heads(config.mode, pose_heads, params["heads"], _at(features, best), batch.obj, batch.symmetric)
         R = geometry.quaternion_to_matrix(rt["r"][:, 0])
         t = _at(batch.points, best)[:, 0] + rt["t"][:, 0]
-        refine_fn = lambda local, colour: refine(params, local, colour, batch.obj, batch.symmetric)
-        Rs, ts = refinement_loop(refine_fn, R, t, batch.points, colour, iterations)
-        return PoseEstimate(Rs, ts, _at(c, best)[:, 0])
+        return InitialPose(R, t, _at(c, best)[:, 0], colour)
 
-    return PoseModel(init, estimate, refine, estimate_pose)
+    def refine_pose(params, batch: PoseBatch, initial: InitialPose, iterations: int = 2):
+        """``iterations`` refinement steps from ``initial``: every pose, the initial
+        one first, ``(R (iterations + 1, B, 3, 3), t (iterations + 1, B, 3))``."""
+        refine_fn = lambda local, colour: refine(params, local, colour, batch.obj, batch.symmetric)
+        return refinement_loop(refine_fn, initial.rotation, initial.translation, batch.points, initial.colour,
+                               iterations)
+
+    def estimate_pose(params, batch: PoseBatch, iterations: int = 2) -> PoseEstimate:
+        """:func:`initial_pose` then :func:`refine_pose`."""
+        initial = initial_pose(params, batch)
+        Rs, ts = refine_pose(params, batch, initial, iterations)
+        return PoseEstimate(Rs, ts, initial.confidence)
+
+    return PoseModel(init, estimate, refine, estimate_pose, initial_pose, refine_pose)

@@ -1,0 +1,347 @@
+"""From an RGB-D frame to object poses: :class:`Predictor` and its command line.
+
+    python -m ctxpose_jax.predict --checkpoint DIR --rgb a.png --depth b.png --camera cam.json --out DIR
+                                  [--objects 1 5 ...] [--iterations 2] [--models MODELS_DIR]
+
+``DIR`` is a training workdir (``model/`` and, for predicted masks, ``segmenter/``
+from ``train.py --stage segmenter``) or a model directory. The camera file is
+JSON with ``cam_K`` (9 numbers, row-major, as BOP's ``scene_camera.json``
+entries) or ``K`` (3 x 3), or BOP's ``camera.json`` (``fx``, ``fy``, ``cx``,
+``cy``); ``depth_scale`` (mm per depth unit, default 1) converts the 16-bit depth
+PNG. Writes ``OUT/predictions.json`` (per object: id, R, t in metres, confidence,
+box, or the reason it was lost) and ``OUT/overlay.png``.
+
+The pipeline per frame: segmentation (or given masks), then one sample per
+object (crop, cloud; :mod:`ctxpose_jax.input_pipeline`), then every object of
+the frame through the estimator and the refiner in one batched, jitted call
+(the batch is padded to a power of two, so a handful of shapes compile). An
+object the segmenter does not find, or whose mask has too few valid depth
+points, is returned with ``lost`` set to the reason, never with a made-up pose.
+
+Conventions: metres, ``x_cam = R x_model + t``, OpenCV pinhole ``K``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import pathlib
+import time
+from typing import NamedTuple, Optional, Sequence
+
+import jax
+import numpy as np
+
+from ctxpose_jax import checkpoints, input_pipeline, segmentation
+from ctxpose_jax.models import PoseBatch, pose_model
+
+__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "main"]
+
+
+class Detection(NamedTuple):
+    """One requested or detected object of a frame."""
+
+    obj_id: int
+    R: Optional[np.ndarray]  #: (3, 3) model to camera, after the requested refinement; None when lost
+    t: Optional[np.ndarray]  #: (3,) metres; None when lost
+    confidence: Optional[float]  #: the estimator's confidence of the chosen hypothesis
+    bbox: Optional[tuple]  #: (x, y, w, h) box the crop came from
+    lost: Optional[str] = None  #: why no pose could be estimated (None: estimated)
+    rotations: Optional[np.ndarray] = None  #: (iterations + 1, 3, 3) before and after each refinement step
+    translations: Optional[np.ndarray] = None  #: (iterations + 1, 3)
+
+    def to_json(self) -> dict:
+        out = {"obj_id": self.obj_id, "lost": self.lost,
+               "bbox": None if self.bbox is None else [int(v) for v in self.bbox]}
+        if self.lost is None:
+            out.update(R=np.asarray(self.R).tolist(), t=np.asarray(self.t).tolist(), confidence=self.confidence)
+        return out
+
+
+class StageTimes(NamedTuple):
+    """Seconds spent per stage of one frame (a new batch size's first call includes compilation)."""
+
+    segmentation: float
+    preparation: float
+    estimation: float
+    refinement: float
+
+    @property
+    def total(self) -> float:
+        return self.segmentation + self.preparation + self.estimation + self.refinement
+
+
+def _bucket(n: int) -> int:
+    return 1 << max(n - 1, 0).bit_length()
+
+
+def _resolve(checkpoint) -> tuple[pathlib.Path, Optional[pathlib.Path]]:
+    root = pathlib.Path(checkpoint)
+    if (root / "model.json").is_file():
+        model_dir = root
+    elif (root / "model" / "model.json").is_file():
+        model_dir = root / "model"
+    else:
+        raise FileNotFoundError(f"{root}: neither a model directory (model.json) nor a training workdir (model/)")
+    for candidate in (root / "segmenter", model_dir.parent / "segmenter"):
+        if (candidate / "segmenter.json").is_file():
+            return model_dir, candidate
+    return model_dir, None
+
+
+class Predictor:
+    """Poses of known objects in RGB-D frames, from a trained checkpoint.
+
+    Build with :meth:`load`. ``predict`` is the one entry point; the networks are
+    jitted once per padded batch size and refinement count.
+
+    Args:
+      model_config, params, metadata: as :func:`ctxpose_jax.checkpoints.load_model` returns.
+      segmenter: ``(SegmenterConfig, params, metadata)`` or None (then masks must be given).
+      iterations: default refinement iterations.
+      min_pixels: smallest segmented region taken as a detection.
+    """
+
+    def __init__(self, model_config, params, metadata: dict, segmenter=None, iterations: int = 2,
+                 min_pixels: int = 50, seed: int = 0):
+        self.model_config, self.params, self.metadata = model_config, params, metadata
+        self.object_ids = [int(o) for o in metadata["object_ids"]]
+        self.symmetric_ids = set(int(o) for o in metadata.get("symmetric_ids", []))
+        self.diameters = {int(k): float(v) for k, v in metadata.get("diameters", {}).items()}
+        self.extents = {int(k): np.asarray(v) for k, v in metadata.get("extents", {}).items()}
+        self.iterations, self.min_pixels, self.seed = iterations, min_pixels, seed
+        self.pipeline = input_pipeline.PipelineConfig(
+            num_points=int(metadata["num_points"]), num_model_points=1, crop_size=int(metadata["crop_size"]),
+            reference_normalisation=metadata.get("image_normalisation") == "reference")
+        self._model = pose_model(model_config)
+        self._initial = jax.jit(self._model.initial_pose)
+        self._refine = jax.jit(self._model.refine_pose, static_argnums=3)
+        self.segmenter = None
+        if segmenter is not None:
+            seg_config, seg_params, seg_meta = segmenter
+            seg_ids = [int(o) for o in seg_meta["object_ids"]]
+            if seg_ids != self.object_ids:
+                raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
+            self.segmenter = (seg_config, seg_params)
+            self._segment = functools.lru_cache(maxsize=4)(
+                lambda shape: jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=shape)))
+
+    @classmethod
+    def load(cls, checkpoint, iterations: int = 2, **kwargs) -> "Predictor":
+        """From a training workdir (``model/``, optional ``segmenter/``) or a model directory."""
+        model_dir, segmenter_dir = _resolve(checkpoint)
+        config, params, metadata = checkpoints.load_model(model_dir)
+        segmenter = checkpoints.load_segmenter(segmenter_dir) if segmenter_dir else None
+        return cls(config, params, metadata, segmenter, iterations, **kwargs)
+
+    # -- input checks ------------------------------------------------------------------------
+    def _check(self, rgb, depth, K, object_ids, masks):
+        rgb, depth, K = np.asarray(rgb), np.asarray(depth), np.asarray(K, np.float64)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be an (H, W, 3) uint8 image, got {rgb.shape} {rgb.dtype}")
+        if depth.shape != rgb.shape[:2]:
+            raise ValueError(f"depth must be (H, W) = {rgb.shape[:2]} like rgb, got {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise ValueError(f"depth must be float metres, got {depth.dtype} (multiply raw depth by its scale, "
+                             "e.g. depth_mm * 0.001)")
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"K must be a finite (3, 3) camera matrix with positive focal lengths, got {K.tolist()}")
+        finite_depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        if not np.any(finite_depth > 0):
+            raise ValueError("depth has no valid (finite, positive) measurement")
+        if object_ids is not None:
+            unknown = sorted(set(int(o) for o in object_ids) - set(self.object_ids))
+            if unknown:
+                raise ValueError(f"unknown object ids {unknown}; the model knows {self.object_ids}")
+        if masks is not None:
+            for o, m in masks.items():
+                if int(o) not in self.object_ids:
+                    raise ValueError(f"masks: unknown object id {o}; the model knows {self.object_ids}")
+                if np.shape(m) != depth.shape:
+                    raise ValueError(f"masks[{o}] must be {depth.shape} like depth, got {np.shape(m)}")
+        elif self.segmenter is None:
+            raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter): "
+                             "pass masks")
+        return rgb, finite_depth, K
+
+    # -- the pipeline ------------------------------------------------------------------------
+    def _regions(self, rgb, object_ids, masks):
+        """obj_id -> (mask, bbox) or a reason string."""
+        wanted = [int(o) for o in object_ids] if object_ids is not None else None
+        out = {}
+        if masks is not None:
+            for o in wanted if wanted is not None else sorted(int(k) for k in masks):
+                m = masks.get(o, masks.get(str(o))) if isinstance(masks, dict) else None
+                if m is None:
+                    out[o] = "no mask given"
+                    continue
+                m = np.asarray(m, bool)
+                out[o] = (m, segmentation.largest_region_bbox(m)) if m.any() else "empty mask"
+            return out
+        seg_config, seg_params = self.segmenter
+        size = segmentation.network_size(*rgb.shape[:2], seg_config.scale)
+        labels = np.asarray(self._segment(rgb.shape[:2])(seg_params, segmentation.prepare_image(rgb, size)[None]))[0]
+        regions = segmentation.masks_from_labels(labels, len(self.object_ids), self.min_pixels)
+        found = {self.object_ids[k]: (r.mask, r.bbox) for k, r in regions.items()}
+        for o in wanted if wanted is not None else sorted(found):
+            out[o] = found.get(o, "not found by the segmenter")
+        return out
+
+    def predict(self, rgb, depth, K, object_ids: Optional[Sequence[int]] = None, masks: Optional[dict] = None,
+                iterations: Optional[int] = None) -> list[Detection]:
+        """Poses of the objects in one frame.
+
+        Args:
+          rgb: ``(H, W, 3)`` uint8 colour image.
+          depth: ``(H, W)`` float depth in metres (0 or non-finite: no measurement).
+          K: ``(3, 3)`` camera matrix.
+          object_ids: objects to look for (default: every object the segmenter
+            finds, or every object of ``masks``).
+          masks: ``{obj_id: (H, W) bool}`` visible masks to use instead of the segmenter.
+          iterations: refinement iterations (default: the predictor's).
+
+        Returns:
+          one :class:`Detection` per object, in ``object_ids`` order (sorted ids otherwise).
+        """
+        return self.predict_with_times(rgb, depth, K, object_ids, masks, iterations)[0]
+
+    def predict_with_times(self, rgb, depth, K, object_ids=None, masks=None, iterations=None):
+        """:meth:`predict` and the frame's :class:`StageTimes`."""
+        iterations = self.iterations if iterations is None else int(iterations)
+        rgb, depth, K = self._check(rgb, depth, K, object_ids, masks)
+        start = time.perf_counter()
+        regions = self._regions(rgb, object_ids, masks)
+        seg_time = time.perf_counter() - start if masks is None else 0.0
+
+        start = time.perf_counter()
+        frame = input_pipeline.Frame(rgb, depth, K, "predict")
+        samples, order = [], []
+        detections = {}
+        for o, region in regions.items():
+            if isinstance(region, str):
+                detections[o] = Detection(o, None, None, None, None, region)
+                continue
+            mask, bbox = region
+            inst = input_pipeline.Instance(o, mask, bbox, np.eye(3), np.zeros(3))
+            # One random stream per object: its points do not depend on the other objects of the frame.
+            sample = input_pipeline.prepare_sample(frame, inst, None, self.object_ids.index(o), o in self.symmetric_ids,
+                                                   self.pipeline, np.random.default_rng([self.seed, o]))
+            if isinstance(sample, input_pipeline.Lost):
+                detections[o] = Detection(o, None, None, None, bbox, sample.kind + (f" ({sample.detail})" if sample.detail else ""))
+                continue
+            samples.append(sample)
+            order.append((o, bbox))
+        prep_time = time.perf_counter() - start
+        est_time = ref_time = 0.0
+        if samples:
+            padded = samples + [input_pipeline.Lost(0, "padding")] * (_bucket(len(samples)) - len(samples))
+            batch = input_pipeline.stack_samples(padded, self.pipeline)
+            pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+            prep_time = time.perf_counter() - start
+            start = time.perf_counter()
+            initial = jax.block_until_ready(self._initial(self.params, pose_batch))
+            est_time = time.perf_counter() - start
+            start = time.perf_counter()
+            Rs, ts = jax.device_get(self._refine(self.params, pose_batch, initial, iterations))
+            ref_time = time.perf_counter() - start
+            conf = np.asarray(initial.confidence)
+            for b, (o, bbox) in enumerate(order):
+                detections[o] = Detection(o, Rs[-1, b].astype(np.float64), ts[-1, b].astype(np.float64),
+                                          float(conf[b]), bbox, None, Rs[:, b], ts[:, b])
+        ordered = [detections[o] for o in regions]
+        return ordered, StageTimes(seg_time, prep_time, est_time, ref_time)
+
+
+def read_camera(path) -> tuple[np.ndarray, float]:
+    """``(K, depth_scale)`` from a camera JSON file (see the module docstring)."""
+    path = pathlib.Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read camera JSON ({err})") from err
+    if isinstance(data, dict) and len(data) == 1 and isinstance(next(iter(data.values())), dict):
+        data = next(iter(data.values()))  # a one-image scene_camera.json
+    if "cam_K" in data:
+        K = np.asarray(data["cam_K"], np.float64)
+    elif "K" in data:
+        K = np.asarray(data["K"], np.float64)
+    elif all(k in data for k in ("fx", "fy", "cx", "cy")):
+        K = np.array([[data["fx"], 0, data["cx"]], [0, data["fy"], data["cy"]], [0, 0, 1]], np.float64)
+    else:
+        raise ValueError(f"{path}: needs 'cam_K' (9 numbers), 'K' (3 x 3) or 'fx', 'fy', 'cx', 'cy'")
+    if K.size != 9:
+        raise ValueError(f"{path}: camera matrix must have 9 entries, got {K.size}")
+    return K.reshape(3, 3), float(data.get("depth_scale", 1.0))
+
+
+_PALETTE = [(255, 160, 0), (0, 200, 255), (255, 60, 200), (120, 255, 60), (255, 255, 0), (160, 100, 255),
+            (0, 255, 160), (255, 100, 100)]
+
+
+def overlay(rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict) -> np.ndarray:
+    """The frame with each estimated pose's box and axes, and lost objects listed."""
+    import cv2
+
+    from ctxpose_jax import visualization
+
+    drawings = []
+    for k, d in enumerate(detections):
+        if d.lost is None:
+            drawings.append(visualization.PoseDrawing(d.R, d.t, _PALETTE[k % len(_PALETTE)], f"{d.obj_id}",
+                                                      extents.get(d.obj_id), 0.5 * diameters.get(d.obj_id, 0.1)))
+    image = visualization.draw_poses(rgb, K, drawings)
+    lost = [f"{d.obj_id}: {d.lost}" for d in detections if d.lost is not None]
+    for k, line in enumerate(lost):
+        cv2.putText(image, "lost " + line, (8, 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    return image
+
+
+def _model_extents(models_dir) -> dict:
+    from ctxpose_jax.datasets import bop
+
+    return {o: np.stack([v.min(0), v.max(0)]) for o in bop.load_models_info(models_dir)
+            for v in [bop.load_model_points(models_dir, o)]}
+
+
+def main(argv=None):
+    import cv2
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, help="training workdir or model directory")
+    parser.add_argument("--rgb", required=True, help="colour image")
+    parser.add_argument("--depth", required=True, help="16-bit depth PNG (depth_scale mm per unit)")
+    parser.add_argument("--camera", required=True, help="camera JSON (cam_K / K / fx fy cx cy, depth_scale)")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--objects", type=int, nargs="*", default=None, help="object ids to look for")
+    parser.add_argument("--iterations", type=int, default=2, help="refinement iterations")
+    parser.add_argument("--models", default=None, help="BOP models directory, for boxes in the overlay")
+    args = parser.parse_args(argv)
+    predictor = Predictor.load(args.checkpoint, iterations=args.iterations)
+    bgr = cv2.imread(args.rgb, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SystemExit(f"{args.rgb}: missing or unreadable image")
+    raw = cv2.imread(args.depth, cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2:
+        raise SystemExit(f"{args.depth}: missing, unreadable or not a single-channel depth image")
+    K, depth_scale = read_camera(args.camera)
+    rgb = np.ascontiguousarray(bgr[..., ::-1])
+    depth = raw.astype(np.float32) * np.float32(depth_scale * 1e-3)
+    detections, times = predictor.predict_with_times(rgb, depth, K, args.objects)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoints.write_json_atomically(out / "predictions.json", {
+        "units": "metres; x_cam = R x_model + t", "iterations": args.iterations,
+        "seconds": times._asdict(), "objects": [d.to_json() for d in detections]})
+    extents = _model_extents(args.models) if args.models else predictor.extents
+    image = overlay(rgb, K, detections, extents, predictor.diameters)
+    cv2.imwrite(str(out / "overlay.png"), image[..., ::-1])
+    for d in detections:
+        print(f"object {d.obj_id}: " + (f"lost ({d.lost})" if d.lost else
+                                        f"t = {np.round(d.t, 4).tolist()} m, confidence {d.confidence:.3f}"))
+    print(f"wrote {out / 'predictions.json'} and {out / 'overlay.png'}")
+
+
+if __name__ == "__main__":
+    main()

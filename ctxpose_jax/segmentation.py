@@ -1,0 +1,112 @@
+"""Segmentation stage: labels, loss, masks and boxes of the objects, mean IoU.
+
+Classes: 0 is the background, ``k + 1`` the object of index ``k`` (its position
+in the model's object list). The network (:class:`~ctxpose_jax.models.segmenter.Segmenter`)
+sees the colour image downscaled by ``scale`` to a size divisible by 16; its
+labels are resized back (nearest) to the full image. Per object, as the reference
+DenseFusion's evaluation: the mask is every pixel of its class, the bounding box
+that of its largest connected component (the crop then keeps only mask pixels
+inside that box's crop window).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctxpose_jax.datasets.base import largest_region_bbox
+
+__all__ = ["SegmenterConfig", "ObjectRegion", "network_size", "prepare_image", "label_image", "resize_labels", "segmentation_loss", "segment",
+           "masks_from_labels", "confusion_matrix", "intersection_over_union"]
+
+_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+class SegmenterConfig(NamedTuple):
+    num_objects: int  #: N; the network has N + 1 classes
+    scale: float = 0.4  #: image downscaling before the network
+    widths: tuple = (12, 24, 48, 96)  #: encoder stage widths
+
+
+def network_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """``(h, w)`` the network sees for a ``height x width`` image: scaled, rounded to multiples of 16."""
+    return max(16, int(round(height * scale / 16)) * 16), max(16, int(round(width * scale / 16)) * 16)
+
+
+def prepare_image(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``(h, w, 3)`` float32 network input from an ``(H, W, 3)`` uint8 RGB image
+    (area resize, ImageNet mean and std)."""
+    h, w = size
+    small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    return (small.astype(np.float32) / 255.0 - _MEAN) / _STD
+
+
+def label_image(shape: tuple[int, int], masks: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:
+    """``(H, W)`` int32 labels from ``(object index, visible mask)`` pairs."""
+    labels = np.zeros(shape, np.int32)
+    for index, mask in masks:
+        labels[mask] = index + 1
+    return labels
+
+
+def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Labels resized (nearest) to ``size = (h, w)``."""
+    h, w = size
+    return cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def segmentation_loss(logits: jax.Array, labels: jax.Array) -> jax.Array:
+    """Mean per-pixel cross-entropy of ``(..., C)`` logits against ``(...)`` int labels."""
+    if logits.shape[:-1] != labels.shape:
+        raise ValueError(f"logits {logits.shape} do not match labels {labels.shape}")
+    log_p = jax.nn.log_softmax(logits, axis=-1)
+    return -jnp.mean(jnp.take_along_axis(log_p, labels[..., None].astype(jnp.int32), axis=-1))
+
+
+class ObjectRegion(NamedTuple):
+    obj_index: int
+    mask: np.ndarray  #: (H, W) bool, every pixel of the class
+    bbox: tuple[int, int, int, int]  #: (x, y, w, h) of the largest connected component
+    pixels: int  #: pixels of the class
+
+
+def segment(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
+    """``(B, H, W)`` int32 labels at ``out_size``: the segmenter's logits on the
+    network-size ``images``, resized bilinearly to ``out_size``, then argmax."""
+    from ctxpose_jax.models.segmenter import Segmenter
+
+    logits = Segmenter(config.num_objects + 1, tuple(config.widths)).apply(params, images)
+    logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
+    return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+
+
+def masks_from_labels(labels: np.ndarray, num_objects: int, min_pixels: int = 1) -> dict[int, ObjectRegion]:
+    """Object index -> its region, for every class with at least ``min_pixels`` pixels."""
+    counts = np.bincount(labels.ravel(), minlength=num_objects + 1)
+    regions = {}
+    for k in range(num_objects):
+        if counts[k + 1] >= max(min_pixels, 1):
+            mask = labels == k + 1
+            regions[k] = ObjectRegion(k, mask, largest_region_bbox(mask), int(counts[k + 1]))
+    return regions
+
+
+def confusion_matrix(predicted: np.ndarray, truth: np.ndarray, num_classes: int) -> np.ndarray:
+    """``(C, C)`` pixel counts, rows the true class, columns the predicted one."""
+    if predicted.shape != truth.shape:
+        raise ValueError(f"predicted labels {predicted.shape} and true labels {truth.shape} differ in shape")
+    index = truth.astype(np.int64).ravel() * num_classes + predicted.astype(np.int64).ravel()
+    return np.bincount(index, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+
+
+def intersection_over_union(confusion: np.ndarray) -> np.ndarray:
+    """Per-class IoU from a confusion matrix (NaN for a class absent from both)."""
+    inter = np.diag(confusion).astype(np.float64)
+    union = confusion.sum(0) + confusion.sum(1) - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / union, np.nan)

@@ -1,0 +1,179 @@
+"""The segmentation stage: ``train_and_evaluate_segmenter(config, workdir)``.
+
+Trains :class:`~ctxpose_jax.models.segmenter.Segmenter` on the frames of the
+config's training split (every annotated object's visible mask; the synthetic
+data are generated first if missing), with per-pixel cross-entropy, Adam and a
+cosine learning-rate decay, then measures the IoU of every class on the
+held-out split at full image resolution. Writes into ``WORKDIR``:
+``segmenter/`` (for :class:`~ctxpose_jax.predict.Predictor`),
+``segmenter_checkpoints/`` (orbax, atomic; rerunning resumes exactly: the batch
+of step ``k`` depends only on the seed and ``k``), ``segmenter_report.md`` and
+``segmenter_results.json``.
+
+Needs frames in which every visible object is annotated (BOP datasets and the
+synthetic data); LineMOD's preprocessed frames annotate one object each.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import pathlib
+import shutil
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from tqdm import tqdm
+
+from ctxpose_jax import checkpoints, segmentation
+from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.datasets import bop
+from ctxpose_jax.input_pipeline import _colour_jitter
+from ctxpose_jax.models.segmenter import Segmenter
+
+__all__ = ["train_and_evaluate_segmenter", "evaluate_segmenter"]
+
+
+def _datasets(config: TrainConfig):
+    if config.data == "linemod":
+        raise ValueError("the segmenter trains on fully annotated frames (synthetic or BOP data); LineMOD's "
+                         "preprocessed frames annotate one object each (use its segnet_results: split 'eval')")
+    if config.data == "synthetic":
+        from ctxpose_jax import train
+
+        train._synthetic_splits(config)
+    make = lambda split: bop.BopDataset(config.data_dir, split, symmetric_ids=config.symmetric_ids)
+    return make(config.train_split), make(config.test_split)
+
+
+def _labelled(dataset, group):
+    frame, instances = dataset.frame_instances(group)
+    labels = segmentation.label_image(frame.depth.shape, [(dataset.index_of(i.obj_id), i.mask) for i in instances])
+    return frame, labels
+
+
+def _batch(dataset, groups, config: TrainConfig, size, step: int):
+    rng = np.random.default_rng([config.seed, step])
+    images, labels = [], []
+    for g in rng.choice(len(groups), config.segmenter_batch_size, replace=len(groups) < config.segmenter_batch_size):
+        frame, full = _labelled(dataset, groups[g])
+        rgb = _colour_jitter(frame.rgb, rng, (0.2, 0.2, 0.2, 0.05)) if config.augment else frame.rgb
+        images.append(segmentation.prepare_image(rgb, size))
+        labels.append(segmentation.resize_labels(full, size))
+    return np.stack(images), np.stack(labels)
+
+
+def evaluate_segmenter(params, seg_config: segmentation.SegmenterConfig, dataset, progress: bool = False) -> dict:
+    """Per-class IoU on every frame of ``dataset`` at full resolution.
+
+    Returns ``{"iou": {class name: IoU}, "mean_iou_objects": ..., "mean_iou": ...
+    (background included), "frames": n}``; class names are ``background`` and the
+    object ids.
+    """
+    groups = dataset.frame_groups()
+    confusion = np.zeros((seg_config.num_objects + 1,) * 2, np.int64)
+    fn = None
+    for group in tqdm(groups, desc="segmenter eval", disable=not progress):
+        frame, truth = _labelled(dataset, group)
+        size = segmentation.network_size(*truth.shape, seg_config.scale)
+        if fn is None:
+            fn = jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=truth.shape))
+        predicted = np.asarray(fn(params, segmentation.prepare_image(frame.rgb, size)[None]))[0]
+        confusion += segmentation.confusion_matrix(predicted, truth, seg_config.num_objects + 1)
+    iou = segmentation.intersection_over_union(confusion)
+    names = ["background"] + [str(o) for o in dataset.object_ids]
+    return {"iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou)},
+            "mean_iou_objects": float(np.nanmean(iou[1:])), "mean_iou": float(np.nanmean(iou)),
+            "frames": len(groups)}
+
+
+def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
+    """Trains the segmenter (resuming from ``WORKDIR/segmenter_checkpoints``),
+    evaluates it on the test split and writes the report. Returns the results."""
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "segmenter_config.json").write_text(json.dumps(config._asdict(), indent=2))
+    train_ds, test_ds = _datasets(config)
+    groups = train_ds.frame_groups()
+    first, _ = train_ds.frame_instances(groups[0])
+    size = segmentation.network_size(*first.depth.shape, config.segmenter_scale)
+    seg_config = segmentation.SegmenterConfig(len(train_ds.object_ids), config.segmenter_scale)
+    net = Segmenter(seg_config.num_objects + 1, seg_config.widths)
+    params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
+    schedule = optax.cosine_decay_schedule(config.segmenter_learning_rate, max(config.segmenter_steps, 1))
+    tx = optax.adam(schedule)
+    state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
+    manager = ocp.CheckpointManager((workdir / "segmenter_checkpoints").resolve(),
+                                    options=ocp.CheckpointManagerOptions(max_to_keep=1))
+    meta = {"train_seconds": 0.0, "history": []}
+    if manager.latest_step() is not None:
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+        restored = manager.restore(manager.latest_step(), args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        state, meta = restored["state"], restored["meta"]
+        print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def train_step(state, images, labels):
+        loss, grads = jax.value_and_grad(lambda p: segmentation.segmentation_loss(net.apply(p, images), labels))(
+            state["params"])
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        return {"step": state["step"] + 1, "params": optax.apply_updates(state["params"], updates),
+                "opt_state": opt_state}, loss
+
+    def save(step):
+        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+                     force=True)
+        manager.wait_until_finished()
+
+    step = int(state["step"])
+    bar = tqdm(total=config.segmenter_steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
+    started = time.perf_counter()
+    with open(workdir / "segmenter_metrics.jsonl", "a") as log:
+        while step < config.segmenter_steps:
+            images, labels = _batch(train_ds, groups, config, size, step)
+            state, loss = train_step(state, images, labels)
+            step += 1
+            loss = float(loss)
+            if not np.isfinite(loss):
+                raise FloatingPointError(f"segmenter: non-finite loss at step {step}")
+            bar.set_postfix(loss=f"{loss:.4f}")
+            bar.update()
+            log.write(json.dumps({"step": step, "loss": loss}) + "\n")
+            if step % config.checkpoint_every == 0 or step == config.segmenter_steps:
+                meta["train_seconds"] += time.perf_counter() - started
+                started = time.perf_counter()
+                log.flush()
+                save(step)
+    bar.close()
+    meta["train_seconds"] += time.perf_counter() - started
+
+    eval_start = time.perf_counter()
+    results = evaluate_segmenter(state["params"], seg_config, test_ds, progress=config.progress)
+    results.update(train_seconds=meta["train_seconds"], eval_seconds=time.perf_counter() - eval_start,
+                   steps=config.segmenter_steps, split=config.test_split)
+    rows = ["| class | IoU |", "|---|---:|"] + [
+        f"| {n} | {'-' if v is None else f'{100 * v:.1f}'} |" for n, v in results["iou"].items()]
+    text = "\n".join([
+        "# ctxpose-jax segmenter report", "",
+        f"{config.segmenter_steps} steps of {config.segmenter_batch_size} frames at scale {config.segmenter_scale}, "
+        f"data `{config.data}` ({config.data_dir}); IoU at full resolution on the {results['frames']} frames of "
+        f"split '{config.test_split}'.", "", *rows, "",
+        f"mean IoU {100 * results['mean_iou_objects']:.1f} % over the objects "
+        f"({100 * results['mean_iou']:.1f} % with the background)", "",
+        f"Training {results['train_seconds'] / 60:.1f} min, evaluation {results['eval_seconds'] / 60:.1f} min.", ""])
+    (workdir / "segmenter_report.md").write_text(text)
+    checkpoints.write_json_atomically(workdir / "segmenter_results.json", results)
+    out, staging = workdir / "segmenter", workdir / ".segmenter.new"
+    shutil.rmtree(staging, ignore_errors=True)
+    checkpoints.save_segmenter(staging, seg_config, jax.device_get(state["params"]),
+                               {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape)})
+    shutil.rmtree(out, ignore_errors=True)
+    staging.rename(out)
+    if config.progress:
+        print(text)
+    return results

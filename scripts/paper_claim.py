@@ -1,0 +1,130 @@
+"""The paper's claim on one benchmark: context-aware vs DenseFusion, same data and budget.
+
+    python scripts/paper_claim.py [--seeds 0] [--variants densefusion context_aware ...]
+                                  [--workdir workdir/paper_claim] [--out docs/results.md]
+
+Trains every variant with the ``lmo8_synth`` config (synthetic scenes of the 8 real
+LineMOD-Occlusion models, one fixed dataset, the same steps, batch size and seed for
+all; light encoder), evaluates each on the same held-out scenes after 0, 2 and 10
+refinement iterations, and writes the comparison table to ``--out``. Variants:
+
+- ``densefusion``: one estimator head and one refiner for all objects (the baseline);
+- ``context_aware``: the paper, separate (deeper non-symmetric) heads and refiners;
+- ``context_aware_symadd``: the paper with the symmetry-aware ADD for symmetric objects.
+
+Each variant trains in ``WORKDIR/<variant>_seed<k>``; rerunning resumes or, when a run
+is complete, only rebuilds the table (``--report-only`` never trains).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import train as train_script  # noqa: E402
+from ctxpose_jax import config as config_lib  # noqa: E402
+
+VARIANTS = {
+    "densefusion": {"mode": "densefusion"},
+    "context_aware": {"mode": "context-aware"},
+    "context_aware_symadd": {"mode": "context-aware", "symmetric_loss": "symmetry_aware"},
+}
+
+
+def variant_config(name: str, seed: int, overrides=()):
+    config = train_script.load_config("lmo8_synth")._replace(seed=seed, **VARIANTS[name])
+    for assignment in overrides:
+        config = config_lib.parse_override(config, assignment)
+    return config
+
+
+def _machine() -> str:
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores, {jax.devices()[0].platform}, jax {jax.__version__}, Python {platform.python_version()}"
+
+
+def write_table(runs: dict) -> str:
+    """``runs``: variant -> list of results dicts (one per seed)."""
+    first = next(iter(runs.values()))[0]
+    objects = list(first["objects"])
+    iterations = [i for i in ("2", "10") if i in first["mean"]]
+
+    def cell(values):
+        values = 100 * np.asarray(values)
+        return f"{values.mean():.1f}" if len(values) == 1 else f"{values.mean():.1f} ± {values.std(ddof=1):.1f}"
+
+    header = "| object | sym. | " + " | ".join(f"{v} {i} it." for v in runs for i in iterations) + " |"
+    lines = [header, "|---|---|" + "---:|" * (len(runs) * len(iterations))]
+    for o in objects:
+        sym = first["objects"][o]["symmetric"]
+        row = [cell([r["objects"][o]["accuracy"][i] for r in results]) for results in runs.values() for i in iterations]
+        lines.append(f"| {o} | {'yes' if sym else ''} | " + " | ".join(row) + " |")
+    means = [cell([r["mean"][i] for r in results]) for results in runs.values() for i in iterations]
+    lines.append("| **mean** | | " + " | ".join(f"**{m}**" for m in means) + " |")
+    timing = ["| variant | seeds | training (min) | inference per object (ms, 10 it.) | mean, 0 it. |", "|---|---:|---:|---:|---:|"]
+    for v, results in runs.items():
+        timing.append(f"| {v} | {len(results)} | {np.mean([r['train_seconds'] for r in results]) / 60:.1f} | "
+                      f"{1000 * np.mean([r['inference_seconds_per_instance'] for r in results]):.1f} | "
+                      f"{cell([r['mean']['0'] for r in results])} |")
+    return "\n".join([*lines, "", *timing, ""])
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--workdir", default="workdir/paper_claim")
+    parser.add_argument("--out", default="workdir/paper_claim/table.md", help="where the Markdown table goes")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a config field for every variant")
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from finished runs")
+    args = parser.parse_args(argv)
+    from ctxpose_jax import train
+
+    runs = {}
+    for name in args.variants:
+        for seed in args.seeds:
+            workdir = pathlib.Path(args.workdir) / f"{name}_seed{seed}"
+            results_file = workdir / "results.json"
+            config = variant_config(name, seed, args.set)
+            if not args.report_only:
+                current = json.loads(json.dumps(config._asdict()))
+                # Fields added to TrainConfig after a run (absent from its config.json) do not invalidate it.
+                done = results_file.is_file() and all(
+                    current.get(k) == v for k, v in json.loads((workdir / "config.json").read_text()).items())
+                if not done:
+                    print(f"== {name}, seed {seed} -> {workdir}", flush=True)
+                    train.train_and_evaluate(config, workdir)
+            if results_file.is_file():
+                runs.setdefault(name, []).append(json.loads(results_file.read_text()))
+    if not runs:
+        raise SystemExit(f"no finished runs under {args.workdir}")
+    table = write_table(runs)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(f"Machine: {_machine()}\n\n{table}")
+    (out.with_suffix(".json")).write_text(json.dumps({"machine": _machine(), "runs": runs}, indent=2))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

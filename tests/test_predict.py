@@ -1,0 +1,213 @@
+"""From frame to poses: segmenter training, Predictor, the predict CLI and evaluate.py,
+end to end on tiny synthetic data."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from ctxpose_jax import evaluation
+from ctxpose_jax.datasets import bop
+from ctxpose_jax.predict import Detection, Predictor, read_camera
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = [
+    "synth_train_scenes=2", "synth_val_scenes=1", "synth_test_scenes=1", "synth_frames_per_scene=2",
+    "crop_size=32", "num_points=64", "num_model_points=64", "batch_size=4", "eval_every=4",
+    "checkpoint_every=4", "progress=False", "test_iterations=(0, 2)", "segmenter_batch_size=2",
+    "segmenter_scale=0.25",
+]
+
+
+def train(workdir, data_dir, *extra):
+    args = [sys.executable, str(ROOT / "train.py"), "--workdir", str(workdir), "--set", f"data_dir={data_dir}"]
+    for a in TINY + list(extra):
+        args += ["--set", a] if "=" in a else [a]
+    run = subprocess.run(args, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return run
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny pose model and segmenter in one workdir, and their data."""
+    data_dir, workdir = tmp_path_factory.mktemp("predict_data"), tmp_path_factory.mktemp("predict_work")
+    train(workdir, data_dir, "steps=4")
+    train(workdir, data_dir, "--stage", "segmenter", "segmenter_steps=12")
+    return workdir, data_dir
+
+
+@pytest.fixture(scope="module")
+def predictor(trained):
+    return Predictor.load(trained[0])
+
+
+@pytest.fixture(scope="module")
+def test_frame(trained):
+    dataset = bop.BopDataset(trained[1], "test")
+    frame, instances = dataset.frame_instances(dataset.frame_groups()[0])
+    return frame, instances
+
+
+def test_segmenter_stage_writes_model_report_and_resumes(trained):
+    workdir, data_dir = trained
+    assert (workdir / "segmenter" / "segmenter.json").is_file()
+    report = (workdir / "segmenter_report.md").read_text()
+    assert "mean IoU" in report
+    results = json.loads((workdir / "segmenter_results.json").read_text())
+    assert 0.0 <= results["mean_iou"] <= 1.0 and results["iou"]["background"] > 0.5
+    losses = [json.loads(line)["loss"] for line in (workdir / "segmenter_metrics.jsonl").read_text().splitlines()]
+    assert len(losses) == 12 and np.mean(losses[-3:]) < np.mean(losses[:3])
+    run = train(workdir, data_dir, "--stage", "segmenter", "segmenter_steps=14")
+    assert "resumed the segmenter from step 12" in run.stdout
+    losses = (workdir / "segmenter_metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in losses] == list(range(1, 15))
+
+
+def test_predict_with_masks_returns_one_pose_per_object(predictor, test_frame):
+    frame, instances = test_frame
+    masks = {i.obj_id: i.mask for i in instances}
+    detections = predictor.predict(frame.rgb, frame.depth, frame.K, masks=masks, iterations=2)
+    assert [d.obj_id for d in detections] == sorted(masks)
+    for d in detections:
+        assert d.lost is None and 0 < d.confidence
+        np.testing.assert_allclose(d.R @ d.R.T, np.eye(3), atol=1e-5)
+        assert np.all(np.isfinite(d.t)) and d.rotations.shape == (3, 3, 3)
+        np.testing.assert_allclose(d.rotations[-1], d.R, atol=1e-6)
+    # Batching the frame's objects into one call gives what each object gets alone.
+    first = instances[0]
+    alone = predictor.predict(frame.rgb, frame.depth, frame.K, masks={first.obj_id: first.mask}, iterations=2)[0]
+    together = next(d for d in detections if d.obj_id == first.obj_id)
+    np.testing.assert_allclose(alone.t, together.t, atol=1e-5)
+    np.testing.assert_allclose(alone.R, together.R, atol=1e-4)
+
+
+def test_predict_with_the_segmenter(predictor, test_frame):
+    frame, instances = test_frame
+    ids = [i.obj_id for i in instances]
+    detections, times = predictor.predict_with_times(frame.rgb, frame.depth, frame.K, object_ids=ids)
+    assert [d.obj_id for d in detections] == ids
+    # An undertrained segmenter may miss objects: those must be lost with the reason, never posed.
+    for d in detections:
+        assert (d.lost is None) == (d.R is not None)
+        if d.lost is not None:
+            assert d.lost in ("not found by the segmenter", "empty mask") or d.lost.startswith("too few points")
+    assert times.segmentation > 0 and times.total >= times.segmentation
+
+
+def test_objects_that_cannot_be_estimated_are_lost_with_a_reason(predictor, test_frame):
+    frame, instances = test_frame
+    a, b = instances[0], instances[1]
+    no_depth = frame.depth.copy()
+    no_depth[b.mask] = 0.0
+    masks = {a.obj_id: np.zeros_like(a.mask), b.obj_id: b.mask}
+    detections = {d.obj_id: d for d in predictor.predict(frame.rgb, no_depth, frame.K, masks=masks)}
+    assert detections[a.obj_id].lost == "empty mask" and detections[a.obj_id].R is None
+    assert detections[b.obj_id].lost.startswith("too few points") and detections[b.obj_id].t is None
+    missing = predictor.predict(frame.rgb, frame.depth, frame.K, object_ids=[a.obj_id], masks={})[0]
+    assert missing.lost == "no mask given"
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda f: (f.rgb.astype(np.float32), f.depth, f.K), "uint8"),
+    (lambda f: (f.rgb, f.depth[:-1], f.K), "depth must be"),
+    (lambda f: (f.rgb, (f.depth * 1000).astype(np.uint16), f.K), "float metres"),
+    (lambda f: (f.rgb, f.depth, np.full((3, 3), np.nan)), "finite"),
+    (lambda f: (f.rgb, np.zeros_like(f.depth), f.K), "no valid"),
+])
+def test_bad_input_gets_a_clear_error(predictor, test_frame, change, message):
+    frame, instances = test_frame
+    with pytest.raises(ValueError, match=message):
+        predictor.predict(*change(frame), masks={instances[0].obj_id: instances[0].mask})
+
+
+def test_unknown_objects_and_bad_masks_are_rejected(predictor, test_frame):
+    frame, instances = test_frame
+    with pytest.raises(ValueError, match="unknown object ids"):
+        predictor.predict(frame.rgb, frame.depth, frame.K, object_ids=[999])
+    with pytest.raises(ValueError, match=r"masks\[\d+\] must be"):
+        predictor.predict(frame.rgb, frame.depth, frame.K, masks={instances[0].obj_id: np.ones((4, 4), bool)})
+
+
+def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
+    workdir, data_dir = trained
+    frame, instances = test_frame
+    cv2.imwrite(str(tmp_path / "rgb.png"), frame.rgb[..., ::-1])
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(frame.depth * 10000).astype(np.uint16))  # 0.1 mm units
+    (tmp_path / "cam.json").write_text(json.dumps({"cam_K": np.asarray(frame.K).ravel().tolist(), "depth_scale": 0.1}))
+    K, scale = read_camera(tmp_path / "cam.json")
+    np.testing.assert_allclose(K, frame.K) and scale == 0.1
+    run = subprocess.run([sys.executable, "-m", "ctxpose_jax.predict", "--checkpoint", str(workdir), "--rgb",
+                          str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
+                          str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"), "--objects",
+                          *[str(i.obj_id) for i in instances]], capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stdout + run.stderr
+    out = json.loads((tmp_path / "out" / "predictions.json").read_text())
+    assert [o["obj_id"] for o in out["objects"]] == [i.obj_id for i in instances]
+    for o in out["objects"]:
+        assert ("R" in o) == (o["lost"] is None)
+    assert cv2.imread(str(tmp_path / "out" / "overlay.png")).shape == frame.rgb.shape
+    (tmp_path / "bad.json").write_text(json.dumps({"focal": 500}))
+    with pytest.raises(ValueError, match="cam_K"):
+        read_camera(tmp_path / "bad.json")
+
+
+class _GroundTruthPredictor:
+    """A test double: GT poses for some objects, lost for the others (frames recognised by their pixels)."""
+
+    def __init__(self, dataset, lose):
+        self.lose, self.gt = set(lose), {}
+        for group in dataset.frame_groups():
+            frame, instances = dataset.frame_instances(group)
+            for i in instances:
+                self.gt[(frame.rgb.tobytes(), i.obj_id)] = (np.asarray(i.R), np.asarray(i.t))
+
+    def predict_with_times(self, rgb, depth, K, object_ids, masks, iterations):
+        from ctxpose_jax.predict import StageTimes
+
+        out = []
+        for o in object_ids:
+            if o in self.lose:
+                out.append(Detection(o, None, None, None, None, "not found by the segmenter"))
+            else:
+                R, t = self.gt[(rgb.tobytes(), o)]
+                out.append(Detection(o, R, t, 1.0, None, None, np.stack([R] * (iterations + 1)),
+                                     np.stack([t] * (iterations + 1))))
+        return out, StageTimes(0.0, 0.0, 0.0, 0.0)
+
+
+def test_evaluation_counts_lost_instances_as_failures(trained):
+    dataset = bop.BopDataset(trained[1], "test")
+    lost_object = dataset.instance(0)[1].obj_id
+    results = evaluation.evaluate_predictor(_GroundTruthPredictor(dataset, [lost_object]), dataset, (0, 2),
+                                            masks="gt", progress=False)
+    for o, v in results["objects"].items():
+        expected = 0.0 if o == lost_object else 1.0
+        assert v["iterations"]["2"]["add_accuracy"] == expected, o
+        assert v["iterations"]["0"]["ar_mssd"] == expected and v["iterations"]["0"]["ar_mspd"] == expected
+        assert v["lost"] == (v["instances"] if o == lost_object else 0)
+    assert results["lost"] == results["objects"][lost_object]["instances"] > 0
+    assert results["lost_reasons"] == {"not found by the segmenter": results["lost"]}
+
+
+def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
+    workdir, data_dir = trained
+    for masks in ("gt", "predicted"):
+        out = tmp_path / masks
+        run = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(workdir), "--dataset",
+                              str(data_dir), "--masks", masks, "--iterations", "0", "2", "--overlays", "1",
+                              "--out", str(out), "--no-progress"], capture_output=True, text=True)
+        assert run.returncode == 0, run.stdout + run.stderr
+        results = json.loads((out / "results.json").read_text())
+        assert results["iterations"] == [0, 2] and results["masks"] == masks
+        assert set(results["seconds_per_frame_median"]) == {"segmentation", "preparation", "estimation",
+                                                             "refinement", "total"}
+        assert results["instances"] == sum(v["instances"] for v in results["objects"].values()) > 0
+        assert (out / "results.md").read_text().count("| mean |") == 1
+        assert len(list((out / "overlays").glob("*.png"))) == 1
+        if masks == "gt":
+            assert results["lost"] == 0 and results["seconds_per_frame_median"]["segmentation"] == 0.0

@@ -1,0 +1,64 @@
+"""Segmentation stage: labels, masks and boxes, loss, IoU, the network's shapes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctxpose_jax import segmentation
+from ctxpose_jax.models.segmenter import Segmenter
+
+
+def test_label_image_and_regions_use_the_largest_component_for_the_box():
+    mask_a = np.zeros((40, 60), bool)
+    mask_a[5:15, 5:25] = True  # large blob
+    mask_a[30:33, 50:53] = True  # small stray blob of the same class
+    mask_b = np.zeros((40, 60), bool)
+    mask_b[20:30, 30:40] = True
+    labels = segmentation.label_image((40, 60), [(0, mask_a), (2, mask_b)])
+    assert labels.dtype == np.int32 and set(np.unique(labels)) == {0, 1, 3}
+    regions = segmentation.masks_from_labels(labels, num_objects=3)
+    assert set(regions) == {0, 2}
+    assert regions[0].bbox == (5, 5, 20, 10)  # the stray blob is left out of the box ...
+    assert regions[0].mask[31, 51] and regions[0].pixels == 200 + 9  # ... but stays in the mask
+    assert regions[2].bbox == (30, 20, 10, 10)
+    assert set(segmentation.masks_from_labels(labels, 3, min_pixels=150)) == {0}
+
+
+def test_confusion_and_iou():
+    truth = np.array([[0, 0, 1, 1], [0, 2, 2, 1]])
+    pred = np.array([[0, 1, 1, 1], [0, 2, 0, 1]])
+    confusion = segmentation.confusion_matrix(pred, truth, 4)
+    assert confusion.sum() == 8 and confusion[0, 0] == 2 and confusion[0, 1] == 1 and confusion[2, 0] == 1
+    iou = segmentation.intersection_over_union(confusion)
+    np.testing.assert_allclose(iou[:3], [2 / 4, 3 / 4, 1 / 2])
+    assert np.isnan(iou[3])  # absent from both
+    with pytest.raises(ValueError, match="differ in shape"):
+        segmentation.confusion_matrix(pred[:1], truth, 4)
+
+
+def test_loss_jit_batched_and_shapes():
+    logits = jnp.zeros((2, 8, 8, 3))
+    labels = jnp.ones((2, 8, 8), jnp.int32)
+    np.testing.assert_allclose(jax.jit(segmentation.segmentation_loss)(logits, labels), np.log(3), rtol=1e-6)
+    confident = jnp.zeros((2, 8, 8, 3)).at[..., 1].set(20.0)
+    assert float(segmentation.segmentation_loss(confident, labels)) < 1e-6
+    grads = jax.grad(segmentation.segmentation_loss)(logits, labels)
+    assert np.all(np.isfinite(grads)) and float(grads[..., 1].sum()) < 0
+    with pytest.raises(ValueError, match="do not match"):
+        segmentation.segmentation_loss(logits, labels[:, :4])
+
+
+def test_segmenter_shapes_and_network_size():
+    net = Segmenter(num_classes=4, widths=(4, 8, 8, 8))
+    image = jnp.zeros((2, 32, 48, 3))
+    params = net.init(jax.random.PRNGKey(0), image)
+    assert jax.jit(net.apply)(params, image).shape == (2, 32, 48, 4)
+    with pytest.raises(ValueError, match="multiples of 16"):
+        net.apply(params, jnp.zeros((1, 30, 48, 3)))
+    assert segmentation.network_size(480, 640, 0.4) == (192, 256)
+    assert segmentation.network_size(480, 640, 0.25) == (128, 160)
+    config = segmentation.SegmenterConfig(3, 0.5, (4, 8, 8, 8))
+    labels = segmentation.segment(params, image, config, (64, 96))
+    assert labels.shape == (2, 64, 96) and labels.dtype == jnp.int32
+    assert int(labels.max()) <= 3
