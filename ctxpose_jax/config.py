@@ -50,10 +50,11 @@ class TrainConfig(NamedTuple):
     translation_noise: float = 0.03  # metres, added to cloud and target
     occlusion_probability: float = 0.3  # chance of cutting a random occluder out of a training mask
     # --- segmentation stage (train.py --stage segmenter) ---
-    segmenter_steps: int = 1000  # training steps of the segmenter
+    segmenter_steps: int = 1500  # training steps of the segmenter
     segmenter_batch_size: int = 4  # frames per segmenter step
-    segmenter_learning_rate: float = 1e-3  # Adam's step size, cosine-decayed to 0 over the steps
+    segmenter_learning_rate: float = 2e-3  # Adam's step size, cosine-decayed to 0 over the steps
     segmenter_scale: float = 0.4  # the segmenter sees the image downscaled by this factor
+    segmenter_object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
     # --- evaluation and bookkeeping ---
     eval_every: int = 250  # steps between validations (curriculum, best checkpoint)
     checkpoint_every: int = 250  # steps between checkpoints of the latest state

@@ -60,12 +60,16 @@ def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
 
 
-def segmentation_loss(logits: jax.Array, labels: jax.Array) -> jax.Array:
-    """Mean per-pixel cross-entropy of ``(..., C)`` logits against ``(...)`` int labels."""
+def segmentation_loss(logits: jax.Array, labels: jax.Array, object_weight: float = 1.0) -> jax.Array:
+    """Weighted mean per-pixel cross-entropy of ``(..., C)`` logits against ``(...)``
+    int labels; object pixels (label > 0) weigh ``object_weight`` times a background
+    pixel (objects cover a few percent of a frame: without it the background wins)."""
     if logits.shape[:-1] != labels.shape:
         raise ValueError(f"logits {logits.shape} do not match labels {labels.shape}")
     log_p = jax.nn.log_softmax(logits, axis=-1)
-    return -jnp.mean(jnp.take_along_axis(log_p, labels[..., None].astype(jnp.int32), axis=-1))
+    nll = -jnp.take_along_axis(log_p, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    weight = jnp.where(labels > 0, object_weight, 1.0)
+    return jnp.sum(weight * nll) / jnp.sum(weight)
 
 
 class ObjectRegion(NamedTuple):

@@ -2,7 +2,8 @@
 
 Trains :class:`~ctxpose_jax.models.segmenter.Segmenter` on the frames of the
 config's training split (every annotated object's visible mask; the synthetic
-data are generated first if missing), with per-pixel cross-entropy, Adam and a
+data are generated first if missing), with per-pixel cross-entropy (object
+pixels weighted up), Adam and a
 cosine learning-rate decay, then measures the IoU of every class on the
 held-out split at full image resolution. Writes into ``WORKDIR``:
 ``segmenter/`` (for :class:`~ctxpose_jax.predict.Predictor`),
@@ -119,7 +120,8 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
 
     @functools.partial(jax.jit, donate_argnums=0)
     def train_step(state, images, labels):
-        loss, grads = jax.value_and_grad(lambda p: segmentation.segmentation_loss(net.apply(p, images), labels))(
+        loss, grads = jax.value_and_grad(lambda p: segmentation.segmentation_loss(
+            net.apply(p, images), labels, config.segmenter_object_weight))(
             state["params"])
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         return {"step": state["step"] + 1, "params": optax.apply_updates(state["params"], updates),

@@ -211,3 +211,18 @@ def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
         assert len(list((out / "overlays").glob("*.png"))) == 1
         if masks == "gt":
             assert results["lost"] == 0 and results["seconds_per_frame_median"]["segmentation"] == 0.0
+
+
+def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
+    from ctxpose_jax.datasets import linemod
+
+    import evaluate
+
+    counts = linemod.export_linemod(trained[1], tmp_path / "lm", split="test", test_every=2)
+    dataset = evaluate.open_dataset(tmp_path / "lm", "test", predictor.object_ids, 0.0)
+    assert isinstance(dataset, linemod.LinemodDataset) and len(dataset) > 0
+    results = evaluation.evaluate_predictor(predictor, dataset, (0, 2), masks="gt", progress=False)
+    # LineMOD annotates one object per frame: one frame per instance.
+    assert results["frames"] == results["instances"] == len(dataset) <= sum(counts.values())
+    table = evaluate.results_to_markdown(results)
+    assert table.count("\n| ") == len(results["objects"]) + 1  # a row per object, then the mean

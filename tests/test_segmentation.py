@@ -62,3 +62,13 @@ def test_segmenter_shapes_and_network_size():
     labels = segmentation.segment(params, image, config, (64, 96))
     assert labels.shape == (2, 64, 96) and labels.dtype == jnp.int32
     assert int(labels.max()) <= 3
+
+
+def test_object_weight_shifts_the_loss_towards_object_pixels():
+    labels = jnp.zeros((1, 4, 4), jnp.int32).at[0, 0, 0].set(1)
+    wrong_on_object = jnp.zeros((1, 4, 4, 2)).at[..., 0].set(5.0)  # says background everywhere
+    plain = float(segmentation.segmentation_loss(wrong_on_object, labels))
+    weighted = float(segmentation.segmentation_loss(wrong_on_object, labels, object_weight=5.0))
+    wrong, right = np.log1p(np.exp(5.0)), np.log1p(np.exp(-5.0))  # object pixel, background pixels
+    np.testing.assert_allclose(plain, (wrong + 15 * right) / 16, rtol=1e-5)
+    np.testing.assert_allclose(weighted, (5 * wrong + 15 * right) / 20, rtol=1e-5)

@@ -1,0 +1,128 @@
+"""End-to-end time per frame: segmentation + every object's pose, 2 and 10 refinement iterations.
+
+    python benchmarks/end_to_end_benchmark.py [--repeats 7]
+
+A 640 x 480 synthetic frame of the built-in objects (rendered here, nothing read
+from disk) goes through :class:`ctxpose_jax.predict.Predictor`: the segmenter
+(timed on its network; its untrained output would find random regions, so the
+objects' masks are then the rendered ones and every object is present),
+preparation, estimation and refinement, all objects in one batched call. For the
+full encoder (PSPNet, 120 x 120 crops, 500 points, the reference's setting) and
+the light one (64 x 64, 256 points, the demo's). Weights are random: the time does
+not depend on them.
+
+Batching: the pose networks for ``n`` objects in one call (padded to a power of
+two, as the Predictor does) against ``n`` one-object calls, n = 1, 2, 4, 8, 16;
+batching stops paying at the smallest ``n`` from which the per-object time no
+longer falls by 5 % when ``n`` doubles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from ctxpose_jax import segmentation
+from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+from ctxpose_jax.models.segmenter import Segmenter
+from ctxpose_jax.predict import Predictor
+
+import common
+
+SETTINGS = {"pspnet": {"crop_size": 120, "num_points": 500}, "light": {"crop_size": 64, "num_points": 256}}
+
+
+def synthetic_frame(objects: int = 6, seed: int = 3):
+    """``(Frame, {obj_id: visible mask}, object ids)`` of a rendered scene."""
+    from ctxpose_jax.input_pipeline import Frame
+    from ctxpose_jax.synth import catalogue, scenes
+
+    objs = catalogue.builtin_catalogue()
+    rng = np.random.default_rng(seed)
+    while True:
+        scene = scenes.sample_scene(objs, rng, min_objects=objects, max_objects=objects)
+        rendered = scenes.render_frame(scene, scenes.sample_camera(scene, rng), rng)
+        masks = {g["obj_id"]: m for g, m in zip(rendered.gt, rendered.masks_visib) if m.sum() > 200}
+        if len(masks) >= objects - 1:
+            frame = Frame(rendered.rgb, rendered.depth.astype(np.float32) * 1e-3, scenes.LINEMOD_K, "benchmark")
+            return frame, masks, [o.obj_id for o in objs]
+
+
+def median_ms(fn, repeats):
+    fn()  # compile
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - start))
+    return statistics.median(times)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    frame, masks, object_ids = synthetic_frame()
+    seg_config = segmentation.SegmenterConfig(len(object_ids))
+    size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
+    seg_params = Segmenter(len(object_ids) + 1, seg_config.widths).init(jax.random.key(1), np.zeros((1, *size, 3),
+                                                                                                      np.float32))
+    results = {"frame_objects": len(masks)}
+    for encoder, setting in SETTINGS.items():
+        config = ModelConfig(len(object_ids), encoder, "context-aware")
+        model = pose_model(config)
+        s, n = setting["crop_size"], setting["num_points"]
+        dummy = PoseBatch(np.zeros((1, s, s, 3), np.float32), np.zeros((1, n, 3), np.float32),
+                          np.zeros((1, n), np.int32), np.zeros(1, np.int32), np.zeros(1, bool))
+        params = model.init(jax.random.key(0), dummy)
+        metadata = {"object_ids": object_ids, "symmetric_ids": [1, 2, 3], **setting}
+        predictor = Predictor(config, params, metadata, (seg_config, seg_params, {"object_ids": object_ids}))
+        segment = lambda: predictor._segment(frame.depth.shape)(seg_params, segmentation.prepare_image(
+            frame.rgb, size)[None]).block_until_ready()
+        seg_ms = median_ms(segment, args.repeats)
+        for iterations in (2, 10):
+            stages = []
+            predictor.predict_with_times(frame.rgb, frame.depth, frame.K, masks=masks, iterations=iterations)
+            for _ in range(args.repeats):
+                stages.append(predictor.predict_with_times(frame.rgb, frame.depth, frame.K, masks=masks,
+                                                           iterations=iterations)[1])
+            entry = {name: 1e3 * statistics.median(getattr(t, name) for t in stages)
+                     for name in ("preparation", "estimation", "refinement")}
+            entry["segmentation"] = seg_ms
+            entry["total_ms"] = sum(entry.values())
+            entry["per_object_ms"] = (entry["total_ms"] - seg_ms) / len(masks)
+            results[f"{encoder}_{iterations}it"] = entry
+            print(f"{encoder}, {iterations} it., {len(masks)} objects: " +
+                  ", ".join(f"{k} {v:.1f} ms" for k, v in entry.items()), flush=True)
+        # Batching: one call for n objects against n calls for one.
+        estimate = jax.jit(model.estimate_pose, static_argnums=2)
+        rng = np.random.default_rng(0)
+        batching = {}
+        for k in (1, 2, 4, 8, 16):
+            batch = PoseBatch(rng.standard_normal((k, s, s, 3)).astype(np.float32),
+                              (rng.standard_normal((k, n, 3)) * 0.03 + [0, 0, 0.8]).astype(np.float32),
+                              rng.integers(0, s * s, (k, n)).astype(np.int32),
+                              (np.arange(k) % len(object_ids)).astype(np.int32), np.arange(k) % 3 == 0)
+            one = jax.tree.map(lambda x: x[:1], batch)
+            batched = median_ms(lambda: jax.block_until_ready(estimate(params, batch, 2)), args.repeats)
+            single = median_ms(lambda: jax.block_until_ready(estimate(params, one, 2)), args.repeats)
+            batching[k] = {"batched_ms": batched, "per_object_batched_ms": batched / k,
+                           "sequential_ms": single * k, "sequential_over_batched": single * k / batched}
+            print(f"{encoder} batching n={k}: {batched / k:.1f} ms/object batched, {single:.1f} alone "
+                  f"({single * k / batched:.2f}x)", flush=True)
+        ks = sorted(batching)
+        stop = next((b for a, b in zip(ks, ks[1:])
+                     if batching[b]["per_object_batched_ms"] > 0.95 * batching[a]["per_object_batched_ms"]), None)
+        results[f"{encoder}_batching"] = {"by_objects": batching, "stops_paying_at": stop}
+        print(f"{encoder}: batching stops paying at n = {stop}", flush=True)
+    common.save("end_to_end", {
+        "workload": "640x480 frame: segmenter (scale 0.4) + all objects, context-aware, 2 / 10 refinement iterations",
+        "settings": SETTINGS, "results": results})
+
+
+if __name__ == "__main__":
+    main()
