@@ -27,7 +27,8 @@ green, estimates coloured with axes). ``results.json`` schema::
 ``add_accuracy`` is ADD(-S) < k d (ADD for non-symmetric, ADD-S for symmetric
 objects), ``adds_auc`` the ADD-S AUC up to 10 cm, ``ar_mssd`` / ``ar_mspd`` BOP's
 average recalls; ``median_error_m`` the median ADD(-S) in metres (null when over
-half are lost). Refinement time is for ``max(iterations)`` steps.
+half are lost). Times are medians over frames after one untimed warm-up call (which
+compiles); refinement time is for ``max(iterations)`` steps.
 
 With ``--results``: scores a BOP results CSV (mm) instead (ADD(-S), AUC, MSSD, MSPD).
 """

@@ -192,6 +192,13 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
     iterations = sorted(set(int(i) for i in iterations))
     groups = dataset.frame_groups()
     picked = set(np.linspace(0, len(groups) - 1, overlays).round().astype(int).tolist()) if overlays and groups else set()
+    if groups:  # compile before timing: one untimed call on the first frame
+        frame, instances = dataset.frame_instances(groups[0])
+        try:
+            predictor.predict_with_times(frame.rgb, frame.depth, frame.K, list(dict.fromkeys(i.obj_id for i in instances)),
+                                         {i.obj_id: i.mask for i in instances} if masks == "gt" else None, max(iterations))
+        except ValueError:
+            pass  # an unusable frame is reported in the loop
     rows, times, lost_reasons = _Rows(), [], defaultdict(int)
     width = None
     written = []

@@ -333,7 +333,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     checkpoints.write_json_atomically(out / "predictions.json", {
         "units": "metres; x_cam = R x_model + t", "iterations": args.iterations,
-        "seconds": times._asdict(), "objects": [d.to_json() for d in detections]})
+        "seconds_including_compilation": times._asdict(), "objects": [d.to_json() for d in detections]})
     extents = _model_extents(args.models) if args.models else predictor.extents
     image = overlay(rgb, K, detections, extents, predictor.diameters)
     cv2.imwrite(str(out / "overlay.png"), image[..., ::-1])
