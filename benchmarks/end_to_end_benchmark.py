@@ -101,15 +101,14 @@ def main():
         # Batching: one call for n objects against n calls for one.
         estimate = jax.jit(model.estimate_pose, static_argnums=2)
         rng = np.random.default_rng(0)
-        batching = {}
+        batching, single = {}, None
         for k in (1, 2, 4, 8, 16):
             batch = PoseBatch(rng.standard_normal((k, s, s, 3)).astype(np.float32),
                               (rng.standard_normal((k, n, 3)) * 0.03 + [0, 0, 0.8]).astype(np.float32),
                               rng.integers(0, s * s, (k, n)).astype(np.int32),
                               (np.arange(k) % len(object_ids)).astype(np.int32), np.arange(k) % 3 == 0)
-            one = jax.tree.map(lambda x: x[:1], batch)
             batched = median_ms(lambda: jax.block_until_ready(estimate(params, batch, 2)), args.repeats)
-            single = median_ms(lambda: jax.block_until_ready(estimate(params, one, 2)), args.repeats)
+            single = batched if k == 1 else single  # the one-object call, measured at k = 1
             batching[k] = {"batched_ms": batched, "per_object_batched_ms": batched / k,
                            "sequential_ms": single * k, "sequential_over_batched": single * k / batched}
             print(f"{encoder} batching n={k}: {batched / k:.1f} ms/object batched, {single:.1f} alone "
