@@ -1,7 +1,7 @@
 """The paper's claim on one benchmark: context-aware vs DenseFusion, same data and budget.
 
-    python scripts/paper_claim.py [--seeds 0] [--variants densefusion context_aware ...]
-                                  [--workdir workdir/paper_claim] [--out docs/results.md]
+    python scripts/paper_claim.py [--seeds 0] [--variants densefusion context_aware ...] [--timing]
+                                  [--workdir workdir/paper_claim] [--out workdir/paper_claim/table.md]
 
 Trains every variant with the ``lmo8_synth`` config (synthetic scenes of the 8 real
 LineMOD-Occlusion models, one fixed dataset, the same steps, batch size and seed for
@@ -13,7 +13,9 @@ refinement iterations, and writes the comparison table to ``--out``. Variants:
 - ``context_aware_symadd``: the paper with the symmetry-aware ADD for symmetric objects.
 
 Each variant trains in ``WORKDIR/<variant>_seed<k>``; rerunning resumes or, when a run
-is complete, only rebuilds the table (``--report-only`` never trains).
+is complete, only rebuilds the table (``--report-only`` never trains). ``--timing``
+adds the per-variant step and inference times measured one after the other in one
+process (the runs' own wall times depend on what else shared the machine).
 """
 
 from __future__ import annotations
@@ -88,6 +90,59 @@ def write_table(runs: dict) -> str:
     return "\n".join([*lines, "", *timing, ""])
 
 
+def time_variants(variants, repeats: int = 10) -> dict:
+    """Median ms of one training step (estimator phase, then refiner phase) and of
+    inference per object (2 and 10 refinement iterations), every variant on the
+    same batch of 8 training samples, one after the other in this process: the
+    training runs' wall times are not comparable when other work shared the cores."""
+    import functools
+    import statistics
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from ctxpose_jax import steps, train
+    from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+    from ctxpose_jax.models.estimator import TYPES
+
+    def median_ms(fn):
+        jax.block_until_ready(fn())
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            times.append(1e3 * (time.perf_counter() - start))
+        return statistics.median(times)
+
+    out = {}
+    for name in variants:
+        config = variant_config(name, 0)
+        train_ds, _, _ = train.load_datasets(config._replace(progress=False))
+        _, batch = next(train._batches_of(train_ds, config, config.batch_size, 0))
+        model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode)
+        model = pose_model(model_config)
+        pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+        params = model.init(jax.random.PRNGKey(0), pose_batch)
+        sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.sym_disc_step))
+        types = len(TYPES[config.mode])
+        entry = {}
+        for phase, (est, ref) in {"estimator_step_ms": (True, False), "refiner_step_ms": (False, True)}.items():
+            phases = steps.Phases(jnp.full(types, config.w), jnp.full(types, est), jnp.full(types, ref))
+            step = jax.jit(functools.partial(steps.train_step, model=model, config=model_config,
+                                             symmetric_loss=config.symmetric_loss, train_estimator=est,
+                                             train_refiner=ref))
+            state = steps.init_state(params, config.mode, 0)
+            entry[phase] = median_ms(lambda: step(state, batch, phases, sym)[1].loss)
+        for iterations in (2, 10):
+            fn = jax.jit(model.estimate_pose, static_argnums=2)
+            entry[f"inference_{iterations}it_ms_per_object"] = median_ms(
+                lambda: fn(params, pose_batch, iterations).rotations) / config.batch_size
+        out[name] = entry
+        print(name, {k: round(v, 1) for k, v in entry.items()}, flush=True)
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -97,6 +152,8 @@ def main(argv=None):
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a config field for every variant")
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table from finished runs")
+    parser.add_argument("--timing", action="store_true",
+                        help="also time a training step and inference of every variant in this process")
     args = parser.parse_args(argv)
     from ctxpose_jax import train
 
@@ -119,10 +176,17 @@ def main(argv=None):
     if not runs:
         raise SystemExit(f"no finished runs under {args.workdir}")
     table = write_table(runs)
+    timing = time_variants(list(runs)) if args.timing else {}
+    if timing:
+        table += "\n".join(["", "| variant | training step, estimator (ms, B = 8) | refiner step (ms) | "
+                             "inference per object, 2 it. (ms) | 10 it. (ms) |", "|---|---:|---:|---:|---:|"] + [
+            f"| {v} | {t['estimator_step_ms']:.0f} | {t['refiner_step_ms']:.0f} | "
+            f"{t['inference_2it_ms_per_object']:.1f} | {t['inference_10it_ms_per_object']:.1f} |"
+            for v, t in timing.items()]) + "\n"
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(f"Machine: {_machine()}\n\n{table}")
-    (out.with_suffix(".json")).write_text(json.dumps({"machine": _machine(), "runs": runs}, indent=2))
+    (out.with_suffix(".json")).write_text(json.dumps({"machine": _machine(), "runs": runs, "timing": timing}, indent=2))
     print(table)
 
 
