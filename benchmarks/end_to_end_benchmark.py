@@ -13,8 +13,7 @@ not depend on them.
 
 Batching: the pose networks for ``n`` objects in one call (padded to a power of
 two, as the Predictor does) against ``n`` one-object calls, n = 1, 2, 4, 8, 16;
-batching stops paying at the smallest ``n`` from which the per-object time no
-longer falls by 5 % when ``n`` doubles.
+batching stops paying beyond the ``n`` with the lowest time per object.
 """
 
 from __future__ import annotations
@@ -113,11 +112,11 @@ def main():
                            "sequential_ms": single * k, "sequential_over_batched": single * k / batched}
             print(f"{encoder} batching n={k}: {batched / k:.1f} ms/object batched, {single:.1f} alone "
                   f"({single * k / batched:.2f}x)", flush=True)
-        ks = sorted(batching)
-        stop = next((b for a, b in zip(ks, ks[1:])
-                     if batching[b]["per_object_batched_ms"] > 0.95 * batching[a]["per_object_batched_ms"]), None)
-        results[f"{encoder}_batching"] = {"by_objects": batching, "stops_paying_at": stop}
-        print(f"{encoder}: batching stops paying at n = {stop}", flush=True)
+        best = min(batching, key=lambda k: batching[k]["per_object_batched_ms"])
+        results[f"{encoder}_batching"] = {"by_objects": batching, "fastest_per_object_at": best,
+                                          "best_speedup_over_one_object_calls": batching[best]["sequential_over_batched"]}
+        print(f"{encoder}: fastest per object at n = {best} ({batching[best]['sequential_over_batched']:.2f}x one-object "
+              f"calls); larger batches stop paying", flush=True)
     common.save("end_to_end", {
         "workload": "640x480 frame: segmenter (scale 0.4) + all objects, context-aware, 2 / 10 refinement iterations",
         "settings": SETTINGS, "results": results})
