@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import jax
 import numpy as np
@@ -52,13 +51,7 @@ def synthetic_frame(objects: int = 6, seed: int = 3):
 
 
 def median_ms(fn, repeats):
-    fn()  # compile
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(1e3 * (time.perf_counter() - start))
-    return statistics.median(times)
+    return common.time_call(fn, repeats=repeats, warmup=1)["median_ms"]
 
 
 def main():
@@ -80,9 +73,7 @@ def main():
         params = model.init(jax.random.key(0), dummy)
         metadata = {"object_ids": object_ids, "symmetric_ids": [1, 2, 3], **setting}
         predictor = Predictor(config, params, metadata, (seg_config, seg_params, {"object_ids": object_ids}))
-        segment = lambda: predictor._segment(frame.depth.shape)(seg_params, segmentation.prepare_image(
-            frame.rgb, size)[None]).block_until_ready()
-        seg_ms = median_ms(segment, args.repeats)
+        seg_ms = median_ms(lambda: predictor.segment(frame.rgb), args.repeats)
         for iterations in (2, 10):
             stages = []
             predictor.predict_with_times(frame.rgb, frame.depth, frame.K, masks=masks, iterations=iterations)

@@ -184,34 +184,36 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
     """
     from tqdm import tqdm
 
+    import cv2
+
     from ctxpose_jax import predict as predict_lib
     from ctxpose_jax import visualization
 
     if masks not in ("predicted", "gt"):
         raise ValueError(f"masks must be 'predicted' or 'gt', got {masks!r}")
     iterations = sorted(set(int(i) for i in iterations))
+    shown = min(iterations, key=lambda i: (i != 2, i))  # overlays show 2 iterations when scored
     groups = dataset.frame_groups()
     picked = set(np.linspace(0, len(groups) - 1, overlays).round().astype(int).tolist()) if overlays and groups else set()
-    if groups:  # compile before timing: one untimed call on the first frame
-        frame, instances = dataset.frame_instances(groups[0])
+    extents = {o: visualization.box_extents(v) for o, v in dataset.model_vertices.items()}
+
+    def run(frame, instances):
+        ids = list(dict.fromkeys(i.obj_id for i in instances))
+        given = {i.obj_id: i.mask for i in instances} if masks == "gt" else None
         try:
-            predictor.predict_with_times(frame.rgb, frame.depth, frame.K, list(dict.fromkeys(i.obj_id for i in instances)),
-                                         {i.obj_id: i.mask for i in instances} if masks == "gt" else None, max(iterations))
-        except ValueError:
-            pass  # an unusable frame is reported in the loop
+            return predictor.predict_with_times(frame.rgb, frame.depth, frame.K, ids, given, max(iterations))
+        except ValueError as err:  # an unusable frame: every instance is lost, with the reason
+            return [predict_lib.Detection(o, None, None, None, None, f"frame unusable: {err}") for o in ids], None
+
+    if groups:  # compile before timing: one untimed call on the first frame
+        run(*dataset.frame_instances(groups[0]))
     rows, times, lost_reasons = _Rows(), [], defaultdict(int)
     width = None
     written = []
     for g, group in enumerate(tqdm(groups, desc="evaluating", unit="frame", disable=not progress)):
         frame, instances = dataset.frame_instances(group)
         width = frame.rgb.shape[1]
-        ids = list(dict.fromkeys(i.obj_id for i in instances))
-        given = {i.obj_id: i.mask for i in instances} if masks == "gt" else None
-        try:
-            detections, stage = predictor.predict_with_times(frame.rgb, frame.depth, frame.K, ids, given,
-                                                             max(iterations))
-        except ValueError as err:  # an unusable frame: every instance is lost, with the reason
-            detections, stage = [predict_lib.Detection(o, None, None, None, None, f"frame unusable: {err}") for o in ids], None
+        detections, stage = run(frame, instances)
         if stage is not None:
             times.append(stage)
         by_id, used = {d.obj_id: d for d in detections}, set()
@@ -227,20 +229,10 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
             rows.add(inst.obj_id, inst.R, inst.t, frame.K, reason is not None, Rs, ts)
         if g in picked and overlay_dir is not None:
             overlay_dir.mkdir(parents=True, exist_ok=True)
-            extents = {o: np.stack([v.min(0), v.max(0)]) for o, v in dataset.model_vertices.items()}
-            show = min(iterations, key=lambda i: (i != 2, i))
-            drawings = [visualization.PoseDrawing(i.R, i.t, (60, 255, 60), "", extents[i.obj_id],
-                                                  0.0, 1) for i in instances]
-            for k_, d in enumerate(detections):
-                if d.lost is None:
-                    drawings.append(visualization.PoseDrawing(d.rotations[show], d.translations[show],
-                                                              predict_lib._PALETTE[k_ % len(predict_lib._PALETTE)],
-                                                              str(d.obj_id), extents[d.obj_id],
-                                                              0.3 * dataset.diameters[d.obj_id]))
-            image = visualization.draw_poses(frame.rgb, frame.K, drawings)
+            at_shown = [d if d.lost else d._replace(R=d.rotations[shown], t=d.translations[shown]) for d in detections]
+            image = predict_lib.overlay(frame.rgb, frame.K, at_shown, extents, dataset.diameters,
+                                        [(i.obj_id, i.R, i.t) for i in instances])
             path = overlay_dir / f"{g:05d}_{frame.source.replace('/', '_')}.png"
-            import cv2
-
             cv2.imwrite(str(path), image[..., ::-1])
             written.append(str(path))
     result = _scores(rows.rows, dataset, iterations, k, width or 640)

@@ -34,6 +34,7 @@ import jax
 import numpy as np
 
 from ctxpose_jax import checkpoints, input_pipeline, segmentation
+from ctxpose_jax.datasets.base import largest_region_bbox
 from ctxpose_jax.models import PoseBatch, pose_model
 
 __all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "main"]
@@ -135,6 +136,15 @@ class Predictor:
         segmenter = checkpoints.load_segmenter(segmenter_dir) if segmenter_dir else None
         return cls(config, params, metadata, segmenter, iterations, **kwargs)
 
+    def segment(self, rgb: np.ndarray) -> np.ndarray:
+        """``(H, W)`` int32 labels of an ``(H, W, 3)`` uint8 image (0: background,
+        ``k + 1``: the object of index ``k``)."""
+        if self.segmenter is None:
+            raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter)")
+        seg_config, seg_params = self.segmenter
+        size = segmentation.network_size(*rgb.shape[:2], seg_config.scale)
+        return np.asarray(self._segment(rgb.shape[:2])(seg_params, segmentation.prepare_image(rgb, size)[None]))[0]
+
     # -- input checks ------------------------------------------------------------------------
     def _check(self, rgb, depth, K, object_ids, masks):
         rgb, depth, K = np.asarray(rgb), np.asarray(depth), np.asarray(K, np.float64)
@@ -160,10 +170,11 @@ class Predictor:
                     raise ValueError(f"masks: unknown object id {o}; the model knows {self.object_ids}")
                 if np.shape(m) != depth.shape:
                     raise ValueError(f"masks[{o}] must be {depth.shape} like depth, got {np.shape(m)}")
+            masks = {int(o): np.asarray(m, bool) for o, m in masks.items()}
         elif self.segmenter is None:
             raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter): "
                              "pass masks")
-        return rgb, finite_depth, K
+        return rgb, finite_depth, K, masks
 
     # -- the pipeline ------------------------------------------------------------------------
     def _regions(self, rgb, object_ids, masks):
@@ -171,18 +182,11 @@ class Predictor:
         wanted = [int(o) for o in object_ids] if object_ids is not None else None
         out = {}
         if masks is not None:
-            for o in wanted if wanted is not None else sorted(int(k) for k in masks):
-                m = masks.get(o, masks.get(str(o))) if isinstance(masks, dict) else None
-                if m is None:
-                    out[o] = "no mask given"
-                    continue
-                m = np.asarray(m, bool)
-                out[o] = (m, segmentation.largest_region_bbox(m)) if m.any() else "empty mask"
+            for o in wanted if wanted is not None else sorted(masks):
+                m = masks.get(o)
+                out[o] = "no mask given" if m is None else (m, largest_region_bbox(m)) if m.any() else "empty mask"
             return out
-        seg_config, seg_params = self.segmenter
-        size = segmentation.network_size(*rgb.shape[:2], seg_config.scale)
-        labels = np.asarray(self._segment(rgb.shape[:2])(seg_params, segmentation.prepare_image(rgb, size)[None]))[0]
-        regions = segmentation.masks_from_labels(labels, len(self.object_ids), self.min_pixels)
+        regions = segmentation.masks_from_labels(self.segment(rgb), len(self.object_ids), self.min_pixels)
         found = {self.object_ids[k]: (r.mask, r.bbox) for k, r in regions.items()}
         for o in wanted if wanted is not None else sorted(found):
             out[o] = found.get(o, "not found by the segmenter")
@@ -209,7 +213,7 @@ class Predictor:
     def predict_with_times(self, rgb, depth, K, object_ids=None, masks=None, iterations=None):
         """:meth:`predict` and the frame's :class:`StageTimes`."""
         iterations = self.iterations if iterations is None else int(iterations)
-        rgb, depth, K = self._check(rgb, depth, K, object_ids, masks)
+        rgb, depth, K, masks = self._check(rgb, depth, K, object_ids, masks)
         start = time.perf_counter()
         regions = self._regions(rgb, object_ids, masks)
         seg_time = time.perf_counter() - start if masks is None else 0.0
@@ -232,13 +236,13 @@ class Predictor:
                 continue
             samples.append(sample)
             order.append((o, bbox))
-        prep_time = time.perf_counter() - start
         est_time = ref_time = 0.0
         if samples:
             padded = samples + [input_pipeline.Lost(0, "padding")] * (_bucket(len(samples)) - len(samples))
             batch = input_pipeline.stack_samples(padded, self.pipeline)
             pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
-            prep_time = time.perf_counter() - start
+        prep_time = time.perf_counter() - start
+        if samples:
             start = time.perf_counter()
             initial = jax.block_until_ready(self._initial(self.params, pose_batch))
             est_time = time.perf_counter() - start
@@ -275,21 +279,20 @@ def read_camera(path) -> tuple[np.ndarray, float]:
     return K.reshape(3, 3), float(data.get("depth_scale", 1.0))
 
 
-_PALETTE = [(255, 160, 0), (0, 200, 255), (255, 60, 200), (120, 255, 60), (255, 255, 0), (160, 100, 255),
-            (0, 255, 160), (255, 100, 100)]
-
-
-def overlay(rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict) -> np.ndarray:
-    """The frame with each estimated pose's box and axes, and lost objects listed."""
+def overlay(rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict,
+            ground_truth: Sequence[tuple] = ()) -> np.ndarray:
+    """The frame with each estimated pose's box and axes, ``ground_truth``
+    ``(obj_id, R, t)`` boxes in thin green, and lost objects listed."""
     import cv2
 
     from ctxpose_jax import visualization
 
-    drawings = []
+    drawings = [visualization.PoseDrawing(R, t, (60, 255, 60), "", extents.get(o), 0.0, 1) for o, R, t in ground_truth]
     for k, d in enumerate(detections):
         if d.lost is None:
-            drawings.append(visualization.PoseDrawing(d.R, d.t, _PALETTE[k % len(_PALETTE)], f"{d.obj_id}",
-                                                      extents.get(d.obj_id), 0.5 * diameters.get(d.obj_id, 0.1)))
+            drawings.append(visualization.PoseDrawing(
+                d.R, d.t, visualization.PALETTE[k % len(visualization.PALETTE)], f"{d.obj_id}",
+                extents.get(d.obj_id), 0.5 * diameters.get(d.obj_id, 0.1)))
     image = visualization.draw_poses(rgb, K, drawings)
     lost = [f"{d.obj_id}: {d.lost}" for d in detections if d.lost is not None]
     for k, line in enumerate(lost):
@@ -299,10 +302,10 @@ def overlay(rgb, K, detections: Sequence[Detection], extents: dict, diameters: d
 
 
 def _model_extents(models_dir) -> dict:
+    from ctxpose_jax import visualization
     from ctxpose_jax.datasets import bop
 
-    return {o: np.stack([v.min(0), v.max(0)]) for o in bop.load_models_info(models_dir)
-            for v in [bop.load_model_points(models_dir, o)]}
+    return {o: visualization.box_extents(bop.load_model_points(models_dir, o)) for o in bop.load_models_info(models_dir)}
 
 
 def main(argv=None):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ctxpose_jax.datasets.base import largest_region_bbox
+from ctxpose_jax.models.segmenter import Segmenter
 
 __all__ = ["SegmenterConfig", "ObjectRegion", "network_size", "prepare_image", "label_image", "resize_labels", "segmentation_loss", "segment",
            "masks_from_labels", "confusion_matrix", "intersection_over_union"]
@@ -82,8 +83,6 @@ class ObjectRegion(NamedTuple):
 def segment(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
     """``(B, H, W)`` int32 labels at ``out_size``: the segmenter's logits on the
     network-size ``images``, resized bilinearly to ``out_size``, then argmax."""
-    from ctxpose_jax.models.segmenter import Segmenter
-
     logits = Segmenter(config.num_objects + 1, tuple(config.widths)).apply(params, images)
     logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
     return jnp.argmax(logits, axis=-1).astype(jnp.int32)

@@ -42,7 +42,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, input_pipeline, steps
+from ctxpose_jax import checkpoints, input_pipeline, steps, visualization
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.datasets import bop, linemod
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
@@ -389,7 +389,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     checkpoints.save_model(staging, model_config, jax.device_get(final_params), {
         "object_ids": train_ds.object_ids, "symmetric_ids": sorted(train_ds.symmetric_ids),
         "diameters": {str(k): v for k, v in train_ds.diameters.items()}, "crop_size": config.crop_size,
-        "extents": {str(k): np.stack([v.min(0), v.max(0)]).tolist() for k, v in train_ds.model_vertices.items()},
+        "extents": {str(k): visualization.box_extents(v).tolist() for k, v in train_ds.model_vertices.items()},
         "num_points": config.num_points, "image_normalisation":
             "reference" if config.reference_normalisation else "imagenet"})
     shutil.rmtree(model_dir, ignore_errors=True)

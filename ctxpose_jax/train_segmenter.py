@@ -33,10 +33,12 @@ from tqdm import tqdm
 from ctxpose_jax import checkpoints, segmentation
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.input_pipeline import _colour_jitter
+from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
 from ctxpose_jax.models.segmenter import Segmenter
 
 __all__ = ["train_and_evaluate_segmenter", "evaluate_segmenter"]
+
+_JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentation
 
 
 def _datasets(config: TrainConfig):
@@ -62,7 +64,7 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     images, labels = [], []
     for g in rng.choice(len(groups), config.segmenter_batch_size, replace=len(groups) < config.segmenter_batch_size):
         frame, full = _labelled(dataset, groups[g])
-        rgb = _colour_jitter(frame.rgb, rng, (0.2, 0.2, 0.2, 0.05)) if config.augment else frame.rgb
+        rgb = _colour_jitter(frame.rgb, rng, _JITTER) if config.augment else frame.rgb
         images.append(segmentation.prepare_image(rgb, size))
         labels.append(segmentation.resize_labels(full, size))
     return np.stack(images), np.stack(labels)

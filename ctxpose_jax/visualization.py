@@ -11,8 +11,10 @@ from typing import NamedTuple, Optional, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["PoseDrawing", "box_corners", "draw_poses", "mask_tint"]
+__all__ = ["PALETTE", "PoseDrawing", "box_extents", "box_corners", "draw_poses", "mask_tint"]
 
+PALETTE = [(255, 160, 0), (0, 200, 255), (255, 60, 200), (120, 255, 60), (255, 255, 0), (160, 100, 255),
+           (0, 255, 160), (255, 100, 100)]  #: RGB colours of successive estimates
 _EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -24,6 +26,12 @@ class PoseDrawing(NamedTuple):
     extents: Optional[np.ndarray] = None  #: (2, 3) model-frame box min and max corners, metres
     axis_length: float = 0.05  #: metres
     thickness: int = 2
+
+
+def box_extents(points: np.ndarray) -> np.ndarray:
+    """``(2, 3)`` model-frame box ``[min, max]`` of ``(N, 3)`` points."""
+    points = np.asarray(points)
+    return np.stack([points.min(0), points.max(0)])
 
 
 def box_corners(extents: np.ndarray) -> np.ndarray:

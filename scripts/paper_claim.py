@@ -23,13 +23,15 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import platform
 import sys
 
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import common  # noqa: E402  (benchmarks/common.py: machine description, timing)
 
 import train as train_script  # noqa: E402
 from ctxpose_jax import config as config_lib  # noqa: E402
@@ -49,19 +51,8 @@ def variant_config(name: str, seed: int, overrides=()):
 
 
 def _machine() -> str:
-    import jax
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
-
-    return f"{cpu}, {os.cpu_count()} cores, {jax.devices()[0].platform}, jax {jax.__version__}, Python {platform.python_version()}"
+    m = common.machine()
+    return f"{m['cpu']}, {m['cores_available']} cores, {m['devices']}, jax {m['jax']}, Python {m['python']}"
 
 
 def write_table(runs: dict) -> str:
@@ -96,8 +87,6 @@ def time_variants(variants, repeats: int = 10) -> dict:
     same batch of 8 training samples, one after the other in this process: the
     training runs' wall times are not comparable when other work shared the cores."""
     import functools
-    import statistics
-    import time
 
     import jax
     import jax.numpy as jnp
@@ -107,13 +96,7 @@ def time_variants(variants, repeats: int = 10) -> dict:
     from ctxpose_jax.models.estimator import TYPES
 
     def median_ms(fn):
-        jax.block_until_ready(fn())
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            jax.block_until_ready(fn())
-            times.append(1e3 * (time.perf_counter() - start))
-        return statistics.median(times)
+        return common.time_call(fn, repeats=repeats, warmup=1)["median_ms"]
 
     out = {}
     for name in variants:

@@ -97,6 +97,8 @@ def test_predict_with_the_segmenter(predictor, test_frame):
         if d.lost is not None:
             assert d.lost in ("not found by the segmenter", "empty mask") or d.lost.startswith("too few points")
     assert times.segmentation > 0 and times.total >= times.segmentation
+    labels = predictor.segment(frame.rgb)
+    assert labels.shape == frame.depth.shape and 0 <= labels.min() and labels.max() <= len(predictor.object_ids)
 
 
 def test_objects_that_cannot_be_estimated_are_lost_with_a_reason(predictor, test_frame):
@@ -140,7 +142,8 @@ def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
     cv2.imwrite(str(tmp_path / "depth.png"), np.round(frame.depth * 10000).astype(np.uint16))  # 0.1 mm units
     (tmp_path / "cam.json").write_text(json.dumps({"cam_K": np.asarray(frame.K).ravel().tolist(), "depth_scale": 0.1}))
     K, scale = read_camera(tmp_path / "cam.json")
-    np.testing.assert_allclose(K, frame.K) and scale == 0.1
+    np.testing.assert_allclose(K, frame.K)
+    assert scale == 0.1
     run = subprocess.run([sys.executable, "-m", "ctxpose_jax.predict", "--checkpoint", str(workdir), "--rgb",
                           str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
                           str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"), "--objects",
