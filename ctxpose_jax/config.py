@@ -31,9 +31,14 @@ class TrainConfig(NamedTuple):
     num_points: int = 500  # observed points per sample
     num_model_points: int = 500  # model points per sample
     reference_normalisation: bool = False  # the reference's image normalisation (for imported weights)
+    centre_points: bool = False  # the geometry branch sees the cloud minus its centroid (the reference: raw cloud)
+    dense_coordinates: bool = False  # per-point model coordinates as an extra head branch and loss; non-symmetric poses from their rigid fit
+    compute_dtype: str = "float32"  # "bfloat16": fusion, heads and refiners in mixed precision; "auto": bfloat16 where the CPU has BF16 units
+    coordinate_weight: float = 1.0  # weight of the dense coordinate loss next to the confidence-weighted objective
     # --- optimisation ---
     steps: int = 2000  # training steps (estimator and refiner phases together)
-    batch_size: int = 8  # samples per step (mixed object types)
+    batch_size: int = 8  # samples per step
+    batches_by_type: bool = False  # each batch only symmetric or only non-symmetric objects (faster: one head per batch)
     learning_rate: float = 1e-4  # Adam's step size (the reference: 1e-4 with 8 summed gradients; see steps.py)
     lr_schedule: str = "constant"  # "constant" or "cosine" (decays to 0 over the steps left in each phase)
     lr_decay_rate: float = 0.3  # factor on the learning rate once the decay margin is reached

@@ -29,6 +29,7 @@ __all__ = [
     "compose_poses",
     "invert_pose",
     "transform_points",
+    "fit_rigid_transform",
     "backproject",
     "depth_to_points",
     "project_points",
@@ -164,6 +165,48 @@ def transform_points(R: jax.Array, t: jax.Array, points: jax.Array) -> jax.Array
     _check_last_dim("t", t, 3)
     _check_last_dim("points", points, 3)
     return points @ jnp.swapaxes(R, -1, -2) + t[..., None, :]
+
+
+def fit_rigid_transform(source: jax.Array, target: jax.Array, weights: jax.Array | None = None):
+    """The rigid pose that best maps ``source`` onto ``target`` (weighted Kabsch).
+
+    Minimises ``sum_i w_i || R source_i + t - target_i ||^2`` in closed form (the
+    SVD of the weighted cross-covariance, with the reflection removed). With
+    ``source`` in model coordinates and ``target`` the observed cloud in camera
+    coordinates, ``(R, t)`` maps model to camera (``x_cam = R x_model + t``).
+
+    Args:
+      source, target: ``(..., N, 3)`` corresponding points.
+      weights: ``(..., N)`` non-negative weights (all ones if None); their scale
+        does not matter. All-zero weights give equal weights.
+
+    Returns:
+      ``(R (..., 3, 3), t (..., 3))``.
+
+    Differentiable, except where the cross-covariance has repeated singular values
+    (e.g. fewer than three non-collinear points), where the SVD's gradient is not
+    finite: callers that train through it should guard against that case.
+    """
+    _check_last_dim("source", source, 3)
+    _check_last_dim("target", target, 3)
+    if source.shape[-2] != target.shape[-2]:
+        raise ValueError(f"source and target must have the same number of points, got {source.shape} and {target.shape}")
+    if weights is None:
+        weights = jnp.ones(jnp.broadcast_shapes(source.shape[:-1], target.shape[:-1]), source.dtype)
+    if weights.shape[-1] != source.shape[-2]:
+        raise ValueError(f"weights must be (..., {source.shape[-2]}), got {weights.shape}")
+    total = jnp.sum(weights, axis=-1, keepdims=True)
+    w = jnp.where(total > 0, weights / jnp.where(total > 0, total, 1.0), 1.0 / weights.shape[-1])
+    mu_s = jnp.einsum("...n,...nk->...k", w, source)
+    mu_t = jnp.einsum("...n,...nk->...k", w, target)
+    H = jnp.einsum("...n,...ni,...nj->...ij", w, source - mu_s[..., None, :], target - mu_t[..., None, :])
+    U, _, Vt = jnp.linalg.svd(H)
+    V, Ut = jnp.swapaxes(Vt, -1, -2), jnp.swapaxes(U, -1, -2)
+    d = jnp.sign(jnp.linalg.det(V @ Ut))
+    d = jnp.where(d == 0, 1.0, d)
+    flip = jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d], -1)
+    R = (V * flip[..., None, :]) @ Ut
+    return R, mu_t - jnp.einsum("...ij,...j->...i", R, mu_s)
 
 
 def _intrinsics(K: jax.Array):

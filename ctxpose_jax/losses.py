@@ -33,6 +33,8 @@ __all__ = [
     "symmetric_targets",
     "symmetry_aware_add_distance",
     "confidence_weighted_objective",
+    "model_coordinates",
+    "coordinate_loss",
     "to_pose_frame",
     "EstimatorLoss",
     "estimator_loss",
@@ -161,6 +163,48 @@ def confidence_weighted_objective(distances, confidence, w) -> jax.Array:
     """
     c = jnp.clip(confidence, _CONFIDENCE_FLOOR, 1.0)
     return jnp.mean(distances * confidence - w * jnp.log(c), axis=-1)
+
+
+def model_coordinates(R_gt, t_gt, points, sym_R=None, sym_t=None) -> jax.Array:
+    """The model-frame coordinates of observed points under the ground truth,
+    ``R_gt^T (p - t_gt)``, and under every equivalent pose of a symmetric object.
+
+    Args:
+      R_gt, t_gt: ``(..., 3, 3)``, ``(..., 3)`` ground-truth poses.
+      points: ``(..., N, 3)`` observed cloud (camera frame).
+      sym_R, sym_t: optional ``(..., S, 3, 3)``, ``(..., S, 3)`` symmetry
+        transformations (identity first). The pose ``(R S_R, R S_t + t)`` is
+        equivalent to ``(R, t)``, under it a point's coordinates are
+        ``S_R^T (x - S_t)``.
+
+    Returns:
+      ``(..., N, 3)``, or ``(..., S, N, 3)`` with symmetries.
+    """
+    x = (points - t_gt[..., None, :]) @ R_gt
+    if sym_R is None:
+        return x
+    return (x[..., None, :, :] - sym_t[..., :, None, :]) @ sym_R
+
+
+def coordinate_loss(pred_x, points, R_gt, t_gt, sym_R=None, sym_t=None) -> jax.Array:
+    """Dense coordinate loss: mean distance between each point's predicted and true
+    model-frame coordinates (metres), the minimum over the object's symmetries
+    when they are given (:func:`model_coordinates`).
+
+    Args:
+      pred_x: ``(..., N, 3)`` predicted coordinates; the other arguments as
+        :func:`model_coordinates`.
+
+    Returns:
+      ``(...)`` losses.
+    """
+    if pred_x.shape[-2:] != points.shape[-2:]:
+        raise ValueError(f"pred_x {pred_x.shape} and points {points.shape} must both be (..., N, 3)")
+    target = model_coordinates(R_gt, t_gt, points, sym_R, sym_t)
+    if sym_R is None:
+        return jnp.mean(geometry.safe_norm(pred_x - target), axis=-1)
+    per_symmetry = jnp.mean(geometry.safe_norm(pred_x[..., None, :, :] - target), axis=-1)
+    return jnp.min(per_symmetry, axis=-1)
 
 
 def to_pose_frame(R, t, points) -> jax.Array:

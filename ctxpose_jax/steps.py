@@ -34,6 +34,7 @@ from ctxpose_jax import losses, metrics
 from ctxpose_jax.input_pipeline import Batch
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel
 from ctxpose_jax.models.estimator import TYPES
+from ctxpose_jax.models.pose_model import coordinate_pose
 
 __all__ = ["TrainState", "Phases", "StepMetrics", "param_groups", "make_optimiser", "init_state", "type_index",
            "train_step", "eval_step", "set_learning_rates"]
@@ -122,7 +123,8 @@ def _per_sample(fn, *args):
 
 
 def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phases: Phases, rng, sym_arrays,
-               symmetric_loss: str, train_estimator: bool, train_refiner: bool, refine_iterations: int):
+               symmetric_loss: str, train_estimator: bool, train_refiner: bool, refine_iterations: int,
+               coordinate_weight: float):
     kind = type_index(batch.symmetric, config.mode)
     out = model.estimate(params, _pose_batch(batch), train=train_estimator, rng=rng if train_estimator else None)
     targets = _sym_targets(batch, *sym_arrays) if symmetric_loss == "symmetry_aware" else None
@@ -138,9 +140,19 @@ def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phas
     count = jnp.maximum(valid.sum(), 1.0)
     est_weight = valid * phases.estimator[kind] if train_estimator else jnp.zeros_like(valid)
     total = jnp.sum(est_weight * est.loss) / count
+    est_distance, points, target = est.distance, est.new_points, est.new_target
+    if config.dense_coordinates:
+        sym_R, sym_t = sym_arrays[0][batch.obj], sym_arrays[1][batch.obj]
+        coord = jax.vmap(losses.coordinate_loss)(out.coordinates, batch.points, batch.R_gt, batch.t_gt, sym_R, sym_t)
+        total = total + coordinate_weight * jnp.sum(est_weight * coord) / count
+        # Non-symmetric objects' pose is the fit of the coordinates (as at inference).
+        R_fit, t_fit = coordinate_pose(out.coordinates, batch.points, out.pred_c)
+        fit = ~batch.symmetric
+        est_distance = jnp.where(fit, losses.add_distance(R_fit, t_fit, batch.model_points, batch.target), est_distance)
+        points = jnp.where(fit[:, None, None], losses.to_pose_frame(R_fit, t_fit, batch.points), points)
+        target = jnp.where(fit[:, None, None], losses.to_pose_frame(R_fit, t_fit, batch.target), target)
     refined = jnp.zeros_like(valid)
     if train_refiner:
-        points, target = est.new_points, est.new_target
         colour = jax.lax.stop_gradient(out.colour)
         ref_weight = valid * phases.refiner[kind]
         for _ in range(refine_iterations):
@@ -150,13 +162,13 @@ def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phas
             total = total + jnp.sum(ref_weight * ref.distance) / count
             refined = ref.distance
             points, target = ref.new_points, ref.new_target
-    aux = (est.distance, refined, valid)
+    aux = (est_distance, refined, valid)
     return total, aux
 
 
 def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, model: PoseModel,
                config: ModelConfig, symmetric_loss: str = "nearest", train_estimator: bool = True,
-               train_refiner: bool = False, refine_iterations: int = 2):
+               train_refiner: bool = False, refine_iterations: int = 2, coordinate_weight: float = 1.0):
     """One update on a batch. Bind the keyword arguments with ``functools.partial``
     and jit with ``donate_argnums=0``; ``train_estimator`` and ``train_refiner``
     are static (at most three compiled variants).
@@ -166,7 +178,9 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
       batch: a :class:`~ctxpose_jax.input_pipeline.Batch`.
       phases: per-type phase switches and ``w``.
       sym_arrays: ``(sym_R (O, S, 3, 3), sym_t (O, S, 3))`` per object index
-        (used by the symmetry-aware loss).
+        (used by the symmetry-aware loss and the dense coordinate loss).
+      coordinate_weight: weight of the dense coordinate loss (models with
+        ``dense_coordinates``), relative to the confidence-weighted objective.
 
     Returns:
       ``(new_state, StepMetrics)``.
@@ -175,7 +189,7 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
     grad_fn = jax.value_and_grad(_objective, has_aux=True)
     (loss, (est_dist, ref_dist, valid)), grads = grad_fn(
         state.params, model, config, batch, phases, step_rng, sym_arrays, symmetric_loss, train_estimator,
-        train_refiner, refine_iterations)
+        train_refiner, refine_iterations, coordinate_weight)
     finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
     types = TYPES[config.mode]
     active = {"trunk": jnp.any(phases.estimator) & train_estimator}
@@ -207,7 +221,8 @@ def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int):
     Returns a dict of ``(iterations + 1, B)`` arrays: ``add`` (ADD), ``adds``
     (ADD-S, BOP direction) and ``train_distance`` (the reference's validation
     distance: ADD, or for symmetric objects the nearest-point distance), all on the
-    batch's model points; and ``R``, ``t`` of the poses.
+    batch's model points; ``rotation_error`` (degrees) and ``translation_error``
+    (metres) against the ground truth; and ``R``, ``t`` of the poses.
     """
     poses = model.estimate_pose(params, _pose_batch(batch), iterations)
     R, t = poses.rotations, poses.translations
@@ -218,7 +233,8 @@ def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int):
         adds = jax.vmap(metrics.adds)(R_i, t_i, batch.R_gt, batch.t_gt, mp)
         nearest = jax.vmap(losses.nearest_point_distance)(R_i, t_i, mp, batch.target)
         train = jnp.where(batch.symmetric, nearest, losses.add_distance(R_i, t_i, mp, batch.target))
-        return add, adds, train
+        return add, adds, train, metrics.rotation_error(R_i, batch.R_gt), metrics.translation_error(t_i, batch.t_gt)
 
-    add, adds, train = jax.lax.map(lambda p: errors(*p), (R, t))
-    return {"add": add, "adds": adds, "train_distance": train, "R": R, "t": t}
+    add, adds, train, re, te = jax.lax.map(lambda p: errors(*p), (R, t))
+    return {"add": add, "adds": adds, "train_distance": train, "rotation_error": re, "translation_error": te,
+            "R": R, "t": t}

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from ctxpose_jax import checkpoints, input_pipeline, steps, visualization
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.datasets import bop, linemod
-from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+from ctxpose_jax.models import ModelConfig, PoseBatch, layers, pose_model
 from ctxpose_jax.models.estimator import TYPES
 
 __all__ = ["train_and_evaluate", "load_datasets", "evaluate_split"]
@@ -106,12 +106,12 @@ def _jitted_eval(model, iterations: int):
 def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int, batch_size: int = 8) -> dict:
     """Errors of every instance after 0..``iterations`` refinement steps.
 
-    Returns per instance arrays: ``obj_id``, ``lost``, ``add``/``adds``/``train_distance``
-    of shape ``(iterations + 1, n)``, and ``seconds_per_instance`` of the jitted call
+    Returns per instance arrays: ``obj_id``, ``lost``, ``add``/``adds``/``train_distance``/
+    ``rotation_error`` (degrees)/``translation_error`` (metres) of shape ``(iterations + 1, n)``, and ``seconds_per_instance`` of the jitted call
     (batches after the first, which compiles; NaN with a single batch).
     """
     fn = _jitted_eval(model, iterations)
-    out = {"add": [], "adds": [], "train_distance": []}
+    out = {"add": [], "adds": [], "train_distance": [], "rotation_error": [], "translation_error": []}
     obj_ids, lost, seconds, timed = [], [], 0.0, 0
     for b, (idx, batch) in enumerate(_batches_of(dataset, config, batch_size, seed=config.seed + 7)):
         start = time.perf_counter()
@@ -246,9 +246,23 @@ def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[st
         rows.append(f"| {o} | {'yes' if sym else 'no'} | {int(sel.sum())} | {int(test['lost'][sel].sum())} | "
                     + " | ".join(f"{100 * acc[i]:.1f}" for i in config.test_iterations) + " |")
     mean = {i: float(np.mean(v)) if v else 0.0 for i, v in means.items()}
+    by_type = {}
+    for name, want in (("symmetric", True), ("nonsymmetric", False)):
+        accs = [r["accuracy"] for r in results["objects"].values() if r["symmetric"] == want]
+        by_type[name] = {str(i): float(np.mean([a[str(i)] for a in accs])) if accs else float("nan")
+                         for i in config.test_iterations}
+        rows.append(f"| mean, {name.replace('nons', 'non-s')} | | | | "
+                    + " | ".join(f"{100 * by_type[name][str(i)]:.1f}" for i in config.test_iterations) + " |")
     rows.append("| mean | | | | " + " | ".join(f"{100 * mean[i]:.1f}" for i in config.test_iterations) + " |")
     final = max(config.test_iterations, key=lambda i: (i == config.refine_iterations, i))
+    found = ~test["lost"]
+    nonsym = found & ~np.isin(test["obj_id"], sorted(dataset.symmetric_ids))
+    median = lambda x: float(np.median(x)) if x.size else float("nan")
+    errors = {"median_rotation_error_deg_nonsymmetric": median(test["rotation_error"][final][nonsym]),
+              "median_translation_error_m": median(test["translation_error"][final][found])}
     results["mean"] = {str(i): mean[i] for i in config.test_iterations}
+    results["mean_by_type"] = by_type
+    results.update(errors)
     results.update(seconds)
     text = "\n".join([
         "# ctxpose-jax training report", "",
@@ -257,6 +271,9 @@ def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[st
         *rows, "",
         f"mean {100 * mean[final]:.1f} % (ADD(-S) < 0.1 d after {final} refinement iterations, "
         f"mean over objects, held-out split '{config.test_split}')", "",
+        f"Median errors after {final} iterations (found instances): rotation "
+        f"{errors['median_rotation_error_deg_nonsymmetric']:.1f} degrees (non-symmetric objects), translation "
+        f"{100 * errors['median_translation_error_m']:.2f} cm.", "",
         f"Training {seconds['train_seconds'] / 60:.1f} min, evaluation {seconds['eval_seconds'] / 60:.1f} min; "
         f"inference {1000 * seconds['inference_seconds_per_instance']:.1f} ms per object "
         f"(batches of {config.batch_size}, {max(config.test_iterations)} iterations).", ""])
@@ -274,7 +291,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         print(train_ds.describe())
     if train_ds.object_ids != test_ds.object_ids:
         raise ValueError(f"train objects {train_ds.object_ids} and test objects {test_ds.object_ids} differ")
-    model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode)
+    model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode, config.centre_points,
+                               config.dense_coordinates, layers.resolve_compute_dtype(config.compute_dtype))
     model = pose_model(model_config)
     pipe = _pipeline(config, augment=True)
     example = next(_batches_of(train_ds, config, config.batch_size, 0))[1]
@@ -306,7 +324,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         if key not in compiled:
             compiled[key] = jax.jit(functools.partial(
                 steps.train_step, model=model, config=model_config, symmetric_loss=config.symmetric_loss,
-                train_estimator=estimator_on, train_refiner=refiner_on, refine_iterations=config.refine_iterations),
+                train_estimator=estimator_on, train_refiner=refiner_on, refine_iterations=config.refine_iterations,
+                coordinate_weight=config.coordinate_weight),
                 donate_argnums=0)
         return compiled[key]
 
@@ -317,7 +336,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         manager.wait_until_finished()
 
     loader = train_ds.loader(pipe, config.batch_size, seed=config.seed, position=meta["loader_position"],
-                             workers=config.loader_workers)
+                             workers=config.loader_workers, by_type=config.batches_by_type)
     metrics_file = (workdir / "metrics.jsonl").open("a")
     start_step = int(state.step)
     bar = tqdm(total=config.steps, initial=start_step, desc="training", unit="step", disable=not config.progress)
@@ -327,6 +346,10 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     while step < config.steps:
         if config.max_train_minutes and (meta["train_seconds"] + time.perf_counter() - started) > 60 * config.max_train_minutes:
             print(f"stopping at step {step}: max_train_minutes {config.max_train_minutes} reached")
+            if step > start_step and latest.latest_step() != step:  # a rerun with a larger limit continues here
+                meta["train_seconds"] += time.perf_counter() - started
+                started = time.perf_counter()
+                save(latest, step)
             break
         phases = curriculum.phases()
         batch = jax.device_put(next(batches), NamedSharding(mesh, P("data")))

@@ -124,3 +124,42 @@ def test_nearest_neighbors_broadcast_and_gradient():
     g = jax.grad(lambda q: geometry.nearest_neighbor_distances(q, ref).sum())(ref[:5])
     assert np.all(np.isfinite(g))
     np.testing.assert_allclose(geometry.nearest_neighbor_distances(ref[:5], ref), 0.0, atol=1e-6)
+
+
+def test_fit_rigid_transform_recovers_poses_batched_and_jitted():
+    rng = np.random.default_rng(3)
+    R = geometry.quaternion_to_matrix(random_quaternions(6, seed=3)).reshape(2, 3, 3, 3)
+    t = rng.standard_normal((2, 3, 3)).astype(np.float32)
+    source = (rng.standard_normal((2, 3, 50, 3)) * 0.05).astype(np.float32)
+    target = geometry.transform_points(R, t, source)
+    R_fit, t_fit = jax.jit(geometry.fit_rigid_transform)(source, target)
+    np.testing.assert_allclose(R_fit, R, atol=1e-4)
+    np.testing.assert_allclose(t_fit, t, atol=1e-4)
+    np.testing.assert_allclose(jnp.linalg.det(R_fit), 1.0, atol=1e-5)
+
+
+def test_fit_rigid_transform_weights_ignore_outliers_and_never_reflect():
+    rng = np.random.default_rng(4)
+    source = (rng.standard_normal((40, 3)) * 0.05).astype(np.float32)
+    R = geometry.axis_angle_to_matrix(jnp.array([0.0, 0.6, 0.8]), 1.0)
+    target = np.array(geometry.transform_points(R, jnp.array([0.1, 0.0, 0.9]), source))
+    target[:10] += rng.standard_normal((10, 3)).astype(np.float32)  # gross outliers
+    weights = np.r_[np.zeros(10), np.ones(30)].astype(np.float32)
+    R_fit, t_fit = geometry.fit_rigid_transform(source, target, weights)
+    np.testing.assert_allclose(R_fit, R, atol=1e-4)
+    np.testing.assert_allclose(t_fit, [0.1, 0.0, 0.9], atol=1e-4)
+    # A mirrored target is matched by the best proper rotation, not by a reflection.
+    R_m, _ = geometry.fit_rigid_transform(source, source * np.array([-1.0, 1.0, 1.0], np.float32))
+    np.testing.assert_allclose(jnp.linalg.det(R_m), 1.0, atol=1e-5)
+    # All-zero weights fall back to equal weights.
+    R0, t0 = geometry.fit_rigid_transform(source, target, np.zeros(40, np.float32))
+    assert np.all(np.isfinite(R0)) and np.all(np.isfinite(t0))
+
+
+def test_fit_rigid_transform_rejects_wrong_shapes():
+    with pytest.raises(ValueError, match="same number of points"):
+        geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((6, 3)))
+    with pytest.raises(ValueError, match="weights"):
+        geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((5, 3)), jnp.ones(4))
+    with pytest.raises(ValueError):
+        geometry.fit_rigid_transform(jnp.zeros((5, 2)), jnp.zeros((5, 2)))

@@ -184,6 +184,40 @@ def test_loader_is_deterministic_resumable_and_counts_lost(synthetic_dataset):
         ip.Loader(lambda i, rng: None, 0, 2, cfg)
 
 
+def test_grouped_loader_gives_one_type_per_batch_and_resumes():
+    # A stand-in dataset: instance i is of group i % 3 == 0, "lost" when i % 7 == 6.
+    cfg = ip.PipelineConfig(num_points=4, num_model_points=4, crop_size=8)
+    groups = (np.arange(23) % 3 == 0).astype(np.int32)
+
+    def load(i, rng):
+        if i % 7 == 6:
+            return ip.Lost(i % 5, "too few points")
+        return ip.Sample(np.zeros((8, 8, 3), np.float32), np.full((4, 3), i, np.float32), np.zeros(4, np.int32),
+                         np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32), np.eye(3, dtype=np.float32),
+                         np.zeros(3, np.float32), i % 5, bool(groups[i]))
+
+    loader = ip.Loader(load, 23, 4, cfg, seed=1, workers=2, groups=groups)
+    batches = [b for _, b in zip(range(12), loader)]
+    seen = set()
+    for b in batches:
+        ids = b.points[b.valid, 0, 0].astype(int)
+        assert len(set(groups[ids])) <= 1  # one group per batch
+        assert len(set(b.symmetric)) == 1  # invalid rows take the batch's type
+        seen.update(ids.tolist())
+    assert loader.lost["too few points"] > 0 and not all(b.valid.all() for b in batches)
+    # One epoch (ceil(8/4) + ceil(15/4) = 6 batches) visits every usable instance.
+    first_epoch = set()
+    for b in batches[:6]:
+        first_epoch.update(b.points[b.valid, 0, 0].astype(int).tolist())
+    assert first_epoch == {i for i in range(23) if i % 7 != 6}
+    resumed = ip.Loader(load, 23, 4, cfg, seed=1, position=4 * 5, workers=1, groups=groups)
+    np.testing.assert_array_equal(next(iter(resumed)).points, batches[5].points)
+    with pytest.raises(ValueError, match="one entry per instance"):
+        ip.Loader(load, 23, 4, cfg, groups=groups[:5])
+    with pytest.raises(ValueError, match="multiple of the batch size"):
+        ip.Loader(load, 23, 4, cfg, position=3, groups=groups)
+
+
 def test_stack_marks_lost_samples():
     frame, inst = synthetic_frame()
     cfg = ip.PipelineConfig()

@@ -129,3 +129,24 @@ def test_confidence_objective_and_shape_errors():
                               s["model_points"], s["target"], 0.015, False)
     with pytest.raises(ValueError, match="pred_r, pred_t and points"):
         losses.hypothesis_poses(s["pred_r"][:10], s["pred_t"], s["points"])
+
+
+def test_coordinate_loss_is_zero_at_the_truth_and_symmetry_aware():
+    s = random_sample(np.random.default_rng(6))
+    truth = losses.model_coordinates(s["R_gt"], s["t_gt"], s["points"])
+    np.testing.assert_allclose(geometry.transform_points(s["R_gt"], s["t_gt"], truth), s["points"], atol=1e-5)
+    assert float(losses.coordinate_loss(truth, s["points"], s["R_gt"], s["t_gt"])) < 1e-6
+    # Under a 2-fold symmetry the mirrored coordinates are as right as the true ones.
+    sym_R = jnp.stack([jnp.eye(3), jnp.diag(jnp.array([-1.0, -1.0, 1.0]))])
+    sym_t = jnp.zeros((2, 3))
+    twin = truth @ sym_R[1]
+    assert float(losses.coordinate_loss(twin, s["points"], s["R_gt"], s["t_gt"])) > 0.01
+    assert float(losses.coordinate_loss(twin, s["points"], s["R_gt"], s["t_gt"], sym_R, sym_t)) < 1e-6
+    # Batched and jitted: equals the per-sample values; the gradient is finite at the truth.
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), (twin, s["points"], s["R_gt"], s["t_gt"]))
+    got = jax.jit(losses.coordinate_loss)(*batch, jnp.stack([sym_R] * 2), jnp.stack([sym_t] * 2))
+    assert got.shape == (2,) and float(got.max()) < 1e-6
+    grad = jax.grad(lambda x: losses.coordinate_loss(x, s["points"], s["R_gt"], s["t_gt"]))(truth)
+    assert np.all(np.isfinite(grad))
+    with pytest.raises(ValueError, match="pred_x"):
+        losses.coordinate_loss(truth[:10], s["points"], s["R_gt"], s["t_gt"])

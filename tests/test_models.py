@@ -93,6 +93,13 @@ def test_mixed_batch_routes_each_sample_through_its_head(light_model):
     sym = np.asarray(batch.symmetric)
     np.testing.assert_allclose(out2.pred_r[sym], out.pred_r[sym], atol=1e-6)
     assert np.all(np.abs(np.asarray(out2.pred_r[~sym] - out.pred_r[~sym])) > 0.5)
+    # A batch of one type runs through its head whole, with the same result.
+    for kind in (True, False):
+        same = batch._replace(symmetric=jnp.full(3, kind))
+        whole = jax.jit(model.estimate)(params, same)
+        for i in range(3):
+            single = model.estimate(params, jax.tree.map(lambda x: x[i:i + 1], same))
+            np.testing.assert_allclose(whole.pred_r[i], single.pred_r[0], atol=1e-5)
     # The non-symmetric head is deeper: two more layers per branch.
     assert "r_hidden4" in head and "r_hidden3" not in params["heads"]["symmetric"]["params"]
 
@@ -203,3 +210,59 @@ def test_import_rejects_bad_state_dicts(reference_weights):
     bad = dict(refiner_state, **{"extra.weight": np.zeros(3, np.float32)})
     with pytest.raises(densefusion_import.DenseFusionImportError, match="unexpected parameter 'extra.weight'"):
         densefusion_import.from_densefusion(estimator_state, bad)
+
+
+@pytest.fixture(scope="module")
+def coordinate_model():
+    model = pose_model(ModelConfig(5, "light", "context-aware", centre_points=True, dense_coordinates=True))
+    return model, model.init(jax.random.key(3), random_batch())
+
+
+def test_dense_coordinates_give_non_symmetric_poses_by_rigid_fit(coordinate_model):
+    model, params = coordinate_model
+    batch = random_batch()
+    out = jax.jit(model.estimate)(params, batch)
+    assert out.coordinates.shape == (3, 64, 3)
+    poses = jax.jit(model.estimate_pose, static_argnums=2)(params, batch, 0)
+    R_fit, t_fit = geometry.fit_rigid_transform(out.coordinates, batch.points, out.pred_c)
+    sym = np.asarray(batch.symmetric)
+    np.testing.assert_allclose(poses.rotations[0][~sym], R_fit[~sym], atol=1e-4)
+    np.testing.assert_allclose(poses.translations[0][~sym], t_fit[~sym], atol=1e-4)
+    # Symmetric objects keep the most confident hypothesis.
+    best = jnp.argmax(out.pred_c, axis=1)
+    i = int(np.flatnonzero(sym)[0])
+    hyp_R = geometry.quaternion_to_matrix(out.pred_r[i, best[i]])
+    np.testing.assert_allclose(poses.rotations[0][i], hyp_R, atol=1e-5)
+    # The coordinate branch belongs to each type's head.
+    assert "x_out" in params["heads"]["nonsymmetric"]["params"] and "x_out" in params["heads"]["symmetric"]["params"]
+
+
+def test_centred_cloud_makes_the_estimate_follow_a_shift(coordinate_model):
+    model, params = coordinate_model
+    batch = random_batch()
+    shift = jnp.array([0.3, -0.2, 0.5])
+    a = model.estimate_pose(params, batch, 2)
+    b = model.estimate_pose(params, batch._replace(points=batch.points + shift), 2)
+    np.testing.assert_allclose(b.rotations, a.rotations, atol=1e-4)
+    np.testing.assert_allclose(b.translations, a.translations + shift, atol=1e-4)
+
+
+def test_bfloat16_products_match_float32_closely():
+    x = jnp.asarray(np.random.default_rng(7).standard_normal((2, 16, 24)), jnp.float32)
+    k = jnp.asarray(np.random.default_rng(8).standard_normal((24, 8)), jnp.float32)
+    np.testing.assert_allclose(jax.jit(layers.bfloat16_matmul)(x, k), x @ k, rtol=3e-2, atol=5e-2)
+    f32 = jax.grad(lambda a, b: jnp.sum(jnp.sin(a @ b)), argnums=(0, 1))(x, k)
+    bf16 = jax.grad(lambda a, b: jnp.sum(jnp.sin(layers.bfloat16_matmul(a, b))), argnums=(0, 1))(x, k)
+    for a, b in zip(f32, bf16):
+        assert a.dtype == b.dtype == jnp.float32
+        assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a)) < 2e-2
+    # Same parameters, poses within bfloat16's precision of the float32 model's.
+    config = ModelConfig(5, "light", "context-aware", centre_points=True, dense_coordinates=True)
+    batch = random_batch()
+    params = pose_model(config).init(jax.random.key(3), batch)
+    a = pose_model(config).estimate_pose(params, batch, 2)
+    b = jax.jit(pose_model(config._replace(compute_dtype="bfloat16")).estimate_pose, static_argnums=2)(params, batch, 2)
+    np.testing.assert_allclose(b.translations, a.translations, atol=1e-2)
+    assert b.rotations.dtype == jnp.float32
+    with pytest.raises(ValueError, match="compute_dtype must be"):
+        pose_model(config._replace(compute_dtype="float16"))

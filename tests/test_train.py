@@ -97,7 +97,7 @@ def test_exact_resume_after_sigkill(uninterrupted, data_dir, tmp_path):
         np.testing.assert_allclose(x, y, atol=1e-6, rtol=1e-6)
 
 
-def tiny_setup(batch_size=4):
+def tiny_setup(batch_size=4, **model_options):
     rng = np.random.default_rng(0)
     cfg = ip.PipelineConfig(num_points=32, num_model_points=32, crop_size=16)
     samples = []
@@ -109,7 +109,7 @@ def tiny_setup(batch_size=4):
                                  rng.integers(0, 256, 32).astype(np.int32), model, model + t,
                                  np.eye(3, dtype=np.float32), t, i % 3, i % 2 == 0))
     batch = ip.stack_samples(samples, cfg)
-    mc = ModelConfig(3, "light", "context-aware")
+    mc = ModelConfig(3, "light", "context-aware", **model_options)
     model = pose_model(mc)
     params = model.init(jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj,
                                                          batch.symmetric))
@@ -150,9 +150,10 @@ def test_frozen_groups_keep_parameters_and_optimiser_state():
     assert not same(new_state.params["trunk"], params["trunk"])
 
 
-@pytest.mark.parametrize("symmetric_loss", ["nearest", "symmetry_aware"])
-def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss):
-    mc, model, params, batch, sym, phases = tiny_setup()
+@pytest.mark.parametrize("symmetric_loss,options", [
+    ("nearest", {}), ("symmetry_aware", {}), ("nearest", {"centre_points": True, "dense_coordinates": True})])
+def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
+    mc, model, params, batch, sym, phases = tiny_setup(**options)
     state = steps.init_state(params, mc.mode, 0)
     state = steps.set_learning_rates(state, {g: 1e-3 for g in steps.param_groups(mc.mode)})
     phases = phases._replace(refiner=jnp.array([False, False]))

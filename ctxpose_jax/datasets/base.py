@@ -33,6 +33,10 @@ class PoseDataset:
     def instance(self, i: int) -> tuple[input_pipeline.Frame, input_pipeline.Instance]:
         raise NotImplementedError
 
+    def obj_id(self, i: int) -> int:
+        """The object id of instance ``i`` (from the annotations, no image read)."""
+        raise NotImplementedError
+
     def frame_key(self, i: int) -> tuple:
         """A key shared by the instances of one frame."""
         raise NotImplementedError
@@ -70,14 +74,14 @@ class PoseDataset:
                                              inst.obj_id in self.symmetric_ids, config, rng)
 
     def loader(self, config: input_pipeline.PipelineConfig, batch_size: int, seed: int = 0, position: int = 0,
-               workers: int = 2) -> input_pipeline.Loader:
-        """Training batches (see :class:`~ctxpose_jax.input_pipeline.Loader`)."""
+               workers: int = 2, by_type: bool = False) -> input_pipeline.Loader:
+        """Training batches (see :class:`~ctxpose_jax.input_pipeline.Loader`); with
+        ``by_type`` each batch holds only symmetric or only non-symmetric objects."""
+        groups = None
+        if by_type:
+            groups = np.array([self.obj_id(i) in self.symmetric_ids for i in range(len(self))], np.int32)
         return input_pipeline.Loader(lambda i, rng: self.sample(i, config, rng), len(self), batch_size, config,
-                                     seed=seed, position=position, workers=workers)
-
-    def symmetric_flags(self) -> np.ndarray:
-        """``(O,)`` whether each object index is symmetric."""
-        return np.array([o in self.symmetric_ids for o in self.object_ids])
+                                     seed=seed, position=position, workers=workers, groups=groups)
 
     def symmetry_arrays(self, max_sym_disc_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
         """``(O, S, 3, 3)`` and ``(O, S, 3)`` symmetry transformations per object index

@@ -280,6 +280,10 @@ class BopDataset(PoseDataset):
     def frame_key(self, i: int) -> tuple[int, int]:
         return self.key(i)[:2]
 
+    def obj_id(self, i: int) -> int:
+        scene_dir, im_id, k = self._instances[i]
+        return int(self._scenes[scene_dir][0][im_id][k]["obj_id"])
+
     def key(self, i: int) -> tuple[int, int, int]:
         """``(scene_id, im_id, gt_index)`` of instance ``i``."""
         scene_dir, im_id, k = self._instances[i]

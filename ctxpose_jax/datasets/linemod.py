@@ -107,6 +107,9 @@ class LinemodDataset(PoseDataset):
         """``(obj_id, frame_id)``: LineMOD annotates one object per frame."""
         return self._instances[i]
 
+    def obj_id(self, i: int) -> int:
+        return self._instances[i][0]
+
     def _read_frame(self, obj_id: int, frame_id: int) -> Frame:
         folder = self.root / "data" / f"{obj_id:02d}"
         bgr = read_image(folder / "rgb" / f"{frame_id:04d}.png", cv2.IMREAD_COLOR)

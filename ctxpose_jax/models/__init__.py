@@ -9,6 +9,7 @@
   (= ``initial_pose`` then ``refine_pose``)
 * :mod:`.segmenter` - the encoder-decoder segmentation network
 * :mod:`.densefusion_import` - parameters from reference DenseFusion weights
+* :mod:`.layers` - PyTorch-exact pooling and resampling, the (mixed-precision) dense layer
 """
 
 from ctxpose_jax.models.pose_model import (
@@ -18,6 +19,7 @@ from ctxpose_jax.models.pose_model import (
     PoseBatch,
     PoseEstimate,
     PoseModel,
+    coordinate_pose,
     pose_model,
     refinement_loop,
 )
@@ -29,6 +31,7 @@ __all__ = [
     "PoseBatch",
     "PoseEstimate",
     "PoseModel",
+    "coordinate_pose",
     "pose_model",
     "refinement_loop",
 ]

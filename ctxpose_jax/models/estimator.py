@@ -33,8 +33,10 @@ def check_mode(mode: str) -> None:
 def route_by_type(symmetric, sym_fn, nonsym_fn, *args):
     """``sym_fn`` or ``nonsym_fn`` per sample of batched ``args`` (leading axis B).
 
-    Both functions take and return batches (here of one sample). Differentiable;
-    under an outer ``vmap`` the choice becomes a select that runs both.
+    Both functions take and return batches. A batch of one type runs through its
+    function whole (large matrix products); a mixed batch one sample at a time.
+    Differentiable; under an outer ``vmap`` the choices become selects that run
+    both functions.
     """
 
     def one(sample):
@@ -43,7 +45,11 @@ def route_by_type(symmetric, sym_fn, nonsym_fn, *args):
         out = jax.lax.cond(s, sym_fn, nonsym_fn, *rest)
         return jax.tree.map(lambda x: x[0], out)
 
-    return jax.lax.map(one, (symmetric, args))
+    def mixed(*batch):
+        return jax.lax.map(one, (symmetric, batch))
+
+    branch = jnp.where(jnp.all(symmetric), 0, jnp.where(jnp.any(symmetric), 2, 1))
+    return jax.lax.switch(branch, (sym_fn, nonsym_fn, mixed), *args)
 
 
 class EstimatorTrunk(nn.Module):
@@ -55,9 +61,16 @@ class EstimatorTrunk(nn.Module):
 
     Returns ``(features (B, N, 1408), colour (B, N, 32))``: the fused per-point
     features and the colour embedding at the points (which the refiner reuses).
+
+    With ``centre_points``, the geometry branch sees the cloud minus its centroid:
+    the object's shape is then the signal, not a few-percent ripple on its
+    distance from the camera. Per-point translation offsets are unaffected (an
+    offset from a point does not depend on where the origin is).
     """
 
     encoder: str = "pspnet"
+    centre_points: bool = False
+    compute_dtype: str = "float32"  #: of the fusion's products (the encoders stay float32)
 
     @nn.compact
     def __call__(self, image, points, choose, train: bool = False):
@@ -65,15 +78,18 @@ class EstimatorTrunk(nn.Module):
             raise ValueError(f"encoder must be one of {sorted(colour_encoder.ENCODERS)}, got {self.encoder!r}")
         embedding = colour_encoder.ENCODERS[self.encoder](name="encoder")(image, train=train)
         colour = fusion.gather_embedding(embedding, choose)
-        return fusion.DenseFusion(name="fusion")(points, colour), colour
+        if self.centre_points:
+            points = points - jnp.mean(points, axis=-2, keepdims=True)
+        return fusion.DenseFusion(self.compute_dtype, name="fusion")(points, colour), colour
 
 
-def estimator_heads(num_objects: int, mode: str, branches: str = "rtc") -> dict[str, heads.EstimatorHead]:
+def estimator_heads(num_objects: int, mode: str, branches: str = "rtc",
+                    compute_dtype: str = "float32") -> dict[str, heads.EstimatorHead]:
     """The heads of a mode by type name; the non-symmetric one is deeper."""
     check_mode(mode)
     deep = heads.ESTIMATOR_HIDDEN + heads.EXTRA_LAYERS
     hidden = {"symmetric": heads.ESTIMATOR_HIDDEN, "shared": heads.ESTIMATOR_HIDDEN, "nonsymmetric": deep}
-    return {name: heads.EstimatorHead(num_objects, hidden[name], branches) for name in TYPES[mode]}
+    return {name: heads.EstimatorHead(num_objects, hidden[name], branches, compute_dtype) for name in TYPES[mode]}
 
 
 def apply_heads(mode, head_modules, head_params, features, obj, symmetric):

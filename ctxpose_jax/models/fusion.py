@@ -20,6 +20,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from ctxpose_jax.models.geometry_encoder import PointEncoder
+from ctxpose_jax.models.layers import dense
 
 FUSED_FEATURES = 1408
 GLOBAL_FEATURES = 1024
@@ -35,24 +36,28 @@ def gather_embedding(embedding, choose):
 
 
 class _TwoLevelFeatures(nn.Module):
+    compute_dtype: str = "float32"
+
     @nn.compact
     def __call__(self, points, colour):
         if colour.shape[:2] != points.shape[:2]:
             raise ValueError(f"colour features {colour.shape} and points {points.shape} disagree on (B, N)")
-        g1, g2 = PointEncoder(name="geometry")(points)
-        c1 = nn.relu(nn.Dense(64, name="e_conv1")(colour))
-        c2 = nn.relu(nn.Dense(128, name="e_conv2")(c1))
+        g1, g2 = PointEncoder(self.compute_dtype, name="geometry")(points)
+        c1 = nn.relu(dense(64, self.compute_dtype, name="e_conv1")(colour))
+        c2 = nn.relu(dense(128, self.compute_dtype, name="e_conv2")(c1))
         return jnp.concatenate([g1, c1], -1), jnp.concatenate([g2, c2], -1)
 
 
 class DenseFusion(nn.Module):
     """``(B, N, 3)`` points and ``(B, N, 32)`` colour -> ``(B, N, 1408)``."""
 
+    compute_dtype: str = "float32"
+
     @nn.compact
     def __call__(self, points, colour):
-        level1, level2 = _TwoLevelFeatures(name="levels")(points, colour)
-        x = nn.relu(nn.Dense(512, name="conv5")(level2))
-        x = nn.relu(nn.Dense(GLOBAL_FEATURES, name="conv6")(x))
+        level1, level2 = _TwoLevelFeatures(self.compute_dtype, name="levels")(points, colour)
+        x = nn.relu(dense(512, self.compute_dtype, name="conv5")(level2))
+        x = nn.relu(dense(GLOBAL_FEATURES, self.compute_dtype, name="conv6")(x))
         pooled = jnp.broadcast_to(jnp.mean(x, axis=1, keepdims=True), x.shape)
         return jnp.concatenate([level1, level2, pooled], axis=-1)
 
@@ -60,9 +65,11 @@ class DenseFusion(nn.Module):
 class GlobalFusion(nn.Module):
     """``(B, N, 3)`` points and ``(B, N, 32)`` colour -> ``(B, 1024)``."""
 
+    compute_dtype: str = "float32"
+
     @nn.compact
     def __call__(self, points, colour):
-        level1, level2 = _TwoLevelFeatures(name="levels")(points, colour)
-        x = nn.relu(nn.Dense(512, name="conv5")(jnp.concatenate([level1, level2], -1)))
-        x = nn.relu(nn.Dense(GLOBAL_FEATURES, name="conv6")(x))
+        level1, level2 = _TwoLevelFeatures(self.compute_dtype, name="levels")(points, colour)
+        x = nn.relu(dense(512, self.compute_dtype, name="conv5")(jnp.concatenate([level1, level2], -1)))
+        x = nn.relu(dense(GLOBAL_FEATURES, self.compute_dtype, name="conv6")(x))
         return jnp.mean(x, axis=1)

@@ -18,17 +18,20 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ctxpose_jax.models.layers import dense
+
 ESTIMATOR_HIDDEN = (640, 256, 128)
 REFINER_HIDDEN = (512, 128)
 EXTRA_LAYERS = (128, 128)
 
 
-def _branch(x, hidden, outputs, name, out_init=None):
+def _branch(x, hidden, outputs, name, compute_dtype, out_init=None):
     for i, f in enumerate(hidden):
-        x = nn.relu(nn.Dense(f, name=f"{name}_hidden{i}")(x))
+        x = nn.relu(dense(f, compute_dtype, name=f"{name}_hidden{i}")(x))
+    # The few outputs per object (quaternion, offset, confidence) keep float32's digits.
     if out_init is None:
-        return nn.Dense(outputs, name=f"{name}_out")(x)
-    return nn.Dense(outputs, kernel_init=nn.initializers.zeros, bias_init=out_init, name=f"{name}_out")(x)
+        return dense(outputs, name=f"{name}_out")(x)
+    return dense(outputs, kernel_init=nn.initializers.zeros, bias_init=out_init, name=f"{name}_out")(x)
 
 
 def _identity_quaternions(key, shape, dtype=jnp.float32):
@@ -46,7 +49,9 @@ def _select(out, obj, k):
 class EstimatorHead(nn.Module):
     """``(B, N, F)`` fused features, ``(B,)`` object indices -> a dict with the
     requested ``branches`` of: ``"r"`` quaternions ``(B, N, 4)``, ``"t"`` translation
-    offsets ``(B, N, 3)``, ``"c"`` confidences ``(B, N)``.
+    offsets ``(B, N, 3)``, ``"c"`` confidences ``(B, N)`` and, for models with dense
+    coordinates, ``"x"``: each point's predicted model-frame coordinates ``(B, N, 3)``
+    (metres).
 
     Branches are independent: inference evaluates ``"c"`` on every point and ``"rt"``
     only on the most confident one, with the same parameters.
@@ -55,19 +60,20 @@ class EstimatorHead(nn.Module):
     num_objects: int
     hidden: tuple[int, ...] = ESTIMATOR_HIDDEN
     branches: str = "rtc"
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, features, obj):
         out = {}
         for b in self.branches:
             k = _ESTIMATOR_OUTPUTS[b]
-            out[b] = _select(_branch(features, self.hidden, k * self.num_objects, b), obj, k)
+            out[b] = _select(_branch(features, self.hidden, k * self.num_objects, b, self.compute_dtype), obj, k)
         if "c" in out:
             out["c"] = jax.nn.sigmoid(out["c"][..., 0])
         return out
 
 
-_ESTIMATOR_OUTPUTS = {"r": 4, "t": 3, "c": 1}
+_ESTIMATOR_OUTPUTS = {"r": 4, "t": 3, "c": 1, "x": 3}
 
 
 class RefinerHead(nn.Module):
@@ -82,9 +88,12 @@ class RefinerHead(nn.Module):
 
     num_objects: int
     hidden: tuple[int, ...] = REFINER_HIDDEN
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, features, obj):
-        r = _select(_branch(features, self.hidden, 4 * self.num_objects, "r", _identity_quaternions), obj, 4)
-        t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t", nn.initializers.zeros), obj, 3)
+        r = _select(_branch(features, self.hidden, 4 * self.num_objects, "r", self.compute_dtype,
+                            _identity_quaternions), obj, 4)
+        t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t", self.compute_dtype,
+                            nn.initializers.zeros), obj, 3)
         return r, t

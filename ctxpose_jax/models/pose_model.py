@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from ctxpose_jax import geometry
 from ctxpose_jax.models.estimator import EstimatorTrunk, apply_heads, check_mode, estimator_heads
+from ctxpose_jax.models.layers import check_compute_dtype
 from ctxpose_jax.models.refiner import apply_refiners, refiners
 
 
@@ -38,6 +39,13 @@ class ModelConfig(NamedTuple):
     num_objects: int  #: objects the heads predict for
     encoder: str = "pspnet"  #: "pspnet" (DenseFusion's) or "light"
     mode: str = "context-aware"  #: "context-aware" or "densefusion"
+    centre_points: bool = False  #: the geometry branch sees the cloud minus its centroid (the reference: raw)
+    #: an extra head branch predicts each point's model-frame coordinates; the pose of
+    #: non-symmetric objects is then the weighted rigid fit of those to the cloud
+    dense_coordinates: bool = False
+    #: precision of the fusion's, heads' and refiners' matrix products ("float32" or
+    #: "bfloat16" with float32 accumulation); parameters and outputs stay float32
+    compute_dtype: str = "float32"
 
 
 class EstimatorOutput(NamedTuple):
@@ -45,6 +53,7 @@ class EstimatorOutput(NamedTuple):
     pred_t: jax.Array  #: (B, N, 3) per-point translation offsets
     pred_c: jax.Array  #: (B, N) confidences
     colour: jax.Array  #: (B, N, 32) colour embedding at the points
+    coordinates: Optional[jax.Array] = None  #: (B, N, 3) model-frame coordinates (dense_coordinates only)
 
 
 class PoseEstimate(NamedTuple):
@@ -85,6 +94,15 @@ def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
     return jnp.concatenate([R[None], Rs]), jnp.concatenate([t[None], ts])
 
 
+def coordinate_pose(coordinates, points, confidence):
+    """The pose that maps predicted model-frame ``coordinates`` ``(B, N, 3)`` onto the
+    observed ``points`` ``(B, N, 3)``, weighted by the per-point ``confidence`` ``(B, N)``
+    (:func:`ctxpose_jax.geometry.fit_rigid_transform`). No gradient flows through the
+    fit: the coordinates learn from their own loss."""
+    args = jax.lax.stop_gradient((coordinates, points, confidence))
+    return geometry.fit_rigid_transform(*args)
+
+
 def _at(x, index):
     """``x[b, index[b]]`` for ``x`` ``(B, N, ...)`` and ``index`` ``(B,)``, keeping the N axis."""
     return jnp.take_along_axis(x, index.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)
@@ -98,11 +116,13 @@ def pose_model(config: ModelConfig) -> PoseModel:
     ``"shared"`` (densefusion).
     """
     check_mode(config.mode)
-    trunk = EstimatorTrunk(config.encoder)
-    head_modules = estimator_heads(config.num_objects, config.mode)
-    confidence_heads = estimator_heads(config.num_objects, config.mode, branches="c")
-    pose_heads = estimator_heads(config.num_objects, config.mode, branches="rt")
-    refiner_modules = refiners(config.num_objects, config.mode)
+    check_compute_dtype(config.compute_dtype)
+    dtype = config.compute_dtype
+    trunk = EstimatorTrunk(config.encoder, config.centre_points, dtype)
+    head_modules = estimator_heads(config.num_objects, config.mode, "rtcx" if config.dense_coordinates else "rtc", dtype)
+    confidence_heads = estimator_heads(config.num_objects, config.mode, "cx" if config.dense_coordinates else "c", dtype)
+    pose_heads = estimator_heads(config.num_objects, config.mode, "rt", dtype)
+    refiner_modules = refiners(config.num_objects, config.mode, dtype)
 
     def init(rng, batch: PoseBatch):
         """Random parameters for inputs shaped like ``batch``."""
@@ -123,7 +143,7 @@ def pose_model(config: ModelConfig) -> PoseModel:
         rngs = {"dropout": rng} if train else {}
         features, colour = trunk.apply(params["trunk"], batch.image, batch.points, batch.choose, train=train, rngs=rngs)
         out = apply_heads(config.mode, head_modules, params["heads"], features, batch.obj, batch.symmetric)
-        return EstimatorOutput(out["r"], out["t"], out["c"], colour)
+        return EstimatorOutput(out["r"], out["t"], out["c"], colour, out.get("x"))
 
     def refine(params, points, colour, obj, symmetric):
         """One refiner call: residual ``(quaternion (B, 4), translation (B, 3))``."""
@@ -134,14 +154,21 @@ def pose_model(config: ModelConfig) -> PoseModel:
 
         Computes the same poses as :func:`estimate` followed by an argmax of the
         confidences, but evaluates the rotation and translation branches at the
-        chosen point only (a third of the heads' work).
+        chosen point only (a third of the heads' work). With ``dense_coordinates``,
+        non-symmetric objects take the pose of :func:`coordinate_pose` instead
+        (symmetric ones keep the hypothesis: their coordinates are ambiguous).
         """
         features, colour = trunk.apply(params["trunk"], batch.image, batch.points, batch.choose)
-        c = apply_heads(config.mode, confidence_heads, params["heads"], features, batch.obj, batch.symmetric)["c"]
+        out = apply_heads(config.mode, confidence_heads, params["heads"], features, batch.obj, batch.symmetric)
+        c = out["c"]
         best = jnp.argmax(c, axis=1)
         rt = apply_heads(config.mode, pose_heads, params["heads"], _at(features, best), batch.obj, batch.symmetric)
         R = geometry.quaternion_to_matrix(rt["r"][:, 0])
         t = _at(batch.points, best)[:, 0] + rt["t"][:, 0]
+        if config.dense_coordinates:
+            R_fit, t_fit = coordinate_pose(out["x"], batch.points, c)
+            use_fit = ~batch.symmetric
+            R, t = jnp.where(use_fit[:, None, None], R_fit, R), jnp.where(use_fit[:, None], t_fit, t)
         return InitialPose(R, t, _at(c, best)[:, 0], colour)
 
     def refine_pose(params, batch: PoseBatch, initial: InitialPose, iterations: int = 2):

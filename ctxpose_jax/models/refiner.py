@@ -25,19 +25,20 @@ class Refiner(nn.Module):
 
     num_objects: int
     hidden: tuple[int, ...] = heads.REFINER_HIDDEN
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, points, colour, obj):
-        features = fusion.GlobalFusion(name="fusion")(points, colour)
-        return heads.RefinerHead(self.num_objects, self.hidden, name="head")(features, obj)
+        features = fusion.GlobalFusion(self.compute_dtype, name="fusion")(points, colour)
+        return heads.RefinerHead(self.num_objects, self.hidden, self.compute_dtype, name="head")(features, obj)
 
 
-def refiners(num_objects: int, mode: str) -> dict[str, Refiner]:
+def refiners(num_objects: int, mode: str, compute_dtype: str = "float32") -> dict[str, Refiner]:
     """The refiners of a mode by type name; the non-symmetric one is deeper."""
     check_mode(mode)
     hidden = {"symmetric": heads.REFINER_HIDDEN, "shared": heads.REFINER_HIDDEN,
               "nonsymmetric": heads.REFINER_HIDDEN + heads.EXTRA_LAYERS}
-    return {name: Refiner(num_objects, hidden[name]) for name in TYPES[mode]}
+    return {name: Refiner(num_objects, hidden[name], compute_dtype) for name in TYPES[mode]}
 
 
 def apply_refiners(mode, modules, params, points, colour, obj, symmetric):
