@@ -26,21 +26,19 @@ import json
 import pathlib
 import shutil
 import statistics
+import sys
 
 import cv2
 import numpy as np
 
 import common
-from ctxpose_jax import config as config_lib
-from ctxpose_jax.train import train_and_evaluate
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+import train as train_script  # noqa: E402
+from ctxpose_jax import config as config_lib  # noqa: E402
+from ctxpose_jax.train import train_and_evaluate  # noqa: E402
 
 PLOT_COLOURS = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (180, 0, 180), (0, 0, 200), (120, 120, 0), (90, 90, 90)]
-
-
-def _load_config(name: str):
-    import importlib
-
-    return importlib.import_module(f"configs.{name}").get_config()
 
 
 def _training_medians(workdir: pathlib.Path) -> dict:
@@ -102,7 +100,7 @@ def main():
     parser.add_argument("--workdir", default=None, help="default: workdir/curves/NAME (started afresh)")
     parser.add_argument("--keep", action="store_true", help="resume an existing workdir instead of starting afresh")
     args = parser.parse_args()
-    config = _load_config(args.config)._replace(progress=False, test_iterations=(0, 2))
+    config = train_script.load_config(args.config)._replace(progress=False, test_iterations=(0, 2))
     for assignment in args.set:
         config = config_lib.parse_override(config, assignment)
     workdir = pathlib.Path(args.workdir or f"workdir/curves/{args.name}")
