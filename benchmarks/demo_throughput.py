@@ -3,9 +3,12 @@
 For the demo config as it is and for the variants named below (each a set of
 config overrides), one estimator training step on real batches of the demo's
 dataset: median time, samples per second, XLA's FLOP count of the compiled step
-and the rate it reaches, next to this machine's float32 and bfloat16 matrix-product
-rates measured in the same run (2048^3). Then the demo's step fed by the threaded
-loader against the same step fed batches held in memory.
+and the rate it implies, next to this machine's float32 and bfloat16 matrix-product
+rates measured in the same run (2048^3). XLA counts every branch of the type
+dispatch (each head on the whole batch and the sample-by-sample path), so the FLOP
+count and rate are upper bounds of the work done, not the work itself. Then the
+demo's step fed by the threaded loader against the same step fed batches held in
+memory.
 
     python benchmarks/demo_throughput.py [--repeats 12]
 
