@@ -9,7 +9,11 @@ held-out synthetic scenes (same generator settings, new scenes).
 The recipe of docs/learning.md on top of the paper's networks: the centred cloud,
 dense model coordinates with a rigid fit for the non-symmetric objects, bfloat16
 products where the CPU has BF16 units, batches of one object type, 128 points.
-Result: see README.md, "Results of the demo".
+Result on the 2-core development machine (Intel Xeon, AMX-BF16; fresh clone): 3,400
+steps in 16.7 min of training, 0.2 min of evaluation, 51.3 % mean ADD(-S) < 0.1 d
+after 2 refinement iterations on the held-out scenes (symmetric objects 74.4 %,
+non-symmetric 39.7 %, their median rotation error 18.8 degrees); see README.md,
+"Results of the demo", and docs/learning.md.
 """
 
 from ctxpose_jax.config import TrainConfig
