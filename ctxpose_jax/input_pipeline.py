@@ -318,11 +318,10 @@ class Loader:
         self.lost: collections.Counter = collections.Counter()
         self._workers, self._prefetch = workers, max(prefetch, batch_size)
         self._groups = None if groups is None else np.asarray(groups)
-        self._epoch_length = size if groups is None else sum(
-            -(-int(np.sum(self._groups == k)) // batch_size) * batch_size for k in np.unique(self._groups))
         if groups is not None and position % batch_size:
             raise ValueError(f"position {position} of a grouped stream must be a multiple of the batch size")
         self._plan_cache: dict[int, np.ndarray] = {}
+        self._epoch_length = len(self._plan(0))  # grouped: each group rounded up to whole batches
         self._lock = threading.Lock()
 
     def _plan(self, epoch: int) -> np.ndarray:

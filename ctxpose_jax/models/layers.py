@@ -100,8 +100,8 @@ def bfloat16_matmul(x, kernel):
     accumulation and result, in the forward and both backward products.
 
     XLA's CPU backend runs such products on the AMX / AVX-512-BF16 units where the
-    processor has them (about 3x float32 on this project's Xeon for the heads'
-    layers); the default VJP of a mixed-precision product would fall back to
+    processor has them (on the project's Xeon a 2,048 x 1,408 x 640 product took
+    4.4 ms against 13.1 in float32); the default VJP of a mixed-precision product would fall back to
     float32 for the two backward products.
     """
     return _bf16_product(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
@@ -134,8 +134,6 @@ def bfloat16_is_fast() -> bool:
     """Whether bfloat16 products run faster than float32 here: on GPUs and TPUs, and
     on CPUs with AMX-BF16 or AVX-512-BF16 (read from ``/proc/cpuinfo``; False where
     it cannot be read). Elsewhere XLA emulates them, more slowly than float32."""
-    import jax
-
     if jax.default_backend() != "cpu":
         return True
     try:
