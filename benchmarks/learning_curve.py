@@ -53,11 +53,11 @@ def run_variant(config, workdir: pathlib.Path, minutes: list[float]) -> list[dic
     points = []
     for mark in minutes:
         results = train_and_evaluate(config._replace(max_train_minutes=mark), workdir)
-        final = str(config.refine_iterations)
+        final = results["final_stage"]
         point = {"minutes": results["train_seconds"] / 60, "mark": mark, **_training_medians(workdir),
                  "mean": results["mean"][final],
                  "symmetric": results["mean_by_type"]["symmetric"][final],
-                 "nonsymmetric": results["mean_by_type"]["nonsymmetric"][final],
+                 "nonsymmetric": results["mean_by_type"]["nonsymmetric"][final], "stage": final,
                  "median_rotation_error_deg_nonsymmetric": results["median_rotation_error_deg_nonsymmetric"],
                  "median_translation_error_m": results["median_translation_error_m"]}
         print(json.dumps(point), flush=True)

@@ -64,6 +64,8 @@ class TrainConfig(NamedTuple):
     eval_every: int = 250  # steps between validations (curriculum, best checkpoint)
     checkpoint_every: int = 250  # steps between checkpoints of the latest state
     test_iterations: tuple = (0, 2, 10)  # refinement iterations reported on the test split
+    test_icp_iterations: int = 0  # test split: ICP iterations after refine_iterations refinements (0: no ICP column)
+    test_model_points: int = 0  # test split: model points per sample for ICP and scoring (0: num_model_points)
     on_nonfinite: str = "stop"  # non-finite loss or gradients: "stop" the run or "skip" the batch (counted)
     seed: int = 0  # parameters, dropout and data order
     loader_workers: int = 2  # threads preparing batches ahead of the step

@@ -1,9 +1,17 @@
-"""Gradient-based geometric pose fitting of a model to an observed point cloud.
+"""Geometric pose fitting of a known model to an observed point cloud.
 
-A differentiable ICP: the pose is refined by Adam on the mean distance from each
-observed point to the nearest point of the posed model. Useful as a geometric
-post-refinement of a network's pose, and as a check that the losses' gradients
-point the right way. Poses map model to camera, ``x_cam = R x_model + t``.
+Two ways to move a pose until the posed model explains the observed cloud:
+
+* :func:`icp`, the classical closed-form ICP (Besl and McKay 1992): match each
+  observed point to its nearest posed model point, solve the rigid fit of those
+  pairs (weighted Kabsch), repeat. A network's pose refined this way is what
+  DenseFusion reports as "+ ICP" on YCB-Video.
+* :func:`fit_pose_to_cloud`, a differentiable ICP: Adam on the mean distance from
+  each observed point to the nearest posed model point. Useful as a check that
+  the losses' gradients point the right way.
+
+Both work on one object; ``vmap`` them over objects. Poses map model to camera,
+``x_cam = R x_model + t``; metres.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ import optax
 
 from ctxpose_jax import geometry
 
-__all__ = ["FitResult", "cloud_to_model_distance", "fit_pose_to_cloud"]
+__all__ = ["FitResult", "cloud_to_model_distance", "fit_pose_to_cloud", "icp"]
 
 
 class FitResult(NamedTuple):
@@ -75,4 +83,46 @@ def fit_pose_to_cloud(R0, t0, cloud, model_points, steps: int = 150, learning_ra
 
     (params, _), history = jax.lax.scan(step, (params, optimiser.init(params)), None, length=steps)
     R, t = pose(params)
+    return FitResult(rotation=R, translation=t, losses=history)
+
+
+def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: float | None = None) -> FitResult:
+    """Point-to-point ICP of ``model_points`` posed at ``(R0, t0)`` onto ``cloud``.
+
+    Each iteration pairs every observed point with its nearest posed model point
+    and replaces the pose by the rigid fit of the pairs
+    (:func:`ctxpose_jax.geometry.fit_rigid_transform`, in model coordinates, so
+    the result is a pose, not a correction). Observed points, not model points,
+    are matched: the cloud sees one side of the object, and every observed point
+    has a model point, not the other way round. Runs in one ``lax.scan``; jit it
+    (``iterations`` static) and ``vmap`` it over objects. No gradient is meant to
+    flow through it (the matching is discrete).
+
+    Args:
+      R0, t0: ``(3, 3)``, ``(3,)`` initial pose (e.g. the network's).
+      cloud: ``(N, 3)`` observed camera-frame points (metres).
+      model_points: ``(M, 3)`` model-frame points; denser sets converge closer.
+      iterations: ICP iterations.
+      inlier_distance: pairs farther apart than this (metres) are left out of the
+        fit (None: all pairs; on the demo's held-out scenes trimming lost accuracy).
+
+    Returns:
+      :class:`FitResult` with ``losses`` the mean pair distance before each iteration.
+    """
+    for name, x, shape in (("R0", R0, (3, 3)), ("t0", t0, (3,))):
+        if x.shape != shape:
+            raise ValueError(f"{name} must be {shape} (vmap icp over objects), got {x.shape}")
+    for name, x in (("cloud", cloud), ("model_points", model_points)):
+        if x.ndim != 2 or x.shape[-1] != 3:
+            raise ValueError(f"{name} must be (points, 3) (vmap icp over objects), got {x.shape}")
+
+    def step(pose, _):
+        R, t = pose
+        posed = geometry.transform_points(R, t, model_points)
+        nearest = geometry.nearest_neighbor_indices(cloud, posed)
+        distance = geometry.safe_norm(posed[nearest] - cloud)
+        weights = jnp.ones_like(distance) if inlier_distance is None else (distance < inlier_distance).astype(cloud.dtype)
+        return geometry.fit_rigid_transform(model_points[nearest], cloud, weights), jnp.mean(distance)
+
+    (R, t), history = jax.lax.scan(step, (R0, t0), None, length=iterations)
     return FitResult(rotation=R, translation=t, losses=history)

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from ctxpose_jax import losses, metrics
+from ctxpose_jax import fitting, losses, metrics
 from ctxpose_jax.input_pipeline import Batch
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel
 from ctxpose_jax.models.estimator import TYPES
@@ -215,18 +215,28 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
     return TrainState(state.step + 1, params, opt, rng), step_metrics
 
 
-def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int):
-    """Poses after 0..``iterations`` refinement steps and their errors.
+def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int, icp_iterations: int = 0, icp_from: int = 0):
+    """Poses after 0..``iterations`` refinement steps (and ICP) and their errors.
 
-    Returns a dict of ``(iterations + 1, B)`` arrays: ``add`` (ADD), ``adds``
-    (ADD-S, BOP direction) and ``train_distance`` (the reference's validation
-    distance: ADD, or for symmetric objects the nearest-point distance), all on the
-    batch's model points; ``rotation_error`` (degrees) and ``translation_error``
-    (metres) against the ground truth; and ``R``, ``t`` of the poses.
+    Returns a dict of ``(stages, B)`` arrays: ``add`` (ADD), ``adds`` (ADD-S, BOP
+    direction) and ``train_distance`` (the reference's validation distance: ADD,
+    or for symmetric objects the nearest-point distance), all on the batch's model
+    points; ``rotation_error`` (degrees) and ``translation_error`` (metres) against
+    the ground truth; and ``R``, ``t`` of the poses. Stage ``k <= iterations`` is
+    the pose after ``k`` refinement steps; with ``icp_iterations > 0`` one more
+    stage follows: :func:`ctxpose_jax.fitting.icp` of the batch's model points onto
+    its cloud, started from stage ``icp_from``.
     """
     poses = model.estimate_pose(params, _pose_batch(batch), iterations)
     R, t = poses.rotations, poses.translations
     mp = batch.model_points
+    if icp_iterations > 0:
+        if not 0 <= icp_from <= iterations:
+            raise ValueError(f"icp_from must be a refinement count in 0..{iterations}, got {icp_from}")
+        fit = jax.vmap(lambda R0, t0, cloud, model_points: fitting.icp(R0, t0, cloud, model_points, icp_iterations))
+        fitted = fit(R[icp_from], t[icp_from], batch.points, mp)
+        R = jnp.concatenate([R, fitted.rotation[None]])
+        t = jnp.concatenate([t, fitted.translation[None]])
 
     def errors(R_i, t_i):
         add = jax.vmap(metrics.add)(R_i, t_i, batch.R_gt, batch.t_gt, mp)

@@ -87,9 +87,11 @@ def _pipeline(config: TrainConfig, augment: bool) -> input_pipeline.PipelineConf
         translation_noise=config.translation_noise, occlusion_probability=config.occlusion_probability)
 
 
-def _batches_of(dataset, config: TrainConfig, batch_size: int, seed: int):
-    """Every instance once, in order, in batches (lost ones marked invalid)."""
+def _batches_of(dataset, config: TrainConfig, batch_size: int, seed: int, model_points: int = 0):
+    """Every instance once, in order, in batches (lost ones marked invalid), with
+    ``model_points`` model points per sample (0: ``config.num_model_points``)."""
     pipe = _pipeline(config, augment=False)
+    pipe = pipe._replace(num_model_points=model_points or pipe.num_model_points)
     for start in range(0, len(dataset), batch_size):
         idx = list(range(start, min(start + batch_size, len(dataset))))
         samples = [dataset.sample(i, pipe, np.random.default_rng([seed, i])) for i in idx]
@@ -98,22 +100,28 @@ def _batches_of(dataset, config: TrainConfig, batch_size: int, seed: int):
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_eval(model, iterations: int):
-    """One compiled evaluation step per model and iteration count (validations reuse it)."""
-    return jax.jit(functools.partial(steps.eval_step, model=model, iterations=iterations))
+def _jitted_eval(model, iterations: int, icp_iterations: int, icp_from: int):
+    """One compiled evaluation step per model and stage list (validations reuse it)."""
+    return jax.jit(functools.partial(steps.eval_step, model=model, iterations=iterations,
+                                     icp_iterations=icp_iterations, icp_from=icp_from))
 
 
-def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int, batch_size: int = 8) -> dict:
-    """Errors of every instance after 0..``iterations`` refinement steps.
+def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int, batch_size: int = 8,
+                   icp_iterations: int = 0, model_points: int = 0) -> dict:
+    """Errors of every instance after 0..``iterations`` refinement steps and, with
+    ``icp_iterations``, after ICP from ``config.refine_iterations`` refinements.
 
     Returns per instance arrays: ``obj_id``, ``lost``, ``add``/``adds``/``train_distance``/
-    ``rotation_error`` (degrees)/``translation_error`` (metres) of shape ``(iterations + 1, n)``, and ``seconds_per_instance`` of the jitted call
-    (batches after the first, which compiles; NaN with a single batch).
+    ``rotation_error`` (degrees)/``translation_error`` (metres) of shape ``(stages, n)``
+    (stages of :func:`ctxpose_jax.steps.eval_step`), and ``seconds_per_instance`` of the jitted call
+    (batches after the first, which compiles; NaN with a single batch). ``model_points``:
+    model points per sample for ICP and the errors (0: ``config.num_model_points``).
     """
-    fn = _jitted_eval(model, iterations)
+    fn = _jitted_eval(model, iterations, icp_iterations, min(config.refine_iterations, iterations))
     out = {"add": [], "adds": [], "train_distance": [], "rotation_error": [], "translation_error": []}
     obj_ids, lost, seconds, timed = [], [], 0.0, 0
-    for b, (idx, batch) in enumerate(_batches_of(dataset, config, batch_size, seed=config.seed + 7)):
+    for b, (idx, batch) in enumerate(_batches_of(dataset, config, batch_size, seed=config.seed + 7,
+                                                 model_points=model_points)):
         start = time.perf_counter()
         result = jax.device_get(fn(params, batch))
         if b > 0:  # the first call compiles
@@ -225,12 +233,22 @@ def _plot_curves(history: list[dict], path: pathlib.Path) -> None:
     cv2.imwrite(str(path), image)
 
 
+def _test_stages(config: TrainConfig) -> list[tuple[str, int, str]]:
+    """``(key, row of evaluate_split's arrays, column title)`` of each reported pose stage."""
+    stages = [(str(i), i, f"{i} it.") for i in config.test_iterations]
+    if config.test_icp_iterations:
+        stages.append((f"{config.refine_iterations}+icp", max(config.test_iterations) + 1,
+                       f"{config.refine_iterations} it. + ICP"))
+    return stages
+
+
 def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[str, dict]:
-    rows, results = [], {"objects": {}, "iterations": list(config.test_iterations)}
+    stages = _test_stages(config)
+    rows, results = [], {"objects": {}, "iterations": list(config.test_iterations), "stages": [k for k, _, _ in stages]}
     header = "| object | symmetric | instances | lost | " + " | ".join(
-        f"ADD(-S) < 0.1 d, {i} it." for i in config.test_iterations) + " |"
-    rows += [header, "|---|---|---:|---:|" + "---:|" * len(config.test_iterations)]
-    means = {i: [] for i in config.test_iterations}
+        f"ADD(-S) < 0.1 d, {title}" for _, _, title in stages) + " |"
+    rows += [header, "|---|---|---:|---:|" + "---:|" * len(stages)]
+    means = {k: [] for k, _, _ in stages}
     for o in dataset.object_ids:
         sel = test["obj_id"] == o
         if not sel.any():
@@ -238,45 +256,55 @@ def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[st
         sym = o in dataset.symmetric_ids
         err = test["adds" if sym else "add"][:, sel]
         ok = (err < 0.1 * dataset.diameters[o]) & ~test["lost"][sel]
-        acc = {i: float(ok[i].mean()) for i in config.test_iterations}
-        for i in config.test_iterations:
-            means[i].append(acc[i])
+        acc = {k: float(ok[row].mean()) for k, row, _ in stages}
+        for k in acc:
+            means[k].append(acc[k])
         results["objects"][int(o)] = {"symmetric": sym, "instances": int(sel.sum()), "lost": int(test["lost"][sel].sum()),
-                                      "accuracy": {str(i): acc[i] for i in config.test_iterations}}
+                                      "accuracy": acc}
         rows.append(f"| {o} | {'yes' if sym else 'no'} | {int(sel.sum())} | {int(test['lost'][sel].sum())} | "
-                    + " | ".join(f"{100 * acc[i]:.1f}" for i in config.test_iterations) + " |")
-    mean = {i: float(np.mean(v)) if v else 0.0 for i, v in means.items()}
+                    + " | ".join(f"{100 * acc[k]:.1f}" for k in acc) + " |")
+    mean = {k: float(np.mean(v)) if v else 0.0 for k, v in means.items()}
     by_type = {}
     for name, want in (("symmetric", True), ("nonsymmetric", False)):
         accs = [r["accuracy"] for r in results["objects"].values() if r["symmetric"] == want]
-        by_type[name] = {str(i): float(np.mean([a[str(i)] for a in accs])) if accs else float("nan")
-                         for i in config.test_iterations}
+        by_type[name] = {k: float(np.mean([a[k] for a in accs])) if accs else float("nan") for k in means}
         rows.append(f"| mean, {name.replace('nons', 'non-s')} | | | | "
-                    + " | ".join(f"{100 * by_type[name][str(i)]:.1f}" for i in config.test_iterations) + " |")
-    rows.append("| mean | | | | " + " | ".join(f"{100 * mean[i]:.1f}" for i in config.test_iterations) + " |")
-    final = max(config.test_iterations, key=lambda i: (i == config.refine_iterations, i))
+                    + " | ".join(f"{100 * by_type[name][k]:.1f}" for k in means) + " |")
+    rows.append("| mean | | | | " + " | ".join(f"{100 * mean[k]:.1f}" for k in means) + " |")
+    if config.test_icp_iterations:
+        final, final_row, final_title = stages[-1]
+    else:
+        i = max(config.test_iterations, key=lambda i: (i == config.refine_iterations, i))
+        final, final_row, final_title = str(i), i, f"{i} it."
     found = ~test["lost"]
     nonsym = found & ~np.isin(test["obj_id"], sorted(dataset.symmetric_ids))
     median = lambda x: float(np.median(x)) if x.size else float("nan")
-    errors = {"median_rotation_error_deg_nonsymmetric": median(test["rotation_error"][final][nonsym]),
-              "median_translation_error_m": median(test["translation_error"][final][found])}
-    results["mean"] = {str(i): mean[i] for i in config.test_iterations}
+    errors = {"median_rotation_error_deg_nonsymmetric": median(test["rotation_error"][final_row][nonsym]),
+              "median_translation_error_m": median(test["translation_error"][final_row][found])}
+    results["mean"] = mean
     results["mean_by_type"] = by_type
+    results["final_stage"] = final
     results.update(errors)
     results.update(seconds)
+    points = config.test_model_points or config.num_model_points
+    icp = (f"; ICP: {config.test_icp_iterations} point-to-point iterations against the observed cloud"
+           if config.test_icp_iterations else "")
     text = "\n".join([
         "# ctxpose-jax training report", "",
         f"Mode `{config.mode}`, encoder `{config.encoder}`, data `{config.data}` ({config.data_dir}), "
-        f"{config.steps} steps of {config.batch_size}. Lost detections count as failures.", "",
+        f"{config.steps} steps of {config.batch_size}. Lost detections count as failures. "
+        f"Errors on {points} model points per instance{icp}.", "",
         *rows, "",
-        f"mean {100 * mean[final]:.1f} % (ADD(-S) < 0.1 d after {final} refinement iterations, "
+        f"mean {100 * mean[final]:.1f} % (symmetric {100 * by_type['symmetric'][final]:.1f} %, non-symmetric "
+        f"{100 * by_type['nonsymmetric'][final]:.1f} %; ADD(-S) < 0.1 d, {final_title}, "
         f"mean over objects, held-out split '{config.test_split}')", "",
-        f"Median errors after {final} iterations (found instances): rotation "
+        f"Median errors, {final_title} (found instances): rotation "
         f"{errors['median_rotation_error_deg_nonsymmetric']:.1f} degrees (non-symmetric objects), translation "
         f"{100 * errors['median_translation_error_m']:.2f} cm.", "",
         f"Training {seconds['train_seconds'] / 60:.1f} min, evaluation {seconds['eval_seconds'] / 60:.1f} min; "
         f"inference {1000 * seconds['inference_seconds_per_instance']:.1f} ms per object "
-        f"(batches of {config.batch_size}, {max(config.test_iterations)} iterations).", ""])
+        f"(batches of {config.batch_size}, {max(config.test_iterations)} iterations"
+        f"{', and ICP' if config.test_icp_iterations else ''}).", ""])
     return text, results
 
 
@@ -399,7 +427,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         final_params = best_tree["params"]
     else:
         final_params = state.params
-    test = evaluate_split(model, final_params, test_ds, config, max(config.test_iterations), config.batch_size)
+    test = evaluate_split(model, final_params, test_ds, config, max(config.test_iterations), config.batch_size,
+                          config.test_icp_iterations, config.test_model_points)
     seconds = {"train_seconds": meta["train_seconds"], "eval_seconds": time.perf_counter() - eval_start,
                "inference_seconds_per_instance": test["seconds_per_instance"],
                "nonfinite_skipped": meta["nonfinite_skipped"], "lost_in_training": dict(loader.lost)}

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import trimesh
 
 from ctxpose_jax import fitting, geometry, metrics
@@ -39,3 +40,37 @@ def test_fit_recovers_a_perturbed_pose_batched_under_jit():
     assert np.all(np.asarray(out.losses[:, -1]) < np.asarray(out.losses[:, 0]))
     np.testing.assert_allclose(out.rotation @ jnp.swapaxes(out.rotation, -1, -2),
                                np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5)
+
+
+def test_icp_recovers_a_perturbed_pose_batched_under_jit():
+    model, R, t, clouds, R0, t0 = make_cases(4, np.random.default_rng(1))
+    icp = jax.jit(jax.vmap(lambda a, b, c: fitting.icp(a, b, c, model, 30)))
+    out = icp(R0, t0, clouds)
+    assert out.rotation.shape == (4, 3, 3) and out.translation.shape == (4, 3) and out.losses.shape == (4, 30)
+    before = metrics.add(R0, t0, R, t, model)
+    after = metrics.add(out.rotation, out.translation, R, t, model)
+    assert np.all(np.asarray(after) < 0.004), after
+    assert np.all(np.asarray(after) < 0.25 * np.asarray(before))
+    assert np.all(np.asarray(out.losses[:, -1]) < np.asarray(out.losses[:, 0]))
+    np.testing.assert_allclose(out.rotation @ jnp.swapaxes(out.rotation, -1, -2),
+                               np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5)
+
+
+def test_icp_leaves_out_pairs_beyond_the_inlier_distance():
+    model, R, t, clouds, R0, t0 = make_cases(1, np.random.default_rng(2))
+    # Outliers 10 cm behind the object pull an untrimmed fit away; a 2 cm trim ignores them.
+    cloud = jnp.concatenate([clouds[0], clouds[0][:60] + jnp.array([0.0, 0.0, 0.1])])
+    trimmed = jax.jit(lambda a, b: fitting.icp(a, b, cloud, model, 30, inlier_distance=0.02))(R0[0], t0[0])
+    untrimmed = jax.jit(lambda a, b: fitting.icp(a, b, cloud, model, 30))(R0[0], t0[0])
+    err = lambda fit: float(metrics.add(fit.rotation, fit.translation, R[0], t[0], model))
+    assert err(trimmed) < 0.004 < err(untrimmed)
+
+
+def test_icp_rejects_batched_inputs_with_a_clear_error():
+    model, R, t, clouds, R0, t0 = make_cases(2, np.random.default_rng(3))
+    with pytest.raises(ValueError, match="R0 must be"):
+        fitting.icp(R0, t0, clouds, model)
+    with pytest.raises(ValueError, match="cloud must be"):
+        fitting.icp(R0[0], t0[0], clouds, model)
+    with pytest.raises(ValueError, match="model_points must be"):
+        fitting.icp(R0[0], t0[0], clouds[0], model[:, :2])

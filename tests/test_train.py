@@ -26,7 +26,7 @@ TINY = [
     "synth_train_scenes=2", "synth_val_scenes=1", "synth_test_scenes=1", "synth_frames_per_scene=2",
     "crop_size=32", "num_points=64", "num_model_points=64", "batch_size=4", "eval_every=4",
     "checkpoint_every=4", "refine_start_fraction=0.5", "progress=False", "max_train_minutes=0.0",
-    "test_iterations=(0, 2)", "learning_rate=0.001",
+    "test_iterations=(0, 2)", "learning_rate=0.001", "test_icp_iterations=3", "test_model_points=100",
 ]
 
 
@@ -65,7 +65,9 @@ def test_training_writes_report_checkpoints_and_curves(uninterrupted):
     report = (uninterrupted / "report.md").read_text()
     assert any(line.startswith("mean ") for line in report.splitlines())
     results = json.loads((uninterrupted / "results.json").read_text())
-    assert set(results["mean"]) == {"0", "2"} and results["objects"]
+    assert set(results["mean"]) == {"0", "2", "2+icp"} and results["objects"]
+    assert results["final_stage"] == "2+icp" and "ADD(-S) < 0.1 d, 2 it. + ICP" in report
+    assert "Errors on 100 model points" in report
     records = [json.loads(line) for line in (uninterrupted / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(1, 13))
     assert all(np.isfinite(r["loss"]) for r in records)
@@ -164,6 +166,23 @@ def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
         state, m = step(state, batch, phases, sym)
         losses.append(float(m.loss))
     assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_eval_step_appends_icp_from_the_chosen_refinement_stage():
+    from ctxpose_jax import fitting
+
+    mc, model, params, batch, sym, phases = tiny_setup()
+    plain = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2))(params, batch)
+    with_icp = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2, icp_iterations=4,
+                                         icp_from=1))(params, batch)
+    assert plain["add"].shape == (3, 4) and with_icp["add"].shape == (4, 4)
+    np.testing.assert_allclose(with_icp["add"][:3], plain["add"], rtol=1e-5, atol=1e-6)
+    icp = jax.vmap(lambda R, t, c, m: fitting.icp(R, t, c, m, 4))
+    direct = icp(plain["R"][1], plain["t"][1], batch.points, batch.model_points)
+    np.testing.assert_allclose(with_icp["R"][3], direct.rotation, atol=1e-5)
+    np.testing.assert_allclose(with_icp["t"][3], direct.translation, atol=1e-6)
+    with pytest.raises(ValueError, match="icp_from"):
+        steps.eval_step(params, batch, model=model, iterations=2, icp_iterations=4, icp_from=3)
 
 
 DATA_PARALLEL = textwrap.dedent("""
