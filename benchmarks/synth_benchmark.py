@@ -16,12 +16,12 @@ import statistics
 import tempfile
 import time
 
+import common
 import cv2
 import numpy as np
 
-from ctxpose_jax.synth import catalogue, render, scenes, writer
-
-import common
+from ctxpose_jax import render
+from ctxpose_jax.synth import catalogue, scenes, writer
 
 
 def breakdown(n_frames: int = 10) -> dict:
@@ -32,7 +32,7 @@ def breakdown(n_frames: int = 10) -> dict:
     stages = {k: [] for k in ("ray_casting", "amodal_masks", "shading", "noise", "writing")}
     K, w, h = scenes.LINEMOD_K, 640, 480
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(n_frames):
+        for _ in range(n_frames):
             R_wc, t_wc = scenes.sample_camera(scene, rng)
             t0 = time.perf_counter()
             out = scene.world.render(R_wc, t_wc, K, w, h)

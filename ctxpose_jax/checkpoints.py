@@ -10,35 +10,19 @@ atomically. A segmenter directory is the same with ``segmenter.json``.
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.models import ModelConfig
 
-__all__ = ["save_model", "load_model", "save_segmenter", "load_segmenter", "write_json_atomically"]
+__all__ = ["save_model", "load_model", "save_segmenter", "load_segmenter"]
 
 FORMAT_VERSION = 1
-
-
-def write_json_atomically(path, payload) -> None:
-    """Writes JSON to a temporary file beside ``path``, then renames it over ``path``."""
-    path = pathlib.Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _save(directory, info_name: str, config, params, metadata) -> pathlib.Path:

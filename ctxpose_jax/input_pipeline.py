@@ -35,7 +35,8 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import threading
-from typing import Callable, Iterator, NamedTuple, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -48,6 +49,8 @@ __all__ = [
     "Sample",
     "Lost",
     "Batch",
+    "bbox_of",
+    "largest_region_bbox",
     "crop_window",
     "prepare_sample",
     "stack_samples",
@@ -109,6 +112,7 @@ class Lost(NamedTuple):
     obj: int
     kind: str  #: "empty mask" or "too few points"
     detail: str = ""
+    key: tuple = ()  #: the instance in its dataset (:meth:`PoseDataset.key`), when known
 
 
 class Batch(NamedTuple):
@@ -138,6 +142,25 @@ def check_frame(frame: Frame) -> None:
         raise ValueError(f"{where}: camera matrix K must be a finite (3, 3) with positive focal lengths, got {K.tolist()}")
     if not np.any(frame.depth > 0):
         raise ValueError(f"{where}: depth image has no valid (non-zero) measurement")
+
+
+def bbox_of(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of every pixel of a mask (``w`` and ``h`` count pixels); zeros when empty."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return (0, 0, 0, 0)
+    return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
+
+
+def largest_region_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of the largest connected region of a mask (the reference's
+    ``mask_to_bbox`` on its largest contour); zeros for an empty mask."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return (0, 0, 0, 0)
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = (int(v) for v in stats[best, :4])
+    return (x, y, w, h)
 
 
 def crop_window(bbox, height: int = 480, width: int = 640) -> tuple[int, int, int, int]:
@@ -288,6 +311,7 @@ class Loader:
     threads, so :attr:`position` is all a checkpoint needs to resume exactly.
 
     Training batches skip lost samples (they are counted in :attr:`lost`, by
+    kind, and :attr:`lost_instances` maps the key of each lost instance to its
     kind; a whole epoch of them raises ``RuntimeError``); use ``dataset.sample(i, ...)`` directly to score every instance.
 
     With ``groups`` (one integer per instance, e.g. its object type), every batch
@@ -316,6 +340,7 @@ class Loader:
         self._load, self._size, self.batch_size, self.config = load, size, batch_size, config
         self.seed, self.position = seed, position
         self.lost: collections.Counter = collections.Counter()
+        self.lost_instances: dict[tuple, str] = {}
         self._workers, self._prefetch = workers, max(prefetch, batch_size)
         self._groups = None if groups is None else np.asarray(groups)
         if groups is not None and position % batch_size:
@@ -365,6 +390,8 @@ class Loader:
                     self.position = g + 1
                     if isinstance(result, Lost):
                         self.lost[result.kind] += 1
+                        if result.key:
+                            self.lost_instances[tuple(result.key)] = result.kind
                         lost_in_a_row += 1
                         if lost_in_a_row >= self._epoch_length:
                             raise RuntimeError(f"a whole epoch of instances is unusable: {dict(self.lost)}")

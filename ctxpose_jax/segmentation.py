@@ -11,14 +11,15 @@ inside that box's crop window).
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax.datasets.base import largest_region_bbox
+from ctxpose_jax.input_pipeline import largest_region_bbox
 from ctxpose_jax.models.segmenter import Segmenter
 
 __all__ = ["SegmenterConfig", "ObjectRegion", "network_size", "prepare_image", "label_image", "resize_labels", "segmentation_loss", "segment",

@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from ctxpose_jax import checkpoints, input_pipeline, steps, visualization
@@ -191,7 +192,7 @@ def _validation_distances(model, params, dataset, config, curriculum) -> dict[st
     iterations = config.refine_iterations
     res = evaluate_split(model, params, dataset, config, iterations, config.batch_size)
     out = {}
-    for k, t in enumerate(curriculum.types):
+    for t in curriculum.types:
         if config.mode == "densefusion":
             sel = ~res["lost"]
         else:
@@ -431,7 +432,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
                           config.test_icp_iterations, config.test_model_points)
     seconds = {"train_seconds": meta["train_seconds"], "eval_seconds": time.perf_counter() - eval_start,
                "inference_seconds_per_instance": test["seconds_per_instance"],
-               "nonfinite_skipped": meta["nonfinite_skipped"], "lost_in_training": dict(loader.lost)}
+               "nonfinite_skipped": meta["nonfinite_skipped"], "lost_in_training": dict(loader.lost),
+               "lost_instances_in_training": [list(k) + [v] for k, v in sorted(loader.lost_instances.items())]}
     text, results = _report(test, test_ds, config, seconds)
     (workdir / "report.md").write_text(text)
     (workdir / "results.json").write_text(json.dumps(results, indent=2))

@@ -14,7 +14,8 @@ import numpy as np
 
 from ctxpose_jax import geometry, input_pipeline
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.synth import catalogue, render
+from ctxpose_jax import render
+from ctxpose_jax.synth import catalogue
 
 
 def main():

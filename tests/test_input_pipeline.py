@@ -249,3 +249,112 @@ def test_linemod_layout_round_trip(synthetic_dataset, tmp_path):
         linemod.LinemodDataset(tmp_path / "lm", "val")
     with pytest.raises(FileNotFoundError, match="Linemod_preprocessed"):
         linemod.LinemodDataset(tmp_path, "train")
+
+
+@pytest.fixture
+def broken_copy(synthetic_dataset, tmp_path):
+    """A writable copy of the synthetic dataset and the first instance of its image (0, 1)."""
+    root = tmp_path / "broken"
+    shutil.copytree(synthetic_dataset, root)
+    return root
+
+
+def _instance_of(ds, scene_id, im_id):
+    return next(i for i in range(len(ds)) if ds.key(i)[:2] == (scene_id, im_id))
+
+
+def _edit_json(path, edit):
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+def test_camera_without_depth_scale_is_a_format_error(broken_copy):
+    _edit_json(broken_copy / "train/000000/scene_camera.json", lambda d: d["1"].pop("depth_scale"))
+    with pytest.raises(bop.BopFormatError, match=r"000000/scene_camera.json: image 1 has no field 'depth_scale'"):
+        bop.BopDataset(broken_copy, "train")
+
+
+@pytest.mark.parametrize("bad_depth,message", [
+    (lambda d: (d // 256).astype(np.uint8), "depth must be 16-bit"),
+    (lambda d: np.dstack([d, d, d]), "depth must be a one-channel image"),
+    (lambda d: d[:-8], r"depth \(472, 640\) and colour image \(480, 640\) differ in size"),
+])
+def test_bad_depth_images_are_blamed_on_the_depth_file(broken_copy, bad_depth, message):
+    import cv2
+
+    path = broken_copy / "train/000000/depth/000001.png"
+    cv2.imwrite(str(path), bad_depth(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)))
+    ds = bop.BopDataset(broken_copy, "train")
+    with pytest.raises(ValueError, match=f"000000/depth/000001.png: {message}"):
+        ds.instance(_instance_of(ds, 0, 1))
+
+
+def test_corrupt_and_missing_images_say_which(broken_copy):
+    (broken_copy / "train/000000/rgb/000001.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    (broken_copy / "train/000001/rgb/000000.png").unlink()
+    ds = bop.BopDataset(broken_copy, "train")
+    with pytest.raises(ValueError, match="000000/rgb/000001.png: corrupt or not an image"):
+        ds.instance(_instance_of(ds, 0, 1))
+    with pytest.raises(FileNotFoundError, match="000001/rgb/000000.png: missing image"):
+        ds.instance(_instance_of(ds, 1, 0))
+
+
+def test_malformed_annotation_fields_are_format_errors(broken_copy):
+    info = broken_copy / "train/000000/scene_gt_info.json"
+    original = info.read_text()
+    _edit_json(info, lambda d: d["0"][1].pop("bbox_visib"))
+    with pytest.raises(bop.BopFormatError, match="scene_gt_info.json: image 0 instance 1 has no field 'bbox_visib'"):
+        bop.BopDataset(broken_copy, "train")
+    info.write_text(original)
+    _edit_json(info, lambda d: d["0"].pop())
+    with pytest.raises(bop.BopFormatError, match="scene_gt_info.json: image 0 has .* entries, scene_gt.json"):
+        bop.BopDataset(broken_copy, "train")
+    info.write_text(original)
+    _edit_json(broken_copy / "train/000000/scene_gt.json", lambda d: d["0"][0].update(obj_id="five"))
+    with pytest.raises(bop.BopFormatError, match="image 0 instance 0 field 'obj_id' must be an integer, got 'five'"):
+        bop.BopDataset(broken_copy, "train")
+
+
+def test_frames_name_dataset_and_split_and_lost_samples_their_instance(synthetic_dataset):
+    ds = bop.BopDataset(synthetic_dataset, "train")
+    frame, _ = ds.instance(0)
+    scene_id, im_id, _ = ds.key(0)
+    assert frame.source == str(synthetic_dataset / "train" / f"{scene_id:06d}" / f"{im_id:06d}")
+    strict = ip.PipelineConfig(min_points=10**6)
+    lost = ds.sample(3, strict, np.random.default_rng(0))
+    assert isinstance(lost, ip.Lost) and lost.key == ds.key(3)
+    loader = ds.loader(strict, batch_size=2, seed=0, workers=1)
+    with pytest.raises(RuntimeError):
+        next(iter(loader))
+    assert set(loader.lost_instances) == {ds.key(i) for i in range(len(ds))}
+    assert set(loader.lost_instances.values()) == {"too few points"}
+
+
+def test_rendered_masks_leave_out_unannotated_occluders(synthetic_dataset, tmp_path):
+    """Without mask_visib/, masks are rendered from the GT poses; where the measured
+    depth lies in front of the rendered object (an occluder nobody annotated), the
+    pixels are not the object's."""
+    import cv2
+
+    root = tmp_path / "no_masks"
+    shutil.copytree(synthetic_dataset, root)
+    given = bop.BopDataset(synthetic_dataset, "train")
+    i = max(range(len(given)), key=lambda j: given.instance(j)[1].mask.sum())
+    scene_id, im_id, k = given.key(i)
+    true_mask = given.instance(i)[1].mask
+    scene = root / "train" / f"{scene_id:06d}"
+    shutil.rmtree(scene / "mask_visib")
+    # An occluder 5 cm in front of the object over the left half of its mask.
+    depth_path = scene / "depth" / f"{im_id:06d}.png"
+    depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+    cols = np.flatnonzero(true_mask.any(0))
+    occluder = np.zeros_like(true_mask)
+    occluder[:, cols[0]:(cols[0] + cols[-1]) // 2] = True
+    occluder &= true_mask & (depth > 0)
+    depth[occluder] -= 50
+    cv2.imwrite(str(depth_path), depth)
+    rendered = bop.BopDataset(root, "train", render_missing_masks=True).instance(i)[1].mask
+    assert occluder.sum() > 100 and not np.any(rendered & occluder)
+    rest = true_mask & ~occluder
+    assert (rendered & rest).sum() / (rendered | rest).sum() > 0.9

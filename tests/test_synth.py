@@ -1,5 +1,4 @@
 import json
-import pathlib
 
 import cv2
 import numpy as np
@@ -8,7 +7,8 @@ import trimesh
 
 from ctxpose_jax import geometry
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.synth import catalogue, render, scenes, writer
+from ctxpose_jax import render
+from ctxpose_jax.synth import catalogue, scenes, writer
 
 K = scenes.LINEMOD_K
 
@@ -166,12 +166,19 @@ def test_output_is_bop_and_consistent(generated):
             full = cv2.imread(str(scene / "mask" / f"{im:06d}_{k:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
             visib = cv2.imread(str(scene / "mask_visib" / f"{im:06d}_{k:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
             entry = info[str(im)][k]
-            assert entry["px_count_all"] == full.sum() and entry["px_count_visib"] == visib.sum()
+            # The whole silhouette counts, the part outside the image included.
+            assert entry["px_count_all"] >= full.sum() and entry["px_count_visib"] == visib.sum()
             assert entry["px_count_valid"] == (full & (depth > 0)).sum()
             assert not np.any(visib & ~full)
-            if full.any():
+            if visib.any():
+                rows, cols = np.flatnonzero(visib.any(1)), np.flatnonzero(visib.any(0))
+                # BOP's misc.calc_2d_bbox: the width is x_max - x_min.
+                assert entry["bbox_visib"] == [cols[0], rows[0], cols[-1] - cols[0], rows[-1] - rows[0]]
+            x, y, w, h = entry["bbox_obj"]
+            if full.any() and 0 <= x and x + w < 640 and 0 <= y and y + h < 480:
                 rows, cols = np.flatnonzero(full.any(1)), np.flatnonzero(full.any(0))
-                assert entry["bbox_obj"] == [cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1]
+                assert entry["px_count_all"] == full.sum()
+                assert entry["bbox_obj"] == [cols[0], rows[0], cols[-1] - cols[0], rows[-1] - rows[0]]
                 # Model vertices under the stored pose fall inside the stored full mask.
                 pts = bop.load_model_points(generated / "models", inst["obj_id"])
                 uv = np.asarray(geometry.project_points(pts @ inst["R"].T + inst["t"], cams[im]["K"]))
@@ -181,7 +188,32 @@ def test_output_is_bop_and_consistent(generated):
                 # uncovered pixel centres: within one pixel of the mask.
                 grown = cv2.dilate(full.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
                 assert grown[r[inside], c[inside]].mean() >= 0.99
-            assert np.isclose(entry["visib_fract"], visib.sum() / max(full.sum(), 1))
+            assert np.isclose(entry["visib_fract"], visib.sum() / max(entry["px_count_all"], 1))
+
+
+def test_objects_cut_by_the_image_border_keep_their_whole_silhouette():
+    """As BOP's calc_gt_info.py: px_count_all and bbox_obj come from a canvas three
+    times the image size, so a mostly truncated object gets a small visib_fract."""
+    objects = catalogue.load_catalogue("builtin")
+    rng = np.random.default_rng(5)
+    scene = scenes.sample_scene(objects, rng, 1, 1)
+    camera = scenes.sample_camera(scene, np.random.default_rng(6))
+    K = scenes.LINEMOD_K
+    centred = scenes.render_frame(scene, camera, np.random.default_rng(7), K=K, noise=False)
+    entry = scenes.gt_info(centred)[0]
+    x, y, w, h = entry["bbox_obj"]
+    assert entry["visib_fract"] > 0 and 0 <= x and x + w < 640
+    # Shift the principal point by a whole number of pixels so that all but the
+    # right-most few columns of the object leave the image on the left.
+    shift = x + w - 3
+    K_shifted = K.copy()
+    K_shifted[0, 2] -= shift
+    cut = scenes.render_frame(scene, camera, np.random.default_rng(7), K=K_shifted, noise=False)
+    cut_entry = scenes.gt_info(cut)[0]
+    assert cut_entry["px_count_all"] == entry["px_count_all"]
+    assert cut_entry["bbox_obj"] == [x - shift, y, w, h] and cut_entry["bbox_obj"][0] < 0
+    assert 0 < cut_entry["px_count_visib"] < 0.1 * entry["px_count_visib"]
+    assert cut_entry["visib_fract"] < 0.1 * entry["visib_fract"]
 
 
 def test_generation_is_deterministic_and_resumable(generated, tmp_path):

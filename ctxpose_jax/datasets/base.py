@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+import pathlib
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -41,6 +42,10 @@ class PoseDataset:
         """A key shared by the instances of one frame."""
         raise NotImplementedError
 
+    def key(self, i: int) -> tuple:
+        """A key naming instance ``i`` in its dataset (e.g. BOP's ``(scene_id, im_id, gt_index)``)."""
+        raise NotImplementedError
+
     def frame_groups(self) -> list[list[int]]:
         """Instance indices grouped by frame, frames in dataset order."""
         groups: dict[tuple, list[int]] = {}
@@ -70,8 +75,11 @@ class PoseDataset:
         """The network sample of instance ``i`` (or a :class:`Lost` with the reason)."""
         frame, inst = self.instance(i)
         input_pipeline.check_frame(frame)
-        return input_pipeline.prepare_sample(frame, inst, self.model_vertices[inst.obj_id], self.index_of(inst.obj_id),
-                                             inst.obj_id in self.symmetric_ids, config, rng)
+        sample = input_pipeline.prepare_sample(frame, inst, self.model_vertices[inst.obj_id],
+                                               self.index_of(inst.obj_id), inst.obj_id in self.symmetric_ids, config, rng)
+        if isinstance(sample, input_pipeline.Lost):
+            sample = sample._replace(key=self.key(i))
+        return sample
 
     def loader(self, config: input_pipeline.PipelineConfig, batch_size: int, seed: int = 0, position: int = 0,
                workers: int = 2, by_type: bool = False) -> input_pipeline.Loader:
@@ -101,33 +109,40 @@ class PoseDataset:
         return f"{type(self).__name__}: {len(self)} instances of objects {names} (* symmetric)"
 
 
-def bbox_of(mask: np.ndarray) -> tuple[int, int, int, int]:
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    if len(rows) == 0:
-        return (0, 0, 0, 0)
-    return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
-
-
-def largest_region_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-    """``(x, y, w, h)`` of the largest connected region of a mask (the reference's
-    ``mask_to_bbox`` on its largest contour); zeros for an empty mask."""
-    import cv2
-
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if count <= 1:
-        return (0, 0, 0, 0)
-    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    x, y, w, h = (int(v) for v in stats[best, :4])
-    return (x, y, w, h)
-
-
 def read_image(path, flags) -> np.ndarray:
+    """``cv2.imread``, raising ``FileNotFoundError`` for a missing file and
+    ``ValueError`` for one OpenCV cannot decode."""
     import cv2
 
+    if not pathlib.Path(path).is_file():
+        raise FileNotFoundError(f"{path}: missing image")
     image = cv2.imread(str(path), flags)
     if image is None:
-        raise FileNotFoundError(f"{path}: missing or unreadable image")
+        raise ValueError(f"{path}: corrupt or not an image (OpenCV cannot decode it)")
     return image
+
+
+def read_depth(path, depth_scale: float, size: tuple[int, int]) -> np.ndarray:
+    """A depth image in metres, ``(H, W)`` float32 (0 = no measurement).
+
+    Args:
+      path: 16-bit PNG (or float TIFF) of depth in units of ``depth_scale`` mm.
+      depth_scale: millimetres per stored unit (BOP's ``depth_scale``).
+      size: ``(H, W)`` of the frame's colour image, which the depth must match.
+
+    Raises ``ValueError`` naming the file for an 8-bit, multi-channel or
+    wrongly sized image (an 8-bit depth would put every cloud metres off).
+    """
+    import cv2
+
+    raw = read_image(path, cv2.IMREAD_UNCHANGED)
+    if raw.ndim != 2:
+        raise ValueError(f"{path}: depth must be a one-channel image, got shape {raw.shape}")
+    if raw.dtype not in (np.uint16, np.float32, np.float64):
+        raise ValueError(f"{path}: depth must be 16-bit (or float), got {raw.dtype}")
+    if raw.shape != tuple(size):
+        raise ValueError(f"{path}: depth {raw.shape} and colour image {tuple(size)} differ in size")
+    return raw.astype(np.float32) * np.float32(depth_scale * 1e-3)
 
 
 def ensure_ids(ids: Sequence[int] | None, available: Sequence[int], what: str) -> list[int]:

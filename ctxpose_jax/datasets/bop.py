@@ -16,8 +16,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ctxpose_jax import metrics
-from ctxpose_jax.datasets.base import PoseDataset, bbox_of, ensure_ids, read_image
-from ctxpose_jax.input_pipeline import Frame, Instance
+from ctxpose_jax.datasets.base import PoseDataset, ensure_ids, read_depth, read_image
+from ctxpose_jax.input_pipeline import Frame, Instance, bbox_of
 
 __all__ = [
     "BopFormatError",
@@ -33,6 +33,9 @@ __all__ = [
 ]
 
 MM = 1e-3  # BOP millimetres to library metres
+#: metres: a rendered GT surface this far behind the measured depth still counts as
+#: visible (BOP's ``delta`` of 15 mm in its visibility test)
+VISIBILITY_TOLERANCE = 0.015
 
 
 class BopFormatError(ValueError):
@@ -56,10 +59,14 @@ def _read_json(path: pathlib.Path):
         raise BopFormatError(f"{path}: cannot read JSON ({err})") from err
 
 
-def _field(entry: dict, key: str, path: pathlib.Path, where: str, size: int | None = None):
-    if key not in entry:
+def _field(entry: dict, key: str, path: pathlib.Path, where: str, size: int | None = None, integer: bool = False):
+    if not isinstance(entry, dict) or key not in entry:
         raise BopFormatError(f"{path}: {where} has no field '{key}'")
     value = entry[key]
+    if integer:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BopFormatError(f"{path}: {where} field '{key}' must be an integer, got {value!r}")
+        return value
     if size is not None:
         value = np.asarray(value, dtype=np.float64)
         if value.size != size or not np.all(np.isfinite(value)):
@@ -99,7 +106,8 @@ def load_scene_camera(scene_dir) -> dict[int, dict]:
     cameras = {}
     for key, entry in _read_json(path).items():
         K = _field(entry, "cam_K", path, f"image {key}", size=9).reshape(3, 3)
-        scale = float(entry.get("depth_scale", 1.0))
+        # Required: BOP always writes it, and a silent 1.0 on 0.1 mm data puts clouds metres off.
+        scale = float(_field(entry, "depth_scale", path, f"image {key}", size=1))
         cameras[int(key)] = {"K": K, "depth_scale": scale}
     return cameras
 
@@ -113,7 +121,7 @@ def load_scene_gt(scene_dir) -> dict[int, list[dict]]:
         for k, entry in enumerate(entries):
             where = f"image {key} instance {k}"
             items.append({
-                "obj_id": int(_field(entry, "obj_id", path, where)),
+                "obj_id": _field(entry, "obj_id", path, where, integer=True),
                 "R": _field(entry, "cam_R_m2c", path, where, size=9).reshape(3, 3),
                 "t": _field(entry, "cam_t_m2c", path, where, size=3) * MM,
             })
@@ -156,11 +164,22 @@ def load_results_csv(path) -> list[Estimate]:
 
 
 def load_scene_gt_info(scene_dir) -> dict[int, list[dict]] | None:
-    """``scene_gt_info.json`` (boxes, pixel counts, visible fractions), or None if absent."""
+    """``scene_gt_info.json``, or None if absent: per image a list of
+    ``{bbox_visib (x, y, w, h) pixels, px_count_visib, visib_fract}`` (the fields
+    the datasets use)."""
     path = pathlib.Path(scene_dir) / "scene_gt_info.json"
     if not path.is_file():
         return None
-    return {int(k): v for k, v in _read_json(path).items()}
+    info = {}
+    for key, entries in _read_json(path).items():
+        items = []
+        for k, entry in enumerate(entries):
+            where = f"image {key} instance {k}"
+            items.append({"bbox_visib": tuple(int(v) for v in _field(entry, "bbox_visib", path, where, size=4)),
+                          "px_count_visib": int(_field(entry, "px_count_visib", path, where, size=1)),
+                          "visib_fract": float(_field(entry, "visib_fract", path, where, size=1))})
+        info[int(key)] = items
+    return info
 
 
 class BopDataset(PoseDataset):
@@ -206,6 +225,9 @@ class BopDataset(PoseDataset):
             for im_id, entries in sorted(gt.items()):
                 if im_id not in cameras:
                     raise BopFormatError(f"{scene_dir / 'scene_camera.json'}: no camera for image {im_id}")
+                if info is not None and len(info.get(im_id, ())) != len(entries):
+                    raise BopFormatError(f"{scene_dir / 'scene_gt_info.json'}: image {im_id} has "
+                                         f"{len(info.get(im_id, ()))} entries, scene_gt.json {len(entries)}")
                 for k, e in enumerate(entries):
                     if e["obj_id"] not in infos:
                         raise BopFormatError(f"{scene_dir / 'scene_gt.json'}: image {im_id} has object {e['obj_id']}, "
@@ -235,21 +257,26 @@ class BopDataset(PoseDataset):
 
         gt, cameras, _ = self._scenes[scene_dir]
         bgr = read_image(self._image_path(scene_dir, "rgb", im_id), cv2.IMREAD_COLOR)
-        raw = read_image(self._image_path(scene_dir, "depth", im_id), cv2.IMREAD_UNCHANGED)
         cam = cameras[im_id]
-        depth = raw.astype(np.float32) * np.float32(cam["depth_scale"] * MM)
-        frame = Frame(np.ascontiguousarray(bgr[..., ::-1]), depth, cam["K"], f"{scene_dir.name}/{im_id:06d}")
+        depth = read_depth(self._image_path(scene_dir, "depth", im_id), cam["depth_scale"], bgr.shape[:2])
+        frame = Frame(np.ascontiguousarray(bgr[..., ::-1]), depth, cam["K"], str(scene_dir / f"{im_id:06d}"))
         masks = None
         if not (scene_dir / "mask_visib").is_dir():
             if not self.render_missing_masks:
                 raise FileNotFoundError(f"{scene_dir / 'mask_visib'}: missing (pass render_missing_masks=True "
                                         "to render masks from the GT poses)")
-            masks = self._render_masks(gt[im_id], cam["K"], depth.shape)
+            masks = self._render_masks(gt[im_id], cam["K"], depth)
         return frame, masks
 
-    def _render_masks(self, entries, K, shape):
-        from ctxpose_jax.synth import render
+    def _render_masks(self, entries, K, depth):
+        """Visible masks of the GT-posed models: a rendered pixel of an object is
+        visible unless the measured depth lies more than :data:`VISIBILITY_TOLERANCE`
+        in front of it (BOP's visibility test, ``bop19`` mode, on z rather than ray
+        distance), so occluders that are not annotated (LM-O's bench vise) stay
+        out of the masks."""
         import trimesh
+
+        from ctxpose_jax import render
 
         meshes, poses = [], []
         for e in entries:
@@ -257,8 +284,9 @@ class BopDataset(PoseDataset):
             mesh.apply_scale(MM)
             meshes.append(mesh)
             poses.append((e["R"], e["t"]))
-        out = render.render_depth(meshes, poses, K, shape[1], shape[0])
-        return [out.instance == k for k in range(len(entries))]
+        out = render.render_depth(meshes, poses, K, depth.shape[1], depth.shape[0])
+        agrees = (depth == 0) | (out.depth <= depth + VISIBILITY_TOLERANCE)
+        return [(out.instance == k) & agrees for k in range(len(entries))]
 
     def instance(self, i: int):
         import cv2
@@ -272,7 +300,7 @@ class BopDataset(PoseDataset):
         else:
             mask = read_image(scene_dir / "mask_visib" / f"{im_id:06d}_{k:06d}.png", cv2.IMREAD_UNCHANGED) > 0
         if mask.shape != frame.depth.shape:
-            raise ValueError(f"{scene_dir}/mask_visib/{im_id:06d}_{k:06d}.png: mask {mask.shape} and depth "
+            raise ValueError(f"{scene_dir}/mask_visib/{im_id:06d}_{k:06d}.png: mask {mask.shape} and frame "
                              f"{frame.depth.shape} differ in size")
         bbox = tuple(info[im_id][k]["bbox_visib"]) if info is not None and rendered is None else bbox_of(mask)
         return frame, Instance(e["obj_id"], mask, bbox, e["R"], e["t"])

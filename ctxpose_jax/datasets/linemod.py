@@ -28,11 +28,10 @@ import cv2
 import numpy as np
 
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.datasets.base import PoseDataset, ensure_ids, largest_region_bbox, read_image
-from ctxpose_jax.input_pipeline import Frame, Instance
+from ctxpose_jax.datasets.base import PoseDataset, ensure_ids, read_depth, read_image
+from ctxpose_jax.input_pipeline import Frame, Instance, largest_region_bbox
 
-__all__ = ["LINEMOD_OBJECTS", "LINEMOD_SYMMETRIC", "LINEMOD_K", "LinemodDataset", "largest_region_bbox",
-           "export_linemod"]
+__all__ = ["LINEMOD_OBJECTS", "LINEMOD_SYMMETRIC", "LINEMOD_K", "LinemodDataset", "export_linemod"]
 
 LINEMOD_OBJECTS = (1, 2, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14, 15)
 LINEMOD_SYMMETRIC = (10, 11)
@@ -110,14 +109,16 @@ class LinemodDataset(PoseDataset):
     def obj_id(self, i: int) -> int:
         return self._instances[i][0]
 
+    def key(self, i: int) -> tuple[int, int]:
+        """``(obj_id, frame_id)`` (one instance per frame)."""
+        return self._instances[i]
+
     def _read_frame(self, obj_id: int, frame_id: int) -> Frame:
         folder = self.root / "data" / f"{obj_id:02d}"
         bgr = read_image(folder / "rgb" / f"{frame_id:04d}.png", cv2.IMREAD_COLOR)
-        raw = read_image(folder / "depth" / f"{frame_id:04d}.png", cv2.IMREAD_UNCHANGED)
         info = self._info[obj_id].get(frame_id, {})
         K = np.asarray(info["cam_K"], np.float64).reshape(3, 3) if "cam_K" in info else LINEMOD_K
-        scale = float(info.get("depth_scale", 1.0))
-        depth = raw.astype(np.float32) * np.float32(scale * bop.MM)
+        depth = read_depth(folder / "depth" / f"{frame_id:04d}.png", float(info.get("depth_scale", 1.0)), bgr.shape[:2])
         return Frame(np.ascontiguousarray(bgr[..., ::-1]), depth, K, f"{folder}/{frame_id:04d}")
 
     def instance(self, i: int):

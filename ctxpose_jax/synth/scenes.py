@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from ctxpose_jax.synth import render
+from ctxpose_jax import render
 from ctxpose_jax.synth.catalogue import CatalogueObject
 
 __all__ = ["LINEMOD_K", "Placement", "Scene", "Frame", "sample_scene", "sample_camera", "look_at", "render_frame",
@@ -49,6 +49,10 @@ class Frame(NamedTuple):
     gt: list[dict]  #: per annotated object: obj_id, R, t (metres, model to camera)
     masks_visib: list[np.ndarray]  #: (H, W) bool per annotated object
     masks_full: list[np.ndarray]  #: (H, W) bool per annotated object (amodal)
+    #: per annotated object, pixels of its whole silhouette, the part outside the image included
+    px_count_all: list[int]
+    #: per annotated object, BOP ``[x, y, w, h]`` of its whole silhouette (may leave the image)
+    bbox_obj: list[list[int]]
 
 
 def _rotation_z(angle):
@@ -102,7 +106,7 @@ def sample_scene(catalogue: list[CatalogueObject], rng: np.random.Generator, min
         yaw = rng.uniform(0, 2 * np.pi)
         R0 = _rotation_z(yaw) @ rest[:3, :3]
         r = _footprint(mesh, R0)
-        for attempt in range(200):
+        for _ in range(200):
             xy = rng.uniform(-radius, radius, 2)
             if all(np.linalg.norm(xy - c) > r + rc + 0.002 for c, rc in circles):
                 break
@@ -173,7 +177,7 @@ def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.ra
                  intersectors: dict | None = None) -> Frame:
     """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
 
-    ``intersectors`` caches the per-object :class:`~ctxpose_jax.synth.render.RayTracer`
+    ``intersectors`` caches the per-object :class:`~ctxpose_jax.render.RayTracer`
     used for the amodal masks (keyed by object id) between frames.
     """
     R_wc, t_wc = camera
@@ -198,34 +202,46 @@ def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.ra
         depth = np.clip(np.round(rendered.depth * 1000.0), 0, 65535).astype(np.uint16)
     rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
 
-    gt, visib, full = [], [], []
+    gt, visib, full, px_all, bbox_obj = [], [], [], [], []
     intersectors = {} if intersectors is None else intersectors
+    # The amodal masks are traced on a canvas three times the image size (the image
+    # in its middle), as BOP's calc_gt_info.py renders them: an object cut by the
+    # image border then keeps its whole silhouette in px_count_all and bbox_obj.
+    K_canvas = np.array(K, np.float64)
+    K_canvas[0, 2] += width
+    K_canvas[1, 2] += height
+    inside = (slice(height, 2 * height), slice(width, 2 * width))
     for k, (p, (R, t)) in enumerate(zip(scene.objects, poses)):
         if p.obj_id not in intersectors:
             intersectors[p.obj_id] = render.RayTracer(p.mesh)
         gt.append({"obj_id": p.obj_id, "R": R, "t": t})
         visib.append(rendered.instance == k)
-        full.append(render.full_mask(intersectors[p.obj_id], R, t, p.mesh, K, width, height) | visib[-1])
-    return Frame(rgb8, depth, rendered.depth, gt, visib, full)
+        canvas = render.full_mask(intersectors[p.obj_id], R, t, p.mesh, K_canvas, 3 * width, 3 * height)
+        canvas[inside] |= visib[-1]
+        full.append(canvas[inside].copy())
+        px_all.append(int(canvas.sum()))
+        bbox_obj.append(_bbox(canvas, offset=(width, height)))
+    return Frame(rgb8, depth, rendered.depth, gt, visib, full, px_all, bbox_obj)
 
 
-def _bbox(mask: np.ndarray) -> list[int]:
-    """BOP ``[x, y, width, height]`` of a mask, ``[-1, -1, -1, -1]`` when empty."""
+def _bbox(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
+    """BOP ``[x, y, width, height]`` of a mask (``misc.calc_2d_bbox``: the width is
+    ``x_max - x_min``), minus ``offset`` ``(x, y)``; ``[-1, -1, -1, -1]`` when empty."""
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
     if len(rows) == 0:
         return [-1, -1, -1, -1]
-    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+    return [int(cols[0] - offset[0]), int(rows[0] - offset[1]), int(cols[-1] - cols[0]), int(rows[-1] - rows[0])]
 
 
 def gt_info(frame: Frame) -> list[dict]:
-    """``scene_gt_info.json`` entries of a frame, as the BOP toolkit defines them."""
+    """``scene_gt_info.json`` entries of a frame, as the BOP toolkit's
+    ``calc_gt_info.py`` computes them (boxes only for objects with visible pixels)."""
     valid = frame.depth > 0
     info = []
-    for visib, full in zip(frame.masks_visib, frame.masks_full):
-        all_px = int(full.sum())
+    for visib, full, all_px, bbox_obj in zip(frame.masks_visib, frame.masks_full, frame.px_count_all, frame.bbox_obj):
         visib_px = int(visib.sum())
         info.append({
-            "bbox_obj": _bbox(full),
+            "bbox_obj": bbox_obj if visib_px else [-1, -1, -1, -1],
             "bbox_visib": _bbox(visib),
             "px_count_all": all_px,
             "px_count_valid": int((full & valid).sum()),

@@ -28,9 +28,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ctxpose_jax.checkpoints import write_json_atomically
+from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import scenes
+
+#: Version of the annotations written (scene_gt_info.json), checked against a
+#: directory's settings: 2 follows BOP's calc_gt_info.py for objects cut by the
+#: image border and BOP's box widths (x_max - x_min).
+ANNOTATION_VERSION = 2
 
 __all__ = ["GenerationConfig", "generate", "frame_dir"]
 
@@ -114,13 +119,14 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
     """Refuses to mix frames of different generator settings in one directory."""
     path = out / ".synth_settings.json"
     settings = {"objects": str(config.objects), "seed": config.seed, "width": config.width, "height": config.height,
-                "min_objects": config.min_objects, "max_objects": config.max_objects}
+                "min_objects": config.min_objects, "max_objects": config.max_objects,
+                "annotation_version": ANNOTATION_VERSION}
     if path.is_file():
         old = json.loads(path.read_text())
         changed = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if changed:
             raise ValueError(f"{out} was generated with other settings {changed} (old, new); "
-                             "use another output directory")
+                             "use another output directory (or delete this one to generate it anew)")
     else:
         write_json_atomically(path, settings)
 

@@ -15,7 +15,8 @@ about 2000 times slower and needs far more memory: usable for small images only.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np
