@@ -38,7 +38,7 @@ import json
 import math
 import pathlib
 
-from ctxpose_jax import checkpoints, evaluation
+from ctxpose_jax import evaluation, files
 from ctxpose_jax.datasets import bop, linemod
 
 
@@ -58,10 +58,11 @@ def scores_to_markdown(scores: dict) -> str:
 
 def results_to_markdown(results: dict) -> str:
     """The paper's Table I layout: ADD(-S) < 0.1 d per object after each refinement count."""
-    its = [str(i) for i in results["iterations"]]
-    detail = "2" if "2" in its else its[-1]
-    lines = ["| object | symmetric | instances | lost | " + " | ".join(f"ADD(-S), {i} it." for i in its)
-             + f" | ADD-S AUC ({detail} it.) | AR MSSD | AR MSPD |",
+    its = results.get("stages", [str(i) for i in results["iterations"]])
+    detail = its[-1] if its[-1].endswith("+icp") else "2" if "2" in its else its[-1]
+    title = lambda stage: f"{stage[:-4]} it. + ICP" if stage.endswith("+icp") else f"{stage} it."
+    lines = ["| object | symmetric | instances | lost | " + " | ".join(f"ADD(-S), {title(i)}" for i in its)
+             + f" | ADD-S AUC ({title(detail)}) | AR MSSD | AR MSPD |",
              "|---|---|---:|---:|" + "---:|" * (len(its) + 3)]
     pct = lambda v: f"{100 * v:.1f}"
     for obj_id, v in results["objects"].items():
@@ -105,6 +106,9 @@ def main(argv=None):
     parser.add_argument("--masks", default="predicted", choices=["predicted", "gt"],
                         help="the checkpoint's segmenter, or the dataset's masks")
     parser.add_argument("--iterations", type=int, nargs="+", default=[0, 2, 10], help="refinement iterations scored")
+    parser.add_argument("--icp", type=int, default=0, metavar="N",
+                        help="also score N ICP iterations against the observed cloud after the largest refinement count")
+    parser.add_argument("--icp-points", type=int, default=1000, help="model points per object for ICP")
     parser.add_argument("--min-visib", type=float, default=0.1,
                         help="BOP: leave out GT instances less visible than this (BOP's protocol: 0.1)")
     parser.add_argument("--overlays", type=int, default=8, help="overlay pictures for this many frames")
@@ -123,10 +127,12 @@ def main(argv=None):
             (out / "results.md").write_text(table)
         return scores
 
-    from ctxpose_jax.predict import Predictor
+    from ctxpose_jax.predict import Predictor, sample_model_points
 
     predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations))
     dataset = open_dataset(args.dataset, args.split, predictor.object_ids, args.min_visib)
+    if args.icp:
+        predictor = predictor.with_icp(args.icp, sample_model_points(dataset.model_vertices, args.icp_points))
     masks = "gt" if isinstance(dataset, linemod.LinemodDataset) and args.split == "eval" else args.masks
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"
     results = evaluation.evaluate_predictor(predictor, dataset, args.iterations, masks=masks,
@@ -134,7 +140,7 @@ def main(argv=None):
                                             progress=not args.no_progress)
     results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
     out.mkdir(parents=True, exist_ok=True)
-    checkpoints.write_json_atomically(out / "results.json", results)
+    files.write_json_atomically(out / "results.json", results)
     table = results_to_markdown(results)
     (out / "results.md").write_text(table)
     print(table)

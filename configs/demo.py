@@ -43,6 +43,6 @@ def get_config() -> TrainConfig:
         eval_every=200,
         checkpoint_every=200,
         max_train_minutes=17.0,
-        test_icp_iterations=30,
-        test_model_points=1000,
+        test_icp_iterations=60,
+        test_model_points=2000,
     )

@@ -132,7 +132,7 @@ class _Rows:
         r["ts"].append(ts)
 
 
-def _scores(rows, dataset, iterations, k, image_width) -> dict:
+def _scores(rows, dataset, stages, k, image_width) -> dict:
     objects = {}
     for obj_id, r in sorted(rows.items()):
         sym = obj_id in dataset.symmetric_ids
@@ -144,7 +144,7 @@ def _scores(rows, dataset, iterations, k, image_width) -> dict:
         Rs, ts = np.stack(r["Rs"]), np.stack(r["ts"])  # (n, I, 3, 3), (n, I, 3)
         diameter = dataset.diameters[obj_id]
         per_iteration = {}
-        for j, it in enumerate(iterations):
+        for j, it in enumerate(stages):
             R_est, t_est = jnp.asarray(Rs[:, j], jnp.float32), jnp.asarray(ts[:, j], jnp.float32)
             fail = lambda e: np.where(lost, np.inf, np.asarray(e))
             err = fail((metrics.adds if sym else metrics.add)(R_est, t_est, R_gt, t_gt, pts))
@@ -164,7 +164,7 @@ def _scores(rows, dataset, iterations, k, image_width) -> dict:
                                 "iterations": per_iteration}
     keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"]
     mean = {str(it): {key: float(np.mean([v["iterations"][str(it)][key] for v in objects.values()])) if objects else 0.0
-                      for key in keys} for it in iterations}
+                      for key in keys} for it in stages}
     return {"objects": objects, "mean": mean}
 
 
@@ -178,13 +178,13 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
     its reason. Errors use the dataset's full models, ADD for non-symmetric and
     ADD-S for symmetric objects (< ``k`` diameters), ADD-S AUC up to 10 cm, and
     BOP's MSSD / MSPD average recalls, after each number of refinement
-    ``iterations`` (one refinement run to the largest, scored at each).
+    ``iterations`` (one refinement run to the largest, scored at each) and, when
+    the predictor runs ICP, after ICP from the largest (stage ``"N+icp"``).
 
     Returns the ``results.json`` dictionary (see ``evaluate.py``).
     """
-    from tqdm import tqdm
-
     import cv2
+    from tqdm import tqdm
 
     from ctxpose_jax import predict as predict_lib
     from ctxpose_jax import visualization
@@ -192,6 +192,8 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
     if masks not in ("predicted", "gt"):
         raise ValueError(f"masks must be 'predicted' or 'gt', got {masks!r}")
     iterations = sorted(set(int(i) for i in iterations))
+    stages = [str(i) for i in iterations] + ([f"{max(iterations)}+icp"] if predictor.icp_iterations else [])
+    rows_of = iterations + ([-1] if predictor.icp_iterations else [])
     shown = min(iterations, key=lambda i: (i != 2, i))  # overlays show 2 iterations when scored
     groups = dataset.frame_groups()
     picked = set(np.linspace(0, len(groups) - 1, overlays).round().astype(int).tolist()) if overlays and groups else set()
@@ -223,24 +225,25 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
             used.add(inst.obj_id)
             if reason is not None:
                 lost_reasons[reason.split(" (")[0]] += 1
-                Rs, ts = np.tile(np.eye(3), (len(iterations), 1, 1)), np.zeros((len(iterations), 3))
+                Rs, ts = np.tile(np.eye(3), (len(stages), 1, 1)), np.zeros((len(stages), 3))
             else:
-                Rs, ts = d.rotations[iterations], d.translations[iterations]
+                Rs, ts = d.rotations[rows_of], d.translations[rows_of]
             rows.add(inst.obj_id, inst.R, inst.t, frame.K, reason is not None, Rs, ts)
         if g in picked and overlay_dir is not None:
             overlay_dir.mkdir(parents=True, exist_ok=True)
             at_shown = [d if d.lost else d._replace(R=d.rotations[shown], t=d.translations[shown]) for d in detections]
             image = predict_lib.overlay(frame.rgb, frame.K, at_shown, extents, dataset.diameters,
                                         [(i.obj_id, i.R, i.t) for i in instances])
-            path = overlay_dir / f"{g:05d}_{frame.source.replace('/', '_')}.png"
+            path = overlay_dir / f"{g:05d}_{'_'.join(pathlib.Path(frame.source).parts[-2:])}.png"
             cv2.imwrite(str(path), image[..., ::-1])
             written.append(str(path))
-    result = _scores(rows.rows, dataset, iterations, k, width or 640)
+    result = _scores(rows.rows, dataset, stages, k, width or 640)
     stage_names = predict_lib.StageTimes._fields
     median = {n: float(np.median([getattr(t, n) for t in times])) if times else float("nan") for n in stage_names}
     median["total"] = float(np.median([t.total for t in times])) if times else float("nan")
     result.update(
-        iterations=iterations, masks=masks, k=k, frames=len(groups),
+        iterations=iterations, stages=stages, icp_iterations=predictor.icp_iterations, masks=masks, k=k,
+        frames=len(groups),
         instances=sum(v["instances"] for v in result["objects"].values()),
         lost=sum(v["lost"] for v in result["objects"].values()), lost_reasons=dict(lost_reasons),
         seconds_per_frame_median=median, refinement_iterations_timed=max(iterations), overlays=written)

@@ -28,29 +28,31 @@ import functools
 import json
 import pathlib
 import time
-from typing import NamedTuple, Optional, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
-from ctxpose_jax import checkpoints, input_pipeline, segmentation
-from ctxpose_jax.datasets.base import largest_region_bbox
+from ctxpose_jax import checkpoints, files, fitting, input_pipeline, segmentation
+from ctxpose_jax.input_pipeline import largest_region_bbox
 from ctxpose_jax.models import PoseBatch, pose_model
 
-__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "main"]
+__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "sample_model_points", "main"]
 
 
 class Detection(NamedTuple):
     """One requested or detected object of a frame."""
 
     obj_id: int
-    R: Optional[np.ndarray]  #: (3, 3) model to camera, after the requested refinement; None when lost
-    t: Optional[np.ndarray]  #: (3,) metres; None when lost
-    confidence: Optional[float]  #: the estimator's confidence of the chosen hypothesis
-    bbox: Optional[tuple]  #: (x, y, w, h) box the crop came from
-    lost: Optional[str] = None  #: why no pose could be estimated (None: estimated)
-    rotations: Optional[np.ndarray] = None  #: (iterations + 1, 3, 3) before and after each refinement step
-    translations: Optional[np.ndarray] = None  #: (iterations + 1, 3)
+    R: np.ndarray | None  #: (3, 3) model to camera, after the requested refinement (and ICP); None when lost
+    t: np.ndarray | None  #: (3,) metres; None when lost
+    confidence: float | None  #: the estimator's confidence of the chosen hypothesis
+    bbox: tuple | None  #: (x, y, w, h) box the crop came from
+    lost: str | None = None  #: why no pose could be estimated (None: estimated)
+    #: (stages, 3, 3): before and after each refinement step, then after ICP when the predictor runs it
+    rotations: np.ndarray | None = None
+    translations: np.ndarray | None = None  #: (stages, 3)
 
     def to_json(self) -> dict:
         out = {"obj_id": self.obj_id, "lost": self.lost,
@@ -77,7 +79,7 @@ def _bucket(n: int) -> int:
     return 1 << max(n - 1, 0).bit_length()
 
 
-def _resolve(checkpoint) -> tuple[pathlib.Path, Optional[pathlib.Path]]:
+def _resolve(checkpoint) -> tuple[pathlib.Path, pathlib.Path | None]:
     root = pathlib.Path(checkpoint)
     if (root / "model.json").is_file():
         model_dir = root
@@ -102,10 +104,14 @@ class Predictor:
       segmenter: ``(SegmenterConfig, params, metadata)`` or None (then masks must be given).
       iterations: default refinement iterations.
       min_pixels: smallest segmented region taken as a detection.
+      icp_iterations: ICP iterations (:func:`ctxpose_jax.fitting.icp`) after the
+        refinement, against the observed cloud (0: none).
+      model_points: ``{obj_id: (M, 3)}`` model points in metres, the same ``M``
+        for every object (needed for ICP; e.g. 1,000 vertices of each model).
     """
 
     def __init__(self, model_config, params, metadata: dict, segmenter=None, iterations: int = 2,
-                 min_pixels: int = 50, seed: int = 0):
+                 min_pixels: int = 50, seed: int = 0, icp_iterations: int = 0, model_points: dict | None = None):
         self.model_config, self.params, self.metadata = model_config, params, metadata
         self.object_ids = [int(o) for o in metadata["object_ids"]]
         self.symmetric_ids = set(int(o) for o in metadata.get("symmetric_ids", []))
@@ -118,6 +124,18 @@ class Predictor:
         self._model = pose_model(model_config)
         self._initial = jax.jit(self._model.initial_pose)
         self._refine = jax.jit(self._model.refine_pose, static_argnums=3)
+        self.icp_iterations = int(icp_iterations)
+        if self.icp_iterations:
+            missing = sorted(set(self.object_ids) - set(int(o) for o in (model_points or {})))
+            if missing:
+                raise ValueError(f"icp_iterations needs model_points of every object; missing: {missing}")
+            model_points = {int(o): v for o, v in model_points.items()}
+            shapes = {np.shape(model_points[o]) for o in self.object_ids}
+            if len(shapes) != 1 or len(next(iter(shapes))) != 2 or next(iter(shapes))[1] != 3:
+                raise ValueError(f"model_points must be (M, 3) arrays of one M for every object, got {sorted(shapes)}")
+            self._model_points = np.stack([np.asarray(model_points[o], np.float32) for o in self.object_ids])
+            self._icp = jax.jit(jax.vmap(functools.partial(fitting.icp, iterations=self.icp_iterations)))
+        self._segmenter_source = segmenter
         self.segmenter = None
         if segmenter is not None:
             seg_config, seg_params, seg_meta = segmenter
@@ -129,12 +147,17 @@ class Predictor:
                 lambda shape: jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=shape)))
 
     @classmethod
-    def load(cls, checkpoint, iterations: int = 2, **kwargs) -> "Predictor":
+    def load(cls, checkpoint, iterations: int = 2, **kwargs) -> Predictor:
         """From a training workdir (``model/``, optional ``segmenter/``) or a model directory."""
         model_dir, segmenter_dir = _resolve(checkpoint)
         config, params, metadata = checkpoints.load_model(model_dir)
         segmenter = checkpoints.load_segmenter(segmenter_dir) if segmenter_dir else None
         return cls(config, params, metadata, segmenter, iterations, **kwargs)
+
+    def with_icp(self, icp_iterations: int, model_points: dict) -> Predictor:
+        """This predictor (same networks) with ICP after the refinement."""
+        return Predictor(self.model_config, self.params, self.metadata, self._segmenter_source, self.iterations,
+                         self.min_pixels, self.seed, icp_iterations, model_points)
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:
         """``(H, W)`` int32 labels of an ``(H, W, 3)`` uint8 image (0: background,
@@ -192,8 +215,8 @@ class Predictor:
             out[o] = found.get(o, "not found by the segmenter")
         return out
 
-    def predict(self, rgb, depth, K, object_ids: Optional[Sequence[int]] = None, masks: Optional[dict] = None,
-                iterations: Optional[int] = None) -> list[Detection]:
+    def predict(self, rgb, depth, K, object_ids: Sequence[int] | None = None, masks: dict | None = None,
+                iterations: int | None = None) -> list[Detection]:
         """Poses of the objects in one frame.
 
         Args:
@@ -247,7 +270,12 @@ class Predictor:
             initial = jax.block_until_ready(self._initial(self.params, pose_batch))
             est_time = time.perf_counter() - start
             start = time.perf_counter()
-            Rs, ts = jax.device_get(self._refine(self.params, pose_batch, initial, iterations))
+            Rs, ts = self._refine(self.params, pose_batch, initial, iterations)
+            if self.icp_iterations:
+                fit = self._icp(Rs[-1], ts[-1], pose_batch.points, self._model_points[batch.obj])
+                Rs = jax.numpy.concatenate([Rs, fit.rotation[None]])
+                ts = jax.numpy.concatenate([ts, fit.translation[None]])
+            Rs, ts = jax.device_get((Rs, ts))
             ref_time = time.perf_counter() - start
             conf = np.asarray(initial.confidence)
             for b, (o, bbox) in enumerate(order):
@@ -255,6 +283,13 @@ class Predictor:
                                           float(conf[b]), bbox, None, Rs[:, b], ts[:, b])
         ordered = [detections[o] for o in regions]
         return ordered, StageTimes(seg_time, prep_time, est_time, ref_time)
+
+
+def sample_model_points(vertices: dict, count: int = 1000, seed: int = 0) -> dict:
+    """``{obj_id: (count, 3)}`` model points drawn from each object's ``(V, 3)``
+    vertices (without replacement where there are enough), for :class:`Predictor`'s ICP."""
+    rng = np.random.default_rng(seed)
+    return {o: np.asarray(v)[rng.choice(len(v), count, replace=len(v) < count)] for o, v in vertices.items()}
 
 
 def read_camera(path) -> tuple[np.ndarray, float]:
@@ -319,9 +354,20 @@ def main(argv=None):
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--objects", type=int, nargs="*", default=None, help="object ids to look for")
     parser.add_argument("--iterations", type=int, default=2, help="refinement iterations")
-    parser.add_argument("--models", default=None, help="BOP models directory, for boxes in the overlay")
+    parser.add_argument("--models", default=None, help="BOP models directory, for boxes in the overlay (and ICP)")
+    parser.add_argument("--icp", type=int, default=0, metavar="N",
+                        help="N ICP iterations against the observed cloud after the refinement (needs --models)")
     args = parser.parse_args(argv)
-    predictor = Predictor.load(args.checkpoint, iterations=args.iterations)
+    if args.icp and not args.models:
+        parser.error("--icp needs --models (the object models ICP fits to the cloud)")
+    model_points = None
+    if args.icp:
+        from ctxpose_jax.datasets import bop
+
+        info = bop.load_models_info(args.models)
+        model_points = sample_model_points({o: bop.load_model_points(args.models, o) for o in info})
+    predictor = Predictor.load(args.checkpoint, iterations=args.iterations, icp_iterations=args.icp,
+                               model_points=model_points)
     bgr = cv2.imread(args.rgb, cv2.IMREAD_COLOR)
     if bgr is None:
         raise SystemExit(f"{args.rgb}: missing or unreadable image")
@@ -334,7 +380,7 @@ def main(argv=None):
     detections, times = predictor.predict_with_times(rgb, depth, K, args.objects)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    checkpoints.write_json_atomically(out / "predictions.json", {
+    files.write_json_atomically(out / "predictions.json", {
         "units": "metres; x_cam = R x_model + t", "iterations": args.iterations,
         "seconds_including_compilation": times._asdict(), "objects": [d.to_json() for d in detections]})
     extents = _model_extents(args.models) if args.models else predictor.extents

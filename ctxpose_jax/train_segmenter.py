@@ -30,7 +30,7 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, segmentation
+from ctxpose_jax import checkpoints, files, segmentation
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.datasets import bop
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
@@ -171,7 +171,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         f"({100 * results['mean_iou']:.1f} % with the background)", "",
         f"Training {results['train_seconds'] / 60:.1f} min, evaluation {results['eval_seconds'] / 60:.1f} min.", ""])
     (workdir / "segmenter_report.md").write_text(text)
-    checkpoints.write_json_atomically(workdir / "segmenter_results.json", results)
+    files.write_json_atomically(workdir / "segmenter_results.json", results)
     out, staging = workdir / "segmenter", workdir / ".segmenter.new"
     shutil.rmtree(staging, ignore_errors=True)
     checkpoints.save_segmenter(staging, seg_config, jax.device_get(state["params"]),

@@ -162,6 +162,8 @@ def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
 class _GroundTruthPredictor:
     """A test double: GT poses for some objects, lost for the others (frames recognised by their pixels)."""
 
+    icp_iterations = 0
+
     def __init__(self, dataset, lose):
         self.lose, self.gt = set(lose), {}
         for group in dataset.frame_groups():
@@ -216,10 +218,40 @@ def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
             assert results["lost"] == 0 and results["seconds_per_frame_median"]["segmentation"] == 0.0
 
 
-def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
-    from ctxpose_jax.datasets import linemod
+def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test_frame, tmp_path):
+    from ctxpose_jax.predict import sample_model_points
 
+    workdir, data_dir = trained
+    frame, instances = test_frame
+    dataset = bop.BopDataset(data_dir, "test")
+    points = sample_model_points(dataset.model_vertices, 200)
+    assert {v.shape for v in points.values()} == {(200, 3)}
+    with pytest.raises(ValueError, match="missing"):
+        predictor.with_icp(5, {o: v for o, v in points.items() if o != predictor.object_ids[0]})
+    with_icp = predictor.with_icp(5, points)
+    masks = {i.obj_id: i.mask for i in instances}
+    plain = predictor.predict(frame.rgb, frame.depth, frame.K, masks=masks, iterations=2)
+    fitted = with_icp.predict(frame.rgb, frame.depth, frame.K, masks=masks, iterations=2)
+    for a, b in zip(plain, fitted):
+        if a.lost:
+            continue
+        assert a.rotations.shape == (3, 3, 3) and b.rotations.shape == (4, 3, 3)
+        np.testing.assert_allclose(b.rotations[:3], a.rotations, atol=1e-5)
+        np.testing.assert_allclose(b.R, b.rotations[-1])
+    out = tmp_path / "icp"
+    run = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(workdir), "--dataset",
+                          str(data_dir), "--masks", "gt", "--iterations", "0", "2", "--icp", "5", "--icp-points",
+                          "200", "--overlays", "0", "--out", str(out), "--no-progress"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    results = json.loads((out / "results.json").read_text())
+    assert results["stages"] == ["0", "2", "2+icp"] and results["icp_iterations"] == 5
+    assert set(results["mean"]) == {"0", "2", "2+icp"}
+    assert "ADD(-S), 2 it. + ICP" in (out / "results.md").read_text()
+
+
+def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
     import evaluate
+    from ctxpose_jax.datasets import linemod
 
     counts = linemod.export_linemod(trained[1], tmp_path / "lm", split="test", test_every=2)
     dataset = evaluate.open_dataset(tmp_path / "lm", "test", predictor.object_ids, 0.0)
