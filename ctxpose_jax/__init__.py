@@ -1,18 +1,45 @@
 """ctxpose-jax: context-aware 6D pose estimation of known objects from RGB-D.
 
-Public modules:
+The entry points, importable from the package (loaded on first use, so that
+``import ctxpose_jax`` stays light):
 
-* :mod:`ctxpose_jax.geometry` - quaternions, poses, camera projection, nearest
-  neighbours.
-* :mod:`ctxpose_jax.metrics` - BOP / LineMOD pose-error metrics and accuracies.
-* :mod:`ctxpose_jax.losses` - the estimator and refiner training losses.
+* :func:`pose_model` and :class:`ModelConfig` - the networks as pure functions
+  (:mod:`ctxpose_jax.models`);
+* :func:`train_and_evaluate` and :class:`TrainConfig` - training
+  (:mod:`ctxpose_jax.train`, :mod:`ctxpose_jax.config`);
+* :class:`Predictor` - poses of the objects in an RGB-D frame (:mod:`ctxpose_jax.predict`);
+* :class:`BopDataset`, :class:`LinemodDataset` - readers of datasets on disk
+  (:mod:`ctxpose_jax.datasets`).
+
+Building blocks: :mod:`ctxpose_jax.geometry` (quaternions, poses, cameras,
+nearest neighbours), :mod:`ctxpose_jax.losses` (ADD / ADD-S and the
+confidence-weighted objective), :mod:`ctxpose_jax.metrics` (BOP / LineMOD
+metrics), :mod:`ctxpose_jax.fitting` (ICP).
 
 Conventions: metres, poses map model to camera (``x_cam = R x_model + t``),
 quaternions ``(w, x, y, z)``, OpenCV pinhole cameras.
 """
 
+import importlib
+
 from ctxpose_jax import geometry, losses, metrics
 
 __version__ = "0.1.0"
 
-__all__ = ["geometry", "losses", "metrics"]
+_ENTRY_POINTS = {
+    "pose_model": "ctxpose_jax.models",
+    "ModelConfig": "ctxpose_jax.models",
+    "train_and_evaluate": "ctxpose_jax.train",
+    "TrainConfig": "ctxpose_jax.config",
+    "Predictor": "ctxpose_jax.predict",
+    "BopDataset": "ctxpose_jax.datasets.bop",
+    "LinemodDataset": "ctxpose_jax.datasets.linemod",
+}
+
+__all__ = ["geometry", "losses", "metrics", *_ENTRY_POINTS]
+
+
+def __getattr__(name):
+    if name in _ENTRY_POINTS:
+        return getattr(importlib.import_module(_ENTRY_POINTS[name]), name)
+    raise AttributeError(f"module 'ctxpose_jax' has no attribute {name!r}")

@@ -18,11 +18,14 @@ broadcasts over leading batch dimensions.
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 __all__ = [
+    "RotationParameterisation",
+    "ROTATION",
     "quaternion_to_matrix",
     "matrix_to_quaternion",
     "axis_angle_to_matrix",
@@ -83,6 +86,15 @@ def quaternion_to_matrix(q: jax.Array) -> jax.Array:
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+class RotationParameterisation(NamedTuple):
+    """How the networks output a rotation: every head, refiner and loss asks this
+    (one place to change the representation)."""
+
+    size: int  #: numbers per rotation
+    to_matrix: Callable[[jax.Array], jax.Array]  #: ``(..., size)`` -> ``(..., 3, 3)``
+    identity: tuple[float, ...]  #: the parameters of the identity rotation (a refiner's start)
+
+
 def matrix_to_quaternion(R: jax.Array) -> jax.Array:
     """Unit quaternions ``(w, x, y, z)`` of rotation matrices, with ``w >= 0``.
 
@@ -116,6 +128,10 @@ def matrix_to_quaternion(R: jax.Array) -> jax.Array:
     q = jnp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
     q = q * jax.lax.rsqrt(jnp.maximum(jnp.sum(q * q, -1, keepdims=True), _QUATERNION_NORM_FLOOR))
     return jnp.where(q[..., :1] < 0, -q, q)
+
+
+#: The networks' rotation output: unnormalised quaternions ``(w, x, y, z)``, as DenseFusion's.
+ROTATION = RotationParameterisation(size=4, to_matrix=quaternion_to_matrix, identity=(1.0, 0.0, 0.0, 0.0))
 
 
 def axis_angle_to_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:

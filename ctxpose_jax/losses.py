@@ -19,7 +19,7 @@ evaluates both distances of a symmetric/non-symmetric mix) or ``jax.lax.map``
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -59,12 +59,12 @@ def hypothesis_poses(pred_r: jax.Array, pred_t: jax.Array, points: jax.Array):
     Returns:
       ``(R (..., N, 3, 3), t (..., N, 3))``.
     """
-    if pred_t.shape != points.shape or pred_r.shape[:-1] != points.shape[:-1]:
+    if pred_t.shape != points.shape or pred_r.shape[:-1] != points.shape[:-1] or pred_r.shape[-1] != geometry.ROTATION.size:
         raise ValueError(
-            "pred_r, pred_t and points must be (..., N, 4), (..., N, 3), (..., N, 3); got "
+            f"pred_r, pred_t and points must be (..., N, {geometry.ROTATION.size}), (..., N, 3), (..., N, 3); got "
             f"{pred_r.shape}, {pred_t.shape}, {points.shape}"
         )
-    return geometry.quaternion_to_matrix(pred_r), points + pred_t
+    return geometry.ROTATION.to_matrix(pred_r), points + pred_t
 
 
 def add_distance(R, t, model_points, target) -> jax.Array:
@@ -239,7 +239,7 @@ def _distance(R, t, model_points, target, symmetric, sym_targets):
 
 def estimator_loss(
     pred_r, pred_t, pred_c, points, model_points, target, w, symmetric,
-    sym_targets: Optional[jax.Array] = None,
+    sym_targets: jax.Array | None = None,
 ) -> EstimatorLoss:
     """The estimator's loss for one sample, as DenseFusion's ``Loss`` computes it.
 
@@ -286,7 +286,7 @@ class RefinerLoss(NamedTuple):
 
 def refiner_loss(
     pred_r, pred_t, points, model_points, target, symmetric,
-    sym_targets: Optional[jax.Array] = None,
+    sym_targets: jax.Array | None = None,
 ) -> RefinerLoss:
     """The refiner's loss for one sample, as DenseFusion's ``Loss_refine``.
 
@@ -301,7 +301,7 @@ def refiner_loss(
       pred_r: ``(4,)``; pred_t: ``(3,)``; points: ``(N, 3)``; model_points, target:
         ``(M, 3)``; symmetric, sym_targets: as :func:`estimator_loss`.
     """
-    R = geometry.quaternion_to_matrix(pred_r)
+    R = geometry.ROTATION.to_matrix(pred_r)
     distance = _distance(R, pred_t, model_points, target, symmetric, sym_targets)
     return RefinerLoss(
         distance=distance,

@@ -16,12 +16,13 @@ data pipeline).
 from __future__ import annotations
 
 import re
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import numpy as np
 from flax import traverse_util
 
+from ctxpose_jax.geometry import ROTATION
 from ctxpose_jax.models import heads
 from ctxpose_jax.models.pose_model import ModelConfig, PoseBatch, pose_model
 
@@ -113,7 +114,7 @@ def num_objects_of(estimator_state: Mapping) -> int:
     """Number of objects of a reference ``PoseNet`` state dict (from ``conv4_r``)."""
     if "conv4_r.weight" not in estimator_state:
         raise DenseFusionImportError("estimator state dict has no 'conv4_r.weight' (is it a PoseNet state dict?)")
-    return int(np.shape(estimator_state["conv4_r.weight"])[0]) // 4
+    return int(np.shape(estimator_state["conv4_r.weight"])[0]) // ROTATION.size
 
 
 def _convert(state: Mapping, mapper, flat_template: dict, what: str) -> dict:

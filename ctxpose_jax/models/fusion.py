@@ -22,7 +22,6 @@ import jax.numpy as jnp
 from ctxpose_jax.models.geometry_encoder import PointEncoder
 from ctxpose_jax.models.layers import dense
 
-FUSED_FEATURES = 1408
 GLOBAL_FEATURES = 1024
 
 

@@ -18,6 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ctxpose_jax.geometry import ROTATION
 from ctxpose_jax.models.layers import dense
 
 ESTIMATOR_HIDDEN = (640, 256, 128)
@@ -34,9 +35,9 @@ def _branch(x, hidden, outputs, name, compute_dtype, out_init=None):
     return dense(outputs, kernel_init=nn.initializers.zeros, bias_init=out_init, name=f"{name}_out")(x)
 
 
-def _identity_quaternions(key, shape, dtype=jnp.float32):
-    """Bias of ``shape (4 O,)`` that makes every object's quaternion (1, 0, 0, 0)."""
-    return jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0], dtype), shape[0] // 4)
+def _identity_rotations(key, shape, dtype=jnp.float32):
+    """Bias of ``shape (ROTATION.size O,)`` that makes every object's rotation the identity."""
+    return jnp.tile(jnp.array(ROTATION.identity, dtype), shape[0] // ROTATION.size)
 
 
 def _select(out, obj, k):
@@ -73,7 +74,7 @@ class EstimatorHead(nn.Module):
         return out
 
 
-_ESTIMATOR_OUTPUTS = {"r": 4, "t": 3, "c": 1, "x": 3}
+_ESTIMATOR_OUTPUTS = {"r": ROTATION.size, "t": 3, "c": 1, "x": 3}
 
 
 class RefinerHead(nn.Module):
@@ -81,7 +82,7 @@ class RefinerHead(nn.Module):
     ``(B, 4)`` and translation ``(B, 3)`` (a global translation, not an offset).
 
     Unlike the reference, the output layers start at the identity residual (zero
-    kernels, biases ``(1, 0, 0, 0)`` and ``0``): a refiner that has not learnt yet
+    kernels, biases of the identity rotation and ``0``): a refiner that has not learnt yet
     leaves the estimate as it is, where a randomly initialised one would scramble
     it (the reference's refiner "first makes poses worse", its issues #108, #179).
     """
@@ -92,8 +93,8 @@ class RefinerHead(nn.Module):
 
     @nn.compact
     def __call__(self, features, obj):
-        r = _select(_branch(features, self.hidden, 4 * self.num_objects, "r", self.compute_dtype,
-                            _identity_quaternions), obj, 4)
+        r = _select(_branch(features, self.hidden, ROTATION.size * self.num_objects, "r", self.compute_dtype,
+                            _identity_rotations), obj, ROTATION.size)
         t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t", self.compute_dtype,
                             nn.initializers.zeros), obj, 3)
         return r, t

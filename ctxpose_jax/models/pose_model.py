@@ -14,7 +14,8 @@ quaternions ``(w, x, y, z)``.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Optional
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -49,11 +50,11 @@ class ModelConfig(NamedTuple):
 
 
 class EstimatorOutput(NamedTuple):
-    pred_r: jax.Array  #: (B, N, 4) per-point quaternions (unnormalised)
+    pred_r: jax.Array  #: (B, N, ROTATION.size) per-point rotations (unnormalised quaternions)
     pred_t: jax.Array  #: (B, N, 3) per-point translation offsets
     pred_c: jax.Array  #: (B, N) confidences
     colour: jax.Array  #: (B, N, 32) colour embedding at the points
-    coordinates: Optional[jax.Array] = None  #: (B, N, 3) model-frame coordinates (dense_coordinates only)
+    coordinates: jax.Array | None = None  #: (B, N, 3) model-frame coordinates (dense_coordinates only)
 
 
 class PoseEstimate(NamedTuple):
@@ -87,7 +88,7 @@ def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
         R, t = pose
         local = (points - t[:, None, :]) @ R
         dq, dt = refine_fn(local, colour)
-        pose = geometry.compose_poses(R, t, geometry.quaternion_to_matrix(dq), dt)
+        pose = geometry.compose_poses(R, t, geometry.ROTATION.to_matrix(dq), dt)
         return pose, pose
 
     _, (Rs, ts) = jax.lax.scan(step, (R, t), None, length=iterations)
@@ -135,7 +136,7 @@ def pose_model(config: ModelConfig) -> PoseModel:
             "refiners": {n: m.init(next(keys), batch.points, colour, batch.obj) for n, m in refiner_modules.items()},
         }
 
-    def estimate(params, batch: PoseBatch, train: bool = False, rng: Optional[jax.Array] = None):
+    def estimate(params, batch: PoseBatch, train: bool = False, rng: jax.Array | None = None):
         """Per-point hypotheses of every point. ``train=True`` enables dropout,
         which needs ``rng``."""
         if train and rng is None:
@@ -163,7 +164,7 @@ def pose_model(config: ModelConfig) -> PoseModel:
         c = out["c"]
         best = jnp.argmax(c, axis=1)
         rt = apply_heads(config.mode, pose_heads, params["heads"], _at(features, best), batch.obj, batch.symmetric)
-        R = geometry.quaternion_to_matrix(rt["r"][:, 0])
+        R = geometry.ROTATION.to_matrix(rt["r"][:, 0])
         t = _at(batch.points, best)[:, 0] + rt["t"][:, 0]
         if config.dense_coordinates:
             R_fit, t_fit = coordinate_pose(out["x"], batch.points, c)

@@ -15,7 +15,7 @@ resolution before the crops are cut.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
