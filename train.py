@@ -41,8 +41,12 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="demo", help="a name under configs/ or a path to a config file")
     parser.add_argument("--workdir", default=None, help="output directory (default: workdir/<config name>)")
-    parser.add_argument("--stage", default="pose", choices=["pose", "segmenter"],
-                        help="train the pose networks (default) or the segmenter")
+    parser.add_argument(
+        "--stage",
+        default="pose",
+        choices=["pose", "segmenter"],
+        help="train the pose networks (default) or the segmenter",
+    )
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = parser.parse_args(argv)
     config = load_config(args.config)

@@ -26,7 +26,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import common
 
@@ -39,8 +38,13 @@ from ctxpose_jax.models import ModelConfig, PoseBatch, layers, pose_model  # noq
 #: Recipes compared with the demo config (overrides of it).
 VARIANTS = {
     "reference recipe (256 points, raw cloud, quaternions only, float32, mixed batches)": [
-        "num_points=256", "num_model_points=256", "centre_points=False", "dense_coordinates=False",
-        "compute_dtype=float32", "batches_by_type=False"],
+        "num_points=256",
+        "num_model_points=256",
+        "centre_points=False",
+        "dense_coordinates=False",
+        "compute_dtype=float32",
+        "batches_by_type=False",
+    ],
     "demo, float32": ["compute_dtype=float32"],
     "demo, mixed batches": ["batches_by_type=False"],
     "demo": [],
@@ -54,24 +58,34 @@ def matmul_rates(n: int = 2048) -> dict:
     out = {}
     for name, fn in (("float32", f32), ("bfloat16_operands_float32_accumulation", bf16)):
         t = common.time_call(fn, a, a, repeats=10)
-        out[name + "_gflops"] = 2 * n ** 3 / t["median_ms"] / 1e6
+        out[name + "_gflops"] = 2 * n**3 / t["median_ms"] / 1e6
     return out
 
 
 def _setup(config):
     train_ds, _, _ = train.load_datasets(config._replace(progress=False))
-    mc = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode, config.centre_points,
-                     config.dense_coordinates, layers.resolve_compute_dtype(config.compute_dtype))
+    mc = ModelConfig(
+        len(train_ds.object_ids),
+        config.encoder,
+        config.mode,
+        config.centre_points,
+        config.dense_coordinates,
+        layers.resolve_compute_dtype(config.compute_dtype),
+    )
     model = pose_model(mc)
     pipe = train._pipeline(config, augment=True)
-    loader = train_ds.loader(pipe, config.batch_size, seed=0, workers=config.loader_workers,
-                             by_type=config.batches_by_type)
+    loader = train_ds.loader(
+        pipe, config.batch_size, seed=0, workers=config.loader_workers, by_type=config.batches_by_type
+    )
     batches = iter(loader)
     held = [next(batches) for _ in range(8)]
-    params = model.init(jax.random.PRNGKey(0), PoseBatch(held[0].image, held[0].points, held[0].choose, held[0].obj,
-                                                         held[0].symmetric))
-    fn = jax.jit(functools.partial(steps.train_step, model=model, config=mc,
-                                   coordinate_weight=config.coordinate_weight), donate_argnums=0)
+    params = model.init(
+        jax.random.PRNGKey(0), PoseBatch(held[0].image, held[0].points, held[0].choose, held[0].obj, held[0].symmetric)
+    )
+    fn = jax.jit(
+        functools.partial(steps.train_step, model=model, config=mc, coordinate_weight=config.coordinate_weight),
+        donate_argnums=0,
+    )
     phases = steps.Phases(jnp.full(2, config.w), jnp.array([True, True]), jnp.array([False, False]))
     sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.sym_disc_step))
     return train_ds, mc, params, fn, phases, sym, held, batches
@@ -91,8 +105,13 @@ def step_throughput(config, repeats: int) -> dict:
         jax.block_until_ready(m.loss)
         times.append(time.perf_counter() - start)
     seconds = statistics.median(times)
-    return {"median_ms": 1e3 * seconds, "samples_per_second": config.batch_size / seconds,
-            "gflop_per_step": flops / 1e9, "gflops": flops / seconds / 1e9, "compute_dtype": mc.compute_dtype}
+    return {
+        "median_ms": 1e3 * seconds,
+        "samples_per_second": config.batch_size / seconds,
+        "gflop_per_step": flops / 1e9,
+        "gflops": flops / seconds / 1e9,
+        "compute_dtype": mc.compute_dtype,
+    }
 
 
 def loader_vs_memory(config, steps_: int = 40) -> dict:
@@ -113,9 +132,13 @@ def loader_vs_memory(config, steps_: int = 40) -> dict:
     cycle = iter(range(10**9))
     real = [loop(lambda: next(batches)) for _ in range(2)]
     memory = [loop(lambda: held[next(cycle) % len(held)]) for _ in range(2)]
-    return {"steps": 2 * steps_, "seconds_with_loader": sum(real), "seconds_in_memory": sum(memory),
-            "slowdown": sum(real) / sum(memory) - 1.0,
-            "note": f"frames decoded once (first epoch) before timing; {config.loader_workers} loader threads"}
+    return {
+        "steps": 2 * steps_,
+        "seconds_with_loader": sum(real),
+        "seconds_in_memory": sum(memory),
+        "slowdown": sum(real) / sum(memory) - 1.0,
+        "note": f"frames decoded once (first epoch) before timing; {config.loader_workers} loader threads",
+    }
 
 
 def main():
@@ -131,8 +154,11 @@ def main():
             config = config_lib.parse_override(config, o)
         r = step_throughput(config, args.repeats)
         results["steps"][name] = dict(r, overrides=overrides)
-        print(f"{name}: {r['median_ms']:.0f} ms/step, {r['samples_per_second']:.1f} samples/s, "
-              f"{r['gflop_per_step']:.1f} GFLOP, {r['gflops']:.0f} GFLOP/s", flush=True)
+        print(
+            f"{name}: {r['median_ms']:.0f} ms/step, {r['samples_per_second']:.1f} samples/s, "
+            f"{r['gflop_per_step']:.1f} GFLOP, {r['gflops']:.0f} GFLOP/s",
+            flush=True,
+        )
     results["loader"] = loader_vs_memory(base)
     print(f"loader slowdown: {100 * results['loader']['slowdown']:.1f} %", flush=True)
     common.save("demo_throughput", results)

@@ -61,15 +61,21 @@ def main():
     frame, masks, object_ids = synthetic_frame()
     seg_config = segmentation.SegmenterConfig(len(object_ids))
     size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
-    seg_params = Segmenter(len(object_ids) + 1, seg_config.widths).init(jax.random.key(1), np.zeros((1, *size, 3),
-                                                                                                      np.float32))
+    seg_params = Segmenter(len(object_ids) + 1, seg_config.widths).init(
+        jax.random.key(1), np.zeros((1, *size, 3), np.float32)
+    )
     results = {"frame_objects": len(masks)}
     for encoder, setting in SETTINGS.items():
         config = ModelConfig(len(object_ids), encoder, "context-aware")
         model = pose_model(config)
         s, n = setting["crop_size"], setting["num_points"]
-        dummy = PoseBatch(np.zeros((1, s, s, 3), np.float32), np.zeros((1, n, 3), np.float32),
-                          np.zeros((1, n), np.int32), np.zeros(1, np.int32), np.zeros(1, bool))
+        dummy = PoseBatch(
+            np.zeros((1, s, s, 3), np.float32),
+            np.zeros((1, n, 3), np.float32),
+            np.zeros((1, n), np.int32),
+            np.zeros(1, np.int32),
+            np.zeros(1, bool),
+        )
         params = model.init(jax.random.key(0), dummy)
         metadata = {"object_ids": object_ids, "symmetric_ids": [1, 2, 3], **setting}
         predictor = Predictor(config, params, metadata, (seg_config, seg_params, {"object_ids": object_ids}))
@@ -78,39 +84,67 @@ def main():
             stages = []
             predictor.predict_with_times(frame.rgb, frame.depth, frame.K, masks=masks, iterations=iterations)
             for _ in range(args.repeats):
-                stages.append(predictor.predict_with_times(frame.rgb, frame.depth, frame.K, masks=masks,
-                                                           iterations=iterations)[1])
-            entry = {name: 1e3 * statistics.median(getattr(t, name) for t in stages)
-                     for name in ("preparation", "estimation", "refinement")}
+                stages.append(
+                    predictor.predict_with_times(frame.rgb, frame.depth, frame.K, masks=masks, iterations=iterations)[1]
+                )
+            entry = {
+                name: 1e3 * statistics.median(getattr(t, name) for t in stages)
+                for name in ("preparation", "estimation", "refinement")
+            }
             entry["segmentation"] = seg_ms
             entry["total_ms"] = sum(entry.values())
             entry["per_object_ms"] = (entry["total_ms"] - seg_ms) / len(masks)
             results[f"{encoder}_{iterations}it"] = entry
-            print(f"{encoder}, {iterations} it., {len(masks)} objects: " +
-                  ", ".join(f"{k} {v:.1f} ms" for k, v in entry.items()), flush=True)
+            print(
+                f"{encoder}, {iterations} it., {len(masks)} objects: "
+                + ", ".join(f"{k} {v:.1f} ms" for k, v in entry.items()),
+                flush=True,
+            )
         # Batching: one call for n objects against n calls for one.
         estimate = jax.jit(model.estimate_pose, static_argnums=2)
         rng = np.random.default_rng(0)
         batching, single = {}, None
         for k in (1, 2, 4, 8, 16):
-            batch = PoseBatch(rng.standard_normal((k, s, s, 3)).astype(np.float32),
-                              (rng.standard_normal((k, n, 3)) * 0.03 + [0, 0, 0.8]).astype(np.float32),
-                              rng.integers(0, s * s, (k, n)).astype(np.int32),
-                              (np.arange(k) % len(object_ids)).astype(np.int32), np.arange(k) % 3 == 0)
+            batch = PoseBatch(
+                rng.standard_normal((k, s, s, 3)).astype(np.float32),
+                (rng.standard_normal((k, n, 3)) * 0.03 + [0, 0, 0.8]).astype(np.float32),
+                rng.integers(0, s * s, (k, n)).astype(np.int32),
+                (np.arange(k) % len(object_ids)).astype(np.int32),
+                np.arange(k) % 3 == 0,
+            )
             batched = median_ms(lambda: jax.block_until_ready(estimate(params, batch, 2)), args.repeats)
             single = batched if k == 1 else single  # the one-object call, measured at k = 1
-            batching[k] = {"batched_ms": batched, "per_object_batched_ms": batched / k,
-                           "sequential_ms": single * k, "sequential_over_batched": single * k / batched}
-            print(f"{encoder} batching n={k}: {batched / k:.1f} ms/object batched, {single:.1f} alone "
-                  f"({single * k / batched:.2f}x)", flush=True)
+            batching[k] = {
+                "batched_ms": batched,
+                "per_object_batched_ms": batched / k,
+                "sequential_ms": single * k,
+                "sequential_over_batched": single * k / batched,
+            }
+            print(
+                f"{encoder} batching n={k}: {batched / k:.1f} ms/object batched, {single:.1f} alone "
+                f"({single * k / batched:.2f}x)",
+                flush=True,
+            )
         best = min(batching, key=lambda k: batching[k]["per_object_batched_ms"])
-        results[f"{encoder}_batching"] = {"by_objects": batching, "fastest_per_object_at": best,
-                                          "best_speedup_over_one_object_calls": batching[best]["sequential_over_batched"]}
-        print(f"{encoder}: fastest per object at n = {best} ({batching[best]['sequential_over_batched']:.2f}x one-object "
-              f"calls); larger batches stop paying", flush=True)
-    common.save("end_to_end", {
-        "workload": "640x480 frame: segmenter (scale 0.4) + all objects, context-aware, 2 / 10 refinement iterations",
-        "settings": SETTINGS, "results": results})
+        results[f"{encoder}_batching"] = {
+            "by_objects": batching,
+            "fastest_per_object_at": best,
+            "best_speedup_over_one_object_calls": batching[best]["sequential_over_batched"],
+        }
+        print(
+            f"{encoder}: fastest per object at n = {best} ({batching[best]['sequential_over_batched']:.2f}x one-object "
+            f"calls); larger batches stop paying",
+            flush=True,
+        )
+    common.save(
+        "end_to_end",
+        {
+            "workload": "640x480 frame: segmenter (scale 0.4) + all objects, context-aware, "
+            "2 / 10 refinement iterations",
+            "settings": SETTINGS,
+            "results": results,
+        },
+    )
 
 
 if __name__ == "__main__":

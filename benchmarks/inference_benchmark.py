@@ -39,11 +39,12 @@ def model_flops(config: ModelConfig, params, batch: PoseBatch, iterations: int) 
     refiner_modules = refiner.refiners(config.num_objects, config.mode)
     for i in range(batch.obj.shape[0]):
         name = "shared" if config.mode == "densefusion" else ("symmetric" if batch.symmetric[i] else "nonsymmetric")
-        one = lambda x: x[i:i + 1]
+        one = lambda x: x[i : i + 1]
         total += flops_of(c_heads[name].apply, params["heads"][name], one(features), one(batch.obj))
         total += flops_of(rt_heads[name].apply, params["heads"][name], one(features)[:, :1], one(batch.obj))
-        total += iterations * flops_of(refiner_modules[name].apply, params["refiners"][name], one(batch.points),
-                                       one(colour), one(batch.obj))
+        total += iterations * flops_of(
+            refiner_modules[name].apply, params["refiners"][name], one(batch.points), one(colour), one(batch.obj)
+        )
     return total
 
 
@@ -87,14 +88,20 @@ def main():
                 "speedup_vs_reference_per_object": REFERENCE_ONE_OBJECT_MS / (timing["median_ms"] / k),
             }
             results[f"{encoder}_K{k}"] = entry
-            print(f"{encoder} K={k}: {timing['median_ms']:.1f} ms ({entry['per_object_ms']:.1f} ms/object, "
-                  f"{entry['achieved_gflops']:.0f} GFLOP/s)", flush=True)
-    common.save("inference", {
-        "workload": "estimate_pose, 2 refinement iterations, 120x120 crop, 500 points, context-aware",
-        "reference_one_object_ms": REFERENCE_ONE_OBJECT_MS,
-        "matmul_peak": peak,
-        "results": results,
-    })
+            print(
+                f"{encoder} K={k}: {timing['median_ms']:.1f} ms ({entry['per_object_ms']:.1f} ms/object, "
+                f"{entry['achieved_gflops']:.0f} GFLOP/s)",
+                flush=True,
+            )
+    common.save(
+        "inference",
+        {
+            "workload": "estimate_pose, 2 refinement iterations, 120x120 crop, 500 points, context-aware",
+            "reference_one_object_ms": REFERENCE_ONE_OBJECT_MS,
+            "matmul_peak": peak,
+            "results": results,
+        },
+    )
 
 
 if __name__ == "__main__":

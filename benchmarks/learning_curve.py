@@ -44,9 +44,11 @@ PLOT_COLOURS = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (180, 0, 180), (0, 0
 def _training_medians(workdir: pathlib.Path) -> dict:
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     last = records[-100:]
-    return {"step": records[-1]["step"] if records else 0,
-            "train_loss": statistics.median(r["loss"] for r in last) if last else float("nan"),
-            "train_distance": statistics.median(r["estimator_distance"] for r in last) if last else float("nan")}
+    return {
+        "step": records[-1]["step"] if records else 0,
+        "train_loss": statistics.median(r["loss"] for r in last) if last else float("nan"),
+        "train_distance": statistics.median(r["estimator_distance"] for r in last) if last else float("nan"),
+    }
 
 
 def run_variant(config, workdir: pathlib.Path, minutes: list[float]) -> list[dict]:
@@ -54,12 +56,17 @@ def run_variant(config, workdir: pathlib.Path, minutes: list[float]) -> list[dic
     for mark in minutes:
         results = train_and_evaluate(config._replace(max_train_minutes=mark), workdir)
         final = results["final_stage"]
-        point = {"minutes": results["train_seconds"] / 60, "mark": mark, **_training_medians(workdir),
-                 "mean": results["mean"][final],
-                 "symmetric": results["mean_by_type"]["symmetric"][final],
-                 "nonsymmetric": results["mean_by_type"]["nonsymmetric"][final], "stage": final,
-                 "median_rotation_error_deg_nonsymmetric": results["median_rotation_error_deg_nonsymmetric"],
-                 "median_translation_error_m": results["median_translation_error_m"]}
+        point = {
+            "minutes": results["train_seconds"] / 60,
+            "mark": mark,
+            **_training_medians(workdir),
+            "mean": results["mean"][final],
+            "symmetric": results["mean_by_type"]["symmetric"][final],
+            "nonsymmetric": results["mean_by_type"]["nonsymmetric"][final],
+            "stage": final,
+            "median_rotation_error_deg_nonsymmetric": results["median_rotation_error_deg_nonsymmetric"],
+            "median_translation_error_m": results["median_translation_error_m"],
+        }
         print(json.dumps(point), flush=True)
         points.append(point)
     return points
@@ -73,8 +80,15 @@ def plot(variants: dict, path: pathlib.Path) -> None:
     x_max = max(all_minutes)
     for panel, key in enumerate(("mean", "nonsymmetric")):
         y0 = panel * h
-        cv2.putText(image, f"held-out ADD(-S) < 0.1 d, {key} (%) vs training minutes", (pad, y0 + 25),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+        cv2.putText(
+            image,
+            f"held-out ADD(-S) < 0.1 d, {key} (%) vs training minutes",
+            (pad, y0 + 25),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.55,
+            (0, 0, 0),
+            1,
+        )
         cv2.rectangle(image, (pad, y0 + pad), (w - pad, y0 + h - pad // 2), (200, 200, 200), 1)
         for frac in (0.0, 0.5, 1.0):
             v = int(y0 + h - pad // 2 - frac * (h - 1.5 * pad))
@@ -110,8 +124,7 @@ def main():
     path = common.RESULTS / "learning_curve.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
     variants = previous.get("variants", {})
-    variants[args.name] = {"config": args.config, "overrides": args.set, "points": points,
-                           "machine": common.machine()}
+    variants[args.name] = {"config": args.config, "overrides": args.set, "points": points, "machine": common.machine()}
     common.save("learning_curve", {"variants": variants})
     plot(variants, common.RESULTS / "learning_curve.png")
 

@@ -33,7 +33,10 @@ def make_sample(n=500, m=500, seed=0):
         pred_t=jnp.asarray(rng.standard_normal((n, 3)) * 0.01, jnp.float32),
         pred_c=jnp.asarray(rng.uniform(0.1, 0.9, n), jnp.float32),
         points=target[rng.integers(0, m, n)],
-        model=model, target=target, R=R, t=t,
+        model=model,
+        target=target,
+        R=R,
+        t=t,
     )
 
 
@@ -42,15 +45,20 @@ def main():
     variants = {"add": (False, None), "nearest_adds": (True, None)}
     for n_sym in (2, 36):
         angles = 2 * np.pi * np.arange(n_sym) / n_sym
-        sym_R = geometry.axis_angle_to_matrix(jnp.tile(jnp.array([0.0, 0.0, 1.0]), (n_sym, 1)), jnp.asarray(angles, jnp.float32))
+        sym_R = geometry.axis_angle_to_matrix(
+            jnp.tile(jnp.array([0.0, 0.0, 1.0]), (n_sym, 1)), jnp.asarray(angles, jnp.float32)
+        )
         targets = losses.symmetric_targets(s["R"], s["t"], s["model"], sym_R, jnp.zeros((n_sym, 3)))
         variants[f"symmetry_aware_add_S{n_sym}"] = (True, targets)
 
     results = {}
     for name, (symmetric, targets) in variants.items():
+
         def objective(pred_r, pred_t, pred_c, targets=targets, symmetric=symmetric):
-            return losses.estimator_loss(pred_r, pred_t, pred_c, s["points"], s["model"], s["target"],
-                                         0.015, symmetric, sym_targets=targets).loss
+            return losses.estimator_loss(
+                pred_r, pred_t, pred_c, s["points"], s["model"], s["target"], 0.015, symmetric, sym_targets=targets
+            ).loss
+
         fwd = jax.jit(objective)
         fwd_bwd = jax.jit(jax.value_and_grad(objective, argnums=(0, 1, 2)))
         args = (s["pred_r"], s["pred_t"], s["pred_c"])
@@ -58,7 +66,8 @@ def main():
         if name in REFERENCE_MS:
             entry["reference_ms"] = REFERENCE_MS[name]
             entry["speedup_forward_backward_vs_reference_loss"] = (
-                REFERENCE_MS[name] / entry["forward_backward"]["median_ms"])
+                REFERENCE_MS[name] / entry["forward_backward"]["median_ms"]
+            )
         results[name] = entry
     common.save("losses", {"hypotheses": 500, "model_points": 500, "results": results})
 

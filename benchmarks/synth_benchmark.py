@@ -16,12 +16,13 @@ import statistics
 import tempfile
 import time
 
-import common
 import cv2
 import numpy as np
 
 from ctxpose_jax import render
 from ctxpose_jax.synth import catalogue, scenes, writer
+
+import common
 
 
 def breakdown(n_frames: int = 10) -> dict:
@@ -65,8 +66,9 @@ def breakdown(n_frames: int = 10) -> dict:
 def throughput(frames: int = 40, workers: int = 2, frames_per_scene: int = 10) -> dict:
     """Steady-state rate of the writer's frame task (render + write PNGs + annotations)
     in ``workers`` processes, after each has loaded the catalogue."""
-    config = writer.GenerationConfig(scenes=frames // frames_per_scene, frames_per_scene=frames_per_scene,
-                                     min_objects=5, max_objects=5)
+    config = writer.GenerationConfig(
+        scenes=frames // frames_per_scene, frames_per_scene=frames_per_scene, min_objects=5, max_objects=5
+    )
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp, ctx.Pool(workers, writer._init_worker, (config.objects,)) as pool:
         for scene_id in range(config.scenes + workers):
@@ -79,9 +81,14 @@ def throughput(frames: int = 40, workers: int = 2, frames_per_scene: int = 10) -
         for _ in pool.imap_unordered(writer._render_task, tasks, chunksize=frames_per_scene // 2):
             pass
         seconds = time.perf_counter() - start
-    return {"frames": frames, "workers": workers, "seconds": seconds, "frames_per_second": frames / seconds,
-            "frames_per_scene": frames_per_scene,
-            "note": "steady state: workers started and catalogue loaded beforehand"}
+    return {
+        "frames": frames,
+        "workers": workers,
+        "seconds": seconds,
+        "frames_per_second": frames / seconds,
+        "frames_per_scene": frames_per_scene,
+        "note": "steady state: workers started and catalogue loaded beforehand",
+    }
 
 
 def main():
@@ -89,8 +96,17 @@ def main():
     print("single-process median ms per frame:", {k: round(v, 1) for k, v in stages.items()}, flush=True)
     result = throughput()
     print(f"writer with 2 workers: {result['frames_per_second']:.2f} frames/s", flush=True)
-    common.save("synth", {"width": 640, "height": 480, "objects_per_frame": 5, "embree": render.HAS_EMBREE,
-                          "breakdown_ms": stages, "throughput": result})
+    common.save(
+        "synth",
+        {
+            "width": 640,
+            "height": 480,
+            "objects_per_frame": 5,
+            "embree": render.HAS_EMBREE,
+            "breakdown_ms": stages,
+            "throughput": result,
+        },
+    )
 
 
 if __name__ == "__main__":

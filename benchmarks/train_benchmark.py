@@ -39,9 +39,19 @@ def synthetic_batch(b, crop, n, symmetric, seed=0):
     for i in range(b):
         model = rng.standard_normal((n, 3)).astype(np.float32) * 0.05
         t = np.array([0.0, 0.0, 0.8], np.float32)
-        samples.append(ip.Sample(rng.standard_normal((crop, crop, 3)).astype(np.float32),
-                                 (model + t).astype(np.float32), rng.integers(0, crop * crop, n).astype(np.int32),
-                                 model, model + t, np.eye(3, dtype=np.float32), t, i % 8, symmetric))
+        samples.append(
+            ip.Sample(
+                rng.standard_normal((crop, crop, 3)).astype(np.float32),
+                (model + t).astype(np.float32),
+                rng.integers(0, crop * crop, n).astype(np.int32),
+                model,
+                model + t,
+                np.eye(3, dtype=np.float32),
+                t,
+                i % 8,
+                symmetric,
+            )
+        )
     return ip.stack_samples(samples, cfg)
 
 
@@ -55,8 +65,9 @@ def make_step(encoder, num_objects=8):
 def step_timing(encoder, b, symmetric, repeats=8):
     mc, model, fn = make_step(encoder)
     batch = synthetic_batch(b, 120, 500, symmetric)
-    params = model.init(jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj,
-                                                         batch.symmetric))
+    params = model.init(
+        jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+    )
     state = steps.init_state(params, mc.mode, 0)
     phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([False, False]))
     sym = (jnp.tile(jnp.eye(3), (8, 1, 1, 1)), jnp.zeros((8, 1, 3)))
@@ -83,8 +94,9 @@ def loader_overhead(dataset_dir, steps_=30):
     loader = ds.loader(pipe, 8, seed=0, workers=2)
     batches = iter(loader)
     first = next(batches)
-    params = model.init(jax.random.PRNGKey(0), PoseBatch(first.image, first.points, first.choose, first.obj,
-                                                         first.symmetric))
+    params = model.init(
+        jax.random.PRNGKey(0), PoseBatch(first.image, first.points, first.choose, first.obj, first.symmetric)
+    )
     phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([False, False]))
     sym = tuple(jnp.asarray(a) for a in ds.symmetry_arrays(0.05))
 
@@ -105,8 +117,13 @@ def loader_overhead(dataset_dir, steps_=30):
     real_again = loop(lambda: next(batches))
     memory_again = loop(lambda: first)
     ratio = (real + real_again) / (memory + memory_again)
-    return {"steps": steps_ * 2, "seconds_with_loader": real + real_again, "seconds_in_memory": memory + memory_again,
-            "slowdown": ratio - 1.0, "note": "frames decoded once (first epoch) before timing; 2 loader threads"}
+    return {
+        "steps": steps_ * 2,
+        "seconds_with_loader": real + real_again,
+        "seconds_in_memory": memory + memory_again,
+        "slowdown": ratio - 1.0,
+        "note": "frames decoded once (first epoch) before timing; 2 loader threads",
+    }
 
 
 def main():
@@ -121,8 +138,10 @@ def main():
                 if b == 1:
                     r["speedup_vs_reference"] = REFERENCE_MS[kind] / r["median_ms"]
                 results[f"{encoder}_B{b}_{kind}"] = r
-                print(f"{encoder} B={b} {kind}: {r['median_ms']:.0f} ms/step, {r['samples_per_second']:.1f} samples/s",
-                      flush=True)
+                print(
+                    f"{encoder} B={b} {kind}: {r['median_ms']:.0f} ms/step, {r['samples_per_second']:.1f} samples/s",
+                    flush=True,
+                )
     overhead = loader_overhead(args.dataset)
     print(f"loader slowdown: {100 * overhead['slowdown']:.1f} %", flush=True)
     common.save("train", {"reference_ms": REFERENCE_MS, "steps": results, "loader": overhead})

@@ -33,11 +33,14 @@ def _save(directory, info_name: str, config, params, metadata) -> pathlib.Path:
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(directory / "params", jax.tree.map(np.asarray, params))
     checkpointer.wait_until_finished()
-    write_json_atomically(directory / info_name, {
-        "format_version": FORMAT_VERSION,
-        "config": config._asdict(),
-        "metadata": metadata or {},
-    })
+    write_json_atomically(
+        directory / info_name,
+        {
+            "format_version": FORMAT_VERSION,
+            "config": config._asdict(),
+            "metadata": metadata or {},
+        },
+    )
     return directory
 
 

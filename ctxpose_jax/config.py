@@ -5,7 +5,7 @@ overrides fields from the command line."""
 from __future__ import annotations
 
 import ast
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 
 class TrainConfig(NamedTuple):
@@ -21,7 +21,7 @@ class TrainConfig(NamedTuple):
     synth_val_scenes: int = 3  # synthetic only: validation scenes
     synth_test_scenes: int = 8  # synthetic only: held-out test scenes
     synth_frames_per_scene: int = 12  # synthetic only: views per scene
-    symmetric_ids: Optional[tuple] = None  # objects trained as symmetric (None: those with symmetries in models_info)
+    symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)
     # --- model ---
@@ -32,13 +32,16 @@ class TrainConfig(NamedTuple):
     num_model_points: int = 500  # model points per sample
     reference_normalisation: bool = False  # the reference's image normalisation (for imported weights)
     centre_points: bool = False  # the geometry branch sees the cloud minus its centroid (the reference: raw cloud)
-    dense_coordinates: bool = False  # per-point model coordinates as an extra head branch and loss; non-symmetric poses from their rigid fit
-    compute_dtype: str = "float32"  # "bfloat16": fusion, heads and refiners in mixed precision; "auto": bfloat16 where the CPU has BF16 units
+    # per-point model coordinates as an extra head branch and loss; non-symmetric poses from their rigid fit
+    dense_coordinates: bool = False
+    # "bfloat16": fusion, heads and refiners in mixed precision; "auto": bfloat16 where the CPU has BF16 units
+    compute_dtype: str = "float32"
     coordinate_weight: float = 1.0  # weight of the dense coordinate loss next to the confidence-weighted objective
     # --- optimisation ---
     steps: int = 2000  # training steps (estimator and refiner phases together)
     batch_size: int = 8  # samples per step
-    batches_by_type: bool = False  # each batch only symmetric or only non-symmetric objects (faster: one head per batch)
+    # each batch only symmetric or only non-symmetric objects (faster: one head per batch)
+    batches_by_type: bool = False
     learning_rate: float = 1e-4  # Adam's step size (the reference: 1e-4 with 8 summed gradients; see steps.py)
     lr_schedule: str = "constant"  # "constant" or "cosine" (decays to 0 over the steps left in each phase)
     lr_decay_rate: float = 0.3  # factor on the learning rate once the decay margin is reached
@@ -46,7 +49,8 @@ class TrainConfig(NamedTuple):
     w_decay_rate: float = 0.3  # factor on w once the decay margin is reached
     decay_margin: float = 0.016  # metres: validation distance that triggers the decay
     refine_margin: float = 0.013  # metres: validation distance that starts the refiner
-    refine_start_fraction: float = 1.0  # start the refiner after this fraction of the steps at the latest (1: margin only)
+    # start the refiner after this fraction of the steps at the latest (1: margin only)
+    refine_start_fraction: float = 1.0
     refine_iterations: int = 2  # refinement iterations while training the refiner
     symmetric_loss: str = "nearest"  # "nearest" (DenseFusion's ADD-S) or "symmetry_aware" (min over symmetries of ADD)
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the symmetry-aware loss

@@ -34,7 +34,8 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
     except ImportError as err:
         raise RuntimeError(
             f"{path}: reading PyTorch checkpoints needs torch, which is not installed; "
-            "install it (pip install 'ctxpose-jax[torch]') or pass an .npz of the state dict") from err
+            "install it (pip install 'ctxpose-jax[torch]') or pass an .npz of the state dict"
+        ) from err
     state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, dict):
         raise densefusion_import.DenseFusionImportError(f"{path}: expected a state dict, got {type(state).__name__}")
@@ -47,19 +48,28 @@ def main(argv=None) -> int:
     parser.add_argument("--estimator", required=True, help="reference PoseNet state dict (.pth or .npz)")
     parser.add_argument("--refiner", required=True, help="reference PoseRefineNet state dict (.pth or .npz)")
     parser.add_argument("--out", required=True, help="new model directory")
-    parser.add_argument("--mode", default="densefusion", choices=["densefusion", "context-aware"],
-                        help="densefusion: the reference as is; context-aware: both heads and refiners from it")
+    parser.add_argument(
+        "--mode",
+        default="densefusion",
+        choices=["densefusion", "context-aware"],
+        help="densefusion: the reference as is; context-aware: both heads and refiners from it",
+    )
     args = parser.parse_args(argv)
     try:
         estimator = read_state_dict(args.estimator)
         refiner = read_state_dict(args.refiner)
         config, params = densefusion_import.from_densefusion(estimator, refiner, mode=args.mode)
-        out = checkpoints.save_model(args.out, config, params, {
-            "source": "DenseFusion reference checkpoint",
-            "estimator_file": str(args.estimator),
-            "refiner_file": str(args.refiner),
-            "image_normalisation": "reference",
-        })
+        out = checkpoints.save_model(
+            args.out,
+            config,
+            params,
+            {
+                "source": "DenseFusion reference checkpoint",
+                "estimator_file": str(args.estimator),
+                "refiner_file": str(args.refiner),
+                "image_normalisation": "reference",
+            },
+        )
     except (OSError, RuntimeError, ValueError) as err:
         print(f"convert: {err}", file=sys.stderr)
         return 1

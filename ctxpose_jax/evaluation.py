@@ -35,8 +35,9 @@ def _models_dir(dataset: pathlib.Path) -> pathlib.Path:
     raise bop.BopFormatError(f"{dataset}: no models_eval/ or models/ with models_info.json")
 
 
-def score_estimates(dataset, estimates: list[bop.Estimate], split: str = "test", k: float = 0.1,
-                    image_width: int = 640) -> dict:
+def score_estimates(
+    dataset, estimates: list[bop.Estimate], split: str = "test", k: float = 0.1, image_width: int = 640
+) -> dict:
     """Scores estimates against every GT instance of ``dataset/split``.
 
     When several estimates exist for one (scene, image, object), the highest-scored
@@ -74,8 +75,10 @@ def score_estimates(dataset, estimates: list[bop.Estimate], split: str = "test",
                     continue
                 seen.add(obj_id)
                 if obj_id not in infos:
-                    raise bop.BopFormatError(f"{scene_dir / 'scene_gt.json'}: image {im_id} has object {obj_id} "
-                                             f"missing from {models_dir / 'models_info.json'}")
+                    raise bop.BopFormatError(
+                        f"{scene_dir / 'scene_gt.json'}: image {im_id} has object {obj_id} "
+                        f"missing from {models_dir / 'models_info.json'}"
+                    )
                 rows = per_object[obj_id]
                 est = best.get((scene_id, im_id, obj_id))
                 rows["lost"].append(est is None)
@@ -90,7 +93,9 @@ def score_estimates(dataset, estimates: list[bop.Estimate], split: str = "test",
         info = infos[obj_id]
         pts = jnp.asarray(bop.load_model_points(models_dir, obj_id), jnp.float32)
         lost = np.asarray(rows["lost"])
-        R_est, t_est, R_gt, t_gt = (jnp.asarray(np.stack(rows[n]), jnp.float32) for n in ("R_est", "t_est", "R_gt", "t_gt"))
+        R_est, t_est, R_gt, t_gt = (
+            jnp.asarray(np.stack(rows[n]), jnp.float32) for n in ("R_est", "t_est", "R_gt", "t_gt")
+        )
         error_fn = metrics.adds if info.symmetric else metrics.add
         err = np.where(lost, np.inf, np.asarray(error_fn(R_est, t_est, R_gt, t_gt, pts)))
         adds = np.where(lost, np.inf, np.asarray(metrics.adds(R_est, t_est, R_gt, t_gt, pts)))
@@ -151,8 +156,11 @@ def _scores(rows, dataset, stages, k, image_width) -> dict:
             adds = fail(metrics.adds(R_est, t_est, R_gt, t_gt, pts))
             mssd = fail(metrics.mssd(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t))
             K = jnp.asarray(np.stack(r["K"]), jnp.float32)
-            mspd = fail(jax.vmap(metrics.mspd, in_axes=(0, 0, 0, 0, 0, None, None, None))(
-                R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t))
+            mspd = fail(
+                jax.vmap(metrics.mspd, in_axes=(0, 0, 0, 0, 0, None, None, None))(
+                    R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t
+                )
+            )
             per_iteration[str(it)] = {
                 "add_accuracy": float(np.mean(err < k * diameter)),
                 "adds_auc": float(metrics.auc(jnp.asarray(adds), 0.1)),
@@ -160,16 +168,33 @@ def _scores(rows, dataset, stages, k, image_width) -> dict:
                 "ar_mspd": float(np.mean([np.mean(mspd < p * image_width / 640) for p in MSPD_PIXELS])),
                 "median_error_m": float(np.median(err)) if np.isfinite(np.median(err)) else None,
             }
-        objects[int(obj_id)] = {"symmetric": sym, "instances": int(len(lost)), "lost": int(lost.sum()),
-                                "iterations": per_iteration}
+        objects[int(obj_id)] = {
+            "symmetric": sym,
+            "instances": int(len(lost)),
+            "lost": int(lost.sum()),
+            "iterations": per_iteration,
+        }
     keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"]
-    mean = {str(it): {key: float(np.mean([v["iterations"][str(it)][key] for v in objects.values()])) if objects else 0.0
-                      for key in keys} for it in stages}
+    mean = {
+        str(it): {
+            key: float(np.mean([v["iterations"][str(it)][key] for v in objects.values()])) if objects else 0.0
+            for key in keys
+        }
+        for it in stages
+    }
     return {"objects": objects, "mean": mean}
 
 
-def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "predicted", k: float = 0.1,
-                       overlay_dir=None, overlays: int = 0, progress: bool = True) -> dict:
+def evaluate_predictor(
+    predictor,
+    dataset,
+    iterations=(0, 2, 10),
+    masks: str = "predicted",
+    k: float = 0.1,
+    overlay_dir=None,
+    overlays: int = 0,
+    progress: bool = True,
+) -> dict:
     """Runs a :class:`~ctxpose_jax.predict.Predictor` on every frame of ``dataset`` and scores it.
 
     Per frame, the objects of its ground truth are looked for (``masks="predicted"``:
@@ -196,7 +221,9 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
     rows_of = iterations + ([-1] if predictor.icp_iterations else [])
     shown = min(iterations, key=lambda i: (i != 2, i))  # overlays show 2 iterations when scored
     groups = dataset.frame_groups()
-    picked = set(np.linspace(0, len(groups) - 1, overlays).round().astype(int).tolist()) if overlays and groups else set()
+    picked = (
+        set(np.linspace(0, len(groups) - 1, overlays).round().astype(int).tolist()) if overlays and groups else set()
+    )
     extents = {o: visualization.box_extents(v) for o, v in dataset.model_vertices.items()}
 
     def run(frame, instances):
@@ -232,8 +259,9 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
         if g in picked and overlay_dir is not None:
             overlay_dir.mkdir(parents=True, exist_ok=True)
             at_shown = [d if d.lost else d._replace(R=d.rotations[shown], t=d.translations[shown]) for d in detections]
-            image = predict_lib.overlay(frame.rgb, frame.K, at_shown, extents, dataset.diameters,
-                                        [(i.obj_id, i.R, i.t) for i in instances])
+            image = predict_lib.overlay(
+                frame.rgb, frame.K, at_shown, extents, dataset.diameters, [(i.obj_id, i.R, i.t) for i in instances]
+            )
             path = overlay_dir / f"{g:05d}_{'_'.join(pathlib.Path(frame.source).parts[-2:])}.png"
             cv2.imwrite(str(path), image[..., ::-1])
             written.append(str(path))
@@ -242,9 +270,17 @@ def evaluate_predictor(predictor, dataset, iterations=(0, 2, 10), masks: str = "
     median = {n: float(np.median([getattr(t, n) for t in times])) if times else float("nan") for n in stage_names}
     median["total"] = float(np.median([t.total for t in times])) if times else float("nan")
     result.update(
-        iterations=iterations, stages=stages, icp_iterations=predictor.icp_iterations, masks=masks, k=k,
+        iterations=iterations,
+        stages=stages,
+        icp_iterations=predictor.icp_iterations,
+        masks=masks,
+        k=k,
         frames=len(groups),
         instances=sum(v["instances"] for v in result["objects"].values()),
-        lost=sum(v["lost"] for v in result["objects"].values()), lost_reasons=dict(lost_reasons),
-        seconds_per_frame_median=median, refinement_iterations_timed=max(iterations), overlays=written)
+        lost=sum(v["lost"] for v in result["objects"].values()),
+        lost_reasons=dict(lost_reasons),
+        seconds_per_frame_median=median,
+        refinement_iterations_timed=max(iterations),
+        overlays=written,
+    )
     return result

@@ -121,7 +121,9 @@ def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: floa
         posed = geometry.transform_points(R, t, model_points)
         nearest = geometry.nearest_neighbor_indices(cloud, posed)
         distance = geometry.safe_norm(posed[nearest] - cloud)
-        weights = jnp.ones_like(distance) if inlier_distance is None else (distance < inlier_distance).astype(cloud.dtype)
+        weights = (
+            jnp.ones_like(distance) if inlier_distance is None else (distance < inlier_distance).astype(cloud.dtype)
+        )
         return geometry.fit_rigid_transform(model_points[nearest], cloud, weights), jnp.mean(distance)
 
     (R, t), history = jax.lax.scan(step, (R0, t0), None, length=iterations)

@@ -18,7 +18,8 @@ broadcasts over leading batch dimensions.
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -206,7 +207,9 @@ def fit_rigid_transform(source: jax.Array, target: jax.Array, weights: jax.Array
     _check_last_dim("source", source, 3)
     _check_last_dim("target", target, 3)
     if source.shape[-2] != target.shape[-2]:
-        raise ValueError(f"source and target must have the same number of points, got {source.shape} and {target.shape}")
+        raise ValueError(
+            f"source and target must have the same number of points, got {source.shape} and {target.shape}"
+        )
     if weights is None:
         weights = jnp.ones(jnp.broadcast_shapes(source.shape[:-1], target.shape[:-1]), source.dtype)
     if weights.shape[-1] != source.shape[-2]:
@@ -315,11 +318,7 @@ def _nearest_indices_one(query: jax.Array, ref: jax.Array) -> jax.Array:
     query, ref = query - centre, ref - centre
     # (R, Q) squared distances in matrix-multiply form; reducing over the leading
     # axis keeps the reduction vectorised across queries.
-    d2 = (
-        jnp.sum(ref * ref, -1)[:, None]
-        - 2.0 * ref @ query.T
-        + jnp.sum(query * query, -1)[None, :]
-    )
+    d2 = jnp.sum(ref * ref, -1)[:, None] - 2.0 * ref @ query.T + jnp.sum(query * query, -1)[None, :]
     n_ref = ref.shape[0]
     bits = max(1, (n_ref - 1).bit_length())
     if bits > _MAX_PACKED_INDEX_BITS:

@@ -136,10 +136,14 @@ def check_frame(frame: Frame) -> None:
     if frame.rgb.ndim != 3 or frame.rgb.shape[2] != 3 or frame.rgb.dtype != np.uint8:
         raise ValueError(f"{where}: colour image must be (H, W, 3) uint8, got {frame.rgb.shape} {frame.rgb.dtype}")
     if frame.depth.shape != frame.rgb.shape[:2]:
-        raise ValueError(f"{where}: depth image {frame.depth.shape} and colour image {frame.rgb.shape[:2]} differ in size")
+        raise ValueError(
+            f"{where}: depth image {frame.depth.shape} and colour image {frame.rgb.shape[:2]} differ in size"
+        )
     K = np.asarray(frame.K)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"{where}: camera matrix K must be a finite (3, 3) with positive focal lengths, got {K.tolist()}")
+        raise ValueError(
+            f"{where}: camera matrix K must be a finite (3, 3) with positive focal lengths, got {K.tolist()}"
+        )
     if not np.any(frame.depth > 0):
         raise ValueError(f"{where}: depth image has no valid (non-zero) measurement")
 
@@ -224,13 +228,20 @@ def _cut_occluder(crop: np.ndarray, mask: np.ndarray, rng: np.random.Generator):
     left = int(rng.integers(c0 - w // 2, max(c1 - w // 2, c0 - w // 2 + 1)))
     top, left = max(top, 0), max(left, 0)
     crop, mask = crop.copy(), mask.copy()
-    crop[top:top + h, left:left + w] = rng.integers(0, 256, 3) * rng.uniform(0.6, 1.0, (1, 1, 1))
-    mask[top:top + h, left:left + w] = False
+    crop[top : top + h, left : left + w] = rng.integers(0, 256, 3) * rng.uniform(0.6, 1.0, (1, 1, 1))
+    mask[top : top + h, left : left + w] = False
     return crop, mask
 
 
-def prepare_sample(frame: Frame, instance: Instance, model_vertices: np.ndarray, obj_index: int, symmetric: bool,
-                   config: PipelineConfig, rng: np.random.Generator) -> Sample | Lost:
+def prepare_sample(
+    frame: Frame,
+    instance: Instance,
+    model_vertices: np.ndarray,
+    obj_index: int,
+    symmetric: bool,
+    config: PipelineConfig,
+    rng: np.random.Generator,
+) -> Sample | Lost:
     """One network sample from an annotated instance (see the module docstring).
 
     Args:
@@ -265,17 +276,20 @@ def prepare_sample(frame: Frame, instance: Instance, model_vertices: np.ndarray,
     K = frame.K
     points = np.stack([(c + cmin - K[0, 2]) * z / K[0, 0], (r + rmin - K[1, 2]) * z / K[1, 1], z], -1)
     s = config.crop_size
-    choose = (np.minimum((r + 0.5) * s / hc, s - 1).astype(np.int32) * s
-              + np.minimum((c + 0.5) * s / wc, s - 1).astype(np.int32))
+    choose = np.minimum((r + 0.5) * s / hc, s - 1).astype(np.int32) * s + np.minimum((c + 0.5) * s / wc, s - 1).astype(
+        np.int32
+    )
     if config.augment:
         crop = _colour_jitter(crop, rng, config.colour_jitter)
-    image = _normalise(cv2.resize(np.ascontiguousarray(crop), (s, s), interpolation=cv2.INTER_LINEAR),
-                       config.reference_normalisation)
+    image = _normalise(
+        cv2.resize(np.ascontiguousarray(crop), (s, s), interpolation=cv2.INTER_LINEAR), config.reference_normalisation
+    )
     if model_vertices is None:  # inference: no targets
         model_points = np.zeros((config.num_model_points, 3))
     else:
-        pick = rng.choice(len(model_vertices), config.num_model_points,
-                          replace=len(model_vertices) < config.num_model_points)
+        pick = rng.choice(
+            len(model_vertices), config.num_model_points, replace=len(model_vertices) < config.num_model_points
+        )
         model_points = model_vertices[pick]
     t = np.asarray(instance.t, np.float64)
     if config.augment and config.translation_noise > 0:
@@ -283,17 +297,34 @@ def prepare_sample(frame: Frame, instance: Instance, model_vertices: np.ndarray,
         points, t = points + noise, t + noise
     target = model_points @ np.asarray(instance.R).T + t
     f32 = lambda a: np.asarray(a, np.float32)
-    return Sample(image, f32(points), choose, f32(model_points), f32(target), f32(instance.R), f32(t),
-                  int(obj_index), bool(symmetric))
+    return Sample(
+        image,
+        f32(points),
+        choose,
+        f32(model_points),
+        f32(target),
+        f32(instance.R),
+        f32(t),
+        int(obj_index),
+        bool(symmetric),
+    )
 
 
 def stack_samples(samples: Sequence[Sample | Lost], config: PipelineConfig) -> Batch:
     """Stacks samples into a :class:`Batch`; lost ones become zero rows with
     ``valid`` False (and their object index kept)."""
     s, n, m = config.crop_size, config.num_points, config.num_model_points
-    empty = Sample(np.zeros((s, s, 3), np.float32), np.zeros((n, 3), np.float32), np.zeros(n, np.int32),
-                   np.zeros((m, 3), np.float32), np.zeros((m, 3), np.float32), np.eye(3, dtype=np.float32),
-                   np.zeros(3, np.float32), 0, False)
+    empty = Sample(
+        np.zeros((s, s, 3), np.float32),
+        np.zeros((n, 3), np.float32),
+        np.zeros(n, np.int32),
+        np.zeros((m, 3), np.float32),
+        np.zeros((m, 3), np.float32),
+        np.eye(3, dtype=np.float32),
+        np.zeros(3, np.float32),
+        0,
+        False,
+    )
     rows = [x if isinstance(x, Sample) else empty._replace(obj=x.obj) for x in samples]
     stacked = [np.stack([getattr(r, f) for r in rows]) for f in Sample._fields]
     valid = np.array([isinstance(x, Sample) for x in samples])
@@ -312,7 +343,8 @@ class Loader:
 
     Training batches skip lost samples (they are counted in :attr:`lost`, by
     kind, and :attr:`lost_instances` maps the key of each lost instance to its
-    kind; a whole epoch of them raises ``RuntimeError``); use ``dataset.sample(i, ...)`` directly to score every instance.
+    kind; a whole epoch of them raises ``RuntimeError``); use ``dataset.sample(i, ...)``
+    directly to score every instance.
 
     With ``groups`` (one integer per instance, e.g. its object type), every batch
     holds instances of one group only: each epoch permutes each group, cuts it
@@ -331,8 +363,18 @@ class Loader:
       groups: optional ``(size,)`` group of each instance.
     """
 
-    def __init__(self, load: Callable, size: int, batch_size: int, config: PipelineConfig, seed: int = 0,
-                 position: int = 0, workers: int = 2, prefetch: int = 32, groups: np.ndarray | None = None):
+    def __init__(
+        self,
+        load: Callable,
+        size: int,
+        batch_size: int,
+        config: PipelineConfig,
+        seed: int = 0,
+        position: int = 0,
+        workers: int = 2,
+        prefetch: int = 32,
+        groups: np.ndarray | None = None,
+    ):
         if size <= 0:
             raise ValueError("the dataset has no instances")
         if groups is not None and np.shape(groups) != (size,):
@@ -403,6 +445,7 @@ class Loader:
                 batch = stack_samples(samples, self.config)
                 if self._groups is not None and batch.valid.any():
                     # Invalid rows take the batch's type, so that it stays one type.
-                    batch = batch._replace(symmetric=np.where(batch.valid, batch.symmetric,
-                                                              batch.symmetric[batch.valid][0]))
+                    batch = batch._replace(
+                        symmetric=np.where(batch.valid, batch.symmetric, batch.symmetric[batch.valid][0])
+                    )
                 yield batch

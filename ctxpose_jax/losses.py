@@ -59,7 +59,11 @@ def hypothesis_poses(pred_r: jax.Array, pred_t: jax.Array, points: jax.Array):
     Returns:
       ``(R (..., N, 3, 3), t (..., N, 3))``.
     """
-    if pred_t.shape != points.shape or pred_r.shape[:-1] != points.shape[:-1] or pred_r.shape[-1] != geometry.ROTATION.size:
+    if (
+        pred_t.shape != points.shape
+        or pred_r.shape[:-1] != points.shape[:-1]
+        or pred_r.shape[-1] != geometry.ROTATION.size
+    ):
         raise ValueError(
             f"pred_r, pred_t and points must be (..., N, {geometry.ROTATION.size}), (..., N, 3), (..., N, 3); got "
             f"{pred_r.shape}, {pred_t.shape}, {points.shape}"
@@ -238,7 +242,14 @@ def _distance(R, t, model_points, target, symmetric, sym_targets):
 
 
 def estimator_loss(
-    pred_r, pred_t, pred_c, points, model_points, target, w, symmetric,
+    pred_r,
+    pred_t,
+    pred_c,
+    points,
+    model_points,
+    target,
+    w,
+    symmetric,
     sym_targets: jax.Array | None = None,
 ) -> EstimatorLoss:
     """The estimator's loss for one sample, as DenseFusion's ``Loss`` computes it.
@@ -285,7 +296,12 @@ class RefinerLoss(NamedTuple):
 
 
 def refiner_loss(
-    pred_r, pred_t, points, model_points, target, symmetric,
+    pred_r,
+    pred_t,
+    points,
+    model_points,
+    target,
+    symmetric,
     sym_targets: jax.Array | None = None,
 ) -> RefinerLoss:
     """The refiner's loss for one sample, as DenseFusion's ``Loss_refine``.

@@ -13,7 +13,7 @@ Poses map model to camera coordinates, ``x_cam = R x_model + t``.
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -96,9 +96,7 @@ def _over_symmetries(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t, point_error):
     pts = _check_points(pts)
     sym_R, sym_t = jnp.asarray(sym_R), jnp.asarray(sym_t)
     if sym_R.ndim != 3 or sym_R.shape[1:] != (3, 3) or sym_t.shape != (sym_R.shape[0], 3):
-        raise ValueError(
-            f"sym_R must be (S, 3, 3) and sym_t (S, 3), got {sym_R.shape} and {sym_t.shape}"
-        )
+        raise ValueError(f"sym_R must be (S, 3, 3) and sym_t (S, 3), got {sym_R.shape} and {sym_t.shape}")
     est = geometry.transform_points(R_est, t_est, pts)
     batch = jnp.broadcast_shapes(R_est.shape[:-2], R_gt.shape[:-2], t_est.shape[:-1], t_gt.shape[:-1])
 
@@ -124,7 +122,13 @@ def mssd(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t) -> jax.Array:
         model, identity included (:func:`symmetry_transformations`).
     """
     return _over_symmetries(
-        R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t,
+        R_est,
+        t_est,
+        R_gt,
+        t_gt,
+        pts,
+        sym_R,
+        sym_t,
         lambda est, gt: geometry.safe_norm(est - gt),
     )
 
@@ -138,10 +142,14 @@ def mspd(R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t) -> jax.Array:
     """
     K = jnp.asarray(K)
     return _over_symmetries(
-        R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t,
-        lambda est, gt: geometry.safe_norm(
-            geometry.project_points(est, K) - geometry.project_points(gt, K)
-        ),
+        R_est,
+        t_est,
+        R_gt,
+        t_gt,
+        pts,
+        sym_R,
+        sym_t,
+        lambda est, gt: geometry.safe_norm(geometry.project_points(est, K) - geometry.project_points(gt, K)),
     )
 
 

@@ -55,8 +55,11 @@ class Detection(NamedTuple):
     translations: np.ndarray | None = None  #: (stages, 3)
 
     def to_json(self) -> dict:
-        out = {"obj_id": self.obj_id, "lost": self.lost,
-               "bbox": None if self.bbox is None else [int(v) for v in self.bbox]}
+        out = {
+            "obj_id": self.obj_id,
+            "lost": self.lost,
+            "bbox": None if self.bbox is None else [int(v) for v in self.bbox],
+        }
         if self.lost is None:
             out.update(R=np.asarray(self.R).tolist(), t=np.asarray(self.t).tolist(), confidence=self.confidence)
         return out
@@ -110,8 +113,18 @@ class Predictor:
         for every object (needed for ICP; e.g. 1,000 vertices of each model).
     """
 
-    def __init__(self, model_config, params, metadata: dict, segmenter=None, iterations: int = 2,
-                 min_pixels: int = 50, seed: int = 0, icp_iterations: int = 0, model_points: dict | None = None):
+    def __init__(
+        self,
+        model_config,
+        params,
+        metadata: dict,
+        segmenter=None,
+        iterations: int = 2,
+        min_pixels: int = 50,
+        seed: int = 0,
+        icp_iterations: int = 0,
+        model_points: dict | None = None,
+    ):
         self.model_config, self.params, self.metadata = model_config, params, metadata
         self.object_ids = [int(o) for o in metadata["object_ids"]]
         self.symmetric_ids = set(int(o) for o in metadata.get("symmetric_ids", []))
@@ -119,8 +132,11 @@ class Predictor:
         self.extents = {int(k): np.asarray(v) for k, v in metadata.get("extents", {}).items()}
         self.iterations, self.min_pixels, self.seed = iterations, min_pixels, seed
         self.pipeline = input_pipeline.PipelineConfig(
-            num_points=int(metadata["num_points"]), num_model_points=1, crop_size=int(metadata["crop_size"]),
-            reference_normalisation=metadata.get("image_normalisation") == "reference")
+            num_points=int(metadata["num_points"]),
+            num_model_points=1,
+            crop_size=int(metadata["crop_size"]),
+            reference_normalisation=metadata.get("image_normalisation") == "reference",
+        )
         self._model = pose_model(model_config)
         self._initial = jax.jit(self._model.initial_pose)
         self._refine = jax.jit(self._model.refine_pose, static_argnums=3)
@@ -144,7 +160,8 @@ class Predictor:
                 raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
             self.segmenter = (seg_config, seg_params)
             self._segment = functools.lru_cache(maxsize=4)(
-                lambda shape: jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=shape)))
+                lambda shape: jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=shape))
+            )
 
     @classmethod
     def load(cls, checkpoint, iterations: int = 2, **kwargs) -> Predictor:
@@ -156,8 +173,17 @@ class Predictor:
 
     def with_icp(self, icp_iterations: int, model_points: dict) -> Predictor:
         """This predictor (same networks) with ICP after the refinement."""
-        return Predictor(self.model_config, self.params, self.metadata, self._segmenter_source, self.iterations,
-                         self.min_pixels, self.seed, icp_iterations, model_points)
+        return Predictor(
+            self.model_config,
+            self.params,
+            self.metadata,
+            self._segmenter_source,
+            self.iterations,
+            self.min_pixels,
+            self.seed,
+            icp_iterations,
+            model_points,
+        )
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:
         """``(H, W)`` int32 labels of an ``(H, W, 3)`` uint8 image (0: background,
@@ -176,8 +202,10 @@ class Predictor:
         if depth.shape != rgb.shape[:2]:
             raise ValueError(f"depth must be (H, W) = {rgb.shape[:2]} like rgb, got {depth.shape}")
         if not np.issubdtype(depth.dtype, np.floating):
-            raise ValueError(f"depth must be float metres, got {depth.dtype} (multiply raw depth by its scale, "
-                             "e.g. depth_mm * 0.001)")
+            raise ValueError(
+                f"depth must be float metres, got {depth.dtype} (multiply raw depth by its scale, "
+                "e.g. depth_mm * 0.001)"
+            )
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"K must be a finite (3, 3) camera matrix with positive focal lengths, got {K.tolist()}")
         finite_depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
@@ -195,8 +223,7 @@ class Predictor:
                     raise ValueError(f"masks[{o}] must be {depth.shape} like depth, got {np.shape(m)}")
             masks = {int(o): np.asarray(m, bool) for o, m in masks.items()}
         elif self.segmenter is None:
-            raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter): "
-                             "pass masks")
+            raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter): pass masks")
         return rgb, finite_depth, K, masks
 
     # -- the pipeline ------------------------------------------------------------------------
@@ -215,8 +242,15 @@ class Predictor:
             out[o] = found.get(o, "not found by the segmenter")
         return out
 
-    def predict(self, rgb, depth, K, object_ids: Sequence[int] | None = None, masks: dict | None = None,
-                iterations: int | None = None) -> list[Detection]:
+    def predict(
+        self,
+        rgb,
+        depth,
+        K,
+        object_ids: Sequence[int] | None = None,
+        masks: dict | None = None,
+        iterations: int | None = None,
+    ) -> list[Detection]:
         """Poses of the objects in one frame.
 
         Args:
@@ -252,10 +286,19 @@ class Predictor:
             mask, bbox = region
             inst = input_pipeline.Instance(o, mask, bbox, np.eye(3), np.zeros(3))
             # One random stream per object: its points do not depend on the other objects of the frame.
-            sample = input_pipeline.prepare_sample(frame, inst, None, self.object_ids.index(o), o in self.symmetric_ids,
-                                                   self.pipeline, np.random.default_rng([self.seed, o]))
+            sample = input_pipeline.prepare_sample(
+                frame,
+                inst,
+                None,
+                self.object_ids.index(o),
+                o in self.symmetric_ids,
+                self.pipeline,
+                np.random.default_rng([self.seed, o]),
+            )
             if isinstance(sample, input_pipeline.Lost):
-                detections[o] = Detection(o, None, None, None, bbox, sample.kind + (f" ({sample.detail})" if sample.detail else ""))
+                detections[o] = Detection(
+                    o, None, None, None, bbox, sample.kind + (f" ({sample.detail})" if sample.detail else "")
+                )
                 continue
             samples.append(sample)
             order.append((o, bbox))
@@ -279,8 +322,16 @@ class Predictor:
             ref_time = time.perf_counter() - start
             conf = np.asarray(initial.confidence)
             for b, (o, bbox) in enumerate(order):
-                detections[o] = Detection(o, Rs[-1, b].astype(np.float64), ts[-1, b].astype(np.float64),
-                                          float(conf[b]), bbox, None, Rs[:, b], ts[:, b])
+                detections[o] = Detection(
+                    o,
+                    Rs[-1, b].astype(np.float64),
+                    ts[-1, b].astype(np.float64),
+                    float(conf[b]),
+                    bbox,
+                    None,
+                    Rs[:, b],
+                    ts[:, b],
+                )
         ordered = [detections[o] for o in regions]
         return ordered, StageTimes(seg_time, prep_time, est_time, ref_time)
 
@@ -314,8 +365,9 @@ def read_camera(path) -> tuple[np.ndarray, float]:
     return K.reshape(3, 3), float(data.get("depth_scale", 1.0))
 
 
-def overlay(rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict,
-            ground_truth: Sequence[tuple] = ()) -> np.ndarray:
+def overlay(
+    rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict, ground_truth: Sequence[tuple] = ()
+) -> np.ndarray:
     """The frame with each estimated pose's box and axes, ``ground_truth``
     ``(obj_id, R, t)`` boxes in thin green, and lost objects listed."""
     import cv2
@@ -325,14 +377,22 @@ def overlay(rgb, K, detections: Sequence[Detection], extents: dict, diameters: d
     drawings = [visualization.PoseDrawing(R, t, (60, 255, 60), "", extents.get(o), 0.0, 1) for o, R, t in ground_truth]
     for k, d in enumerate(detections):
         if d.lost is None:
-            drawings.append(visualization.PoseDrawing(
-                d.R, d.t, visualization.PALETTE[k % len(visualization.PALETTE)], f"{d.obj_id}",
-                extents.get(d.obj_id), 0.5 * diameters.get(d.obj_id, 0.1)))
+            drawings.append(
+                visualization.PoseDrawing(
+                    d.R,
+                    d.t,
+                    visualization.PALETTE[k % len(visualization.PALETTE)],
+                    f"{d.obj_id}",
+                    extents.get(d.obj_id),
+                    0.5 * diameters.get(d.obj_id, 0.1),
+                )
+            )
     image = visualization.draw_poses(rgb, K, drawings)
     lost = [f"{d.obj_id}: {d.lost}" for d in detections if d.lost is not None]
     for k, line in enumerate(lost):
-        cv2.putText(image, "lost " + line, (8, 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            image, "lost " + line, (8, 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
+        )
     return image
 
 
@@ -340,7 +400,9 @@ def _model_extents(models_dir) -> dict:
     from ctxpose_jax import visualization
     from ctxpose_jax.datasets import bop
 
-    return {o: visualization.box_extents(bop.load_model_points(models_dir, o)) for o in bop.load_models_info(models_dir)}
+    return {
+        o: visualization.box_extents(bop.load_model_points(models_dir, o)) for o in bop.load_models_info(models_dir)
+    }
 
 
 def main(argv=None):
@@ -355,8 +417,13 @@ def main(argv=None):
     parser.add_argument("--objects", type=int, nargs="*", default=None, help="object ids to look for")
     parser.add_argument("--iterations", type=int, default=2, help="refinement iterations")
     parser.add_argument("--models", default=None, help="BOP models directory, for boxes in the overlay (and ICP)")
-    parser.add_argument("--icp", type=int, default=0, metavar="N",
-                        help="N ICP iterations against the observed cloud after the refinement (needs --models)")
+    parser.add_argument(
+        "--icp",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N ICP iterations against the observed cloud after the refinement (needs --models)",
+    )
     args = parser.parse_args(argv)
     if args.icp and not args.models:
         parser.error("--icp needs --models (the object models ICP fits to the cloud)")
@@ -366,8 +433,9 @@ def main(argv=None):
 
         info = bop.load_models_info(args.models)
         model_points = sample_model_points({o: bop.load_model_points(args.models, o) for o in info})
-    predictor = Predictor.load(args.checkpoint, iterations=args.iterations, icp_iterations=args.icp,
-                               model_points=model_points)
+    predictor = Predictor.load(
+        args.checkpoint, iterations=args.iterations, icp_iterations=args.icp, model_points=model_points
+    )
     bgr = cv2.imread(args.rgb, cv2.IMREAD_COLOR)
     if bgr is None:
         raise SystemExit(f"{args.rgb}: missing or unreadable image")
@@ -380,15 +448,23 @@ def main(argv=None):
     detections, times = predictor.predict_with_times(rgb, depth, K, args.objects)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    files.write_json_atomically(out / "predictions.json", {
-        "units": "metres; x_cam = R x_model + t", "iterations": args.iterations,
-        "seconds_including_compilation": times._asdict(), "objects": [d.to_json() for d in detections]})
+    files.write_json_atomically(
+        out / "predictions.json",
+        {
+            "units": "metres; x_cam = R x_model + t",
+            "iterations": args.iterations,
+            "seconds_including_compilation": times._asdict(),
+            "objects": [d.to_json() for d in detections],
+        },
+    )
     extents = _model_extents(args.models) if args.models else predictor.extents
     image = overlay(rgb, K, detections, extents, predictor.diameters)
     cv2.imwrite(str(out / "overlay.png"), image[..., ::-1])
     for d in detections:
-        print(f"object {d.obj_id}: " + (f"lost ({d.lost})" if d.lost else
-                                        f"t = {np.round(d.t, 4).tolist()} m, confidence {d.confidence:.3f}"))
+        print(
+            f"object {d.obj_id}: "
+            + (f"lost ({d.lost})" if d.lost else f"t = {np.round(d.t, 4).tolist()} m, confidence {d.confidence:.3f}")
+        )
     print(f"wrote {out / 'predictions.json'} and {out / 'overlay.png'}")
 
 

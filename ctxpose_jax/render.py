@@ -22,8 +22,18 @@ import cv2
 import numpy as np
 import trimesh
 
-__all__ = ["HAS_EMBREE", "RayHits", "pixel_rays", "RayTracer", "SceneMesh", "SceneRender", "render_depth",
-           "shade", "sensor_depth", "full_mask"]
+__all__ = [
+    "HAS_EMBREE",
+    "RayHits",
+    "pixel_rays",
+    "RayTracer",
+    "SceneMesh",
+    "SceneRender",
+    "render_depth",
+    "shade",
+    "sensor_depth",
+    "full_mask",
+]
 
 try:
     from embreex import rtcore_scene as _rtcs
@@ -62,8 +72,11 @@ class RayTracer:
         self.shift = mesh.vertices.min(axis=0)
         if HAS_EMBREE:
             self._scene = _rtcs.EmbreeScene()
-            _EmbreeMesh(scene=self._scene, vertices=(mesh.vertices - self.shift).astype(np.float32),
-                        indices=np.ascontiguousarray(mesh.faces, np.int32))
+            _EmbreeMesh(
+                scene=self._scene,
+                vertices=(mesh.vertices - self.shift).astype(np.float32),
+                indices=np.ascontiguousarray(mesh.faces, np.int32),
+            )
         else:
             from trimesh.ray.ray_triangle import RayMeshIntersector
 
@@ -168,8 +181,12 @@ class SceneMesh:
         (large planar supports, most of the pixels: skips their interpolation).
     """
 
-    def __init__(self, meshes: Sequence[trimesh.Trimesh], poses: Sequence[tuple[np.ndarray, np.ndarray]],
-                 flat: Sequence[bool] | None = None):
+    def __init__(
+        self,
+        meshes: Sequence[trimesh.Trimesh],
+        poses: Sequence[tuple[np.ndarray, np.ndarray]],
+        flat: Sequence[bool] | None = None,
+    ):
         flat = [False] * len(meshes) if flat is None else list(flat)
         vertices, normals, colours, faces, owner = [], [], [], [], []
         offset = 0
@@ -216,19 +233,30 @@ class SceneMesh:
             normal[hits.ray[smooth]] = vn
             colour[hits.ray[smooth]] = _interpolate(w, self.vertex_colours[tris])
         shape = (height, width)
-        return SceneRender(depth.reshape(shape), instance.reshape(shape), normal.reshape(shape + (3,)),
-                           colour.reshape(shape + (3,)), point.reshape(shape + (3,)))
+        return SceneRender(
+            depth.reshape(shape),
+            instance.reshape(shape),
+            normal.reshape(shape + (3,)),
+            colour.reshape(shape + (3,)),
+            point.reshape(shape + (3,)),
+        )
 
 
-def render_depth(meshes: Sequence[trimesh.Trimesh], poses: Sequence[tuple[np.ndarray, np.ndarray]],
-                 K: np.ndarray, width: int, height: int) -> SceneRender:
+def render_depth(
+    meshes: Sequence[trimesh.Trimesh],
+    poses: Sequence[tuple[np.ndarray, np.ndarray]],
+    K: np.ndarray,
+    width: int,
+    height: int,
+) -> SceneRender:
     """Renders meshes posed in the camera frame (``poses`` model to camera):
     depth, instance ids, normals, vertex colours and points."""
     return SceneMesh(meshes, poses).render(np.eye(3), np.zeros(3), K, width, height)
 
 
-def full_mask(tracer: RayTracer, R: np.ndarray, t: np.ndarray, mesh: trimesh.Trimesh, K: np.ndarray,
-              width: int, height: int) -> np.ndarray:
+def full_mask(
+    tracer: RayTracer, R: np.ndarray, t: np.ndarray, mesh: trimesh.Trimesh, K: np.ndarray, width: int, height: int
+) -> np.ndarray:
     """The amodal (unoccluded) mask of one object: rays inside its projected
     bounding box cast against the object alone, in its model frame (so the
     model's ``tracer`` is built once and reused)."""
@@ -242,15 +270,22 @@ def full_mask(tracer: RayTracer, R: np.ndarray, t: np.ndarray, mesh: trimesh.Tri
     c1, r1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 1, [width - 1, height - 1])
     if c1 < c0 or r1 < r0:
         return mask
-    rows, cols = np.mgrid[r0:r1 + 1, c0:c1 + 1]
+    rows, cols = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
     dirs_cam = pixel_rays(K, rows.ravel().astype(np.float64), cols.ravel().astype(np.float64))
     origin = -R.T @ t
-    mask[r0:r1 + 1, c0:c1 + 1] = tracer.any_hit(origin, dirs_cam @ R).reshape(rows.shape)
+    mask[r0 : r1 + 1, c0 : c1 + 1] = tracer.any_hit(origin, dirs_cam @ R).reshape(rows.shape)
     return mask
 
 
-def shade(render: SceneRender, albedo: np.ndarray, light_dir: np.ndarray, intensity: float, ambient: float,
-          specular: float = 0.15, shininess: float = 20.0) -> np.ndarray:
+def shade(
+    render: SceneRender,
+    albedo: np.ndarray,
+    light_dir: np.ndarray,
+    intensity: float,
+    ambient: float,
+    specular: float = 0.15,
+    shininess: float = 20.0,
+) -> np.ndarray:
     """Lambertian shading with a Blinn-Phong highlight; ``albedo`` (H, W, 3) in [0, 1]."""
     light = (light_dir / np.linalg.norm(light_dir)).astype(render.normal.dtype)
     dot = lambda a, b: a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
@@ -284,7 +319,7 @@ def sensor_depth(render: SceneRender, rng: np.random.Generator, holes: int | Non
     padded = np.pad(far, 1, mode="edge")
     jump = np.zeros_like(z)
     for dr, dc in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        jump = np.maximum(jump, np.abs(padded[dr:dr + z.shape[0], dc:dc + z.shape[1]] - far))
+        jump = np.maximum(jump, np.abs(padded[dr : dr + z.shape[0], dc : dc + z.shape[1]] - far))
     edge = (jump > 0.02) & (rng.random(z.shape, dtype=np.float32) < 0.5)
     view = -render.point / np.maximum(np.linalg.norm(render.point, axis=-1, keepdims=True), 1e-9)
     grazing = np.abs(np.sum(render.normal * view, -1)) < np.cos(np.radians(80))

@@ -22,8 +22,19 @@ import numpy as np
 from ctxpose_jax.input_pipeline import largest_region_bbox
 from ctxpose_jax.models.segmenter import Segmenter
 
-__all__ = ["SegmenterConfig", "ObjectRegion", "network_size", "prepare_image", "label_image", "resize_labels", "segmentation_loss", "segment",
-           "masks_from_labels", "confusion_matrix", "intersection_over_union"]
+__all__ = [
+    "SegmenterConfig",
+    "ObjectRegion",
+    "network_size",
+    "prepare_image",
+    "label_image",
+    "resize_labels",
+    "segmentation_loss",
+    "segment",
+    "masks_from_labels",
+    "confusion_matrix",
+    "intersection_over_union",
+]
 
 _MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 _STD = np.array([0.229, 0.224, 0.225], np.float32)

@@ -36,8 +36,18 @@ from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel
 from ctxpose_jax.models.estimator import TYPES
 from ctxpose_jax.models.pose_model import coordinate_pose
 
-__all__ = ["TrainState", "Phases", "StepMetrics", "param_groups", "make_optimiser", "init_state", "type_index",
-           "train_step", "eval_step", "set_learning_rates"]
+__all__ = [
+    "TrainState",
+    "Phases",
+    "StepMetrics",
+    "param_groups",
+    "make_optimiser",
+    "init_state",
+    "type_index",
+    "train_step",
+    "eval_step",
+    "set_learning_rates",
+]
 
 
 class TrainState(NamedTuple):
@@ -122,17 +132,29 @@ def _per_sample(fn, *args):
     return jax.lax.map(lambda a: fn(*a), args)
 
 
-def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phases: Phases, rng, sym_arrays,
-               symmetric_loss: str, train_estimator: bool, train_refiner: bool, refine_iterations: int,
-               coordinate_weight: float):
+def _objective(
+    params,
+    model: PoseModel,
+    config: ModelConfig,
+    batch: Batch,
+    phases: Phases,
+    rng,
+    sym_arrays,
+    symmetric_loss: str,
+    train_estimator: bool,
+    train_refiner: bool,
+    refine_iterations: int,
+    coordinate_weight: float,
+):
     kind = type_index(batch.symmetric, config.mode)
     out = model.estimate(params, _pose_batch(batch), train=train_estimator, rng=rng if train_estimator else None)
     targets = _sym_targets(batch, *sym_arrays) if symmetric_loss == "symmetry_aware" else None
     w = phases.w[kind]
 
     def estimator_one(pred_r, pred_t, pred_c, points, model_points, target, w, symmetric, sym_targets=None):
-        return losses.estimator_loss(pred_r, pred_t, pred_c, points, model_points, target, w, symmetric,
-                                     sym_targets=sym_targets)
+        return losses.estimator_loss(
+            pred_r, pred_t, pred_c, points, model_points, target, w, symmetric, sym_targets=sym_targets
+        )
 
     args = (out.pred_r, out.pred_t, out.pred_c, batch.points, batch.model_points, batch.target, w, batch.symmetric)
     est = _per_sample(estimator_one, *(args + ((targets,) if targets is not None else ())))
@@ -157,8 +179,15 @@ def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phas
         ref_weight = valid * phases.refiner[kind]
         for _ in range(refine_iterations):
             dq, dt = model.refine(params, points, colour, batch.obj, batch.symmetric)
-            ref = _per_sample(lambda q, t_, p, m, tg, s: losses.refiner_loss(q, t_, p, m, tg, s),
-                              dq, dt, points, batch.model_points, target, batch.symmetric)
+            ref = _per_sample(
+                lambda q, t_, p, m, tg, s: losses.refiner_loss(q, t_, p, m, tg, s),
+                dq,
+                dt,
+                points,
+                batch.model_points,
+                target,
+                batch.symmetric,
+            )
             total = total + jnp.sum(ref_weight * ref.distance) / count
             refined = ref.distance
             points, target = ref.new_points, ref.new_target
@@ -166,9 +195,20 @@ def _objective(params, model: PoseModel, config: ModelConfig, batch: Batch, phas
     return total, aux
 
 
-def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, model: PoseModel,
-               config: ModelConfig, symmetric_loss: str = "nearest", train_estimator: bool = True,
-               train_refiner: bool = False, refine_iterations: int = 2, coordinate_weight: float = 1.0):
+def train_step(
+    state: TrainState,
+    batch: Batch,
+    phases: Phases,
+    sym_arrays,
+    *,
+    model: PoseModel,
+    config: ModelConfig,
+    symmetric_loss: str = "nearest",
+    train_estimator: bool = True,
+    train_refiner: bool = False,
+    refine_iterations: int = 2,
+    coordinate_weight: float = 1.0,
+):
     """One update on a batch. Bind the keyword arguments with ``functools.partial``
     and jit with ``donate_argnums=0``; ``train_estimator`` and ``train_refiner``
     are static (at most three compiled variants).
@@ -188,8 +228,19 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
     rng, step_rng = jax.random.split(state.rng)
     grad_fn = jax.value_and_grad(_objective, has_aux=True)
     (loss, (est_dist, ref_dist, valid)), grads = grad_fn(
-        state.params, model, config, batch, phases, step_rng, sym_arrays, symmetric_loss, train_estimator,
-        train_refiner, refine_iterations, coordinate_weight)
+        state.params,
+        model,
+        config,
+        batch,
+        phases,
+        step_rng,
+        sym_arrays,
+        symmetric_loss,
+        train_estimator,
+        train_refiner,
+        refine_iterations,
+        coordinate_weight,
+    )
     finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
     types = TYPES[config.mode]
     active = {"trunk": jnp.any(phases.estimator) & train_estimator}
@@ -198,6 +249,7 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
         active[f"refiners/{t}"] = phases.refiner[k] & train_refiner
     tx = make_optimiser()
     params, opt = state.params, dict(state.opt_state)
+
     def update(p, s, g):
         updates, new_s = tx.update(g, s, p)
         return optax.apply_updates(p, updates), new_s
@@ -206,8 +258,9 @@ def train_step(state: TrainState, batch: Batch, phases: Phases, sym_arrays, *, m
         if g.startswith("refiners/") and not train_refiner or g.startswith(("trunk", "heads/")) and not train_estimator:
             continue  # statically frozen in this compiled variant
         # lax.cond runs Adam only for the groups that learn in this step.
-        new_p, new_s = jax.lax.cond(active[g] & finite, update, lambda p, s, g: (p, s),
-                                    _group(params, g), opt[g], _group(grads, g))
+        new_p, new_s = jax.lax.cond(
+            active[g] & finite, update, lambda p, s, g: (p, s), _group(params, g), opt[g], _group(grads, g)
+        )
         params = _with_group(params, g, new_p)
         opt[g] = new_s
     n = jnp.maximum(valid.sum(), 1.0)
@@ -246,5 +299,12 @@ def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int, icp_it
         return add, adds, train, metrics.rotation_error(R_i, batch.R_gt), metrics.translation_error(t_i, batch.t_gt)
 
     add, adds, train, re, te = jax.lax.map(lambda p: errors(*p), (R, t))
-    return {"add": add, "adds": adds, "train_distance": train, "rotation_error": re, "translation_error": te,
-            "R": R, "t": t}
+    return {
+        "add": add,
+        "adds": adds,
+        "train_distance": train,
+        "rotation_error": re,
+        "translation_error": te,
+        "R": R,
+        "t": t,
+    }

@@ -55,13 +55,22 @@ __all__ = ["train_and_evaluate", "load_datasets", "evaluate_split"]
 def _synthetic_splits(config: TrainConfig):
     from ctxpose_jax.synth import writer
 
-    plan = [(config.train_split, config.synth_train_scenes, 0), (config.val_split, config.synth_val_scenes, 1),
-            (config.test_split, config.synth_test_scenes, 2)]
+    plan = [
+        (config.train_split, config.synth_train_scenes, 0),
+        (config.val_split, config.synth_val_scenes, 1),
+        (config.test_split, config.synth_test_scenes, 2),
+    ]
     for split, scenes, offset in plan:
         # Held-out splits are new scenes from the same generator settings: other
         # seeds and scene ids, never an easier variant.
-        gen = writer.GenerationConfig(objects=config.objects, scenes=scenes, frames_per_scene=config.synth_frames_per_scene,
-                                      seed=config.synth_seed, split=split, first_scene=offset * 100000)
+        gen = writer.GenerationConfig(
+            objects=config.objects,
+            scenes=scenes,
+            frames_per_scene=config.synth_frames_per_scene,
+            seed=config.synth_seed,
+            split=split,
+            first_scene=offset * 100000,
+        )
         writer.generate(config.data_dir, gen, progress=config.progress)
 
 
@@ -70,12 +79,17 @@ def load_datasets(config: TrainConfig):
     if config.data == "synthetic":
         _synthetic_splits(config)
     if config.data in ("synthetic", "bop"):
-        make = lambda split: bop.BopDataset(config.data_dir, split, symmetric_ids=config.symmetric_ids,
-                                            min_visib_fract=config.min_visib_fract)
+        make = lambda split: bop.BopDataset(
+            config.data_dir, split, symmetric_ids=config.symmetric_ids, min_visib_fract=config.min_visib_fract
+        )
     elif config.data == "linemod":
         sym = linemod.LINEMOD_SYMMETRIC if config.symmetric_ids is None else config.symmetric_ids
-        make = lambda split: linemod.LinemodDataset(config.data_dir, split, symmetric_ids=sym,
-                                                    test_stride=config.linemod_test_stride if split == config.val_split else 1)
+        make = lambda split: linemod.LinemodDataset(
+            config.data_dir,
+            split,
+            symmetric_ids=sym,
+            test_stride=config.linemod_test_stride if split == config.val_split else 1,
+        )
     else:
         raise ValueError(f"data must be 'synthetic', 'bop' or 'linemod', got {config.data!r}")
     return make(config.train_split), make(config.val_split), make(config.test_split)
@@ -83,9 +97,14 @@ def load_datasets(config: TrainConfig):
 
 def _pipeline(config: TrainConfig, augment: bool) -> input_pipeline.PipelineConfig:
     return input_pipeline.PipelineConfig(
-        num_points=config.num_points, num_model_points=config.num_model_points, crop_size=config.crop_size,
-        reference_normalisation=config.reference_normalisation, augment=augment and config.augment,
-        translation_noise=config.translation_noise, occlusion_probability=config.occlusion_probability)
+        num_points=config.num_points,
+        num_model_points=config.num_model_points,
+        crop_size=config.crop_size,
+        reference_normalisation=config.reference_normalisation,
+        augment=augment and config.augment,
+        translation_noise=config.translation_noise,
+        occlusion_probability=config.occlusion_probability,
+    )
 
 
 def _batches_of(dataset, config: TrainConfig, batch_size: int, seed: int, model_points: int = 0):
@@ -103,12 +122,23 @@ def _batches_of(dataset, config: TrainConfig, batch_size: int, seed: int, model_
 @functools.lru_cache(maxsize=8)
 def _jitted_eval(model, iterations: int, icp_iterations: int, icp_from: int):
     """One compiled evaluation step per model and stage list (validations reuse it)."""
-    return jax.jit(functools.partial(steps.eval_step, model=model, iterations=iterations,
-                                     icp_iterations=icp_iterations, icp_from=icp_from))
+    return jax.jit(
+        functools.partial(
+            steps.eval_step, model=model, iterations=iterations, icp_iterations=icp_iterations, icp_from=icp_from
+        )
+    )
 
 
-def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int, batch_size: int = 8,
-                   icp_iterations: int = 0, model_points: int = 0) -> dict:
+def evaluate_split(
+    model,
+    params,
+    dataset,
+    config: TrainConfig,
+    iterations: int,
+    batch_size: int = 8,
+    icp_iterations: int = 0,
+    model_points: int = 0,
+) -> dict:
     """Errors of every instance after 0..``iterations`` refinement steps and, with
     ``icp_iterations``, after ICP from ``config.refine_iterations`` refinements.
 
@@ -121,8 +151,9 @@ def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int,
     fn = _jitted_eval(model, iterations, icp_iterations, min(config.refine_iterations, iterations))
     out = {"add": [], "adds": [], "train_distance": [], "rotation_error": [], "translation_error": []}
     obj_ids, lost, seconds, timed = [], [], 0.0, 0
-    for b, (idx, batch) in enumerate(_batches_of(dataset, config, batch_size, seed=config.seed + 7,
-                                                 model_points=model_points)):
+    for b, (idx, batch) in enumerate(
+        _batches_of(dataset, config, batch_size, seed=config.seed + 7, model_points=model_points)
+    ):
         start = time.perf_counter()
         result = jax.device_get(fn(params, batch))
         if b > 0:  # the first call compiles
@@ -134,8 +165,11 @@ def evaluate_split(model, params, dataset, config: TrainConfig, iterations: int,
         obj_ids += [dataset.object_ids[o] for o in batch.obj[:n]]
         lost += list(~batch.valid[:n])
     res = {k: np.concatenate(v, axis=1) for k, v in out.items()}
-    res.update(obj_id=np.array(obj_ids), lost=np.array(lost, bool),
-               seconds_per_instance=seconds / timed if timed else float("nan"))
+    res.update(
+        obj_id=np.array(obj_ids),
+        lost=np.array(lost, bool),
+        seconds_per_instance=seconds / timed if timed else float("nan"),
+    )
     return res
 
 
@@ -149,8 +183,11 @@ class _Curriculum:
 
     def phases(self) -> steps.Phases:
         s = [self.state[t] for t in self.types]
-        return steps.Phases(jnp.array([x["w"] for x in s], jnp.float32), jnp.array([not x["refining"] for x in s]),
-                            jnp.array([x["refining"] for x in s]))
+        return steps.Phases(
+            jnp.array([x["w"] for x in s], jnp.float32),
+            jnp.array([not x["refining"] for x in s]),
+            jnp.array([x["refining"] for x in s]),
+        )
 
     def learning_rates(self, config: TrainConfig, step: int) -> dict[str, float]:
         def rate(decayed: bool, start: int):
@@ -238,16 +275,24 @@ def _test_stages(config: TrainConfig) -> list[tuple[str, int, str]]:
     """``(key, row of evaluate_split's arrays, column title)`` of each reported pose stage."""
     stages = [(str(i), i, f"{i} it.") for i in config.test_iterations]
     if config.test_icp_iterations:
-        stages.append((f"{config.refine_iterations}+icp", max(config.test_iterations) + 1,
-                       f"{config.refine_iterations} it. + ICP"))
+        stages.append(
+            (
+                f"{config.refine_iterations}+icp",
+                max(config.test_iterations) + 1,
+                f"{config.refine_iterations} it. + ICP",
+            )
+        )
     return stages
 
 
 def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[str, dict]:
     stages = _test_stages(config)
     rows, results = [], {"objects": {}, "iterations": list(config.test_iterations), "stages": [k for k, _, _ in stages]}
-    header = "| object | symmetric | instances | lost | " + " | ".join(
-        f"ADD(-S) < 0.1 d, {title}" for _, _, title in stages) + " |"
+    header = (
+        "| object | symmetric | instances | lost | "
+        + " | ".join(f"ADD(-S) < 0.1 d, {title}" for _, _, title in stages)
+        + " |"
+    )
     rows += [header, "|---|---|---:|---:|" + "---:|" * len(stages)]
     means = {k: [] for k, _, _ in stages}
     for o in dataset.object_ids:
@@ -260,17 +305,27 @@ def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[st
         acc = {k: float(ok[row].mean()) for k, row, _ in stages}
         for k in acc:
             means[k].append(acc[k])
-        results["objects"][int(o)] = {"symmetric": sym, "instances": int(sel.sum()), "lost": int(test["lost"][sel].sum()),
-                                      "accuracy": acc}
-        rows.append(f"| {o} | {'yes' if sym else 'no'} | {int(sel.sum())} | {int(test['lost'][sel].sum())} | "
-                    + " | ".join(f"{100 * acc[k]:.1f}" for k in acc) + " |")
+        results["objects"][int(o)] = {
+            "symmetric": sym,
+            "instances": int(sel.sum()),
+            "lost": int(test["lost"][sel].sum()),
+            "accuracy": acc,
+        }
+        rows.append(
+            f"| {o} | {'yes' if sym else 'no'} | {int(sel.sum())} | {int(test['lost'][sel].sum())} | "
+            + " | ".join(f"{100 * acc[k]:.1f}" for k in acc)
+            + " |"
+        )
     mean = {k: float(np.mean(v)) if v else 0.0 for k, v in means.items()}
     by_type = {}
     for name, want in (("symmetric", True), ("nonsymmetric", False)):
         accs = [r["accuracy"] for r in results["objects"].values() if r["symmetric"] == want]
         by_type[name] = {k: float(np.mean([a[k] for a in accs])) if accs else float("nan") for k in means}
-        rows.append(f"| mean, {name.replace('nons', 'non-s')} | | | | "
-                    + " | ".join(f"{100 * by_type[name][k]:.1f}" for k in means) + " |")
+        rows.append(
+            f"| mean, {name.replace('nons', 'non-s')} | | | | "
+            + " | ".join(f"{100 * by_type[name][k]:.1f}" for k in means)
+            + " |"
+        )
     rows.append("| mean | | | | " + " | ".join(f"{100 * mean[k]:.1f}" for k in means) + " |")
     if config.test_icp_iterations:
         final, final_row, final_title = stages[-1]
@@ -280,32 +335,46 @@ def _report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tuple[st
     found = ~test["lost"]
     nonsym = found & ~np.isin(test["obj_id"], sorted(dataset.symmetric_ids))
     median = lambda x: float(np.median(x)) if x.size else float("nan")
-    errors = {"median_rotation_error_deg_nonsymmetric": median(test["rotation_error"][final_row][nonsym]),
-              "median_translation_error_m": median(test["translation_error"][final_row][found])}
+    errors = {
+        "median_rotation_error_deg_nonsymmetric": median(test["rotation_error"][final_row][nonsym]),
+        "median_translation_error_m": median(test["translation_error"][final_row][found]),
+    }
     results["mean"] = mean
     results["mean_by_type"] = by_type
     results["final_stage"] = final
     results.update(errors)
     results.update(seconds)
     points = config.test_model_points or config.num_model_points
-    icp = (f"; ICP: {config.test_icp_iterations} point-to-point iterations against the observed cloud"
-           if config.test_icp_iterations else "")
-    text = "\n".join([
-        "# ctxpose-jax training report", "",
-        f"Mode `{config.mode}`, encoder `{config.encoder}`, data `{config.data}` ({config.data_dir}), "
-        f"{config.steps} steps of {config.batch_size}. Lost detections count as failures. "
-        f"Errors on {points} model points per instance{icp}.", "",
-        *rows, "",
-        f"mean {100 * mean[final]:.1f} % (symmetric {100 * by_type['symmetric'][final]:.1f} %, non-symmetric "
-        f"{100 * by_type['nonsymmetric'][final]:.1f} %; ADD(-S) < 0.1 d, {final_title}, "
-        f"mean over objects, held-out split '{config.test_split}')", "",
-        f"Median errors, {final_title} (found instances): rotation "
-        f"{errors['median_rotation_error_deg_nonsymmetric']:.1f} degrees (non-symmetric objects), translation "
-        f"{100 * errors['median_translation_error_m']:.2f} cm.", "",
-        f"Training {seconds['train_seconds'] / 60:.1f} min, evaluation {seconds['eval_seconds'] / 60:.1f} min; "
-        f"inference {1000 * seconds['inference_seconds_per_instance']:.1f} ms per object "
-        f"(batches of {config.batch_size}, {max(config.test_iterations)} iterations"
-        f"{', and ICP' if config.test_icp_iterations else ''}).", ""])
+    icp = (
+        f"; ICP: {config.test_icp_iterations} point-to-point iterations against the observed cloud"
+        if config.test_icp_iterations
+        else ""
+    )
+    text = "\n".join(
+        [
+            "# ctxpose-jax training report",
+            "",
+            f"Mode `{config.mode}`, encoder `{config.encoder}`, data `{config.data}` ({config.data_dir}), "
+            f"{config.steps} steps of {config.batch_size}. Lost detections count as failures. "
+            f"Errors on {points} model points per instance{icp}.",
+            "",
+            *rows,
+            "",
+            f"mean {100 * mean[final]:.1f} % (symmetric {100 * by_type['symmetric'][final]:.1f} %, non-symmetric "
+            f"{100 * by_type['nonsymmetric'][final]:.1f} %; ADD(-S) < 0.1 d, {final_title}, "
+            f"mean over objects, held-out split '{config.test_split}')",
+            "",
+            f"Median errors, {final_title} (found instances): rotation "
+            f"{errors['median_rotation_error_deg_nonsymmetric']:.1f} degrees (non-symmetric objects), translation "
+            f"{100 * errors['median_translation_error_m']:.2f} cm.",
+            "",
+            f"Training {seconds['train_seconds'] / 60:.1f} min, evaluation {seconds['eval_seconds'] / 60:.1f} min; "
+            f"inference {1000 * seconds['inference_seconds_per_instance']:.1f} ms per object "
+            f"(batches of {config.batch_size}, {max(config.test_iterations)} iterations"
+            f"{', and ICP' if config.test_icp_iterations else ''}).",
+            "",
+        ]
+    )
     return text, results
 
 
@@ -320,21 +389,31 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         print(train_ds.describe())
     if train_ds.object_ids != test_ds.object_ids:
         raise ValueError(f"train objects {train_ds.object_ids} and test objects {test_ds.object_ids} differ")
-    model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode, config.centre_points,
-                               config.dense_coordinates, layers.resolve_compute_dtype(config.compute_dtype))
+    model_config = ModelConfig(
+        len(train_ds.object_ids),
+        config.encoder,
+        config.mode,
+        config.centre_points,
+        config.dense_coordinates,
+        layers.resolve_compute_dtype(config.compute_dtype),
+    )
     model = pose_model(model_config)
     pipe = _pipeline(config, augment=True)
     example = next(_batches_of(train_ds, config, config.batch_size, 0))[1]
-    params = model.init(jax.random.PRNGKey(config.seed), PoseBatch(example.image, example.points, example.choose,
-                                                                   example.obj, example.symmetric))
+    params = model.init(
+        jax.random.PRNGKey(config.seed),
+        PoseBatch(example.image, example.points, example.choose, example.obj, example.symmetric),
+    )
     state = steps.init_state(params, config.mode, config.seed + 1)
     curriculum = _Curriculum(config, TYPES[config.mode])
     latest, best = _manager(workdir / "checkpoints" / "latest"), _manager(workdir / "checkpoints" / "best")
     meta = {"loader_position": 0, "history": [], "nonfinite_skipped": 0, "train_seconds": 0.0}
     if latest.latest_step() is not None:
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _state_tree(state))
-        restored = latest.restore(latest.latest_step(), args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        restored = latest.restore(
+            latest.latest_step(),
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+        )
         tree, meta = restored["state"], restored["meta"]
         state = steps.TrainState(tree["step"], tree["params"], tree["opt_state"], tree["rng"])
         curriculum.load(meta["curriculum"])
@@ -351,21 +430,38 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     def step_fn(estimator_on: bool, refiner_on: bool):
         key = (estimator_on, refiner_on)
         if key not in compiled:
-            compiled[key] = jax.jit(functools.partial(
-                steps.train_step, model=model, config=model_config, symmetric_loss=config.symmetric_loss,
-                train_estimator=estimator_on, train_refiner=refiner_on, refine_iterations=config.refine_iterations,
-                coordinate_weight=config.coordinate_weight),
-                donate_argnums=0)
+            compiled[key] = jax.jit(
+                functools.partial(
+                    steps.train_step,
+                    model=model,
+                    config=model_config,
+                    symmetric_loss=config.symmetric_loss,
+                    train_estimator=estimator_on,
+                    train_refiner=refiner_on,
+                    refine_iterations=config.refine_iterations,
+                    coordinate_weight=config.coordinate_weight,
+                ),
+                donate_argnums=0,
+            )
         return compiled[key]
 
     def save(manager, step):
         payload = dict(meta, curriculum=curriculum.to_json())
-        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_state_tree(state)),
-                                                   meta=ocp.args.JsonSave(payload)), force=True)
+        manager.save(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(_state_tree(state)), meta=ocp.args.JsonSave(payload)),
+            force=True,
+        )
         manager.wait_until_finished()
 
-    loader = train_ds.loader(pipe, config.batch_size, seed=config.seed, position=meta["loader_position"],
-                             workers=config.loader_workers, by_type=config.batches_by_type)
+    loader = train_ds.loader(
+        pipe,
+        config.batch_size,
+        seed=config.seed,
+        position=meta["loader_position"],
+        workers=config.loader_workers,
+        by_type=config.batches_by_type,
+    )
     metrics_file = (workdir / "metrics.jsonl").open("a")
     start_step = int(state.step)
     bar = tqdm(total=config.steps, initial=start_step, desc="training", unit="step", disable=not config.progress)
@@ -373,7 +469,10 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     batches = iter(loader)
     step = start_step
     while step < config.steps:
-        if config.max_train_minutes and (meta["train_seconds"] + time.perf_counter() - started) > 60 * config.max_train_minutes:
+        if (
+            config.max_train_minutes
+            and (meta["train_seconds"] + time.perf_counter() - started) > 60 * config.max_train_minutes
+        ):
             print(f"stopping at step {step}: max_train_minutes {config.max_train_minutes} reached")
             if step > start_step and latest.latest_step() != step:  # a rerun with a larger limit continues here
                 meta["train_seconds"] += time.perf_counter() - started
@@ -382,27 +481,37 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
             break
         phases = curriculum.phases()
         batch = jax.device_put(next(batches), NamedSharding(mesh, P("data")))
-        state, m = step_fn(bool(np.any(phases.estimator)), bool(np.any(phases.refiner)))(state, batch, phases, sym_arrays)
+        state, m = step_fn(bool(np.any(phases.estimator)), bool(np.any(phases.refiner)))(
+            state, batch, phases, sym_arrays
+        )
         step += 1
         meta["loader_position"] = loader.position
         if not bool(m.finite):
             if config.on_nonfinite == "stop":
-                raise FloatingPointError(f"non-finite loss or gradients at step {step}; the parameters were left "
-                                         f"unchanged (latest checkpoint: {workdir / 'checkpoints' / 'latest'})")
+                raise FloatingPointError(
+                    f"non-finite loss or gradients at step {step}; the parameters were left "
+                    f"unchanged (latest checkpoint: {workdir / 'checkpoints' / 'latest'})"
+                )
             meta["nonfinite_skipped"] += 1
         loss = float(m.loss)
         running = loss if running is None else 0.95 * running + 0.05 * loss
         bar.set_postfix(loss=f"{running:.4f}", dist=f"{float(m.estimator_distance):.4f}")
         bar.update()
-        record = {"step": step, "loss": loss, "estimator_distance": float(m.estimator_distance),
-                  "refiner_distance": float(m.refiner_distance), "lost_total": int(sum(loader.lost.values()))}
+        record = {
+            "step": step,
+            "loss": loss,
+            "estimator_distance": float(m.estimator_distance),
+            "refiner_distance": float(m.refiner_distance),
+            "lost_total": int(sum(loader.lost.values())),
+        }
         if step % config.eval_every == 0 or step == config.steps:
             distances = _validation_distances(model, state.params, val_ds, config, curriculum)
             reset = curriculum.update(config, distances, step)
             state = steps.set_learning_rates(state, curriculum.learning_rates(config, step), tuple(reset))
             val = float(np.mean(list(distances.values()))) if distances else math.inf
-            record.update(val_distance=val, val_by_type=distances,
-                          phases={t: s["refining"] for t, s in curriculum.state.items()})
+            record.update(
+                val_distance=val, val_by_type=distances, phases={t: s["refining"] for t, s in curriculum.state.items()}
+            )
             if val < curriculum.best_overall:
                 curriculum.best_overall = val
                 save(best, step)
@@ -423,29 +532,51 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     eval_start = time.perf_counter()
     if best.latest_step() is not None:
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _state_tree(state))
-        best_tree = best.restore(best.latest_step(), args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))["state"]
+        best_tree = best.restore(
+            best.latest_step(),
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+        )["state"]
         final_params = best_tree["params"]
     else:
         final_params = state.params
-    test = evaluate_split(model, final_params, test_ds, config, max(config.test_iterations), config.batch_size,
-                          config.test_icp_iterations, config.test_model_points)
-    seconds = {"train_seconds": meta["train_seconds"], "eval_seconds": time.perf_counter() - eval_start,
-               "inference_seconds_per_instance": test["seconds_per_instance"],
-               "nonfinite_skipped": meta["nonfinite_skipped"], "lost_in_training": dict(loader.lost),
-               "lost_instances_in_training": [list(k) + [v] for k, v in sorted(loader.lost_instances.items())]}
+    test = evaluate_split(
+        model,
+        final_params,
+        test_ds,
+        config,
+        max(config.test_iterations),
+        config.batch_size,
+        config.test_icp_iterations,
+        config.test_model_points,
+    )
+    seconds = {
+        "train_seconds": meta["train_seconds"],
+        "eval_seconds": time.perf_counter() - eval_start,
+        "inference_seconds_per_instance": test["seconds_per_instance"],
+        "nonfinite_skipped": meta["nonfinite_skipped"],
+        "lost_in_training": dict(loader.lost),
+        "lost_instances_in_training": [list(k) + [v] for k, v in sorted(loader.lost_instances.items())],
+    }
     text, results = _report(test, test_ds, config, seconds)
     (workdir / "report.md").write_text(text)
     (workdir / "results.json").write_text(json.dumps(results, indent=2))
     # Written beside, then swapped in: a rerun with more steps replaces the model.
     model_dir, staging = workdir / "model", workdir / ".model.new"
     shutil.rmtree(staging, ignore_errors=True)
-    checkpoints.save_model(staging, model_config, jax.device_get(final_params), {
-        "object_ids": train_ds.object_ids, "symmetric_ids": sorted(train_ds.symmetric_ids),
-        "diameters": {str(k): v for k, v in train_ds.diameters.items()}, "crop_size": config.crop_size,
-        "extents": {str(k): visualization.box_extents(v).tolist() for k, v in train_ds.model_vertices.items()},
-        "num_points": config.num_points, "image_normalisation":
-            "reference" if config.reference_normalisation else "imagenet"})
+    checkpoints.save_model(
+        staging,
+        model_config,
+        jax.device_get(final_params),
+        {
+            "object_ids": train_ds.object_ids,
+            "symmetric_ids": sorted(train_ds.symmetric_ids),
+            "diameters": {str(k): v for k, v in train_ds.diameters.items()},
+            "crop_size": config.crop_size,
+            "extents": {str(k): visualization.box_extents(v).tolist() for k, v in train_ds.model_vertices.items()},
+            "num_points": config.num_points,
+            "image_normalisation": "reference" if config.reference_normalisation else "imagenet",
+        },
+    )
     shutil.rmtree(model_dir, ignore_errors=True)
     staging.rename(model_dir)
     if config.progress:

@@ -43,8 +43,10 @@ _JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentat
 
 def _datasets(config: TrainConfig):
     if config.data == "linemod":
-        raise ValueError("the segmenter trains on fully annotated frames (synthetic or BOP data); LineMOD's "
-                         "preprocessed frames annotate one object each (use its segnet_results: split 'eval')")
+        raise ValueError(
+            "the segmenter trains on fully annotated frames (synthetic or BOP data); LineMOD's "
+            "preprocessed frames annotate one object each (use its segnet_results: split 'eval')"
+        )
     if config.data == "synthetic":
         from ctxpose_jax import train
 
@@ -89,9 +91,12 @@ def evaluate_segmenter(params, seg_config: segmentation.SegmenterConfig, dataset
         confusion += segmentation.confusion_matrix(predicted, truth, seg_config.num_objects + 1)
     iou = segmentation.intersection_over_union(confusion)
     names = ["background"] + [str(o) for o in dataset.object_ids]
-    return {"iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou)},
-            "mean_iou_objects": float(np.nanmean(iou[1:])), "mean_iou": float(np.nanmean(iou)),
-            "frames": len(groups)}
+    return {
+        "iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou)},
+        "mean_iou_objects": float(np.nanmean(iou[1:])),
+        "mean_iou": float(np.nanmean(iou)),
+        "frames": len(groups),
+    }
 
 
 def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
@@ -110,28 +115,35 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     schedule = optax.cosine_decay_schedule(config.segmenter_learning_rate, max(config.segmenter_steps, 1))
     tx = optax.adam(schedule)
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
-    manager = ocp.CheckpointManager((workdir / "segmenter_checkpoints").resolve(),
-                                    options=ocp.CheckpointManagerOptions(max_to_keep=1))
+    manager = ocp.CheckpointManager(
+        (workdir / "segmenter_checkpoints").resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=1)
+    )
     meta = {"train_seconds": 0.0, "history": []}
     if manager.latest_step() is not None:
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-        restored = manager.restore(manager.latest_step(), args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        restored = manager.restore(
+            manager.latest_step(),
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+        )
         state, meta = restored["state"], restored["meta"]
         print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
 
     @functools.partial(jax.jit, donate_argnums=0)
     def train_step(state, images, labels):
-        loss, grads = jax.value_and_grad(lambda p: segmentation.segmentation_loss(
-            net.apply(p, images), labels, config.segmenter_object_weight))(
-            state["params"])
+        loss, grads = jax.value_and_grad(
+            lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, config.segmenter_object_weight)
+        )(state["params"])
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-        return {"step": state["step"] + 1, "params": optax.apply_updates(state["params"], updates),
-                "opt_state": opt_state}, loss
+        return {
+            "step": state["step"] + 1,
+            "params": optax.apply_updates(state["params"], updates),
+            "opt_state": opt_state,
+        }, loss
 
     def save(step):
-        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
-                     force=True)
+        manager.save(
+            step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True
+        )
         manager.wait_until_finished()
 
     step = int(state["step"])
@@ -158,24 +170,43 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
 
     eval_start = time.perf_counter()
     results = evaluate_segmenter(state["params"], seg_config, test_ds, progress=config.progress)
-    results.update(train_seconds=meta["train_seconds"], eval_seconds=time.perf_counter() - eval_start,
-                   steps=config.segmenter_steps, split=config.test_split)
+    results.update(
+        train_seconds=meta["train_seconds"],
+        eval_seconds=time.perf_counter() - eval_start,
+        steps=config.segmenter_steps,
+        split=config.test_split,
+    )
     rows = ["| class | IoU |", "|---|---:|"] + [
-        f"| {n} | {'-' if v is None else f'{100 * v:.1f}'} |" for n, v in results["iou"].items()]
-    text = "\n".join([
-        "# ctxpose-jax segmenter report", "",
-        f"{config.segmenter_steps} steps of {config.segmenter_batch_size} frames at scale {config.segmenter_scale}, "
-        f"data `{config.data}` ({config.data_dir}); IoU at full resolution on the {results['frames']} frames of "
-        f"split '{config.test_split}'.", "", *rows, "",
-        f"mean IoU {100 * results['mean_iou_objects']:.1f} % over the objects "
-        f"({100 * results['mean_iou']:.1f} % with the background)", "",
-        f"Training {results['train_seconds'] / 60:.1f} min, evaluation {results['eval_seconds'] / 60:.1f} min.", ""])
+        f"| {n} | {'-' if v is None else f'{100 * v:.1f}'} |" for n, v in results["iou"].items()
+    ]
+    text = "\n".join(
+        [
+            "# ctxpose-jax segmenter report",
+            "",
+            f"{config.segmenter_steps} steps of {config.segmenter_batch_size} frames "
+            f"at scale {config.segmenter_scale}, "
+            f"data `{config.data}` ({config.data_dir}); IoU at full resolution on the {results['frames']} frames of "
+            f"split '{config.test_split}'.",
+            "",
+            *rows,
+            "",
+            f"mean IoU {100 * results['mean_iou_objects']:.1f} % over the objects "
+            f"({100 * results['mean_iou']:.1f} % with the background)",
+            "",
+            f"Training {results['train_seconds'] / 60:.1f} min, evaluation {results['eval_seconds'] / 60:.1f} min.",
+            "",
+        ]
+    )
     (workdir / "segmenter_report.md").write_text(text)
     files.write_json_atomically(workdir / "segmenter_results.json", results)
     out, staging = workdir / "segmenter", workdir / ".segmenter.new"
     shutil.rmtree(staging, ignore_errors=True)
-    checkpoints.save_segmenter(staging, seg_config, jax.device_get(state["params"]),
-                               {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape)})
+    checkpoints.save_segmenter(
+        staging,
+        seg_config,
+        jax.device_get(state["params"]),
+        {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape)},
+    )
     shutil.rmtree(out, ignore_errors=True)
     staging.rename(out)
     if config.progress:

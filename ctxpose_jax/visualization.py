@@ -6,15 +6,24 @@ camera (``x_cam = R x_model + t``, metres); ``K`` is an OpenCV pinhole matrix.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 __all__ = ["PALETTE", "PoseDrawing", "box_extents", "box_corners", "draw_poses", "mask_tint"]
 
-PALETTE = [(255, 160, 0), (0, 200, 255), (255, 60, 200), (120, 255, 60), (255, 255, 0), (160, 100, 255),
-           (0, 255, 160), (255, 100, 100)]  #: RGB colours of successive estimates
+PALETTE = [
+    (255, 160, 0),
+    (0, 200, 255),
+    (255, 60, 200),
+    (120, 255, 60),
+    (255, 255, 0),
+    (160, 100, 255),
+    (0, 255, 160),
+    (255, 100, 100),
+]  #: RGB colours of successive estimates
 _EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -23,7 +32,7 @@ class PoseDrawing(NamedTuple):
     t: np.ndarray  #: (3,) metres
     colour: tuple  #: RGB 0..255
     label: str = ""
-    extents: Optional[np.ndarray] = None  #: (2, 3) model-frame box min and max corners, metres
+    extents: np.ndarray | None = None  #: (2, 3) model-frame box min and max corners, metres
     axis_length: float = 0.05  #: metres
     thickness: int = 2
 
@@ -71,6 +80,14 @@ def draw_poses(rgb: np.ndarray, K: np.ndarray, drawings: Sequence[PoseDrawing]) 
         for k, c in enumerate([(230, 40, 40), (40, 200, 40), (40, 80, 240)]):
             cv2.line(image, tuple(map(int, uv[0])), tuple(map(int, uv[k + 1])), c, d.thickness, cv2.LINE_AA)
         if d.label:
-            cv2.putText(image, d.label, (int(uv[0][0]) + 4, int(uv[0][1]) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        d.colour, 1, cv2.LINE_AA)
+            cv2.putText(
+                image,
+                d.label,
+                (int(uv[0][0]) + 4, int(uv[0][1]) - 4),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                d.colour,
+                1,
+                cv2.LINE_AA,
+            )
     return image

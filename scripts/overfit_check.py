@@ -43,10 +43,12 @@ def main():
     batch = input_pipeline.stack_samples(samples, pipe)
     model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode)
     model = pose_model(model_config)
-    params = model.init(jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj,
-                                                         batch.symmetric))
-    state = steps.set_learning_rates(steps.init_state(params, config.mode, 1),
-                                     {g: args.lr for g in steps.param_groups(config.mode)})
+    params = model.init(
+        jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+    )
+    state = steps.set_learning_rates(
+        steps.init_state(params, config.mode, 1), {g: args.lr for g in steps.param_groups(config.mode)}
+    )
     phases = steps.Phases(jnp.full((2,), config.w), jnp.array([True, True]), jnp.array([False, False]))
     sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.sym_disc_step))
     step = jax.jit(functools.partial(steps.train_step, model=model, config=model_config), donate_argnums=0)
@@ -56,8 +58,11 @@ def main():
         state, metrics = step(state, batch, phases, sym)
         if k % 25 == 0 or k == args.steps - 1:
             add = np.asarray(evaluate(state.params, batch)["add"][0])
-            print(f"step {k + 1}: loss {float(metrics.loss):.4f}, ADD per sample (mm) {np.round(1000 * add).astype(int)}"
-                  f", median {1000 * np.median(add):.1f} mm, {time.perf_counter() - start:.0f} s", flush=True)
+            print(
+                f"step {k + 1}: loss {float(metrics.loss):.4f}, ADD per sample (mm) {np.round(1000 * add).astype(int)}"
+                f", median {1000 * np.median(add):.1f} mm, {time.perf_counter() - start:.0f} s",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

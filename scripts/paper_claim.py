@@ -31,10 +31,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import common  # noqa: E402  (benchmarks/common.py: machine description, timing)
-
 import train as train_script  # noqa: E402
 from ctxpose_jax import config as config_lib  # noqa: E402
+
+import common  # noqa: E402  (benchmarks/common.py: machine description, timing)
 
 VARIANTS = {
     "densefusion": {"mode": "densefusion"},
@@ -73,11 +73,16 @@ def write_table(runs: dict) -> str:
         lines.append(f"| {o} | {'yes' if sym else ''} | " + " | ".join(row) + " |")
     means = [cell([r["mean"][i] for r in results]) for results in runs.values() for i in iterations]
     lines.append("| **mean** | | " + " | ".join(f"**{m}**" for m in means) + " |")
-    timing = ["| variant | seeds | training (min) | inference per object (ms, 10 it.) | mean, 0 it. |", "|---|---:|---:|---:|---:|"]
+    timing = [
+        "| variant | seeds | training (min) | inference per object (ms, 10 it.) | mean, 0 it. |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for v, results in runs.items():
-        timing.append(f"| {v} | {len(results)} | {np.mean([r['train_seconds'] for r in results]) / 60:.1f} | "
-                      f"{1000 * np.mean([r['inference_seconds_per_instance'] for r in results]):.1f} | "
-                      f"{cell([r['mean']['0'] for r in results])} |")
+        timing.append(
+            f"| {v} | {len(results)} | {np.mean([r['train_seconds'] for r in results]) / 60:.1f} | "
+            f"{1000 * np.mean([r['inference_seconds_per_instance'] for r in results]):.1f} | "
+            f"{cell([r['mean']['0'] for r in results])} |"
+        )
     return "\n".join([*lines, "", *timing, ""])
 
 
@@ -112,15 +117,23 @@ def time_variants(variants, repeats: int = 10) -> dict:
         entry = {}
         for phase, (est, ref) in {"estimator_step_ms": (True, False), "refiner_step_ms": (False, True)}.items():
             phases = steps.Phases(jnp.full(types, config.w), jnp.full(types, est), jnp.full(types, ref))
-            step = jax.jit(functools.partial(steps.train_step, model=model, config=model_config,
-                                             symmetric_loss=config.symmetric_loss, train_estimator=est,
-                                             train_refiner=ref))
+            step = jax.jit(
+                functools.partial(
+                    steps.train_step,
+                    model=model,
+                    config=model_config,
+                    symmetric_loss=config.symmetric_loss,
+                    train_estimator=est,
+                    train_refiner=ref,
+                )
+            )
             state = steps.init_state(params, config.mode, 0)
             entry[phase] = median_ms(lambda: step(state, batch, phases, sym)[1].loss)
         for iterations in (2, 10):
             fn = jax.jit(model.estimate_pose, static_argnums=2)
-            entry[f"inference_{iterations}it_ms_per_object"] = median_ms(
-                lambda: fn(params, pose_batch, iterations).rotations) / config.batch_size
+            entry[f"inference_{iterations}it_ms_per_object"] = (
+                median_ms(lambda: fn(params, pose_batch, iterations).rotations) / config.batch_size
+            )
         out[name] = entry
         print(name, {k: round(v, 1) for k, v in entry.items()}, flush=True)
     return out
@@ -132,11 +145,13 @@ def main(argv=None):
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--workdir", default="workdir/paper_claim")
     parser.add_argument("--out", default="workdir/paper_claim/table.md", help="where the Markdown table goes")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a config field for every variant")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field for every variant"
+    )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table from finished runs")
-    parser.add_argument("--timing", action="store_true",
-                        help="also time a training step and inference of every variant in this process")
+    parser.add_argument(
+        "--timing", action="store_true", help="also time a training step and inference of every variant in this process"
+    )
     args = parser.parse_args(argv)
     from ctxpose_jax import train
 
@@ -150,7 +165,8 @@ def main(argv=None):
                 current = json.loads(json.dumps(config._asdict()))
                 # Fields added to TrainConfig after a run (absent from its config.json) do not invalidate it.
                 done = results_file.is_file() and all(
-                    current.get(k) == v for k, v in json.loads((workdir / "config.json").read_text()).items())
+                    current.get(k) == v for k, v in json.loads((workdir / "config.json").read_text()).items()
+                )
                 if not done:
                     print(f"== {name}, seed {seed} -> {workdir}", flush=True)
                     train.train_and_evaluate(config, workdir)
@@ -161,11 +177,22 @@ def main(argv=None):
     table = write_table(runs)
     timing = time_variants(list(runs)) if args.timing else {}
     if timing:
-        table += "\n".join(["", "| variant | training step, estimator (ms, B = 8) | refiner step (ms) | "
-                             "inference per object, 2 it. (ms) | 10 it. (ms) |", "|---|---:|---:|---:|---:|"] + [
-            f"| {v} | {t['estimator_step_ms']:.0f} | {t['refiner_step_ms']:.0f} | "
-            f"{t['inference_2it_ms_per_object']:.1f} | {t['inference_10it_ms_per_object']:.1f} |"
-            for v, t in timing.items()]) + "\n"
+        table += (
+            "\n".join(
+                [
+                    "",
+                    "| variant | training step, estimator (ms, B = 8) | refiner step (ms) | "
+                    "inference per object, 2 it. (ms) | 10 it. (ms) |",
+                    "|---|---:|---:|---:|---:|",
+                ]
+                + [
+                    f"| {v} | {t['estimator_step_ms']:.0f} | {t['refiner_step_ms']:.0f} | "
+                    f"{t['inference_2it_ms_per_object']:.1f} | {t['inference_10it_ms_per_object']:.1f} |"
+                    for v, t in timing.items()
+                ]
+            )
+            + "\n"
+        )
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(f"Machine: {_machine()}\n\n{table}")

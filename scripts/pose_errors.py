@@ -27,10 +27,14 @@ def main():
     predictor = Predictor.load(args.checkpoint)
     dataset = bop.BopDataset(args.dataset, args.split, object_ids=predictor.object_ids)
     errors = {True: [], False: []}
-    for group in dataset.frame_groups()[:args.frames]:
+    for group in dataset.frame_groups()[: args.frames]:
         frame, instances = dataset.frame_instances(group)
-        detections = {d.obj_id: d for d in predictor.predict(frame.rgb, frame.depth, frame.K, iterations=0,
-                                                              masks={i.obj_id: i.mask for i in instances})}
+        detections = {
+            d.obj_id: d
+            for d in predictor.predict(
+                frame.rgb, frame.depth, frame.K, iterations=0, masks={i.obj_id: i.mask for i in instances}
+            )
+        }
         for inst in instances:
             d = detections[inst.obj_id]
             if d.lost is None:
@@ -38,8 +42,10 @@ def main():
                 errors[inst.obj_id in dataset.symmetric_ids].append((rotation, float(np.linalg.norm(d.t - inst.t))))
     for symmetric, rows in errors.items():
         rows = np.array(rows).reshape(-1, 2)
-        print(f"{'symmetric' if symmetric else 'non-symmetric'}: {len(rows)} instances, median rotation error "
-              f"{np.median(rows[:, 0]):.1f} deg, median translation error {100 * np.median(rows[:, 1]):.2f} cm")
+        print(
+            f"{'symmetric' if symmetric else 'non-symmetric'}: {len(rows)} instances, median rotation error "
+            f"{np.median(rows[:, 0]):.1f} deg, median translation error {100 * np.median(rows[:, 1]):.2f} cm"
+        )
 
 
 if __name__ == "__main__":

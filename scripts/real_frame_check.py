@@ -12,9 +12,8 @@ import pathlib
 import cv2
 import numpy as np
 
-from ctxpose_jax import geometry, input_pipeline
+from ctxpose_jax import geometry, input_pipeline, render
 from ctxpose_jax.datasets import bop
-from ctxpose_jax import render
 from ctxpose_jax.synth import catalogue
 
 
@@ -27,7 +26,9 @@ def main():
     gt, cam = bop.load_scene_gt(scene)[3], bop.load_scene_camera(scene)[3]
     info = json.loads((scene / "scene_gt_info.json").read_text())["3"]
     objects = {o.obj_id: o for o in catalogue.load_bop_catalogue(lmo / "models")}
-    out = render.render_depth([objects[g["obj_id"]].mesh for g in gt], [(g["R"], g["t"]) for g in gt], cam["K"], 640, 480)
+    out = render.render_depth(
+        [objects[g["obj_id"]].mesh for g in gt], [(g["R"], g["t"]) for g in gt], cam["K"], 640, 480
+    )
     real = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(float) * cam["depth_scale"]
     dataset = bop.BopDataset(lmo, "test", render_missing_masks=True)
     print("object  visib_fract  |rendered - real depth| median (mm)  cloud-to-model median (mm)")

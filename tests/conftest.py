@@ -65,6 +65,10 @@ def synthetic_dataset(tmp_path_factory):
     from ctxpose_jax.synth import writer
 
     out = tmp_path_factory.mktemp("synthetic")
-    writer.generate(out, writer.GenerationConfig(scenes=2, frames_per_scene=3, seed=11, min_objects=4, max_objects=5),
-                    workers=1, progress=False)
+    writer.generate(
+        out,
+        writer.GenerationConfig(scenes=2, frames_per_scene=3, seed=11, min_objects=4, max_objects=5),
+        workers=1,
+        progress=False,
+    )
     return out

@@ -1,8 +1,7 @@
 import json
-import shutil
+import pathlib
 import subprocess
 import sys
-import pathlib
 
 import numpy as np
 import pytest
@@ -59,8 +58,20 @@ def test_evaluate_cli(lmo_path, tmp_path):
     csv = tmp_path / "est.csv"
     write_results(csv, gt)
     out = tmp_path / "out"
-    subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--dataset", str(lmo_path), "--results", str(csv),
-                    "--out", str(out)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "evaluate.py"),
+            "--dataset",
+            str(lmo_path),
+            "--results",
+            str(csv),
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+    )
     scores = json.loads((out / "results.json").read_text())
     assert scores["mean"]["add_accuracy"] == 1.0
     assert "| mean |" in (out / "results.md").read_text()

@@ -1,7 +1,6 @@
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
@@ -11,9 +10,13 @@ from ctxpose_jax.models import PoseBatch, densefusion_import, pose_model
 
 def small_batch():
     rng = np.random.default_rng(0)
-    return PoseBatch(rng.standard_normal((1, 120, 120, 3)).astype(np.float32),
-                     (rng.standard_normal((1, 500, 3)) * 0.03 + [0, 0, 0.8]).astype(np.float32),
-                     rng.integers(0, 120 * 120, (1, 500)).astype(np.int32), np.array([3]), np.array([False]))
+    return PoseBatch(
+        rng.standard_normal((1, 120, 120, 3)).astype(np.float32),
+        (rng.standard_normal((1, 500, 3)) * 0.03 + [0, 0, 0.8]).astype(np.float32),
+        rng.integers(0, 120 * 120, (1, 500)).astype(np.int32),
+        np.array([3]),
+        np.array([False]),
+    )
 
 
 @pytest.mark.parametrize("mode", ["densefusion", "context-aware"])
@@ -22,9 +25,23 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
     np.savez(tmp_path / "est.npz", **estimator_state)
     np.savez(tmp_path / "ref.npz", **refiner_state)
     out = tmp_path / "model"
-    run = subprocess.run([sys.executable, "-m", "ctxpose_jax.convert", "--estimator", str(tmp_path / "est.npz"),
-                          "--refiner", str(tmp_path / "ref.npz"), "--out", str(out), "--mode", mode],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ctxpose_jax.convert",
+            "--estimator",
+            str(tmp_path / "est.npz"),
+            "--refiner",
+            str(tmp_path / "ref.npz"),
+            "--out",
+            str(out),
+            "--mode",
+            mode,
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr
     config, params, metadata = checkpoints.load_model(out)
     assert config.mode == mode and config.num_objects == 13 and metadata["image_normalisation"] == "reference"
@@ -40,8 +57,19 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
 
 
 def test_convert_reports_missing_torch_or_file(tmp_path, capsys):
-    assert convert.main(["--estimator", str(tmp_path / "none.pth"), "--refiner", str(tmp_path / "r.pth"),
-                         "--out", str(tmp_path / "o")]) == 1
+    assert (
+        convert.main(
+            [
+                "--estimator",
+                str(tmp_path / "none.pth"),
+                "--refiner",
+                str(tmp_path / "r.pth"),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 1
+    )
     assert "none.pth: not found" in capsys.readouterr().err
     (tmp_path / "e.pth").write_bytes(b"not a checkpoint")
     try:
@@ -56,8 +84,20 @@ def test_convert_reads_pth_with_torch(reference_weights, tmp_path):
     estimator_state, refiner_state = reference_weights
     torch.save({k: torch.from_numpy(v) for k, v in estimator_state.items()}, tmp_path / "est.pth")
     torch.save({k: torch.from_numpy(v) for k, v in refiner_state.items()}, tmp_path / "ref.pth")
-    assert convert.main(["--estimator", str(tmp_path / "est.pth"), "--refiner", str(tmp_path / "ref.pth"),
-                         "--out", str(tmp_path / "m")]) == 0
+    assert (
+        convert.main(
+            [
+                "--estimator",
+                str(tmp_path / "est.pth"),
+                "--refiner",
+                str(tmp_path / "ref.pth"),
+                "--out",
+                str(tmp_path / "m"),
+            ]
+        )
+        == 0
+    )
     _, params, _ = checkpoints.load_model(tmp_path / "m")
-    np.testing.assert_array_equal(params["trunk"]["params"]["fusion"]["conv5"]["bias"],
-                                  estimator_state["feat.conv5.bias"])
+    np.testing.assert_array_equal(
+        params["trunk"]["params"]["fusion"]["conv5"]["bias"], estimator_state["feat.conv5.bias"]
+    )

@@ -8,8 +8,12 @@ from ctxpose_jax import fitting, geometry, metrics
 
 
 def make_cases(n, rng):
-    mesh = trimesh.util.concatenate([trimesh.creation.box((0.12, 0.06, 0.04)),
-                                     trimesh.creation.box((0.03, 0.06, 0.08)).apply_translation((0.045, 0, 0.06))])
+    mesh = trimesh.util.concatenate(
+        [
+            trimesh.creation.box((0.12, 0.06, 0.04)),
+            trimesh.creation.box((0.03, 0.06, 0.08)).apply_translation((0.045, 0, 0.06)),
+        ]
+    )
     pts, faces = trimesh.sample.sample_surface(mesh, 3000, seed=0)
     normals = mesh.face_normals[faces]
     model = jnp.asarray(pts[:400], jnp.float32)
@@ -20,8 +24,11 @@ def make_cases(n, rng):
         cam = pts @ R[k].T + t[k]
         visible = cam[np.einsum("ij,ij->i", normals @ R[k].T, cam) < 0]  # camera-facing surface only
         clouds.append(visible[rng.choice(len(visible), 300)] + rng.normal(0, 0.001, (300, 3)))
-    dR = np.asarray(geometry.axis_angle_to_matrix(jnp.asarray(rng.standard_normal((n, 3)), jnp.float32),
-                                                  jnp.full(n, np.radians(15.0), jnp.float32)))
+    dR = np.asarray(
+        geometry.axis_angle_to_matrix(
+            jnp.asarray(rng.standard_normal((n, 3)), jnp.float32), jnp.full(n, np.radians(15.0), jnp.float32)
+        )
+    )
     shift = rng.standard_normal((n, 3))
     t0 = t + 0.02 * shift / np.linalg.norm(shift, axis=-1, keepdims=True)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
@@ -38,8 +45,9 @@ def test_fit_recovers_a_perturbed_pose_batched_under_jit():
     assert np.all(np.asarray(after) < 0.004), after
     assert np.all(np.asarray(after) < 0.25 * np.asarray(before))
     assert np.all(np.asarray(out.losses[:, -1]) < np.asarray(out.losses[:, 0]))
-    np.testing.assert_allclose(out.rotation @ jnp.swapaxes(out.rotation, -1, -2),
-                               np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5)
+    np.testing.assert_allclose(
+        out.rotation @ jnp.swapaxes(out.rotation, -1, -2), np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5
+    )
 
 
 def test_icp_recovers_a_perturbed_pose_batched_under_jit():
@@ -52,8 +60,9 @@ def test_icp_recovers_a_perturbed_pose_batched_under_jit():
     assert np.all(np.asarray(after) < 0.004), after
     assert np.all(np.asarray(after) < 0.25 * np.asarray(before))
     assert np.all(np.asarray(out.losses[:, -1]) < np.asarray(out.losses[:, 0]))
-    np.testing.assert_allclose(out.rotation @ jnp.swapaxes(out.rotation, -1, -2),
-                               np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5)
+    np.testing.assert_allclose(
+        out.rotation @ jnp.swapaxes(out.rotation, -1, -2), np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5
+    )
 
 
 def test_icp_leaves_out_pairs_beyond_the_inlier_distance():

@@ -29,7 +29,9 @@ def synthetic_frame(mask_pixels=None, depth_value=0.8):
     else:
         mask.flat[mask_pixels] = True
     rows, cols = np.nonzero(mask) if mask.any() else (np.array([0]), np.array([0]))
-    bbox = (int(cols.min()), int(rows.min()), int(np.ptp(cols) + 1), int(np.ptp(rows) + 1)) if mask.any() else (0, 0, 0, 0)
+    bbox = (
+        (int(cols.min()), int(rows.min()), int(np.ptp(cols) + 1), int(np.ptp(rows) + 1)) if mask.any() else (0, 0, 0, 0)
+    )
     frame = ip.Frame(rgb, depth, K, "synthetic")
     inst = ip.Instance(1, mask, bbox, np.eye(3), np.array([0.0, 0.0, 0.8]))
     return frame, inst
@@ -65,21 +67,31 @@ def test_fewer_points_are_repeated_cyclically_and_too_few_are_lost():
     lost = ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0))
     assert isinstance(lost, ip.Lost) and lost.kind == "too few points" and "30 valid points" in lost.detail
     frame, inst = synthetic_frame(np.array([], int))
-    assert ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0)).kind == "empty mask"
+    assert (
+        ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0)).kind
+        == "empty mask"
+    )
     frame, inst = synthetic_frame()
     frame = frame._replace(depth=np.where(inst.mask, 0, frame.depth).astype(np.float32))
-    assert ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0)).kind == "too few points"
+    assert (
+        ip.prepare_sample(frame, inst, MODEL, 2, True, ip.PipelineConfig(), np.random.default_rng(0)).kind
+        == "too few points"
+    )
 
 
 def test_normalisation_switch():
     frame, inst = synthetic_frame()
     proper = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(), np.random.default_rng(0))
-    ref = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(reference_normalisation=True),
-                            np.random.default_rng(0))
+    ref = ip.prepare_sample(
+        frame, inst, MODEL, 0, False, ip.PipelineConfig(reference_normalisation=True), np.random.default_rng(0)
+    )
     assert -2.2 < proper.image.min() and proper.image.max() < 2.7
     assert ref.image.max() > 100  # mean/std applied to 0..255, as the reference
-    np.testing.assert_allclose(ref.image * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406],
-                               255 * (proper.image * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406]), atol=1e-3)
+    np.testing.assert_allclose(
+        ref.image * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406],
+        255 * (proper.image * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406]),
+        atol=1e-3,
+    )
 
 
 def test_augmentation_moves_cloud_and_target_together():
@@ -92,8 +104,15 @@ def test_augmentation_moves_cloud_and_target_together():
     np.testing.assert_allclose(aug.target, aug.model_points @ aug.R_gt.T + aug.t_gt, atol=1e-6)
     np.testing.assert_allclose(aug.points[:, 2].mean(), 0.8 + noise[2], atol=1e-5)
     assert not np.allclose(aug.image, plain.image)  # colour jitter
-    occluded = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(augment=True, occlusion_probability=1.0),
-                                 np.random.default_rng(5))
+    occluded = ip.prepare_sample(
+        frame,
+        inst,
+        MODEL,
+        0,
+        False,
+        ip.PipelineConfig(augment=True, occlusion_probability=1.0),
+        np.random.default_rng(5),
+    )
     assert isinstance(occluded, ip.Sample)
 
 
@@ -192,9 +211,17 @@ def test_grouped_loader_gives_one_type_per_batch_and_resumes():
     def load(i, rng):
         if i % 7 == 6:
             return ip.Lost(i % 5, "too few points")
-        return ip.Sample(np.zeros((8, 8, 3), np.float32), np.full((4, 3), i, np.float32), np.zeros(4, np.int32),
-                         np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32), np.eye(3, dtype=np.float32),
-                         np.zeros(3, np.float32), i % 5, bool(groups[i]))
+        return ip.Sample(
+            np.zeros((8, 8, 3), np.float32),
+            np.full((4, 3), i, np.float32),
+            np.zeros(4, np.int32),
+            np.zeros((4, 3), np.float32),
+            np.zeros((4, 3), np.float32),
+            np.eye(3, dtype=np.float32),
+            np.zeros(3, np.float32),
+            i % 5,
+            bool(groups[i]),
+        )
 
     loader = ip.Loader(load, 23, 4, cfg, seed=1, workers=2, groups=groups)
     batches = [b for _, b in zip(range(12), loader)]
@@ -236,7 +263,9 @@ def test_linemod_layout_round_trip(synthetic_dataset, tmp_path):
     assert len(train) + len(test) == sum(counts.values()) and len(evaluation) == len(test)
     # The pose of every sequence frame is that object's GT (gt.yml lists several objects).
     bop_ds = bop.BopDataset(synthetic_dataset, "train")
-    bop_poses = {(bop_ds.instance(i)[1].obj_id, tuple(np.round(bop_ds.instance(i)[1].t, 6))) for i in range(len(bop_ds))}
+    bop_poses = {
+        (bop_ds.instance(i)[1].obj_id, tuple(np.round(bop_ds.instance(i)[1].t, 6))) for i in range(len(bop_ds))
+    }
     for i in range(len(train)):
         _, inst = train.instance(i)
         assert (inst.obj_id, tuple(np.round(inst.t, 6))) in bop_poses
@@ -244,7 +273,7 @@ def test_linemod_layout_round_trip(synthetic_dataset, tmp_path):
     assert sum(isinstance(s, ip.Sample) for s in samples) >= len(train) // 2
     frame, inst = evaluation.instance(0)
     x, y, w, h = inst.bbox
-    assert inst.mask[y:y + h, x:x + w].any()
+    assert inst.mask[y : y + h, x : x + w].any()
     with pytest.raises(ValueError, match="split must be"):
         linemod.LinemodDataset(tmp_path / "lm", "val")
     with pytest.raises(FileNotFoundError, match="Linemod_preprocessed"):
@@ -275,11 +304,14 @@ def test_camera_without_depth_scale_is_a_format_error(broken_copy):
         bop.BopDataset(broken_copy, "train")
 
 
-@pytest.mark.parametrize("bad_depth,message", [
-    (lambda d: (d // 256).astype(np.uint8), "depth must be 16-bit"),
-    (lambda d: np.dstack([d, d, d]), "depth must be a one-channel image"),
-    (lambda d: d[:-8], r"depth \(472, 640\) and colour image \(480, 640\) differ in size"),
-])
+@pytest.mark.parametrize(
+    "bad_depth,message",
+    [
+        (lambda d: (d // 256).astype(np.uint8), "depth must be 16-bit"),
+        (lambda d: np.dstack([d, d, d]), "depth must be a one-channel image"),
+        (lambda d: d[:-8], r"depth \(472, 640\) and colour image \(480, 640\) differ in size"),
+    ],
+)
 def test_bad_depth_images_are_blamed_on_the_depth_file(broken_copy, bad_depth, message):
     import cv2
 
@@ -350,7 +382,7 @@ def test_rendered_masks_leave_out_unannotated_occluders(synthetic_dataset, tmp_p
     depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
     cols = np.flatnonzero(true_mask.any(0))
     occluder = np.zeros_like(true_mask)
-    occluder[:, cols[0]:(cols[0] + cols[-1]) // 2] = True
+    occluder[:, cols[0] : (cols[0] + cols[-1]) // 2] = True
     occluder &= true_mask & (depth > 0)
     depth[occluder] -= 50
     cv2.imwrite(str(depth_path), depth)

@@ -18,8 +18,16 @@ def test_estimator_loss_matches_reference(parity_vectors, case, symmetric, trace
     g = case_arrays(parity_vectors, case)
     sym = jnp.array(symmetric) if traced else symmetric
     fn = jax.jit(losses.estimator_loss, static_argnums=() if traced else (7,))
-    out = fn(g("pred_r"), g("pred_t"), g("pred_c")[:, 0], g("points"), g("model_points"),
-             g("target"), float(parity_vectors[f"{case}_loss_w"]), sym)
+    out = fn(
+        g("pred_r"),
+        g("pred_t"),
+        g("pred_c")[:, 0],
+        g("points"),
+        g("model_points"),
+        g("target"),
+        float(parity_vectors[f"{case}_loss_w"]),
+        sym,
+    )
     np.testing.assert_allclose(out.loss, parity_vectors[f"{case}_loss"], atol=1e-5)
     np.testing.assert_allclose(out.distance, parity_vectors[f"{case}_loss_dis"], atol=1e-5)
     np.testing.assert_allclose(out.new_points, g("loss_new_points"), atol=1e-5)
@@ -30,8 +38,8 @@ def test_estimator_loss_matches_reference(parity_vectors, case, symmetric, trace
 def test_refiner_loss_matches_reference(parity_vectors, case, symmetric):
     g = case_arrays(parity_vectors, case)
     out = jax.jit(losses.refiner_loss, static_argnums=(5,))(
-        g("refiner_raw_r"), g("refiner_raw_t"), g("loss_new_points"), g("model_points"),
-        g("loss_new_target"), symmetric)
+        g("refiner_raw_r"), g("refiner_raw_t"), g("loss_new_points"), g("model_points"), g("loss_new_target"), symmetric
+    )
     np.testing.assert_allclose(out.distance, parity_vectors[f"{case}_loss_refine_dis"], atol=1e-5)
     np.testing.assert_allclose(out.new_points, g("loss_refine_new_points"), atol=1e-5)
     np.testing.assert_allclose(out.new_target, g("loss_refine_new_target"), atol=1e-5)
@@ -47,7 +55,11 @@ def random_sample(rng, n=64, m=80):
         pred_r=jnp.asarray(rng.standard_normal((n, 4)), jnp.float32),
         pred_t=jnp.asarray(rng.standard_normal((n, 3)), jnp.float32) * 0.01,
         pred_c=jax.nn.sigmoid(jnp.asarray(rng.standard_normal(n), jnp.float32)),
-        points=points, model_points=jnp.asarray(model), target=target, R_gt=R, t_gt=t,
+        points=points,
+        model_points=jnp.asarray(model),
+        target=target,
+        R_gt=R,
+        t_gt=t,
     )
 
 
@@ -61,8 +73,9 @@ def test_gradients_finite_for_degenerate_inputs(symmetric):
     target = s["target"].at[:5].set(s["target"][0])
 
     def objective(pred_r, pred_t, pred_c):
-        return losses.estimator_loss(pred_r, pred_t, pred_c, s["points"], s["model_points"],
-                                     target, 0.015, symmetric).loss
+        return losses.estimator_loss(
+            pred_r, pred_t, pred_c, s["points"], s["model_points"], target, 0.015, symmetric
+        ).loss
 
     grads = jax.jit(jax.grad(objective, argnums=(0, 1, 2)))(s["pred_r"], s["pred_t"], s["pred_c"])
     for g in grads:
@@ -78,12 +91,28 @@ def test_batched_with_vmap_and_mixed_symmetry():
     batch = jax.tree.map(lambda *x: jnp.stack(x), *samples)
     symmetric = jnp.array([True, False, True, False])
     fn = jax.jit(jax.vmap(losses.estimator_loss, in_axes=(0, 0, 0, 0, 0, 0, None, 0)))
-    out = fn(batch["pred_r"], batch["pred_t"], batch["pred_c"], batch["points"],
-             batch["model_points"], batch["target"], 0.015, symmetric)
+    out = fn(
+        batch["pred_r"],
+        batch["pred_t"],
+        batch["pred_c"],
+        batch["points"],
+        batch["model_points"],
+        batch["target"],
+        0.015,
+        symmetric,
+    )
     assert out.loss.shape == (4,) and out.new_points.shape == (4, 64, 3)
     for i, s in enumerate(samples):
-        single = losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"], s["points"],
-                                       s["model_points"], s["target"], 0.015, bool(symmetric[i]))
+        single = losses.estimator_loss(
+            s["pred_r"],
+            s["pred_t"],
+            s["pred_c"],
+            s["points"],
+            s["model_points"],
+            s["target"],
+            0.015,
+            bool(symmetric[i]),
+        )
         np.testing.assert_allclose(out.loss[i], single.loss, rtol=1e-5)
 
 
@@ -111,10 +140,21 @@ def test_symmetry_aware_add_is_exact_for_symmetric_twins():
     # Batched hypotheses: equals the minimum over symmetries of ADD.
     R, t = losses.hypothesis_poses(s["pred_r"], s["pred_t"], s["points"])
     got = losses.symmetry_aware_add_distance(R, t, s["model_points"][None], targets[None])
-    manual = jnp.min(jnp.stack([losses.add_distance(R, t, s["model_points"][None], targets[k][None]) for k in range(2)]), 0)
+    manual = jnp.min(
+        jnp.stack([losses.add_distance(R, t, s["model_points"][None], targets[k][None]) for k in range(2)]), 0
+    )
     np.testing.assert_allclose(got, manual, rtol=1e-6)
-    out = losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"], s["points"], s["model_points"],
-                                s["target"], 0.015, True, sym_targets=targets)
+    out = losses.estimator_loss(
+        s["pred_r"],
+        s["pred_t"],
+        s["pred_c"],
+        s["points"],
+        s["model_points"],
+        s["target"],
+        0.015,
+        True,
+        sym_targets=targets,
+    )
     assert np.isfinite(float(out.loss))
 
 
@@ -125,8 +165,9 @@ def test_confidence_objective_and_shape_errors():
     np.testing.assert_allclose(losses.confidence_weighted_objective(d, c, 0.015), expected, rtol=1e-6)
     s = random_sample(np.random.default_rng(5))
     with pytest.raises(ValueError, match="pred_c must have shape"):
-        losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"][:, None], s["points"],
-                              s["model_points"], s["target"], 0.015, False)
+        losses.estimator_loss(
+            s["pred_r"], s["pred_t"], s["pred_c"][:, None], s["points"], s["model_points"], s["target"], 0.015, False
+        )
     with pytest.raises(ValueError, match="pred_r, pred_t and points"):
         losses.hypothesis_poses(s["pred_r"][:10], s["pred_t"], s["points"])
 

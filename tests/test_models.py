@@ -30,8 +30,9 @@ def test_adaptive_pool_bins_overlap_like_pytorch():
 def test_bilinear_matrices():
     x = jnp.asarray(np.random.default_rng(0).standard_normal((1, 5, 7, 2)), jnp.float32)
     # align_corners=False upsampling is jax.image.resize's half-pixel convention.
-    np.testing.assert_allclose(layers.resize_bilinear(x, 10, 14, align_corners=False),
-                               jax.image.resize(x, (1, 10, 14, 2), "linear"), atol=1e-5)
+    np.testing.assert_allclose(
+        layers.resize_bilinear(x, 10, 14, align_corners=False), jax.image.resize(x, (1, 10, 14, 2), "linear"), atol=1e-5
+    )
     # align_corners=True keeps the corners and interpolates linearly between them.
     m = layers.bilinear_matrix(3, 5, align_corners=True)
     np.testing.assert_allclose(m @ np.array([0.0, 1.0, 4.0]), [0, 0.5, 1, 2.5, 4], atol=1e-6)
@@ -46,8 +47,13 @@ def test_reference_parity(parity_vectors, reference_weights, mode):
     encoder = jax.jit(colour_encoder.PSPNetEncoder().apply)
     for case in ("nonsym", "sym"):
         g = lambda key: parity_vectors[f"{case}_{key}"]
-        batch = PoseBatch(jnp.asarray(g("img").transpose(1, 2, 0))[None], jnp.asarray(g("points"))[None],
-                          jnp.asarray(g("choose"))[None], jnp.asarray(g("obj"))[None], jnp.asarray([case == "sym"]))
+        batch = PoseBatch(
+            jnp.asarray(g("img").transpose(1, 2, 0))[None],
+            jnp.asarray(g("points"))[None],
+            jnp.asarray(g("choose"))[None],
+            jnp.asarray(g("obj"))[None],
+            jnp.asarray([case == "sym"]),
+        )
         cnn = encoder({"params": params["trunk"]["params"]["encoder"]}, batch.image)
         np.testing.assert_allclose(np.asarray(cnn[0]).transpose(2, 0, 1), g("cnn_out"), atol=1e-4)
         out = estimate(params, batch)
@@ -83,7 +89,7 @@ def test_mixed_batch_routes_each_sample_through_its_head(light_model):
     assert out.pred_r.shape == (3, 64, 4) and out.pred_c.shape == (3, 64) and out.colour.shape == (3, 64, 32)
     # Each sample alone gives the same result as inside the mixed batch.
     for i in range(3):
-        single = model.estimate(params, jax.tree.map(lambda x: x[i:i + 1], batch))
+        single = model.estimate(params, jax.tree.map(lambda x: x[i : i + 1], batch))
         np.testing.assert_allclose(single.pred_r[0], out.pred_r[i], atol=1e-5)
     # Changing the non-symmetric head changes only the non-symmetric samples.
     p2 = jax.tree.map(lambda x: x, params)
@@ -98,7 +104,7 @@ def test_mixed_batch_routes_each_sample_through_its_head(light_model):
         same = batch._replace(symmetric=jnp.full(3, kind))
         whole = jax.jit(model.estimate)(params, same)
         for i in range(3):
-            single = model.estimate(params, jax.tree.map(lambda x: x[i:i + 1], same))
+            single = model.estimate(params, jax.tree.map(lambda x: x[i : i + 1], same))
             np.testing.assert_allclose(whole.pred_r[i], single.pred_r[0], atol=1e-5)
     # The non-symmetric head is deeper: two more layers per branch.
     assert "r_hidden4" in head and "r_hidden3" not in params["heads"]["symmetric"]["params"]
@@ -150,7 +156,7 @@ def test_vmap_and_grad(light_model):
 
     def loss(p):
         out = model.estimate(p, random_batch(), train=True, rng=jax.random.key(1))
-        return jnp.mean(out.pred_t ** 2) + jnp.mean(out.pred_c)
+        return jnp.mean(out.pred_t**2) + jnp.mean(out.pred_c)
 
     grads = jax.jit(jax.grad(loss))(params)
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))

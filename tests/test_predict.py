@@ -16,9 +16,19 @@ from ctxpose_jax.predict import Detection, Predictor, read_camera
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = [
-    "synth_train_scenes=2", "synth_val_scenes=1", "synth_test_scenes=1", "synth_frames_per_scene=2",
-    "crop_size=32", "num_points=64", "num_model_points=64", "batch_size=4", "eval_every=4",
-    "checkpoint_every=4", "progress=False", "test_iterations=(0, 2)", "segmenter_batch_size=2",
+    "synth_train_scenes=2",
+    "synth_val_scenes=1",
+    "synth_test_scenes=1",
+    "synth_frames_per_scene=2",
+    "crop_size=32",
+    "num_points=64",
+    "num_model_points=64",
+    "batch_size=4",
+    "eval_every=4",
+    "checkpoint_every=4",
+    "progress=False",
+    "test_iterations=(0, 2)",
+    "segmenter_batch_size=2",
     "segmenter_scale=0.25",
 ]
 
@@ -114,13 +124,16 @@ def test_objects_that_cannot_be_estimated_are_lost_with_a_reason(predictor, test
     assert missing.lost == "no mask given"
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda f: (f.rgb.astype(np.float32), f.depth, f.K), "uint8"),
-    (lambda f: (f.rgb, f.depth[:-1], f.K), "depth must be"),
-    (lambda f: (f.rgb, (f.depth * 1000).astype(np.uint16), f.K), "float metres"),
-    (lambda f: (f.rgb, f.depth, np.full((3, 3), np.nan)), "finite"),
-    (lambda f: (f.rgb, np.zeros_like(f.depth), f.K), "no valid"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda f: (f.rgb.astype(np.float32), f.depth, f.K), "uint8"),
+        (lambda f: (f.rgb, f.depth[:-1], f.K), "depth must be"),
+        (lambda f: (f.rgb, (f.depth * 1000).astype(np.uint16), f.K), "float metres"),
+        (lambda f: (f.rgb, f.depth, np.full((3, 3), np.nan)), "finite"),
+        (lambda f: (f.rgb, np.zeros_like(f.depth), f.K), "no valid"),
+    ],
+)
 def test_bad_input_gets_a_clear_error(predictor, test_frame, change, message):
     frame, instances = test_frame
     with pytest.raises(ValueError, match=message):
@@ -144,10 +157,28 @@ def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
     K, scale = read_camera(tmp_path / "cam.json")
     np.testing.assert_allclose(K, frame.K)
     assert scale == 0.1
-    run = subprocess.run([sys.executable, "-m", "ctxpose_jax.predict", "--checkpoint", str(workdir), "--rgb",
-                          str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
-                          str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"), "--objects",
-                          *[str(i.obj_id) for i in instances]], capture_output=True, text=True, cwd=ROOT)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ctxpose_jax.predict",
+            "--checkpoint",
+            str(workdir),
+            "--rgb",
+            str(tmp_path / "rgb.png"),
+            "--depth",
+            str(tmp_path / "depth.png"),
+            "--camera",
+            str(tmp_path / "cam.json"),
+            "--out",
+            str(tmp_path / "out"),
+            "--objects",
+            *[str(i.obj_id) for i in instances],
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert run.returncode == 0, run.stdout + run.stderr
     out = json.loads((tmp_path / "out" / "predictions.json").read_text())
     assert [o["obj_id"] for o in out["objects"]] == [i.obj_id for i in instances]
@@ -180,16 +211,20 @@ class _GroundTruthPredictor:
                 out.append(Detection(o, None, None, None, None, "not found by the segmenter"))
             else:
                 R, t = self.gt[(rgb.tobytes(), o)]
-                out.append(Detection(o, R, t, 1.0, None, None, np.stack([R] * (iterations + 1)),
-                                     np.stack([t] * (iterations + 1))))
+                out.append(
+                    Detection(
+                        o, R, t, 1.0, None, None, np.stack([R] * (iterations + 1)), np.stack([t] * (iterations + 1))
+                    )
+                )
         return out, StageTimes(0.0, 0.0, 0.0, 0.0)
 
 
 def test_evaluation_counts_lost_instances_as_failures(trained):
     dataset = bop.BopDataset(trained[1], "test")
     lost_object = dataset.instance(0)[1].obj_id
-    results = evaluation.evaluate_predictor(_GroundTruthPredictor(dataset, [lost_object]), dataset, (0, 2),
-                                            masks="gt", progress=False)
+    results = evaluation.evaluate_predictor(
+        _GroundTruthPredictor(dataset, [lost_object]), dataset, (0, 2), masks="gt", progress=False
+    )
     for o, v in results["objects"].items():
         expected = 0.0 if o == lost_object else 1.0
         assert v["iterations"]["2"]["add_accuracy"] == expected, o
@@ -203,14 +238,38 @@ def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
     workdir, data_dir = trained
     for masks in ("gt", "predicted"):
         out = tmp_path / masks
-        run = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(workdir), "--dataset",
-                              str(data_dir), "--masks", masks, "--iterations", "0", "2", "--overlays", "1",
-                              "--out", str(out), "--no-progress"], capture_output=True, text=True)
+        run = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "evaluate.py"),
+                "--checkpoint",
+                str(workdir),
+                "--dataset",
+                str(data_dir),
+                "--masks",
+                masks,
+                "--iterations",
+                "0",
+                "2",
+                "--overlays",
+                "1",
+                "--out",
+                str(out),
+                "--no-progress",
+            ],
+            capture_output=True,
+            text=True,
+        )
         assert run.returncode == 0, run.stdout + run.stderr
         results = json.loads((out / "results.json").read_text())
         assert results["iterations"] == [0, 2] and results["masks"] == masks
-        assert set(results["seconds_per_frame_median"]) == {"segmentation", "preparation", "estimation",
-                                                             "refinement", "total"}
+        assert set(results["seconds_per_frame_median"]) == {
+            "segmentation",
+            "preparation",
+            "estimation",
+            "refinement",
+            "total",
+        }
         assert results["instances"] == sum(v["instances"] for v in results["objects"].values()) > 0
         assert (out / "results.md").read_text().count("| mean |") == 1
         assert len(list((out / "overlays").glob("*.png"))) == 1
@@ -239,9 +298,32 @@ def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test
         np.testing.assert_allclose(b.rotations[:3], a.rotations, atol=1e-5)
         np.testing.assert_allclose(b.R, b.rotations[-1])
     out = tmp_path / "icp"
-    run = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(workdir), "--dataset",
-                          str(data_dir), "--masks", "gt", "--iterations", "0", "2", "--icp", "5", "--icp-points",
-                          "200", "--overlays", "0", "--out", str(out), "--no-progress"], capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "evaluate.py"),
+            "--checkpoint",
+            str(workdir),
+            "--dataset",
+            str(data_dir),
+            "--masks",
+            "gt",
+            "--iterations",
+            "0",
+            "2",
+            "--icp",
+            "5",
+            "--icp-points",
+            "200",
+            "--overlays",
+            "0",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stdout + run.stderr
     results = json.loads((out / "results.json").read_text())
     assert results["stages"] == ["0", "2", "2+icp"] and results["icp_iterations"] == 5

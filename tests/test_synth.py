@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from ctxpose_jax import geometry
+from ctxpose_jax import geometry, render
 from ctxpose_jax.datasets import bop
-from ctxpose_jax import render
 from ctxpose_jax.synth import catalogue, scenes, writer
 
 K = scenes.LINEMOD_K
@@ -67,7 +66,7 @@ def analytic_scene_depth(rows, cols):
     d = render.pixel_rays(K, rows, cols)
     c, r = np.array([0.05, -0.02, 0.7]), 0.1
     b = d @ c
-    disc = b ** 2 - (c @ c - r * r)
+    disc = b**2 - (c @ c - r * r)
     hit = disc > 0
     t = np.where(hit, b - np.sqrt(np.where(hit, disc, 0)), np.inf)
     z_sphere = t * d[:, 2]
@@ -79,8 +78,9 @@ def analytic_scene_depth(rows, cols):
 def test_rendered_depth_matches_analytic_scene():
     plane = trimesh.creation.box((3.0, 3.0, 0.01))
     sphere = trimesh.creation.icosphere(6, 0.1)
-    out = render.render_depth([plane, sphere], [(np.eye(3), np.array([0, 0, 1.005])),
-                                                (np.eye(3), np.array([0.05, -0.02, 0.7]))], K, 640, 480)
+    out = render.render_depth(
+        [plane, sphere], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0.05, -0.02, 0.7]))], K, 640, 480
+    )
     rows, cols = np.mgrid[0:480, 0:640]
     expected, on_sphere, cos = analytic_scene_depth(rows.ravel().astype(float), cols.ravel().astype(float))
     got = out.depth.ravel()
@@ -91,8 +91,9 @@ def test_rendered_depth_matches_analytic_scene():
     assert np.abs(got[compare] - expected[compare]).max() < 0.5e-3
     # Planar faces are exact: a box in front of the plane.
     box = trimesh.creation.box((0.2, 0.2, 0.2))
-    out = render.render_depth([plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.6]))],
-                              K, 640, 480)
+    out = render.render_depth(
+        [plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.6]))], K, 640, 480
+    )
     on_box = out.instance == 1
     np.testing.assert_allclose(out.depth[on_box], 0.5, atol=1e-6)
     np.testing.assert_allclose(out.depth[out.instance == 0], 1.0, atol=1e-6)
@@ -110,8 +111,9 @@ def test_sensor_model():
     assert abs(np.median(df) - 1500) <= 1
     # A step in depth loses measurements along the edge; holes are zeros.
     box = trimesh.creation.box((0.1, 0.1, 0.1))
-    step = render.render_depth([plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.7]))],
-                               K, 160, 120)
+    step = render.render_depth(
+        [plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.7]))], K, 160, 120
+    )
     d = render.sensor_depth(step, rng, holes=3)
     assert (d == 0).sum() > 20
 
@@ -123,8 +125,9 @@ def test_real_frame_depth_agrees_with_rendered_gt(lmo_path):
     gt = bop.load_scene_gt(scene)[3]
     cam = bop.load_scene_camera(scene)[3]
     info = json.loads((scene / "scene_gt_info.json").read_text())["3"]
-    out = render.render_depth([objects[g["obj_id"]].mesh for g in gt], [(g["R"], g["t"]) for g in gt],
-                              cam["K"], 640, 480)
+    out = render.render_depth(
+        [objects[g["obj_id"]].mesh for g in gt], [(g["R"], g["t"]) for g in gt], cam["K"], 640, 480
+    )
     real = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(float) * cam["depth_scale"]
     checked = 0
     for k, g in enumerate(gt):
@@ -225,7 +228,9 @@ def test_generation_is_deterministic_and_resumable(generated, tmp_path):
     (tmp_path / "train/000000/.frames/000001.json").unlink()
     (tmp_path / "train/000000/rgb/000001.png").unlink()
     assert writer.generate(tmp_path, small_config(), workers=1, progress=False) == {"rendered": 1, "kept": 1}
-    assert (tmp_path / "train/000000/rgb/000001.png").read_bytes() == (generated / "train/000000/rgb/000001.png").read_bytes()
+    assert (tmp_path / "train/000000/rgb/000001.png").read_bytes() == (
+        generated / "train/000000/rgb/000001.png"
+    ).read_bytes()
     with pytest.raises(ValueError, match="other settings"):
         writer.generate(tmp_path, small_config(seed=4), workers=1, progress=False)
 
@@ -234,9 +239,27 @@ def test_cli_with_two_workers(tmp_path):
     import subprocess
     import sys
 
-    run = subprocess.run([sys.executable, "-m", "ctxpose_jax.synth", "--scenes", "2", "--frames-per-scene", "1",
-                          "--out", str(tmp_path), "--width", "320", "--height", "240", "--workers", "2"],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ctxpose_jax.synth",
+            "--scenes",
+            "2",
+            "--frames-per-scene",
+            "1",
+            "--out",
+            str(tmp_path),
+            "--width",
+            "320",
+            "--height",
+            "240",
+            "--workers",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr
     assert "2 frames rendered" in run.stdout
     assert (tmp_path / "train/000001/scene_gt_info.json").is_file()

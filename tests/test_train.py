@@ -23,16 +23,37 @@ from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = [
-    "synth_train_scenes=2", "synth_val_scenes=1", "synth_test_scenes=1", "synth_frames_per_scene=2",
-    "crop_size=32", "num_points=64", "num_model_points=64", "batch_size=4", "eval_every=4",
-    "checkpoint_every=4", "refine_start_fraction=0.5", "progress=False", "max_train_minutes=0.0",
-    "test_iterations=(0, 2)", "learning_rate=0.001", "test_icp_iterations=3", "test_model_points=100",
+    "synth_train_scenes=2",
+    "synth_val_scenes=1",
+    "synth_test_scenes=1",
+    "synth_frames_per_scene=2",
+    "crop_size=32",
+    "num_points=64",
+    "num_model_points=64",
+    "batch_size=4",
+    "eval_every=4",
+    "checkpoint_every=4",
+    "refine_start_fraction=0.5",
+    "progress=False",
+    "max_train_minutes=0.0",
+    "test_iterations=(0, 2)",
+    "learning_rate=0.001",
+    "test_icp_iterations=3",
+    "test_model_points=100",
 ]
 
 
 def run_train(workdir, data_dir, steps_, extra=(), wait=True):
-    args = [sys.executable, str(ROOT / "train.py"), "--workdir", str(workdir), "--set", f"data_dir={data_dir}",
-            "--set", f"steps={steps_}"]
+    args = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "--workdir",
+        str(workdir),
+        "--set",
+        f"data_dir={data_dir}",
+        "--set",
+        f"steps={steps_}",
+    ]
     for a in TINY + list(extra):
         args += ["--set", a]
     if not wait:
@@ -106,15 +127,25 @@ def tiny_setup(batch_size=4, **model_options):
     for i in range(batch_size):
         model = rng.standard_normal((32, 3)).astype(np.float32) * 0.05
         t = np.array([0.0, 0.0, 0.7], np.float32)
-        samples.append(ip.Sample(rng.standard_normal((16, 16, 3)).astype(np.float32),
-                                 (model + t + rng.normal(0, 0.002, (32, 3))).astype(np.float32),
-                                 rng.integers(0, 256, 32).astype(np.int32), model, model + t,
-                                 np.eye(3, dtype=np.float32), t, i % 3, i % 2 == 0))
+        samples.append(
+            ip.Sample(
+                rng.standard_normal((16, 16, 3)).astype(np.float32),
+                (model + t + rng.normal(0, 0.002, (32, 3))).astype(np.float32),
+                rng.integers(0, 256, 32).astype(np.int32),
+                model,
+                model + t,
+                np.eye(3, dtype=np.float32),
+                t,
+                i % 3,
+                i % 2 == 0,
+            )
+        )
     batch = ip.stack_samples(samples, cfg)
     mc = ModelConfig(3, "light", "context-aware", **model_options)
     model = pose_model(mc)
-    params = model.init(jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj,
-                                                         batch.symmetric))
+    params = model.init(
+        jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+    )
     sym = (jnp.tile(jnp.eye(3), (3, 2, 1, 1)), jnp.zeros((3, 2, 3)))
     phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([True, True]))
     return mc, model, params, batch, sym, phases
@@ -152,15 +183,18 @@ def test_frozen_groups_keep_parameters_and_optimiser_state():
     assert not same(new_state.params["trunk"], params["trunk"])
 
 
-@pytest.mark.parametrize("symmetric_loss,options", [
-    ("nearest", {}), ("symmetry_aware", {}), ("nearest", {"centre_points": True, "dense_coordinates": True})])
+@pytest.mark.parametrize(
+    "symmetric_loss,options",
+    [("nearest", {}), ("symmetry_aware", {}), ("nearest", {"centre_points": True, "dense_coordinates": True})],
+)
 def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
     mc, model, params, batch, sym, phases = tiny_setup(**options)
     state = steps.init_state(params, mc.mode, 0)
     state = steps.set_learning_rates(state, {g: 1e-3 for g in steps.param_groups(mc.mode)})
     phases = phases._replace(refiner=jnp.array([False, False]))
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, symmetric_loss=symmetric_loss),
-                   donate_argnums=0)
+    step = jax.jit(
+        functools.partial(steps.train_step, model=model, config=mc, symmetric_loss=symmetric_loss), donate_argnums=0
+    )
     losses = []
     for _ in range(15):
         state, m = step(state, batch, phases, sym)
@@ -173,8 +207,9 @@ def test_eval_step_appends_icp_from_the_chosen_refinement_stage():
 
     mc, model, params, batch, sym, phases = tiny_setup()
     plain = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2))(params, batch)
-    with_icp = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2, icp_iterations=4,
-                                         icp_from=1))(params, batch)
+    with_icp = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2, icp_iterations=4, icp_from=1))(
+        params, batch
+    )
     assert plain["add"].shape == (3, 4) and with_icp["add"].shape == (4, 4)
     np.testing.assert_allclose(with_icp["add"][:3], plain["add"], rtol=1e-5, atol=1e-6)
     icp = jax.vmap(lambda R, t, c, m: fitting.icp(R, t, c, m, 4))

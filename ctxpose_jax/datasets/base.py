@@ -75,33 +75,57 @@ class PoseDataset:
         """The network sample of instance ``i`` (or a :class:`Lost` with the reason)."""
         frame, inst = self.instance(i)
         input_pipeline.check_frame(frame)
-        sample = input_pipeline.prepare_sample(frame, inst, self.model_vertices[inst.obj_id],
-                                               self.index_of(inst.obj_id), inst.obj_id in self.symmetric_ids, config, rng)
+        sample = input_pipeline.prepare_sample(
+            frame,
+            inst,
+            self.model_vertices[inst.obj_id],
+            self.index_of(inst.obj_id),
+            inst.obj_id in self.symmetric_ids,
+            config,
+            rng,
+        )
         if isinstance(sample, input_pipeline.Lost):
             sample = sample._replace(key=self.key(i))
         return sample
 
-    def loader(self, config: input_pipeline.PipelineConfig, batch_size: int, seed: int = 0, position: int = 0,
-               workers: int = 2, by_type: bool = False) -> input_pipeline.Loader:
+    def loader(
+        self,
+        config: input_pipeline.PipelineConfig,
+        batch_size: int,
+        seed: int = 0,
+        position: int = 0,
+        workers: int = 2,
+        by_type: bool = False,
+    ) -> input_pipeline.Loader:
         """Training batches (see :class:`~ctxpose_jax.input_pipeline.Loader`); with
         ``by_type`` each batch holds only symmetric or only non-symmetric objects."""
         groups = None
         if by_type:
             groups = np.array([self.obj_id(i) in self.symmetric_ids for i in range(len(self))], np.int32)
-        return input_pipeline.Loader(lambda i, rng: self.sample(i, config, rng), len(self), batch_size, config,
-                                     seed=seed, position=position, workers=workers, groups=groups)
+        return input_pipeline.Loader(
+            lambda i, rng: self.sample(i, config, rng),
+            len(self),
+            batch_size,
+            config,
+            seed=seed,
+            position=position,
+            workers=workers,
+            groups=groups,
+        )
 
     def symmetry_arrays(self, max_sym_disc_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
         """``(O, S, 3, 3)`` and ``(O, S, 3)`` symmetry transformations per object index
         (metres), padded with identities to the largest ``S``; the identity alone for
         objects without known symmetries."""
-        per_object = [metrics.symmetry_transformations(self.symmetry_info.get(o, {}), max_sym_disc_step, 1e-3)
-                      for o in self.object_ids]
+        per_object = [
+            metrics.symmetry_transformations(self.symmetry_info.get(o, {}), max_sym_disc_step, 1e-3)
+            for o in self.object_ids
+        ]
         s = max(len(R) for R, _ in per_object)
         sym_R = np.tile(np.eye(3), (len(per_object), s, 1, 1))
         sym_t = np.zeros((len(per_object), s, 3))
         for k, (R, t) in enumerate(per_object):
-            sym_R[k, :len(R)], sym_t[k, :len(t)] = R, t
+            sym_R[k, : len(R)], sym_t[k, : len(t)] = R, t
         return sym_R.astype(np.float32), sym_t.astype(np.float32)
 
     def describe(self) -> str:

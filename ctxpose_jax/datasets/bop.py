@@ -120,11 +120,13 @@ def load_scene_gt(scene_dir) -> dict[int, list[dict]]:
         items = []
         for k, entry in enumerate(entries):
             where = f"image {key} instance {k}"
-            items.append({
-                "obj_id": _field(entry, "obj_id", path, where, integer=True),
-                "R": _field(entry, "cam_R_m2c", path, where, size=9).reshape(3, 3),
-                "t": _field(entry, "cam_t_m2c", path, where, size=3) * MM,
-            })
+            items.append(
+                {
+                    "obj_id": _field(entry, "obj_id", path, where, integer=True),
+                    "R": _field(entry, "cam_R_m2c", path, where, size=9).reshape(3, 3),
+                    "t": _field(entry, "cam_t_m2c", path, where, size=3) * MM,
+                }
+            )
         gt[int(key)] = items
     return gt
 
@@ -156,8 +158,17 @@ def load_results_csv(path) -> list[Estimate]:
             try:
                 R = np.array(row["R"].split(), dtype=np.float64).reshape(3, 3)
                 t = np.array(row["t"].split(), dtype=np.float64).reshape(3) * MM
-                estimates.append(Estimate(int(row["scene_id"]), int(row["im_id"]), int(row["obj_id"]),
-                                          float(row["score"]), R, t, float(row["time"])))
+                estimates.append(
+                    Estimate(
+                        int(row["scene_id"]),
+                        int(row["im_id"]),
+                        int(row["obj_id"]),
+                        float(row["score"]),
+                        R,
+                        t,
+                        float(row["time"]),
+                    )
+                )
             except ValueError as err:
                 raise BopFormatError(f"{path}: line {line}: {err}") from err
     return estimates
@@ -175,9 +186,13 @@ def load_scene_gt_info(scene_dir) -> dict[int, list[dict]] | None:
         items = []
         for k, entry in enumerate(entries):
             where = f"image {key} instance {k}"
-            items.append({"bbox_visib": tuple(int(v) for v in _field(entry, "bbox_visib", path, where, size=4)),
-                          "px_count_visib": int(_field(entry, "px_count_visib", path, where, size=1)),
-                          "visib_fract": float(_field(entry, "visib_fract", path, where, size=1))})
+            items.append(
+                {
+                    "bbox_visib": tuple(int(v) for v in _field(entry, "bbox_visib", path, where, size=4)),
+                    "px_count_visib": int(_field(entry, "px_count_visib", path, where, size=1)),
+                    "visib_fract": float(_field(entry, "visib_fract", path, where, size=1)),
+                }
+            )
         info[int(key)] = items
     return info
 
@@ -201,14 +216,26 @@ class BopDataset(PoseDataset):
       cached_frames: decoded frames kept in memory.
     """
 
-    def __init__(self, root, split: str = "test", models: str = "models", object_ids=None, symmetric_ids=None,
-                 min_visib_fract: float = 0.0, render_missing_masks: bool = False, cached_frames: int = 2048):
+    def __init__(
+        self,
+        root,
+        split: str = "test",
+        models: str = "models",
+        object_ids=None,
+        symmetric_ids=None,
+        min_visib_fract: float = 0.0,
+        render_missing_masks: bool = False,
+        cached_frames: int = 2048,
+    ):
         self.root = pathlib.Path(root)
         models_dir = self.root / models
         infos = load_models_info(models_dir)
         self.object_ids = ensure_ids(object_ids, list(infos), str(models_dir / "models_info.json"))
-        self.symmetric_ids = set(o for o in self.object_ids if infos[o].symmetric) if symmetric_ids is None \
+        self.symmetric_ids = (
+            set(o for o in self.object_ids if infos[o].symmetric)
+            if symmetric_ids is None
             else set(ensure_ids(symmetric_ids, self.object_ids, "symmetric_ids"))
+        )
         raw_info = _read_json(models_dir / "models_info.json")
         self.symmetry_info = {o: raw_info[str(o)] for o in self.object_ids}
         self.diameters = {o: infos[o].diameter for o in self.object_ids}
@@ -226,12 +253,16 @@ class BopDataset(PoseDataset):
                 if im_id not in cameras:
                     raise BopFormatError(f"{scene_dir / 'scene_camera.json'}: no camera for image {im_id}")
                 if info is not None and len(info.get(im_id, ())) != len(entries):
-                    raise BopFormatError(f"{scene_dir / 'scene_gt_info.json'}: image {im_id} has "
-                                         f"{len(info.get(im_id, ()))} entries, scene_gt.json {len(entries)}")
+                    raise BopFormatError(
+                        f"{scene_dir / 'scene_gt_info.json'}: image {im_id} has "
+                        f"{len(info.get(im_id, ()))} entries, scene_gt.json {len(entries)}"
+                    )
                 for k, e in enumerate(entries):
                     if e["obj_id"] not in infos:
-                        raise BopFormatError(f"{scene_dir / 'scene_gt.json'}: image {im_id} has object {e['obj_id']}, "
-                                             f"which {models_dir / 'models_info.json'} does not list")
+                        raise BopFormatError(
+                            f"{scene_dir / 'scene_gt.json'}: image {im_id} has object {e['obj_id']}, "
+                            f"which {models_dir / 'models_info.json'} does not list"
+                        )
                     if e["obj_id"] not in self.object_ids:
                         continue
                     if min_visib_fract > 0:
@@ -263,8 +294,10 @@ class BopDataset(PoseDataset):
         masks = None
         if not (scene_dir / "mask_visib").is_dir():
             if not self.render_missing_masks:
-                raise FileNotFoundError(f"{scene_dir / 'mask_visib'}: missing (pass render_missing_masks=True "
-                                        "to render masks from the GT poses)")
+                raise FileNotFoundError(
+                    f"{scene_dir / 'mask_visib'}: missing (pass render_missing_masks=True "
+                    "to render masks from the GT poses)"
+                )
             masks = self._render_masks(gt[im_id], cam["K"], depth)
         return frame, masks
 
@@ -300,8 +333,10 @@ class BopDataset(PoseDataset):
         else:
             mask = read_image(scene_dir / "mask_visib" / f"{im_id:06d}_{k:06d}.png", cv2.IMREAD_UNCHANGED) > 0
         if mask.shape != frame.depth.shape:
-            raise ValueError(f"{scene_dir}/mask_visib/{im_id:06d}_{k:06d}.png: mask {mask.shape} and frame "
-                             f"{frame.depth.shape} differ in size")
+            raise ValueError(
+                f"{scene_dir}/mask_visib/{im_id:06d}_{k:06d}.png: mask {mask.shape} and frame "
+                f"{frame.depth.shape} differ in size"
+            )
         bbox = tuple(info[im_id][k]["bbox_visib"]) if info is not None and rendered is None else bbox_of(mask)
         return frame, Instance(e["obj_id"], mask, bbox, e["R"], e["t"])
 

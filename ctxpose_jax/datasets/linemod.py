@@ -60,8 +60,15 @@ class LinemodDataset(PoseDataset):
       test_stride: keep every n-th test frame (the reference validates on every 10th).
     """
 
-    def __init__(self, root, split: str = "train", object_ids=None, symmetric_ids=LINEMOD_SYMMETRIC,
-                 test_stride: int = 1, cached_frames: int = 2048):
+    def __init__(
+        self,
+        root,
+        split: str = "train",
+        object_ids=None,
+        symmetric_ids=LINEMOD_SYMMETRIC,
+        test_stride: int = 1,
+        cached_frames: int = 2048,
+    ):
         if split not in ("train", "test", "eval"):
             raise ValueError(f"split must be 'train', 'test' or 'eval', got {split!r}")
         self.root, self.split = pathlib.Path(root), split
@@ -186,7 +193,9 @@ def export_linemod(bop_root, out, split: str = "train", test_every: int = 5, mod
             for k, e in enumerate(entries):
                 if info is not None and info[im_id][k]["px_count_visib"] == 0:
                     continue
-                sequences.setdefault(e["obj_id"], []).append((scene_dir, im_id, k, raw_gt[str(im_id)], info, cams[im_id]))
+                sequences.setdefault(e["obj_id"], []).append(
+                    (scene_dir, im_id, k, raw_gt[str(im_id)], info, cams[im_id])
+                )
     counts = {}
     for obj_id, frames in sorted(sequences.items()):
         folder = out / "data" / f"{obj_id:02d}"
@@ -204,8 +213,9 @@ def export_linemod(bop_root, out, split: str = "train", test_every: int = 5, mod
             entries = []
             for j, r in enumerate(raw_entries):
                 bb = info[im_id][j]["bbox_visib"] if info is not None else [0, 0, 0, 0]
-                entries.append({"cam_R_m2c": r["cam_R_m2c"], "cam_t_m2c": r["cam_t_m2c"], "obj_bb": bb,
-                                "obj_id": r["obj_id"]})
+                entries.append(
+                    {"cam_R_m2c": r["cam_R_m2c"], "cam_t_m2c": r["cam_t_m2c"], "obj_bb": bb, "obj_id": r["obj_id"]}
+                )
             # The object of the sequence is not always listed first (as in LineMOD's object 2).
             gt_yaml[n] = entries[k:] + entries[:k] if n % 2 else entries
             info_yaml[n] = {"cam_K": cam["K"].ravel().tolist(), "depth_scale": float(cam["depth_scale"])}

@@ -39,13 +39,27 @@ class BasicBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         d = self.dilation
-        conv = lambda s, name: nn.Conv(self.features, (3, 3), (s, s), padding=((d, d), (d, d)),
-                                       kernel_dilation=(d, d), use_bias=False, kernel_init=_he_fan_out, name=name)
+        conv = lambda s, name: nn.Conv(
+            self.features,
+            (3, 3),
+            (s, s),
+            padding=((d, d), (d, d)),
+            kernel_dilation=(d, d),
+            use_bias=False,
+            kernel_init=_he_fan_out,
+            name=name,
+        )
         y = nn.relu(conv(self.stride, "conv1")(x))
         y = conv(1, "conv2")(y)
         if self.downsample:
-            x = nn.Conv(self.features, (1, 1), (self.stride, self.stride), use_bias=False,
-                        kernel_init=_he_fan_out, name="downsample")(x)
+            x = nn.Conv(
+                self.features,
+                (1, 1),
+                (self.stride, self.stride),
+                use_bias=False,
+                kernel_init=_he_fan_out,
+                name="downsample",
+            )(x)
         return nn.relu(y + x)
 
 
@@ -55,8 +69,9 @@ class DilatedResNet18(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = nn.Conv(64, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False, kernel_init=_he_fan_out,
-                    name="conv1")(x)
+        x = nn.Conv(
+            64, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False, kernel_init=_he_fan_out, name="conv1"
+        )(x)
         x = nn.relu(x)
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         plan = [("layer1", 64, 1, 1), ("layer2", 128, 2, 1), ("layer3", 256, 1, 2), ("layer4", 512, 1, 4)]
@@ -133,8 +148,11 @@ class LightEncoder(nn.Module):
             skips.append(x)
             x = nn.relu(nn.Conv(f, (3, 3), (2, 2), padding=1, name=f"down{i}")(x))
         context = jnp.mean(x, axis=(1, 2), keepdims=True)
-        x = nn.relu(nn.Conv(self.widths[-1], (1, 1), name="context")(jnp.concatenate(
-            [x, jnp.broadcast_to(context, x.shape)], axis=-1)))
+        x = nn.relu(
+            nn.Conv(self.widths[-1], (1, 1), name="context")(
+                jnp.concatenate([x, jnp.broadcast_to(context, x.shape)], axis=-1)
+            )
+        )
         x = layers.ChannelDropout(0.1)(x, deterministic=not train)
         for i, skip in reversed(list(enumerate(skips))):
             _, h, w, _ = skip.shape

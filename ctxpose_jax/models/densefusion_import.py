@@ -56,8 +56,16 @@ def _prelu(w):
 _ENCODER = "cnn.model.module."
 _ESTIMATOR_RULES = [
     (r"feats\.conv1\.weight", lambda m: "encoder/backbone/conv1/kernel", _conv2d),
-    (r"feats\.layer(\d)\.(\d)\.conv(\d)\.weight", lambda m: f"encoder/backbone/layer{m[1]}_{m[2]}/conv{m[3]}/kernel", _conv2d),
-    (r"feats\.layer(\d)\.0\.downsample\.0\.weight", lambda m: f"encoder/backbone/layer{m[1]}_0/downsample/kernel", _conv2d),
+    (
+        r"feats\.layer(\d)\.(\d)\.conv(\d)\.weight",
+        lambda m: f"encoder/backbone/layer{m[1]}_{m[2]}/conv{m[3]}/kernel",
+        _conv2d,
+    ),
+    (
+        r"feats\.layer(\d)\.0\.downsample\.0\.weight",
+        lambda m: f"encoder/backbone/layer{m[1]}_0/downsample/kernel",
+        _conv2d,
+    ),
     (r"psp\.stages\.(\d)\.1\.weight", lambda m: f"encoder/psp/stage{m[1]}/kernel", _conv2d),
     (r"psp\.bottleneck\.weight", lambda m: "encoder/psp/bottleneck/kernel", _conv2d),
     (r"psp\.bottleneck\.bias", lambda m: "encoder/psp/bottleneck/bias", _identity),
@@ -68,8 +76,14 @@ _ESTIMATOR_RULES = [
     (r"final\.0\.bias", lambda m: "encoder/final/bias", _identity),
 ]
 _UNUSED = re.compile(r"cnn\.model\.module\.classifier\..*")  # never called by the reference
-_FEAT = {"conv1": "levels/geometry/conv1", "conv2": "levels/geometry/conv2", "e_conv1": "levels/e_conv1",
-         "e_conv2": "levels/e_conv2", "conv5": "conv5", "conv6": "conv6"}
+_FEAT = {
+    "conv1": "levels/geometry/conv1",
+    "conv2": "levels/geometry/conv2",
+    "e_conv1": "levels/e_conv1",
+    "e_conv2": "levels/e_conv2",
+    "conv5": "conv5",
+    "conv6": "conv6",
+}
 _LEAF = {"weight": "kernel", "bias": "bias"}
 
 
@@ -83,7 +97,7 @@ def _map_fusion_key(key: str, prefix: str):
 
 def _map_estimator_key(key: str):
     if key.startswith(_ENCODER):
-        rest = key[len(_ENCODER):]
+        rest = key[len(_ENCODER) :]
         for pattern, path, convert in _ESTIMATOR_RULES:
             m = re.fullmatch(pattern, rest)
             if m:
@@ -131,12 +145,15 @@ def _convert(state: Mapping, mapper, flat_template: dict, what: str) -> dict:
         if expected is None or expected.shape != array.shape:
             raise DenseFusionImportError(
                 f"{what} state dict: '{key}' has shape {np.shape(value)}, which does not fit {path} "
-                f"{None if expected is None else expected.shape}")
+                f"{None if expected is None else expected.shape}"
+            )
         out[path] = array
     prefixes = ("refiners/",) if what == "refiner" else ("trunk/", "heads/")
     missing = sorted(p for p in flat_template if p.startswith(prefixes) and p not in out)
     if missing:
-        raise DenseFusionImportError(f"{what} state dict lacks parameters for {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        raise DenseFusionImportError(
+            f"{what} state dict lacks parameters for {missing[:5]}{' ...' if len(missing) > 5 else ''}"
+        )
     return out
 
 
@@ -146,13 +163,20 @@ def _deepen(variables: dict, branches: str, first_extra: int) -> dict:
     head = dict(variables["params"])
     for b in branches:
         for k, width in enumerate(heads.EXTRA_LAYERS):
-            head[f"{b}_hidden{first_extra + k}"] = {"kernel": np.eye(width, dtype=np.float32),
-                                                    "bias": np.zeros(width, np.float32)}
+            head[f"{b}_hidden{first_extra + k}"] = {
+                "kernel": np.eye(width, dtype=np.float32),
+                "bias": np.zeros(width, np.float32),
+            }
     return {"params": head}
 
 
-def from_densefusion(estimator_state: Mapping, refiner_state: Mapping, mode: str = "densefusion",
-                     image_hw: tuple[int, int] = (120, 120), num_points: int = 500):
+def from_densefusion(
+    estimator_state: Mapping,
+    refiner_state: Mapping,
+    mode: str = "densefusion",
+    image_hw: tuple[int, int] = (120, 120),
+    num_points: int = 500,
+):
     """Our parameters from reference state dicts (name -> array, PyTorch layout).
 
     Returns ``(config, params)`` for :func:`ctxpose_jax.models.pose_model`, with the
@@ -164,8 +188,13 @@ def from_densefusion(estimator_state: Mapping, refiner_state: Mapping, mode: str
         raise ValueError(f"mode must be 'densefusion' or 'context-aware', got {mode!r}")
     num_objects = num_objects_of(estimator_state)
     df_config = ModelConfig(num_objects, "pspnet", "densefusion")
-    batch = PoseBatch(np.zeros((1, *image_hw, 3), np.float32), np.zeros((1, num_points, 3), np.float32),
-                      np.zeros((1, num_points), np.int32), np.zeros((1,), np.int32), np.zeros((1,), bool))
+    batch = PoseBatch(
+        np.zeros((1, *image_hw, 3), np.float32),
+        np.zeros((1, num_points, 3), np.float32),
+        np.zeros((1, num_points), np.int32),
+        np.zeros((1,), np.int32),
+        np.zeros((1,), bool),
+    )
     template = jax.eval_shape(lambda: pose_model(df_config).init(jax.random.key(0), batch))
     flat_template = traverse_util.flatten_dict(template, sep="/")
     flat = _convert(estimator_state, _map_estimator_key, flat_template, "estimator")
@@ -175,8 +204,11 @@ def from_densefusion(estimator_state: Mapping, refiner_state: Mapping, mode: str
         return df_config, params
     head, refiner = params["heads"]["shared"], params["refiners"]["shared"]
     params["heads"] = {"symmetric": head, "nonsymmetric": _deepen(head, "rtc", len(heads.ESTIMATOR_HIDDEN))}
-    deep_refiner = {"params": dict(refiner["params"],
-                                   head=_deepen({"params": refiner["params"]["head"]}, "rt",
-                                                len(heads.REFINER_HIDDEN))["params"])}
+    deep_refiner = {
+        "params": dict(
+            refiner["params"],
+            head=_deepen({"params": refiner["params"]["head"]}, "rt", len(heads.REFINER_HIDDEN))["params"],
+        )
+    }
     params["refiners"] = {"symmetric": refiner, "nonsymmetric": deep_refiner}
     return ModelConfig(num_objects, "pspnet", "context-aware"), params

@@ -83,8 +83,9 @@ class EstimatorTrunk(nn.Module):
         return fusion.DenseFusion(self.compute_dtype, name="fusion")(points, colour), colour
 
 
-def estimator_heads(num_objects: int, mode: str, branches: str = "rtc",
-                    compute_dtype: str = "float32") -> dict[str, heads.EstimatorHead]:
+def estimator_heads(
+    num_objects: int, mode: str, branches: str = "rtc", compute_dtype: str = "float32"
+) -> dict[str, heads.EstimatorHead]:
     """The heads of a mode by type name; the non-symmetric one is deeper."""
     check_mode(mode)
     deep = heads.ESTIMATOR_HIDDEN + heads.EXTRA_LAYERS

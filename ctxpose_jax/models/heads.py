@@ -93,8 +93,14 @@ class RefinerHead(nn.Module):
 
     @nn.compact
     def __call__(self, features, obj):
-        r = _select(_branch(features, self.hidden, ROTATION.size * self.num_objects, "r", self.compute_dtype,
-                            _identity_rotations), obj, ROTATION.size)
-        t = _select(_branch(features, self.hidden, 3 * self.num_objects, "t", self.compute_dtype,
-                            nn.initializers.zeros), obj, 3)
+        r = _select(
+            _branch(
+                features, self.hidden, ROTATION.size * self.num_objects, "r", self.compute_dtype, _identity_rotations
+            ),
+            obj,
+            ROTATION.size,
+        )
+        t = _select(
+            _branch(features, self.hidden, 3 * self.num_objects, "t", self.compute_dtype, nn.initializers.zeros), obj, 3
+        )
         return r, t

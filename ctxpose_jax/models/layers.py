@@ -90,8 +90,9 @@ class ChannelDropout(nn.Module):
 
 
 def _bf16_product(a, b, dimension_numbers):
-    return jax.lax.dot_general(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), dimension_numbers,
-                               preferred_element_type=jnp.float32)
+    return jax.lax.dot_general(
+        a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), dimension_numbers, preferred_element_type=jnp.float32
+    )
 
 
 @jax.custom_vjp

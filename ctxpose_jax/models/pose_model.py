@@ -120,8 +120,12 @@ def pose_model(config: ModelConfig) -> PoseModel:
     check_compute_dtype(config.compute_dtype)
     dtype = config.compute_dtype
     trunk = EstimatorTrunk(config.encoder, config.centre_points, dtype)
-    head_modules = estimator_heads(config.num_objects, config.mode, "rtcx" if config.dense_coordinates else "rtc", dtype)
-    confidence_heads = estimator_heads(config.num_objects, config.mode, "cx" if config.dense_coordinates else "c", dtype)
+    head_modules = estimator_heads(
+        config.num_objects, config.mode, "rtcx" if config.dense_coordinates else "rtc", dtype
+    )
+    confidence_heads = estimator_heads(
+        config.num_objects, config.mode, "cx" if config.dense_coordinates else "c", dtype
+    )
     pose_heads = estimator_heads(config.num_objects, config.mode, "rt", dtype)
     refiner_modules = refiners(config.num_objects, config.mode, dtype)
 
@@ -176,8 +180,9 @@ def pose_model(config: ModelConfig) -> PoseModel:
         """``iterations`` refinement steps from ``initial``: every pose, the initial
         one first, ``(R (iterations + 1, B, 3, 3), t (iterations + 1, B, 3))``."""
         refine_fn = lambda local, colour: refine(params, local, colour, batch.obj, batch.symmetric)
-        return refinement_loop(refine_fn, initial.rotation, initial.translation, batch.points, initial.colour,
-                               iterations)
+        return refinement_loop(
+            refine_fn, initial.rotation, initial.translation, batch.points, initial.colour, iterations
+        )
 
     def estimate_pose(params, batch: PoseBatch, iterations: int = 2) -> PoseEstimate:
         """:func:`initial_pose` then :func:`refine_pose`."""

@@ -36,8 +36,11 @@ class Refiner(nn.Module):
 def refiners(num_objects: int, mode: str, compute_dtype: str = "float32") -> dict[str, Refiner]:
     """The refiners of a mode by type name; the non-symmetric one is deeper."""
     check_mode(mode)
-    hidden = {"symmetric": heads.REFINER_HIDDEN, "shared": heads.REFINER_HIDDEN,
-              "nonsymmetric": heads.REFINER_HIDDEN + heads.EXTRA_LAYERS}
+    hidden = {
+        "symmetric": heads.REFINER_HIDDEN,
+        "shared": heads.REFINER_HIDDEN,
+        "nonsymmetric": heads.REFINER_HIDDEN + heads.EXTRA_LAYERS,
+    }
     return {name: Refiner(num_objects, hidden[name], compute_dtype) for name in TYPES[mode]}
 
 

@@ -14,8 +14,9 @@ from ctxpose_jax.synth.writer import GenerationConfig, generate
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m ctxpose_jax.synth", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m ctxpose_jax.synth", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--objects", default="builtin", help="'builtin' or a BOP models directory")
     parser.add_argument("--scenes", type=int, default=50, help="number of scenes")
     parser.add_argument("--frames-per-scene", type=int, default=20, help="views per scene")
@@ -27,9 +28,16 @@ def main(argv=None):
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     args = parser.parse_args(argv)
-    config = GenerationConfig(objects=args.objects, scenes=args.scenes, frames_per_scene=args.frames_per_scene,
-                              seed=args.seed, split=args.split, first_scene=args.first_scene,
-                              width=args.width, height=args.height)
+    config = GenerationConfig(
+        objects=args.objects,
+        scenes=args.scenes,
+        frames_per_scene=args.frames_per_scene,
+        seed=args.seed,
+        split=args.split,
+        first_scene=args.first_scene,
+        width=args.width,
+        height=args.height,
+    )
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")
 

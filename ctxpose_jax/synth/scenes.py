@@ -20,8 +20,17 @@ import trimesh
 from ctxpose_jax import render
 from ctxpose_jax.synth.catalogue import CatalogueObject
 
-__all__ = ["LINEMOD_K", "Placement", "Scene", "Frame", "sample_scene", "sample_camera", "look_at", "render_frame",
-           "gt_info"]
+__all__ = [
+    "LINEMOD_K",
+    "Placement",
+    "Scene",
+    "Frame",
+    "sample_scene",
+    "sample_camera",
+    "look_at",
+    "render_frame",
+    "gt_info",
+]
 
 LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 
@@ -72,7 +81,9 @@ def _distractor(rng) -> trimesh.Trimesh:
     else:
         mesh = trimesh.creation.cone(size * 0.5, size * 1.2, sections=20)
     hue = rng.uniform()
-    rgb = np.array(cv2.cvtColor(np.uint8([[[hue * 179, rng.uniform(80, 255), rng.uniform(80, 255)]]]), cv2.COLOR_HSV2RGB)[0, 0])
+    rgb = np.array(
+        cv2.cvtColor(np.uint8([[[hue * 179, rng.uniform(80, 255), rng.uniform(80, 255)]]]), cv2.COLOR_HSV2RGB)[0, 0]
+    )
     mesh.visual.vertex_colors = np.tile(np.append(rgb, 255), (len(mesh.vertices), 1)).astype(np.uint8)
     return mesh
 
@@ -90,8 +101,13 @@ def _footprint(mesh, R):
     return float(np.max(np.linalg.norm(v - v.mean(0), axis=1)))
 
 
-def sample_scene(catalogue: list[CatalogueObject], rng: np.random.Generator, min_objects: int = 3,
-                 max_objects: int = 6, distractors: tuple[int, int] = (3, 8)) -> Scene:
+def sample_scene(
+    catalogue: list[CatalogueObject],
+    rng: np.random.Generator,
+    min_objects: int = 3,
+    max_objects: int = 6,
+    distractors: tuple[int, int] = (3, 8),
+) -> Scene:
     """Chooses objects and distractors and places them on the table."""
     n = int(rng.integers(min(min_objects, len(catalogue)), min(max_objects, len(catalogue)) + 1))
     chosen = [catalogue[i] for i in rng.choice(len(catalogue), n, replace=False)]
@@ -121,8 +137,9 @@ def sample_scene(catalogue: list[CatalogueObject], rng: np.random.Generator, min
     objects = [p for p in placed if p.obj_id > 0]
     centre = np.append(np.mean([c for c, _ in circles], axis=0), 0.04)
     everything = objects + clutter
-    world = render.SceneMesh([p.mesh for p in everything], [(p.R, p.t) for p in everything],
-                             flat=[p.obj_id == -1 for p in everything])
+    world = render.SceneMesh(
+        [p.mesh for p in everything], [(p.R, p.t) for p in everything], flat=[p.obj_id == -1 for p in everything]
+    )
     return Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
 
 
@@ -172,9 +189,16 @@ def _background(seed: int, height: int, width: int) -> np.ndarray:
     return np.clip(0.8 * smooth + 0.2 * fine, 0, 1)
 
 
-def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
-                 K: np.ndarray = LINEMOD_K, width: int = 640, height: int = 480, noise: bool = True,
-                 intersectors: dict | None = None) -> Frame:
+def render_frame(
+    scene: Scene,
+    camera: tuple[np.ndarray, np.ndarray],
+    rng: np.random.Generator,
+    K: np.ndarray = LINEMOD_K,
+    width: int = 640,
+    height: int = 480,
+    noise: bool = True,
+    intersectors: dict | None = None,
+) -> Frame:
     """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
 
     ``intersectors`` caches the per-object :class:`~ctxpose_jax.render.RayTracer`
@@ -190,8 +214,13 @@ def render_frame(scene: Scene, camera: tuple[np.ndarray, np.ndarray], rng: np.ra
     world = (rendered.point - t_wc) @ R_wc
     albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
     light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0], np.float32)
-    shaded = render.shade(rendered, albedo, light, intensity=np.float32(rng.uniform(0.5, 1.0)),
-                          ambient=np.float32(rng.uniform(0.15, 0.45)))
+    shaded = render.shade(
+        rendered,
+        albedo,
+        light,
+        intensity=np.float32(rng.uniform(0.5, 1.0)),
+        ambient=np.float32(rng.uniform(0.15, 0.45)),
+    )
     rgb = np.where(hit[..., None], shaded, _background(scene.background_seed, height, width))
     if noise:
         gain = (rng.uniform(0.85, 1.15, 3) * rng.uniform(0.8, 1.2)).astype(np.float32)
@@ -240,12 +269,14 @@ def gt_info(frame: Frame) -> list[dict]:
     info = []
     for visib, full, all_px, bbox_obj in zip(frame.masks_visib, frame.masks_full, frame.px_count_all, frame.bbox_obj):
         visib_px = int(visib.sum())
-        info.append({
-            "bbox_obj": bbox_obj if visib_px else [-1, -1, -1, -1],
-            "bbox_visib": _bbox(visib),
-            "px_count_all": all_px,
-            "px_count_valid": int((full & valid).sum()),
-            "px_count_visib": visib_px,
-            "visib_fract": float(visib_px / all_px) if all_px else 0.0,
-        })
+        info.append(
+            {
+                "bbox_obj": bbox_obj if visib_px else [-1, -1, -1, -1],
+                "bbox_visib": _bbox(visib),
+                "px_count_all": all_px,
+                "px_count_valid": int((full & valid).sum()),
+                "px_count_visib": visib_px,
+                "visib_fract": float(visib_px / all_px) if all_px else 0.0,
+            }
+        )
     return info

@@ -88,8 +88,9 @@ def _render_task(task) -> tuple[int, int]:
     scene = _scene(config, scene_id)
     rng = np.random.default_rng([config.seed, scene_id, im_id])
     camera = scenes.sample_camera(scene, rng)
-    frame = scenes.render_frame(scene, camera, rng, width=config.width, height=config.height,
-                                intersectors=_WORKER["intersectors"])
+    frame = scenes.render_frame(
+        scene, camera, rng, width=config.width, height=config.height, intersectors=_WORKER["intersectors"]
+    )
     d = frame_dir(out, config, scene_id)
     _write_png(d / "rgb" / f"{im_id:06d}.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     _write_png(d / "depth" / f"{im_id:06d}.png", frame.depth)
@@ -98,10 +99,16 @@ def _render_task(task) -> tuple[int, int]:
         _write_png(d / "mask_visib" / f"{im_id:06d}_{k:06d}.png", visib.astype(np.uint8) * 255)
     R_wc, t_wc = camera
     record = {
-        "camera": {"cam_K": scenes.LINEMOD_K.ravel().tolist(), "depth_scale": 1.0,
-                   "cam_R_w2c": R_wc.ravel().tolist(), "cam_t_w2c": (t_wc * 1000.0).tolist()},
-        "gt": [{"cam_R_m2c": g["R"].ravel().tolist(), "cam_t_m2c": (g["t"] * 1000.0).tolist(), "obj_id": g["obj_id"]}
-               for g in frame.gt],
+        "camera": {
+            "cam_K": scenes.LINEMOD_K.ravel().tolist(),
+            "depth_scale": 1.0,
+            "cam_R_w2c": R_wc.ravel().tolist(),
+            "cam_t_w2c": (t_wc * 1000.0).tolist(),
+        },
+        "gt": [
+            {"cam_R_m2c": g["R"].ravel().tolist(), "cam_t_m2c": (g["t"] * 1000.0).tolist(), "obj_id": g["obj_id"]}
+            for g in frame.gt
+        ],
         "gt_info": scenes.gt_info(frame),
     }
     write_json_atomically(d / ".frames" / f"{im_id:06d}.json", record)
@@ -118,21 +125,30 @@ def _assemble_scene(d: pathlib.Path, frames: int) -> None:
 def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
     """Refuses to mix frames of different generator settings in one directory."""
     path = out / ".synth_settings.json"
-    settings = {"objects": str(config.objects), "seed": config.seed, "width": config.width, "height": config.height,
-                "min_objects": config.min_objects, "max_objects": config.max_objects,
-                "annotation_version": ANNOTATION_VERSION}
+    settings = {
+        "objects": str(config.objects),
+        "seed": config.seed,
+        "width": config.width,
+        "height": config.height,
+        "min_objects": config.min_objects,
+        "max_objects": config.max_objects,
+        "annotation_version": ANNOTATION_VERSION,
+    }
     if path.is_file():
         old = json.loads(path.read_text())
         changed = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if changed:
-            raise ValueError(f"{out} was generated with other settings {changed} (old, new); "
-                             "use another output directory (or delete this one to generate it anew)")
+            raise ValueError(
+                f"{out} was generated with other settings {changed} (old, new); "
+                "use another output directory (or delete this one to generate it anew)"
+            )
     else:
         write_json_atomically(path, settings)
 
 
-def generate(out, config: GenerationConfig = GenerationConfig(), workers: int | None = None,
-             progress: bool = True) -> dict:
+def generate(
+    out, config: GenerationConfig = GenerationConfig(), workers: int | None = None, progress: bool = True
+) -> dict:
     """Renders the missing frames of ``config`` into ``out`` (see the module docstring).
 
     Args:
