@@ -35,81 +35,18 @@ With ``--results``: scores a BOP results CSV (mm) instead (ADD(-S), AUC, MSSD, M
 
 import argparse
 import json
-import math
 import pathlib
 
-from ctxpose_jax import evaluation, files
+from ctxpose_jax import data, evaluation, files, reports
+from ctxpose_jax.config import DataConfig
 from ctxpose_jax.datasets import bop, linemod
 
 
-def scores_to_markdown(scores: dict) -> str:
-    """Table of :func:`ctxpose_jax.evaluation.score_estimates` output."""
-    lines = [
-        "| object | symmetric | instances | lost | ADD(-S) < 0.1 d | ADD-S AUC | AR MSSD | AR MSPD |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    row = lambda name, s, v: (
-        f"| {name} | {s} | {v.get('instances', '')} | {v.get('lost', '')} | "
-        f"{100 * v['add_accuracy']:.1f} | {100 * v['adds_auc']:.1f} | "
-        f"{100 * v['ar_mssd']:.1f} | {100 * v['ar_mspd']:.1f} |"
-    )
-    for obj_id, v in scores["objects"].items():
-        lines.append(row(obj_id, "yes" if v["symmetric"] else "no", v))
-    lines.append(row("mean", "", scores["mean"]))
-    lines.append(row("all", "", scores["all"]))
-    return "\n".join(lines) + "\n"
-
-
-def results_to_markdown(results: dict) -> str:
-    """The paper's Table I layout: ADD(-S) < 0.1 d per object after each refinement count."""
-    its = results.get("stages", [str(i) for i in results["iterations"]])
-    detail = its[-1] if its[-1].endswith("+icp") else "2" if "2" in its else its[-1]
-    title = lambda stage: f"{stage[:-4]} it. + ICP" if stage.endswith("+icp") else f"{stage} it."
-    lines = [
-        "| object | symmetric | instances | lost | "
-        + " | ".join(f"ADD(-S), {title(i)}" for i in its)
-        + f" | ADD-S AUC ({title(detail)}) | AR MSSD | AR MSPD |",
-        "|---|---|---:|---:|" + "---:|" * (len(its) + 3),
-    ]
-    pct = lambda v: f"{100 * v:.1f}"
-    for obj_id, v in results["objects"].items():
-        it = v["iterations"]
-        lines.append(
-            f"| {obj_id} | {'yes' if v['symmetric'] else 'no'} | {v['instances']} | {v['lost']} | "
-            + " | ".join(pct(it[i]["add_accuracy"]) for i in its)
-            + f" | {pct(it[detail]['adds_auc'])} | {pct(it[detail]['ar_mssd'])} | {pct(it[detail]['ar_mspd'])} |"
-        )
-    m = results["mean"]
-    lines.append(
-        "| mean | | {} | {} | ".format(results["instances"], results["lost"])
-        + " | ".join(pct(m[i]["add_accuracy"]) for i in its)
-        + f" | {pct(m[detail]['adds_auc'])} | {pct(m[detail]['ar_mssd'])} | {pct(m[detail]['ar_mspd'])} |"
-    )
-    t = results["seconds_per_frame_median"]
-    ms = lambda x: "-" if x is None or math.isnan(x) else f"{1000 * x:.1f}"
-    lines += [
-        "",
-        f"Masks: {results['masks']}; {results['frames']} frames; lost detections count as failures "
-        f"({results['lost']} lost: {results['lost_reasons'] or 'none'}).",
-        "",
-        f"Median time per frame (ms): segmentation {ms(t['segmentation'])}, preparation {ms(t['preparation'])}, "
-        f"estimation {ms(t['estimation'])}, refinement ({results['refinement_iterations_timed']} it.) "
-        f"{ms(t['refinement'])}, total {ms(t['total'])}.",
-    ]
-    return "\n".join(lines) + "\n"
-
-
 def open_dataset(path, split: str, object_ids, min_visib_fract: float):
-    """A BOP or ``Linemod_preprocessed`` dataset (detected by its layout)."""
-    path = pathlib.Path(path)
-    if (path / "data").is_dir() and (path / "models" / "models_info.yml").is_file():
-        if split not in ("test", "eval", "train"):
-            raise SystemExit(f"{path} is a Linemod_preprocessed copy: --split must be test, eval or train")
-        present = [o for o in object_ids if (path / "data" / f"{o:02d}").is_dir()]
-        return linemod.LinemodDataset(path, split, object_ids=present)
-    return bop.BopDataset(
-        path, split, object_ids=object_ids, min_visib_fract=min_visib_fract, render_missing_masks=True
-    )
+    """A BOP or ``Linemod_preprocessed`` dataset (told apart by its layout), with
+    masks rendered from the GT poses where a BOP split has none."""
+    config = DataConfig(kind=data.detect_kind(path), root=str(path), min_visib_fract=min_visib_fract)
+    return data.open_split(config, split, object_ids, render_missing_masks=True)
 
 
 def main(argv=None):
@@ -147,7 +84,7 @@ def main(argv=None):
 
     if args.results:
         scores = evaluation.score_estimates(args.dataset, bop.load_results_csv(args.results), split=args.split)
-        table = scores_to_markdown(scores)
+        table = reports.scores_table(scores)
         print(table)
         if args.out:
             out = pathlib.Path(args.out)
@@ -176,7 +113,7 @@ def main(argv=None):
     results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
     out.mkdir(parents=True, exist_ok=True)
     files.write_json_atomically(out / "results.json", results)
-    table = results_to_markdown(results)
+    table = reports.results_table(results)
     (out / "results.md").write_text(table)
     print(table)
     print(f"wrote {out / 'results.json'}, {out / 'results.md'} and {len(results['overlays'])} overlays")

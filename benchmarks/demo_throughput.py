@@ -32,21 +32,21 @@ import common
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import train as train_script  # noqa: E402
 from ctxpose_jax import config as config_lib  # noqa: E402
-from ctxpose_jax import steps, train  # noqa: E402
-from ctxpose_jax.models import ModelConfig, PoseBatch, layers, pose_model  # noqa: E402
+from ctxpose_jax import data, steps, train  # noqa: E402
+from ctxpose_jax.models import PoseBatch, layers, pose_model  # noqa: E402
 
 #: Recipes compared with the demo config (overrides of it).
 VARIANTS = {
     "reference recipe (256 points, raw cloud, quaternions only, float32, mixed batches)": [
-        "num_points=256",
-        "num_model_points=256",
-        "centre_points=False",
-        "dense_coordinates=False",
-        "compute_dtype=float32",
-        "batches_by_type=False",
+        "pipeline.num_points=256",
+        "pipeline.num_model_points=256",
+        "model.centre_points=False",
+        "model.dense_coordinates=False",
+        "model.compute_dtype=float32",
+        "optim.batches_by_type=False",
     ],
-    "demo, float32": ["compute_dtype=float32"],
-    "demo, mixed batches": ["batches_by_type=False"],
+    "demo, float32": ["model.compute_dtype=float32"],
+    "demo, mixed batches": ["optim.batches_by_type=False"],
     "demo": [],
 }
 
@@ -63,31 +63,24 @@ def matmul_rates(n: int = 2048) -> dict:
 
 
 def _setup(config):
-    train_ds, _, _ = train.load_datasets(config._replace(progress=False))
-    mc = ModelConfig(
-        len(train_ds.object_ids),
-        config.encoder,
-        config.mode,
-        config.centre_points,
-        config.dense_coordinates,
-        layers.resolve_compute_dtype(config.compute_dtype),
-    )
+    train_ds, _, _ = data.open_splits(config.data)
+    mc = train.model_config_for(config, train_ds)
     model = pose_model(mc)
-    pipe = train._pipeline(config, augment=True)
     loader = train_ds.loader(
-        pipe, config.batch_size, seed=0, workers=config.loader_workers, by_type=config.batches_by_type
-    )
+        config.pipeline, config.optim.batch_size, seed=0, workers=config.loader_workers,
+        by_type=config.optim.batches_by_type,
+    )  # fmt: skip
     batches = iter(loader)
     held = [next(batches) for _ in range(8)]
     params = model.init(
         jax.random.PRNGKey(0), PoseBatch(held[0].image, held[0].points, held[0].choose, held[0].obj, held[0].symmetric)
     )
     fn = jax.jit(
-        functools.partial(steps.train_step, model=model, config=mc, coordinate_weight=config.coordinate_weight),
+        functools.partial(steps.train_step, model=model, config=mc, coordinate_weight=config.optim.coordinate_weight),
         donate_argnums=0,
     )
-    phases = steps.Phases(jnp.full(2, config.w), jnp.array([True, True]), jnp.array([False, False]))
-    sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.sym_disc_step))
+    phases = steps.Phases(jnp.full(2, config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
+    sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.optim.sym_disc_step))
     return train_ds, mc, params, fn, phases, sym, held, batches
 
 
@@ -107,7 +100,7 @@ def step_throughput(config, repeats: int) -> dict:
     seconds = statistics.median(times)
     return {
         "median_ms": 1e3 * seconds,
-        "samples_per_second": config.batch_size / seconds,
+        "samples_per_second": config.optim.batch_size / seconds,
         "gflop_per_step": flops / 1e9,
         "gflops": flops / seconds / 1e9,
         "compute_dtype": mc.compute_dtype,
@@ -127,7 +120,7 @@ def loader_vs_memory(config, steps_: int = 40) -> dict:
             float(m.loss)  # the training loop reads the loss every step
         return time.perf_counter() - start
 
-    for _ in range(len(train_ds) // config.batch_size + 1):  # one epoch: frames decoded once, as after it
+    for _ in range(len(train_ds) // config.optim.batch_size + 1):  # one epoch: frames decoded once, as after it
         next(batches)
     cycle = iter(range(10**9))
     real = [loop(lambda: next(batches)) for _ in range(2)]

@@ -12,7 +12,7 @@ line per variant, in ``benchmarks/results/learning_curve.png``.
 
     python benchmarks/learning_curve.py --name baseline --minutes 5 10 20
     python benchmarks/learning_curve.py --name coords --minutes 5 10 20 \\
-        --set centre_points=True --set dense_coordinates=True
+        --set model.centre_points=True --set model.dense_coordinates=True
 
 The minutes are training time as the loop measures it (compilation included;
 evaluation excluded). Run it with both cores to itself: variants are compared
@@ -110,11 +110,12 @@ def main():
     parser.add_argument("--config", default="demo")
     parser.add_argument("--name", required=True, help="variant name (key in the JSON, line in the plot)")
     parser.add_argument("--minutes", type=float, nargs="+", default=[5.0, 10.0, 20.0])
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    parser.add_argument("--set", action="append", default=[], metavar="PART.FIELD=VALUE")
     parser.add_argument("--workdir", default=None, help="default: workdir/curves/NAME (started afresh)")
     parser.add_argument("--keep", action="store_true", help="resume an existing workdir instead of starting afresh")
     args = parser.parse_args()
-    config = train_script.load_config(args.config)._replace(progress=False, test_iterations=(0, 2))
+    config = train_script.load_config(args.config)
+    config = config._replace(progress=False, eval=config.eval._replace(test_iterations=(0, 2)))
     for assignment in args.set:
         config = config_lib.parse_override(config, assignment)
     workdir = pathlib.Path(args.workdir or f"workdir/curves/{args.name}")

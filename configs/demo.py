@@ -16,33 +16,34 @@ non-symmetric 39.7 %, their median rotation error 18.8 degrees); see README.md,
 "Results of the demo", and docs/learning.md.
 """
 
-from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
+from ctxpose_jax.input_pipeline import PipelineConfig
+from ctxpose_jax.models import ModelConfig
 
 
 def get_config() -> TrainConfig:
     return TrainConfig(
-        data="synthetic",
-        objects="builtin",
-        data_dir="data/synth",
-        encoder="light",
-        mode="context-aware",
-        crop_size=64,
-        num_points=128,
-        num_model_points=128,
-        centre_points=True,
-        dense_coordinates=True,
-        compute_dtype="auto",
-        batches_by_type=True,
-        steps=3400,
-        batch_size=8,
-        learning_rate=1e-3,
-        lr_schedule="cosine",
-        decay_margin=0.016,
-        refine_margin=0.013,
-        refine_start_fraction=0.8,
-        eval_every=200,
+        data=DataConfig(kind="synthetic", objects="builtin", root="data/synth"),
+        model=ModelConfig(
+            num_objects=0,  # from the dataset
+            encoder="light",
+            mode="context-aware",
+            centre_points=True,
+            dense_coordinates=True,
+            compute_dtype="auto",
+        ),
+        pipeline=PipelineConfig(crop_size=64, num_points=128, num_model_points=128, augment=True),
+        optim=OptimConfig(
+            steps=3400,
+            batch_size=8,
+            batches_by_type=True,
+            learning_rate=1e-3,
+            lr_schedule="cosine",
+            decay_margin=0.016,
+            refine_margin=0.013,
+            refine_start_fraction=0.8,
+        ),
+        eval=EvalConfig(every=200, test_icp_iterations=60, test_model_points=2000),
         checkpoint_every=200,
         max_train_minutes=17.0,
-        test_icp_iterations=60,
-        test_model_points=2000,
     )

@@ -1,6 +1,6 @@
 """The paper's setting on a user's copy of DenseFusion's preprocessed LineMOD.
 
-    python train.py --config linemod --set data_dir=/path/to/Linemod_preprocessed
+    python train.py --config linemod --set data.root=/path/to/Linemod_preprocessed
 
 PSPNet-ResNet18 encoder, 500 points, the reference's hyper-parameters
 (shared/reference/densefusion.md section 6): Adam at 1e-4 (our batch-mean
@@ -12,33 +12,39 @@ up to 500 epochs of 20 repeats on a GPU; ``steps`` here is one such epoch of the
 13 objects' ~2,400 training frames x 20 / 8 per step. Not run on this machine.
 """
 
-from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
+from ctxpose_jax.input_pipeline import PipelineConfig
+from ctxpose_jax.models import ModelConfig
 
 
 def get_config() -> TrainConfig:
     return TrainConfig(
-        data="linemod",
-        data_dir="Linemod_preprocessed",
-        train_split="train",
-        val_split="test",
-        test_split="eval",
-        symmetric_ids=(10, 11),
-        encoder="pspnet",
-        mode="context-aware",
-        crop_size=120,
-        num_points=500,
-        num_model_points=500,
-        steps=6000,
-        batch_size=8,
-        learning_rate=1e-4,
-        w=0.015,
-        decay_margin=0.016,
-        refine_margin=0.013,
-        refine_iterations=2,
-        augment=True,
-        occlusion_probability=0.0,
-        translation_noise=0.03,
-        eval_every=1000,
+        data=DataConfig(
+            kind="linemod",
+            root="Linemod_preprocessed",
+            train_split="train",
+            val_split="test",
+            test_split="eval",
+            symmetric_ids=(10, 11),
+        ),
+        model=ModelConfig(num_objects=0, encoder="pspnet", mode="context-aware"),
+        pipeline=PipelineConfig(
+            crop_size=120,
+            num_points=500,
+            num_model_points=500,
+            augment=True,
+            occlusion_probability=0.0,
+            translation_noise=0.03,
+        ),
+        optim=OptimConfig(
+            steps=6000,
+            batch_size=8,
+            learning_rate=1e-4,
+            w=0.015,
+            decay_margin=0.016,
+            refine_margin=0.013,
+            refine_iterations=2,
+        ),
+        eval=EvalConfig(every=1000, test_iterations=(0, 2, 4)),
         checkpoint_every=1000,
-        test_iterations=(0, 2, 4),
     )

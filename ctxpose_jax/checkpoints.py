@@ -1,4 +1,10 @@
-"""Saving and loading trained models (parameters + model configuration).
+"""Checkpoints: training states to resume from, and trained models to use.
+
+Training states (:func:`training_manager`, :func:`save_state`,
+:func:`restore_state`): an orbax ``CheckpointManager`` directory per kind
+(``latest``, ``best``), each step holding the state tree and a JSON of the
+host-side bookkeeping (curriculum, loader position, history); orbax writes each
+step atomically.
 
 A model directory holds ``params/`` (an orbax-checkpoint, written to a temporary
 name and renamed when complete, so a crash never leaves a half-written one) and
@@ -11,6 +17,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 from typing import Any
 
 import jax
@@ -20,9 +27,61 @@ import orbax.checkpoint as ocp
 from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.models import ModelConfig
 
-__all__ = ["save_model", "load_model", "save_segmenter", "load_segmenter"]
+__all__ = [
+    "training_manager",
+    "save_state",
+    "restore_state",
+    "save_model",
+    "load_model",
+    "export_model",
+    "save_segmenter",
+    "load_segmenter",
+    "export_segmenter",
+]
 
 FORMAT_VERSION = 1
+
+
+def training_manager(path, max_to_keep: int = 1) -> ocp.CheckpointManager:
+    """The checkpoint manager of training states under ``path`` (created), keeping
+    the last ``max_to_keep`` steps."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    return ocp.CheckpointManager(pathlib.Path(path).resolve(), options=options)
+
+
+def save_state(manager: ocp.CheckpointManager, step: int, state: dict, meta: dict) -> None:
+    """Saves the ``state`` tree and the JSON-serialisable ``meta`` as ``step`` (waits until written)."""
+    manager.save(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+        force=True,
+    )
+    manager.wait_until_finished()
+
+
+def restore_state(manager: ocp.CheckpointManager, like: dict, step: int | None = None):
+    """``(state, meta)`` of ``step`` (default: the latest), shaped like the tree
+    ``like``; None when the manager holds no checkpoint."""
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        return None
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+    restored = manager.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
+    )
+    return restored["state"], restored["meta"]
+
+
+def _export(directory, save_fn, *args) -> pathlib.Path:
+    """Writes a model beside ``directory``, then swaps it in: a rerun replaces the
+    model, and a crash leaves the old one (or none), never half of one."""
+    directory = pathlib.Path(directory)
+    staging = directory.with_name(f".{directory.name}.new")
+    shutil.rmtree(staging, ignore_errors=True)
+    save_fn(staging, *args)
+    shutil.rmtree(directory, ignore_errors=True)
+    staging.rename(directory)
+    return directory
 
 
 def _save(directory, info_name: str, config, params, metadata) -> pathlib.Path:
@@ -65,6 +124,11 @@ def save_model(directory, config: ModelConfig, params, metadata: dict[str, Any] 
     return _save(directory, "model.json", config, params, metadata)
 
 
+def export_model(directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
+    """:func:`save_model` to ``directory``, replacing the model it may hold."""
+    return _export(directory, save_model, config, params, metadata)
+
+
 def load_model(directory):
     """Reads a pose-model directory: ``(config, params, metadata)``."""
     return _load(directory, "model.json", ModelConfig)
@@ -73,6 +137,11 @@ def load_model(directory):
 def save_segmenter(directory, config, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
     """Writes a segmenter (:class:`~ctxpose_jax.segmentation.SegmenterConfig`) to ``directory``."""
     return _save(directory, "segmenter.json", config, params, metadata)
+
+
+def export_segmenter(directory, config, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
+    """:func:`save_segmenter` to ``directory``, replacing the segmenter it may hold."""
+    return _export(directory, save_segmenter, config, params, metadata)
 
 
 def load_segmenter(directory):

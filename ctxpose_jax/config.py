@@ -1,22 +1,37 @@
-"""Training configuration: one NamedTuple, each field commented. Experiment files
-under ``configs/`` return one from ``get_config()``; ``train.py --set FIELD=VALUE``
-overrides fields from the command line."""
+"""Training configuration: a :class:`TrainConfig` of one NamedTuple per part, each
+field commented, each part passed whole to what uses it (``config.model`` to
+:func:`~ctxpose_jax.models.pose_model`, ``config.pipeline`` to the input
+pipeline, ...). Experiment files under ``configs/`` return one from
+``get_config()``; ``train.py --set PART.FIELD=VALUE`` overrides fields from the
+command line (``--set model.encoder=pspnet``, ``--set optim.steps=500``)."""
 
 from __future__ import annotations
 
 import ast
 from typing import NamedTuple
 
+from ctxpose_jax.input_pipeline import PipelineConfig
+from ctxpose_jax.models import ModelConfig
 
-class TrainConfig(NamedTuple):
-    # --- data ---
-    data: str = "synthetic"  # "synthetic" (generated and cached), "bop" or "linemod" (read from data_dir)
+__all__ = [
+    "DataConfig",
+    "OptimConfig",
+    "SegmenterTrainConfig",
+    "EvalConfig",
+    "TrainConfig",
+    "parse_override",
+    "to_dict",
+]
+
+
+class DataConfig(NamedTuple):
+    kind: str = "synthetic"  # "synthetic" (generated and cached), "bop" or "linemod" (read from root)
     objects: str = "builtin"  # synthetic only: "builtin" or a BOP models directory (e.g. LineMOD's)
-    data_dir: str = "data/synth"  # dataset root: where synthetic data is cached, or the user's dataset
+    root: str = "data/synth"  # dataset root: where synthetic data is cached, or the user's dataset
     train_split: str = "train"  # split directory (BOP) or list (LineMOD: train / test / eval)
     val_split: str = "val"  # validation split: the curriculum's margins are measured on it
     test_split: str = "test"  # held-out split of the final evaluation
-    synth_seed: int = 0  # synthetic only: generator seed (val and test use seed + 1, seed + 2)
+    synth_seed: int = 0  # synthetic only: generator seed (val and test are other scenes of it)
     synth_train_scenes: int = 40  # synthetic only: training scenes
     synth_val_scenes: int = 3  # synthetic only: validation scenes
     synth_test_scenes: int = 8  # synthetic only: held-out test scenes
@@ -24,20 +39,9 @@ class TrainConfig(NamedTuple):
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)
-    # --- model ---
-    encoder: str = "light"  # colour encoder: "pspnet" (DenseFusion's) or "light"
-    mode: str = "context-aware"  # "context-aware" (the paper) or "densefusion" (one head and refiner)
-    crop_size: int = 80  # side of the square colour crop (multiple of 8)
-    num_points: int = 500  # observed points per sample
-    num_model_points: int = 500  # model points per sample
-    reference_normalisation: bool = False  # the reference's image normalisation (for imported weights)
-    centre_points: bool = False  # the geometry branch sees the cloud minus its centroid (the reference: raw cloud)
-    # per-point model coordinates as an extra head branch and loss; non-symmetric poses from their rigid fit
-    dense_coordinates: bool = False
-    # "bfloat16": fusion, heads and refiners in mixed precision; "auto": bfloat16 where the CPU has BF16 units
-    compute_dtype: str = "float32"
-    coordinate_weight: float = 1.0  # weight of the dense coordinate loss next to the confidence-weighted objective
-    # --- optimisation ---
+
+
+class OptimConfig(NamedTuple):
     steps: int = 2000  # training steps (estimator and refiner phases together)
     batch_size: int = 8  # samples per step
     # each batch only symmetric or only non-symmetric objects (faster: one head per batch)
@@ -54,38 +58,60 @@ class TrainConfig(NamedTuple):
     refine_iterations: int = 2  # refinement iterations while training the refiner
     symmetric_loss: str = "nearest"  # "nearest" (DenseFusion's ADD-S) or "symmetry_aware" (min over symmetries of ADD)
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the symmetry-aware loss
-    # --- augmentation ---
-    augment: bool = True  # colour jitter, translation noise and occlusion on training samples
-    translation_noise: float = 0.03  # metres, added to cloud and target
-    occlusion_probability: float = 0.3  # chance of cutting a random occluder out of a training mask
-    # --- segmentation stage (train.py --stage segmenter) ---
-    segmenter_steps: int = 1500  # training steps of the segmenter
-    segmenter_batch_size: int = 4  # frames per segmenter step
-    segmenter_learning_rate: float = 2e-3  # Adam's step size, cosine-decayed to 0 over the steps
-    segmenter_scale: float = 0.4  # the segmenter sees the image downscaled by this factor
-    segmenter_object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
-    # --- evaluation and bookkeeping ---
-    eval_every: int = 250  # steps between validations (curriculum, best checkpoint)
-    checkpoint_every: int = 250  # steps between checkpoints of the latest state
-    test_iterations: tuple = (0, 2, 10)  # refinement iterations reported on the test split
-    test_icp_iterations: int = 0  # test split: ICP iterations after refine_iterations refinements (0: no ICP column)
-    test_model_points: int = 0  # test split: model points per sample for ICP and scoring (0: num_model_points)
+    coordinate_weight: float = 1.0  # weight of the dense coordinate loss next to the confidence-weighted objective
     on_nonfinite: str = "stop"  # non-finite loss or gradients: "stop" the run or "skip" the batch (counted)
+
+
+class SegmenterTrainConfig(NamedTuple):
+    steps: int = 1500  # training steps of the segmenter (train.py --stage segmenter)
+    batch_size: int = 4  # frames per segmenter step
+    learning_rate: float = 2e-3  # Adam's step size, cosine-decayed to 0 over the steps
+    scale: float = 0.4  # the segmenter sees the image downscaled by this factor
+    object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
+
+
+class EvalConfig(NamedTuple):
+    every: int = 250  # steps between validations (curriculum, best checkpoint)
+    test_iterations: tuple = (0, 2, 10)  # refinement iterations reported on the test split
+    # test split: ICP iterations after optim.refine_iterations refinements (0: no ICP stage)
+    test_icp_iterations: int = 0
+    test_model_points: int = 0  # test split: model points per sample for ICP and scoring (0: pipeline's)
+
+
+class TrainConfig(NamedTuple):
+    data: DataConfig = DataConfig()  # what to train and test on
+    #: the networks; num_objects comes from the dataset, compute_dtype may be "auto"
+    #: (bfloat16 where the CPU has BF16 units)
+    model: ModelConfig = ModelConfig(num_objects=0, encoder="light")
+    #: samples: points, crop, augmentation (``augment`` applies to training samples only)
+    pipeline: PipelineConfig = PipelineConfig(augment=True)
+    optim: OptimConfig = OptimConfig()  # optimiser and curriculum of the pose networks
+    segmenter: SegmenterTrainConfig = SegmenterTrainConfig()  # the segmentation stage
+    eval: EvalConfig = EvalConfig()  # validation and the final test evaluation
+    checkpoint_every: int = 250  # steps between checkpoints of the latest state
     seed: int = 0  # parameters, dropout and data order
     loader_workers: int = 2  # threads preparing batches ahead of the step
     max_train_minutes: float = 0.0  # stop training after this long (0: no limit); evaluation still runs
     progress: bool = True  # progress bar
 
 
-def parse_override(config: TrainConfig, assignment: str) -> TrainConfig:
-    """``config`` with ``FIELD=VALUE`` applied; the value is parsed as a Python literal
-    (strings may be bare)."""
-    if "=" not in assignment:
-        raise ValueError(f"override must be FIELD=VALUE, got {assignment!r}")
-    key, raw = assignment.split("=", 1)
-    if key not in TrainConfig._fields:
-        raise ValueError(f"unknown config field {key!r}; fields: {', '.join(TrainConfig._fields)}")
-    current = getattr(config, key)
+def _is_part(value) -> bool:
+    return isinstance(value, tuple) and hasattr(value, "_fields")
+
+
+def to_dict(config) -> dict:
+    """The nested configuration as plain dicts (for ``config.json``)."""
+    return {k: to_dict(v) if _is_part(v) else v for k, v in config._asdict().items()}
+
+
+def _field_names(config, prefix: str = "") -> list[str]:
+    names = []
+    for k, v in config._asdict().items():
+        names += _field_names(v, f"{prefix}{k}.") if _is_part(v) else [prefix + k]
+    return names
+
+
+def _parse_value(current, key: str, raw: str):
     try:
         value = ast.literal_eval(raw)
     except (ValueError, SyntaxError):
@@ -94,6 +120,26 @@ def parse_override(config: TrainConfig, assignment: str) -> TrainConfig:
         raise ValueError(f"{key} must be True or False, got {raw!r}")
     if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    if current is not None and not isinstance(value, type(current)) and not (current is None or value is None):
+    if current is not None and value is not None and not isinstance(value, type(current)):
         raise ValueError(f"{key} must be a {type(current).__name__}, got {raw!r}")
-    return config._replace(**{key: value})
+    return value
+
+
+def parse_override(config: TrainConfig, assignment: str) -> TrainConfig:
+    """``config`` with ``PART.FIELD=VALUE`` (or a top-level ``FIELD=VALUE``) applied;
+    the value is parsed as a Python literal (strings may be bare)."""
+    if "=" not in assignment:
+        raise ValueError(f"override must be FIELD=VALUE, got {assignment!r}")
+    key, raw = assignment.split("=", 1)
+    path = key.split(".")
+    if key not in _field_names(config):
+        similar = [n for n in _field_names(config) if n.split(".")[-1] == path[-1]]
+        hint = f"; did you mean {' or '.join(similar)}?" if similar else f"; fields: {', '.join(_field_names(config))}"
+        raise ValueError(f"unknown config field {key!r}{hint}")
+
+    def replace(part, names):
+        if len(names) == 1:
+            return part._replace(**{names[0]: _parse_value(getattr(part, names[0]), key, raw)})
+        return part._replace(**{names[0]: replace(getattr(part, names[0]), names[1:])})
+
+    return replace(config, path)

@@ -10,22 +10,132 @@ failure, and also reported separately. Also reported: the ADD-S AUC up to 10 cm
 
 from __future__ import annotations
 
+import functools
 import pathlib
+import time
 from collections import defaultdict
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax import metrics
+from ctxpose_jax import input_pipeline, metrics, steps
 from ctxpose_jax.datasets import bop
 
-__all__ = ["score_estimates", "evaluate_predictor"]
+__all__ = [
+    "add_accuracy",
+    "pose_scores",
+    "evaluation_batches",
+    "evaluate_split",
+    "score_estimates",
+    "evaluate_predictor",
+]
 
 # BOP 2019+ thresholds: MSSD at 5 % .. 50 % of the diameter, MSPD at 5 .. 50 px
 # (for 640 px wide images).
 MSSD_FRACTIONS = np.arange(0.05, 0.51, 0.05)
 MSPD_PIXELS = np.arange(5, 51, 5)
+
+
+def add_accuracy(errors, lost, diameter: float, k: float = 0.1) -> float:
+    """The fraction of instances whose ADD(-S) ``errors`` are below ``k`` diameters;
+    ``lost`` instances (no estimate) count as failures."""
+    errors, lost = np.asarray(errors), np.asarray(lost, bool)
+    return float(np.mean((errors < k * diameter) & ~lost)) if errors.size else 0.0
+
+
+def pose_scores(R_est, t_est, R_gt, t_gt, K, lost, points, symmetric: bool, sym_R, sym_t, diameter: float,
+                k: float = 0.1, image_width: int = 640) -> dict:  # fmt: skip
+    """The scores of one object's ``n`` estimates: the one scoring function of
+    :func:`score_estimates`, :func:`evaluate_predictor` and the training report.
+
+    Args:
+      R_est, t_est, R_gt, t_gt: ``(n, 3, 3)``, ``(n, 3)`` poses (metres).
+      K: ``(n, 3, 3)`` cameras; lost: ``(n,)`` instances without an estimate (failures).
+      points: ``(V, 3)`` model vertices (metres); symmetric: ADD-S instead of ADD.
+      sym_R, sym_t: ``(S, 3, 3)``, ``(S, 3)`` the object's symmetries (for MSSD / MSPD).
+      diameter: metres; k: the ADD(-S) threshold in diameters.
+
+    Returns:
+      ``add_accuracy`` (ADD(-S) < k d), ``adds_auc`` (ADD-S AUC up to 10 cm),
+      ``ar_mssd``, ``ar_mspd`` (BOP's average recalls) and ``median_error_m`` (the
+      median ADD(-S), None when over half are lost).
+    """
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    R_est, t_est, R_gt, t_gt, K, pts = map(f32, (R_est, t_est, R_gt, t_gt, K, points))
+    sym_R, sym_t = f32(sym_R), f32(sym_t)
+    lost = np.asarray(lost, bool)
+    fail = lambda e: np.where(lost, np.inf, np.asarray(e))
+    err = fail((metrics.adds if symmetric else metrics.add)(R_est, t_est, R_gt, t_gt, pts))
+    adds = fail(metrics.adds(R_est, t_est, R_gt, t_gt, pts))
+    mssd = fail(metrics.mssd(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t))
+    per_camera_mspd = jax.vmap(metrics.mspd, in_axes=(0, 0, 0, 0, 0, None, None, None))
+    mspd = fail(per_camera_mspd(R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t))
+    median = float(np.median(err))
+    return {
+        "add_accuracy": add_accuracy(err, lost, diameter, k),
+        "adds_auc": float(metrics.auc(jnp.asarray(adds), 0.1)),
+        "ar_mssd": float(np.mean([np.mean(mssd < f * diameter) for f in MSSD_FRACTIONS])),
+        "ar_mspd": float(np.mean([np.mean(mspd < p * image_width / 640) for p in MSPD_PIXELS])),
+        "median_error_m": median if np.isfinite(median) else None,
+    }
+
+
+def evaluation_batches(dataset, pipeline: input_pipeline.PipelineConfig, batch_size: int, seed: int):
+    """Every instance of ``dataset`` once, in order: ``(indices, Batch)`` pairs (lost
+    instances and the last batch's padding are rows with ``valid`` False)."""
+    for start in range(0, len(dataset), batch_size):
+        idx = list(range(start, min(start + batch_size, len(dataset))))
+        samples = [dataset.sample(i, pipeline, np.random.default_rng([seed, i])) for i in idx]
+        samples += [input_pipeline.Lost(0, "padding")] * (batch_size - len(idx))
+        yield idx, input_pipeline.stack_samples(samples, pipeline)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_eval(model, iterations: int, icp_iterations: int, icp_from: int):
+    """One compiled evaluation step per model and stage list (validations reuse it)."""
+    return jax.jit(
+        functools.partial(
+            steps.eval_step, model=model, iterations=iterations, icp_iterations=icp_iterations, icp_from=icp_from
+        )
+    )
+
+
+def evaluate_split(model, params, dataset, pipeline: input_pipeline.PipelineConfig, iterations: int,
+                   batch_size: int = 8, seed: int = 0, icp_iterations: int = 0, icp_from: int = 0) -> dict:  # fmt: skip
+    """Errors of a pose model on every instance of ``dataset`` after 0..``iterations``
+    refinement steps and, with ``icp_iterations``, after ICP from ``icp_from``
+    refinements (:func:`ctxpose_jax.steps.eval_step`, jitted once per stage list).
+
+    ``pipeline`` prepares the samples (``augment`` off; its ``num_model_points`` are
+    the points ICP and the errors use), ``seed`` their point choices.
+
+    Returns per instance arrays: ``obj_id``, ``lost``, ``add``/``adds``/``train_distance``/
+    ``rotation_error`` (degrees)/``translation_error`` (metres) of shape ``(stages, n)``,
+    and ``seconds_per_instance`` of the jitted call (batches after the first, which
+    compiles; NaN with a single batch).
+    """
+    fn = _jitted_eval(model, iterations, icp_iterations, icp_from)
+    out = {"add": [], "adds": [], "train_distance": [], "rotation_error": [], "translation_error": []}
+    obj_ids, lost, seconds, timed = [], [], 0.0, 0
+    for b, (idx, batch) in enumerate(evaluation_batches(dataset, pipeline, batch_size, seed)):
+        start = time.perf_counter()
+        result = jax.device_get(fn(params, batch))
+        if b > 0:  # the first call compiles
+            seconds += time.perf_counter() - start
+            timed += batch_size
+        n = len(idx)
+        for k in out:
+            out[k].append(np.asarray(result[k])[:, :n])
+        obj_ids += [dataset.object_ids[o] for o in batch.obj[:n]]
+        lost += list(~batch.valid[:n])
+    res = {k: np.concatenate(v, axis=1) for k, v in out.items()}
+    res.update(
+        obj_id=np.array(obj_ids),
+        lost=np.array(lost, bool),
+        seconds_per_instance=seconds / timed if timed else float("nan"),
+    )
+    return res
 
 
 def _models_dir(dataset: pathlib.Path) -> pathlib.Path:
@@ -91,26 +201,18 @@ def score_estimates(
     objects = {}
     for obj_id, rows in sorted(per_object.items()):
         info = infos[obj_id]
-        pts = jnp.asarray(bop.load_model_points(models_dir, obj_id), jnp.float32)
-        lost = np.asarray(rows["lost"])
-        R_est, t_est, R_gt, t_gt = (
-            jnp.asarray(np.stack(rows[n]), jnp.float32) for n in ("R_est", "t_est", "R_gt", "t_gt")
-        )
-        error_fn = metrics.adds if info.symmetric else metrics.add
-        err = np.where(lost, np.inf, np.asarray(error_fn(R_est, t_est, R_gt, t_gt, pts)))
-        adds = np.where(lost, np.inf, np.asarray(metrics.adds(R_est, t_est, R_gt, t_gt, pts)))
-        sym = (jnp.asarray(info.sym_R, jnp.float32), jnp.asarray(info.sym_t, jnp.float32))
-        mssd = np.where(lost, np.inf, np.asarray(metrics.mssd(R_est, t_est, R_gt, t_gt, pts, *sym)))
-        K = jnp.asarray(rows["K"][0], jnp.float32)
-        mspd = np.where(lost, np.inf, np.asarray(metrics.mspd(R_est, t_est, R_gt, t_gt, K, pts, *sym)))
+        stacked = {n: np.stack(rows[n]) for n in ("R_est", "t_est", "R_gt", "t_gt", "K")}
+        scores = pose_scores(
+            stacked["R_est"], stacked["t_est"], stacked["R_gt"], stacked["t_gt"], stacked["K"],
+            np.asarray(rows["lost"]), bop.load_model_points(models_dir, obj_id), info.symmetric,
+            info.sym_R, info.sym_t, info.diameter, k, image_width,
+        )  # fmt: skip
+        scores.pop("median_error_m")
         objects[obj_id] = {
             "symmetric": info.symmetric,
-            "instances": int(len(lost)),
-            "lost": int(lost.sum()),
-            "add_accuracy": float(np.mean(err < k * info.diameter)),
-            "adds_auc": float(metrics.auc(jnp.asarray(adds), 0.1)),
-            "ar_mssd": float(np.mean([np.mean(mssd < f * info.diameter) for f in MSSD_FRACTIONS])),
-            "ar_mspd": float(np.mean([np.mean(mspd < p * image_width / 640) for p in MSPD_PIXELS])),
+            "instances": len(rows["lost"]),
+            "lost": int(np.sum(rows["lost"])),
+            **scores,
         }
     keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"]
     n = {o: v["instances"] for o, v in objects.items()}
@@ -141,38 +243,32 @@ def _scores(rows, dataset, stages, k, image_width) -> dict:
     objects = {}
     for obj_id, r in sorted(rows.items()):
         sym = obj_id in dataset.symmetric_ids
-        pts = jnp.asarray(dataset.model_vertices[obj_id], jnp.float32)
         sym_R, sym_t = metrics.symmetry_transformations(dataset.symmetry_info.get(obj_id, {}), 0.01, 1e-3)
-        sym_R, sym_t = jnp.asarray(sym_R, jnp.float32), jnp.asarray(sym_t, jnp.float32)
         lost = np.asarray(r["lost"])
-        R_gt, t_gt = (jnp.asarray(np.stack(r[n]), jnp.float32) for n in ("R_gt", "t_gt"))
-        Rs, ts = np.stack(r["Rs"]), np.stack(r["ts"])  # (n, I, 3, 3), (n, I, 3)
-        diameter = dataset.diameters[obj_id]
-        per_iteration = {}
-        for j, it in enumerate(stages):
-            R_est, t_est = jnp.asarray(Rs[:, j], jnp.float32), jnp.asarray(ts[:, j], jnp.float32)
-            fail = lambda e: np.where(lost, np.inf, np.asarray(e))
-            err = fail((metrics.adds if sym else metrics.add)(R_est, t_est, R_gt, t_gt, pts))
-            adds = fail(metrics.adds(R_est, t_est, R_gt, t_gt, pts))
-            mssd = fail(metrics.mssd(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t))
-            K = jnp.asarray(np.stack(r["K"]), jnp.float32)
-            mspd = fail(
-                jax.vmap(metrics.mspd, in_axes=(0, 0, 0, 0, 0, None, None, None))(
-                    R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t
-                )
-            )
-            per_iteration[str(it)] = {
-                "add_accuracy": float(np.mean(err < k * diameter)),
-                "adds_auc": float(metrics.auc(jnp.asarray(adds), 0.1)),
-                "ar_mssd": float(np.mean([np.mean(mssd < f * diameter) for f in MSSD_FRACTIONS])),
-                "ar_mspd": float(np.mean([np.mean(mspd < p * image_width / 640) for p in MSPD_PIXELS])),
-                "median_error_m": float(np.median(err)) if np.isfinite(np.median(err)) else None,
-            }
+        Rs, ts = np.stack(r["Rs"]), np.stack(r["ts"])  # (n, stages, 3, 3), (n, stages, 3)
+        per_stage = {
+            str(stage): pose_scores(
+                Rs[:, j],
+                ts[:, j],
+                np.stack(r["R_gt"]),
+                np.stack(r["t_gt"]),
+                np.stack(r["K"]),
+                lost,
+                dataset.model_vertices[obj_id],
+                sym,
+                sym_R,
+                sym_t,
+                dataset.diameters[obj_id],
+                k,
+                image_width,
+            )  # fmt: skip
+            for j, stage in enumerate(stages)
+        }
         objects[int(obj_id)] = {
             "symmetric": sym,
             "instances": int(len(lost)),
             "lost": int(lost.sum()),
-            "iterations": per_iteration,
+            "iterations": per_stage,
         }
     keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"]
     mean = {

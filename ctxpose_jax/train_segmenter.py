@@ -20,19 +20,16 @@ from __future__ import annotations
 import functools
 import json
 import pathlib
-import shutil
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, files, segmentation
-from ctxpose_jax.config import TrainConfig
-from ctxpose_jax.datasets import bop
+from ctxpose_jax import checkpoints, data, files, reports, segmentation
+from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
 from ctxpose_jax.models.segmenter import Segmenter
 
@@ -42,17 +39,16 @@ _JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentat
 
 
 def _datasets(config: TrainConfig):
-    if config.data == "linemod":
+    if config.data.kind == "linemod":
         raise ValueError(
             "the segmenter trains on fully annotated frames (synthetic or BOP data); LineMOD's "
             "preprocessed frames annotate one object each (use its segnet_results: split 'eval')"
         )
-    if config.data == "synthetic":
-        from ctxpose_jax import train
-
-        train._synthetic_splits(config)
-    make = lambda split: bop.BopDataset(config.data_dir, split, symmetric_ids=config.symmetric_ids)
-    return make(config.train_split), make(config.test_split)
+    if config.data.kind == "synthetic":
+        data.generate_synthetic(config.data, config.progress)
+    # Every annotated instance labels its pixels, however little of it is visible.
+    every = config.data._replace(min_visib_fract=0.0)
+    return data.open_split(every, every.train_split), data.open_split(every, every.test_split)
 
 
 def _labelled(dataset, group):
@@ -64,9 +60,9 @@ def _labelled(dataset, group):
 def _batch(dataset, groups, config: TrainConfig, size, step: int):
     rng = np.random.default_rng([config.seed, step])
     images, labels = [], []
-    for g in rng.choice(len(groups), config.segmenter_batch_size, replace=len(groups) < config.segmenter_batch_size):
+    for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
         frame, full = _labelled(dataset, groups[g])
-        rgb = _colour_jitter(frame.rgb, rng, _JITTER) if config.augment else frame.rgb
+        rgb = _colour_jitter(frame.rgb, rng, _JITTER) if config.pipeline.augment else frame.rgb
         images.append(segmentation.prepare_image(rgb, size))
         labels.append(segmentation.resize_labels(full, size))
     return np.stack(images), np.stack(labels)
@@ -104,34 +100,28 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     evaluates it on the test split and writes the report. Returns the results."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "segmenter_config.json").write_text(json.dumps(config._asdict(), indent=2))
+    (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()
     first, _ = train_ds.frame_instances(groups[0])
-    size = segmentation.network_size(*first.depth.shape, config.segmenter_scale)
-    seg_config = segmentation.SegmenterConfig(len(train_ds.object_ids), config.segmenter_scale)
+    size = segmentation.network_size(*first.depth.shape, config.segmenter.scale)
+    seg_config = segmentation.SegmenterConfig(len(train_ds.object_ids), config.segmenter.scale)
     net = Segmenter(seg_config.num_objects + 1, seg_config.widths)
     params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
-    schedule = optax.cosine_decay_schedule(config.segmenter_learning_rate, max(config.segmenter_steps, 1))
+    schedule = optax.cosine_decay_schedule(config.segmenter.learning_rate, max(config.segmenter.steps, 1))
     tx = optax.adam(schedule)
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
-    manager = ocp.CheckpointManager(
-        (workdir / "segmenter_checkpoints").resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=1)
-    )
+    manager = checkpoints.training_manager(workdir / "segmenter_checkpoints")
     meta = {"train_seconds": 0.0, "history": []}
-    if manager.latest_step() is not None:
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-        restored = manager.restore(
-            manager.latest_step(),
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
-        )
-        state, meta = restored["state"], restored["meta"]
+    restored = checkpoints.restore_state(manager, state)
+    if restored is not None:
+        state, meta = restored
         print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
 
     @functools.partial(jax.jit, donate_argnums=0)
     def train_step(state, images, labels):
         loss, grads = jax.value_and_grad(
-            lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, config.segmenter_object_weight)
+            lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, config.segmenter.object_weight)
         )(state["params"])
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         return {
@@ -141,16 +131,13 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         }, loss
 
     def save(step):
-        manager.save(
-            step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True
-        )
-        manager.wait_until_finished()
+        checkpoints.save_state(manager, step, state, meta)
 
     step = int(state["step"])
-    bar = tqdm(total=config.segmenter_steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
+    bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
     with open(workdir / "segmenter_metrics.jsonl", "a") as log:
-        while step < config.segmenter_steps:
+        while step < config.segmenter.steps:
             images, labels = _batch(train_ds, groups, config, size, step)
             state, loss = train_step(state, images, labels)
             step += 1
@@ -160,7 +147,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             bar.set_postfix(loss=f"{loss:.4f}")
             bar.update()
             log.write(json.dumps({"step": step, "loss": loss}) + "\n")
-            if step % config.checkpoint_every == 0 or step == config.segmenter_steps:
+            if step % config.checkpoint_every == 0 or step == config.segmenter.steps:
                 meta["train_seconds"] += time.perf_counter() - started
                 started = time.perf_counter()
                 log.flush()
@@ -173,42 +160,18 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     results.update(
         train_seconds=meta["train_seconds"],
         eval_seconds=time.perf_counter() - eval_start,
-        steps=config.segmenter_steps,
-        split=config.test_split,
+        steps=config.segmenter.steps,
+        split=config.data.test_split,
     )
-    rows = ["| class | IoU |", "|---|---:|"] + [
-        f"| {n} | {'-' if v is None else f'{100 * v:.1f}'} |" for n, v in results["iou"].items()
-    ]
-    text = "\n".join(
-        [
-            "# ctxpose-jax segmenter report",
-            "",
-            f"{config.segmenter_steps} steps of {config.segmenter_batch_size} frames "
-            f"at scale {config.segmenter_scale}, "
-            f"data `{config.data}` ({config.data_dir}); IoU at full resolution on the {results['frames']} frames of "
-            f"split '{config.test_split}'.",
-            "",
-            *rows,
-            "",
-            f"mean IoU {100 * results['mean_iou_objects']:.1f} % over the objects "
-            f"({100 * results['mean_iou']:.1f} % with the background)",
-            "",
-            f"Training {results['train_seconds'] / 60:.1f} min, evaluation {results['eval_seconds'] / 60:.1f} min.",
-            "",
-        ]
-    )
+    text = reports.segmenter_report(results, config)
     (workdir / "segmenter_report.md").write_text(text)
     files.write_json_atomically(workdir / "segmenter_results.json", results)
-    out, staging = workdir / "segmenter", workdir / ".segmenter.new"
-    shutil.rmtree(staging, ignore_errors=True)
-    checkpoints.save_segmenter(
-        staging,
+    checkpoints.export_segmenter(
+        workdir / "segmenter",
         seg_config,
         jax.device_get(state["params"]),
         {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape)},
     )
-    shutil.rmtree(out, ignore_errors=True)
-    staging.rename(out)
     if config.progress:
         print(text)
     return results

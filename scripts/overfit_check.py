@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 import train as train_script  # noqa: E402
-from ctxpose_jax import input_pipeline, steps, train  # noqa: E402
+from ctxpose_jax import data, input_pipeline, steps  # noqa: E402
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model  # noqa: E402
 
 
@@ -32,8 +32,8 @@ def main():
     parser.add_argument("--steps", type=int, default=200)
     args = parser.parse_args()
     config = train_script.load_config("demo")._replace(progress=False)
-    train_ds, _, _ = train.load_datasets(config)
-    pipe = train._pipeline(config, augment=False)
+    train_ds, _, _ = data.open_splits(config.data)
+    pipe = config.pipeline._replace(augment=False)
     rng, samples, i = np.random.default_rng(0), [], 0
     while len(samples) < 8:
         sample = train_ds.sample(i, pipe, rng)
@@ -41,16 +41,17 @@ def main():
         if isinstance(sample, input_pipeline.Sample) and not sample.symmetric:
             samples.append(sample)
     batch = input_pipeline.stack_samples(samples, pipe)
-    model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode)
+    # The reference networks (raw cloud, quaternion hypotheses, float32) on the demo's data.
+    model_config = ModelConfig(len(train_ds.object_ids), config.model.encoder, config.model.mode)
     model = pose_model(model_config)
     params = model.init(
         jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
     )
     state = steps.set_learning_rates(
-        steps.init_state(params, config.mode, 1), {g: args.lr for g in steps.param_groups(config.mode)}
+        steps.init_state(params, model_config.mode, 1), {g: args.lr for g in steps.param_groups(model_config.mode)}
     )
-    phases = steps.Phases(jnp.full((2,), config.w), jnp.array([True, True]), jnp.array([False, False]))
-    sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.sym_disc_step))
+    phases = steps.Phases(jnp.full((2,), config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
+    sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.optim.sym_disc_step))
     step = jax.jit(functools.partial(steps.train_step, model=model, config=model_config), donate_argnums=0)
     evaluate = jax.jit(functools.partial(steps.eval_step, model=model, iterations=0))
     start = time.perf_counter()

@@ -37,17 +37,25 @@ from ctxpose_jax import config as config_lib  # noqa: E402
 import common  # noqa: E402  (benchmarks/common.py: machine description, timing)
 
 VARIANTS = {
-    "densefusion": {"mode": "densefusion"},
-    "context_aware": {"mode": "context-aware"},
-    "context_aware_symadd": {"mode": "context-aware", "symmetric_loss": "symmetry_aware"},
+    "densefusion": ["model.mode=densefusion"],
+    "context_aware": ["model.mode=context-aware"],
+    "context_aware_symadd": ["model.mode=context-aware", "optim.symmetric_loss=symmetry_aware"],
 }
 
 
 def variant_config(name: str, seed: int, overrides=()):
-    config = train_script.load_config("lmo8_synth")._replace(seed=seed, **VARIANTS[name])
-    for assignment in overrides:
+    config = train_script.load_config("lmo8_synth")._replace(seed=seed)
+    for assignment in [*VARIANTS[name], *overrides]:
         config = config_lib.parse_override(config, assignment)
     return config
+
+
+def _same_settings(current: dict, saved: dict) -> bool:
+    """Whether a finished run's ``config.json`` has the current settings (fields added
+    to the configuration after the run, absent from its file, do not invalidate it)."""
+    return all(
+        _same_settings(current.get(k, {}), v) if isinstance(v, dict) else current.get(k) == v for k, v in saved.items()
+    )
 
 
 def _machine() -> str:
@@ -96,7 +104,7 @@ def time_variants(variants, repeats: int = 10) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from ctxpose_jax import steps, train
+    from ctxpose_jax import data, evaluation, steps
     from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
     from ctxpose_jax.models.estimator import TYPES
 
@@ -106,33 +114,34 @@ def time_variants(variants, repeats: int = 10) -> dict:
     out = {}
     for name in variants:
         config = variant_config(name, 0)
-        train_ds, _, _ = train.load_datasets(config._replace(progress=False))
-        _, batch = next(train._batches_of(train_ds, config, config.batch_size, 0))
-        model_config = ModelConfig(len(train_ds.object_ids), config.encoder, config.mode)
+        train_ds, _, _ = data.open_splits(config.data)
+        pipeline = config.pipeline._replace(augment=False)
+        _, batch = next(evaluation.evaluation_batches(train_ds, pipeline, config.optim.batch_size, 0))
+        model_config = ModelConfig(len(train_ds.object_ids), config.model.encoder, config.model.mode)
         model = pose_model(model_config)
         pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
         params = model.init(jax.random.PRNGKey(0), pose_batch)
-        sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.sym_disc_step))
-        types = len(TYPES[config.mode])
+        sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.optim.sym_disc_step))
+        types = len(TYPES[model_config.mode])
         entry = {}
         for phase, (est, ref) in {"estimator_step_ms": (True, False), "refiner_step_ms": (False, True)}.items():
-            phases = steps.Phases(jnp.full(types, config.w), jnp.full(types, est), jnp.full(types, ref))
+            phases = steps.Phases(jnp.full(types, config.optim.w), jnp.full(types, est), jnp.full(types, ref))
             step = jax.jit(
                 functools.partial(
                     steps.train_step,
                     model=model,
                     config=model_config,
-                    symmetric_loss=config.symmetric_loss,
+                    symmetric_loss=config.optim.symmetric_loss,
                     train_estimator=est,
                     train_refiner=ref,
                 )
             )
-            state = steps.init_state(params, config.mode, 0)
+            state = steps.init_state(params, model_config.mode, 0)
             entry[phase] = median_ms(lambda: step(state, batch, phases, sym)[1].loss)
         for iterations in (2, 10):
             fn = jax.jit(model.estimate_pose, static_argnums=2)
             entry[f"inference_{iterations}it_ms_per_object"] = (
-                median_ms(lambda: fn(params, pose_batch, iterations).rotations) / config.batch_size
+                median_ms(lambda: fn(params, pose_batch, iterations).rotations) / config.optim.batch_size
             )
         out[name] = entry
         print(name, {k: round(v, 1) for k, v in entry.items()}, flush=True)
@@ -146,7 +155,11 @@ def main(argv=None):
     parser.add_argument("--workdir", default="workdir/paper_claim")
     parser.add_argument("--out", default="workdir/paper_claim/table.md", help="where the Markdown table goes")
     parser.add_argument(
-        "--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field for every variant"
+        "--set",
+        action="append",
+        default=[],
+        metavar="PART.FIELD=VALUE",
+        help="override a config field for every variant",
     )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table from finished runs")
     parser.add_argument(
@@ -162,10 +175,9 @@ def main(argv=None):
             results_file = workdir / "results.json"
             config = variant_config(name, seed, args.set)
             if not args.report_only:
-                current = json.loads(json.dumps(config._asdict()))
-                # Fields added to TrainConfig after a run (absent from its config.json) do not invalidate it.
-                done = results_file.is_file() and all(
-                    current.get(k) == v for k, v in json.loads((workdir / "config.json").read_text()).items()
+                current = json.loads(json.dumps(config_lib.to_dict(config)))
+                done = results_file.is_file() and _same_settings(
+                    current, json.loads((workdir / "config.json").read_text())
                 )
                 if not done:
                     print(f"== {name}, seed {seed} -> {workdir}", flush=True)

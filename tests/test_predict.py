@@ -10,31 +10,31 @@ import cv2
 import numpy as np
 import pytest
 
-from ctxpose_jax import evaluation
+from ctxpose_jax import evaluation, reports
 from ctxpose_jax.datasets import bop
 from ctxpose_jax.predict import Detection, Predictor, read_camera
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = [
-    "synth_train_scenes=2",
-    "synth_val_scenes=1",
-    "synth_test_scenes=1",
-    "synth_frames_per_scene=2",
-    "crop_size=32",
-    "num_points=64",
-    "num_model_points=64",
-    "batch_size=4",
-    "eval_every=4",
+    "data.synth_train_scenes=2",
+    "data.synth_val_scenes=1",
+    "data.synth_test_scenes=1",
+    "data.synth_frames_per_scene=2",
+    "pipeline.crop_size=32",
+    "pipeline.num_points=64",
+    "pipeline.num_model_points=64",
+    "optim.batch_size=4",
+    "eval.every=4",
     "checkpoint_every=4",
     "progress=False",
-    "test_iterations=(0, 2)",
-    "segmenter_batch_size=2",
-    "segmenter_scale=0.25",
+    "eval.test_iterations=(0, 2)",
+    "segmenter.batch_size=2",
+    "segmenter.scale=0.25",
 ]
 
 
 def train(workdir, data_dir, *extra):
-    args = [sys.executable, str(ROOT / "train.py"), "--workdir", str(workdir), "--set", f"data_dir={data_dir}"]
+    args = [sys.executable, str(ROOT / "train.py"), "--workdir", str(workdir), "--set", f"data.root={data_dir}"]
     for a in TINY + list(extra):
         args += ["--set", a] if "=" in a else [a]
     run = subprocess.run(args, capture_output=True, text=True)
@@ -46,8 +46,8 @@ def train(workdir, data_dir, *extra):
 def trained(tmp_path_factory):
     """A tiny pose model and segmenter in one workdir, and their data."""
     data_dir, workdir = tmp_path_factory.mktemp("predict_data"), tmp_path_factory.mktemp("predict_work")
-    train(workdir, data_dir, "steps=4")
-    train(workdir, data_dir, "--stage", "segmenter", "segmenter_steps=12")
+    train(workdir, data_dir, "optim.steps=4")
+    train(workdir, data_dir, "--stage", "segmenter", "segmenter.steps=12")
     return workdir, data_dir
 
 
@@ -72,7 +72,7 @@ def test_segmenter_stage_writes_model_report_and_resumes(trained):
     assert 0.0 <= results["mean_iou"] <= 1.0 and results["iou"]["background"] > 0.5
     losses = [json.loads(line)["loss"] for line in (workdir / "segmenter_metrics.jsonl").read_text().splitlines()]
     assert len(losses) == 12 and np.mean(losses[-3:]) < np.mean(losses[:3])
-    run = train(workdir, data_dir, "--stage", "segmenter", "segmenter_steps=14")
+    run = train(workdir, data_dir, "--stage", "segmenter", "segmenter.steps=14")
     assert "resumed the segmenter from step 12" in run.stdout
     losses = (workdir / "segmenter_metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in losses] == list(range(1, 15))
@@ -341,5 +341,5 @@ def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
     results = evaluation.evaluate_predictor(predictor, dataset, (0, 2), masks="gt", progress=False)
     # LineMOD annotates one object per frame: one frame per instance.
     assert results["frames"] == results["instances"] == len(dataset) <= sum(counts.values())
-    table = evaluate.results_to_markdown(results)
+    table = reports.results_table(results)
     assert table.count("\n| ") == len(results["objects"]) + 1  # a row per object, then the mean

@@ -23,23 +23,23 @@ from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = [
-    "synth_train_scenes=2",
-    "synth_val_scenes=1",
-    "synth_test_scenes=1",
-    "synth_frames_per_scene=2",
-    "crop_size=32",
-    "num_points=64",
-    "num_model_points=64",
-    "batch_size=4",
-    "eval_every=4",
+    "data.synth_train_scenes=2",
+    "data.synth_val_scenes=1",
+    "data.synth_test_scenes=1",
+    "data.synth_frames_per_scene=2",
+    "pipeline.crop_size=32",
+    "pipeline.num_points=64",
+    "pipeline.num_model_points=64",
+    "optim.batch_size=4",
+    "eval.every=4",
     "checkpoint_every=4",
-    "refine_start_fraction=0.5",
+    "optim.refine_start_fraction=0.5",
     "progress=False",
     "max_train_minutes=0.0",
-    "test_iterations=(0, 2)",
-    "learning_rate=0.001",
-    "test_icp_iterations=3",
-    "test_model_points=100",
+    "eval.test_iterations=(0, 2)",
+    "optim.learning_rate=0.001",
+    "eval.test_icp_iterations=3",
+    "eval.test_model_points=100",
 ]
 
 
@@ -50,9 +50,9 @@ def run_train(workdir, data_dir, steps_, extra=(), wait=True):
         "--workdir",
         str(workdir),
         "--set",
-        f"data_dir={data_dir}",
+        f"data.root={data_dir}",
         "--set",
-        f"steps={steps_}",
+        f"optim.steps={steps_}",
     ]
     for a in TINY + list(extra):
         args += ["--set", a]
@@ -254,14 +254,22 @@ def test_data_parallel_matches_one_device(tmp_path):
 
 def test_config_overrides():
     c = config_lib.TrainConfig()
-    c = config_lib.parse_override(c, "steps=10")
-    c = config_lib.parse_override(c, "mode=densefusion")
-    c = config_lib.parse_override(c, "learning_rate=1")
-    c = config_lib.parse_override(c, "test_iterations=(0, 4)")
-    assert (c.steps, c.mode, c.learning_rate, c.test_iterations) == (10, "densefusion", 1.0, (0, 4))
-    with pytest.raises(ValueError, match="unknown config field 'stepz'"):
-        config_lib.parse_override(c, "stepz=1")
-    with pytest.raises(ValueError, match="steps must be a int"):
-        config_lib.parse_override(c, "steps=ten")
-    with pytest.raises(ValueError, match="augment must be True or False"):
-        config_lib.parse_override(c, "augment=1")
+    c = config_lib.parse_override(c, "optim.steps=10")
+    c = config_lib.parse_override(c, "model.mode=densefusion")
+    c = config_lib.parse_override(c, "optim.learning_rate=1")
+    c = config_lib.parse_override(c, "eval.test_iterations=(0, 4)")
+    c = config_lib.parse_override(c, "seed=3")
+    assert (c.optim.steps, c.model.mode, c.optim.learning_rate, c.eval.test_iterations, c.seed) == (
+        10, "densefusion", 1.0, (0, 4), 3,
+    )  # fmt: skip
+    assert c.model.encoder == config_lib.TrainConfig().model.encoder  # the rest of the part is kept
+    with pytest.raises(ValueError, match="unknown config field 'optim.stepz'"):
+        config_lib.parse_override(c, "optim.stepz=1")
+    with pytest.raises(ValueError, match="unknown config field 'steps'; did you mean optim.steps or segmenter.steps"):
+        config_lib.parse_override(c, "steps=1")
+    with pytest.raises(ValueError, match="optim.steps must be a int"):
+        config_lib.parse_override(c, "optim.steps=ten")
+    with pytest.raises(ValueError, match="pipeline.augment must be True or False"):
+        config_lib.parse_override(c, "pipeline.augment=1")
+    nested = config_lib.to_dict(c)
+    assert nested["optim"]["steps"] == 10 and nested["model"]["mode"] == "densefusion"
