@@ -56,11 +56,15 @@ __all__ = [
     "stack_samples",
     "Loader",
     "check_frame",
+    "normalise_image",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
 ]
 
 BORDER_LIST = [-1] + list(range(40, 681, 40))
-_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-_STD = np.array([0.229, 0.224, 0.225], np.float32)
+#: ImageNet channel statistics (RGB, on 0..1 values) every network input is normalised with
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
 class PipelineConfig(NamedTuple):
@@ -195,11 +199,14 @@ def crop_window(bbox, height: int = 480, width: int = 640) -> tuple[int, int, in
     return max(rmin, 0), rmax, max(cmin, 0), cmax
 
 
-def _normalise(crop: np.ndarray, reference: bool) -> np.ndarray:
-    x = crop.astype(np.float32)
+def normalise_image(image: np.ndarray, reference: bool = False) -> np.ndarray:
+    """float32 network input from a uint8 RGB image: ImageNet mean and std on 0..1
+    values, or with ``reference`` on 0..255 values, as the reference DenseFusion
+    (for weights imported from it)."""
+    x = image.astype(np.float32)
     if reference:
-        return (x - _MEAN) / _STD
-    return (x / 255.0 - _MEAN) / _STD
+        return (x - IMAGENET_MEAN) / IMAGENET_STD
+    return (x / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
 
 
 def _colour_jitter(crop: np.ndarray, rng: np.random.Generator, strength) -> np.ndarray:
@@ -281,7 +288,7 @@ def prepare_sample(
     )
     if config.augment:
         crop = _colour_jitter(crop, rng, config.colour_jitter)
-    image = _normalise(
+    image = normalise_image(
         cv2.resize(np.ascontiguousarray(crop), (s, s), interpolation=cv2.INTER_LINEAR), config.reference_normalisation
     )
     if model_vertices is None:  # inference: no targets

@@ -197,20 +197,13 @@ class Predictor:
     # -- input checks ------------------------------------------------------------------------
     def _check(self, rgb, depth, K, object_ids, masks):
         rgb, depth, K = np.asarray(rgb), np.asarray(depth), np.asarray(K, np.float64)
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"rgb must be an (H, W, 3) uint8 image, got {rgb.shape} {rgb.dtype}")
-        if depth.shape != rgb.shape[:2]:
-            raise ValueError(f"depth must be (H, W) = {rgb.shape[:2]} like rgb, got {depth.shape}")
         if not np.issubdtype(depth.dtype, np.floating):
             raise ValueError(
-                f"depth must be float metres, got {depth.dtype} (multiply raw depth by its scale, "
-                "e.g. depth_mm * 0.001)"
+                f"depth must be float metres, got {depth.dtype} "
+                "(multiply raw depth by its scale, e.g. depth_mm * 0.001)"
             )
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"K must be a finite (3, 3) camera matrix with positive focal lengths, got {K.tolist()}")
         finite_depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-        if not np.any(finite_depth > 0):
-            raise ValueError("depth has no valid (finite, positive) measurement")
+        input_pipeline.check_frame(input_pipeline.Frame(rgb, finite_depth, K, "predict input"))
         if object_ids is not None:
             unknown = sorted(set(int(o) for o in object_ids) - set(self.object_ids))
             if unknown:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax.input_pipeline import largest_region_bbox
+from ctxpose_jax.input_pipeline import largest_region_bbox, normalise_image
 from ctxpose_jax.models.segmenter import Segmenter
 
 __all__ = [
@@ -35,9 +35,6 @@ __all__ = [
     "confusion_matrix",
     "intersection_over_union",
 ]
-
-_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
 class SegmenterConfig(NamedTuple):
@@ -56,7 +53,7 @@ def prepare_image(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     (area resize, ImageNet mean and std)."""
     h, w = size
     small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-    return (small.astype(np.float32) / 255.0 - _MEAN) / _STD
+    return normalise_image(small)
 
 
 def label_image(shape: tuple[int, int], masks: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:

@@ -3,9 +3,11 @@
 Parameter groups and curriculum. The parameters split into groups: the shared
 ``trunk`` (encoder and fusion), one estimator head and one refiner per object
 type (``symmetric`` / ``nonsymmetric`` in context-aware mode, ``shared`` in
-densefusion mode). Each group has its own Adam (``optax.inject_hyperparams``, so
-its learning rate lives in the state and can change between steps without
-recompiling). Per type, the curriculum of :mod:`ctxpose_jax.train` switches the
+densefusion mode). Each group has its own Adam (``optax.partition`` over the labels
+tree of :func:`param_labels`; ``optax.inject_hyperparams``, so its learning rate
+lives in the optimiser state and can change between steps without recompiling);
+the optimiser itself lives in the :class:`TrainState`. Per type, the curriculum
+(:mod:`ctxpose_jax.curriculum`) switches the
 estimator phase (trunk and head learn) and the refiner phase (estimator frozen,
 refiner learns on iterated refinement inputs); a group whose phase is off keeps
 its parameters *and* its optimiser state unchanged.
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
@@ -41,6 +44,7 @@ __all__ = [
     "Phases",
     "StepMetrics",
     "param_groups",
+    "param_labels",
     "make_optimiser",
     "init_state",
     "type_index",
@@ -50,11 +54,15 @@ __all__ = [
 ]
 
 
-class TrainState(NamedTuple):
+@flax.struct.dataclass
+class TrainState:
+    """What a training step updates; ``tx`` (static) is the optimiser of :func:`make_optimiser`."""
+
     step: jax.Array  #: () int32
     params: dict
-    opt_state: dict  #: group name -> optax state
+    opt_state: optax.OptState  #: ``optax.partition`` state: one Adam per parameter group
     rng: jax.Array  #: (2,) uint32 PRNG key
+    tx: optax.GradientTransformationExtraArgs = flax.struct.field(pytree_node=False)
 
 
 class Phases(NamedTuple):
@@ -74,42 +82,61 @@ class StepMetrics(NamedTuple):
 
 
 def param_groups(mode: str) -> list[str]:
+    """The optimiser groups of a model of ``mode``: ``trunk``, ``heads/TYPE``, ``refiners/TYPE``."""
     return ["trunk"] + [f"heads/{t}" for t in TYPES[mode]] + [f"refiners/{t}" for t in TYPES[mode]]
 
 
-def _group(tree, name):
-    top, _, sub = name.partition("/")
-    return tree[top][sub] if sub else tree[top]
+def param_labels(params) -> dict:
+    """The group of every parameter leaf (the labels tree of ``optax.partition``)."""
+
+    def label(path, _):
+        top = path[0].key
+        return top if top == "trunk" else f"{top}/{path[1].key}"
+
+    return jax.tree_util.tree_map_with_path(label, params)
 
 
-def _with_group(tree, name, value):
-    top, _, sub = name.partition("/")
-    tree = dict(tree)
-    tree[top] = dict(tree[top], **{sub: value}) if sub else value
-    return tree
+def _gated(group: str, inner: optax.GradientTransformation) -> optax.GradientTransformationExtraArgs:
+    """``inner`` when ``active[group]`` (an update extra argument) is true; otherwise
+    zero updates and an unchanged state, so a frozen group keeps its Adam moments.
+    ``lax.cond`` runs only the taken branch: Adam costs nothing for frozen groups."""
+
+    def update(updates, state, params=None, *, active, **extra):
+        def run(operands):
+            return inner.update(*operands)
+
+        def skip(operands):
+            return jax.tree.map(jnp.zeros_like, operands[0]), operands[1]
+
+        return jax.lax.cond(active[group], run, skip, (updates, state, params))
+
+    return optax.GradientTransformationExtraArgs(inner.init, update)
 
 
-def make_optimiser() -> optax.GradientTransformation:
-    """Adam with default betas and epsilon, learning rate as a hyper-parameter."""
-    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-4)
+def make_optimiser(mode: str) -> optax.GradientTransformationExtraArgs:
+    """One Adam per parameter group (default betas and epsilon), each with its
+    learning rate as a hyper-parameter in the state (``optax.inject_hyperparams``:
+    changed between steps without recompiling), partitioned by :func:`param_labels`.
+    ``update`` takes ``active``: group name -> bool, the groups that learn."""
+    adam = optax.inject_hyperparams(optax.adam)
+    return optax.partition({g: _gated(g, adam(learning_rate=1e-4)) for g in param_groups(mode)}, param_labels)
 
 
 def init_state(params, mode: str, seed: int) -> TrainState:
-    tx = make_optimiser()
-    opt = {g: tx.init(_group(params, g)) for g in param_groups(mode)}
-    return TrainState(jnp.zeros((), jnp.int32), params, opt, jax.random.PRNGKey(seed))
+    tx = make_optimiser(mode)
+    return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), jax.random.PRNGKey(seed), tx)
 
 
 def set_learning_rates(state: TrainState, rates: dict[str, float], reset: tuple[str, ...] = ()) -> TrainState:
     """New learning rates per group; groups in ``reset`` get a fresh Adam state
     (the reference builds a new optimiser when it decays and when the refiner starts)."""
-    tx = make_optimiser()
-    opt = dict(state.opt_state)
+    fresh = state.tx.init(state.params).inner_states if reset else {}
+    inner = dict(state.opt_state.inner_states)
     for g, rate in rates.items():
-        s = tx.init(_group(state.params, g)) if g in reset else opt[g]
-        hyper = dict(s.hyperparams, learning_rate=jnp.asarray(rate, jnp.float32))
-        opt[g] = s._replace(hyperparams=hyper)
-    return state._replace(opt_state=opt)
+        masked = fresh[g] if g in reset else inner[g]
+        hyper = dict(masked.inner_state.hyperparams, learning_rate=jnp.asarray(rate, jnp.float32))
+        inner[g] = masked._replace(inner_state=masked.inner_state._replace(hyperparams=hyper))
+    return state.replace(opt_state=state.opt_state._replace(inner_states=inner))
 
 
 def type_index(symmetric: jax.Array, mode: str) -> jax.Array:
@@ -242,30 +269,17 @@ def train_step(
         coordinate_weight,
     )
     finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
-    types = TYPES[config.mode]
-    active = {"trunk": jnp.any(phases.estimator) & train_estimator}
-    for k, t in enumerate(types):
-        active[f"heads/{t}"] = phases.estimator[k] & train_estimator
-        active[f"refiners/{t}"] = phases.refiner[k] & train_refiner
-    tx = make_optimiser()
-    params, opt = state.params, dict(state.opt_state)
-
-    def update(p, s, g):
-        updates, new_s = tx.update(g, s, p)
-        return optax.apply_updates(p, updates), new_s
-
-    for g in param_groups(config.mode):
-        if g.startswith("refiners/") and not train_refiner or g.startswith(("trunk", "heads/")) and not train_estimator:
-            continue  # statically frozen in this compiled variant
-        # lax.cond runs Adam only for the groups that learn in this step.
-        new_p, new_s = jax.lax.cond(
-            active[g] & finite, update, lambda p, s, g: (p, s), _group(params, g), opt[g], _group(grads, g)
-        )
-        params = _with_group(params, g, new_p)
-        opt[g] = new_s
+    active = {"trunk": jnp.any(phases.estimator) & train_estimator & finite}
+    for k, t in enumerate(TYPES[config.mode]):
+        active[f"heads/{t}"] = phases.estimator[k] & train_estimator & finite
+        active[f"refiners/{t}"] = phases.refiner[k] & train_refiner & finite
+    updates, opt_state = state.tx.update(grads, state.opt_state, state.params, active=active)
     n = jnp.maximum(valid.sum(), 1.0)
     step_metrics = StepMetrics(loss, jnp.sum(valid * est_dist) / n, jnp.sum(valid * ref_dist) / n, valid.sum(), finite)
-    return TrainState(state.step + 1, params, opt, rng), step_metrics
+    new_state = state.replace(
+        step=state.step + 1, params=optax.apply_updates(state.params, updates), opt_state=opt_state, rng=rng
+    )
+    return new_state, step_metrics
 
 
 def eval_step(params, batch: Batch, *, model: PoseModel, iterations: int, icp_iterations: int = 0, icp_from: int = 0):

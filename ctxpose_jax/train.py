@@ -63,8 +63,8 @@ def _state_tree(state: steps.TrainState) -> dict:
     return {"step": state.step, "params": state.params, "opt_state": state.opt_state, "rng": state.rng}
 
 
-def _from_tree(tree: dict) -> steps.TrainState:
-    return steps.TrainState(tree["step"], tree["params"], tree["opt_state"], tree["rng"])
+def _from_tree(state: steps.TrainState, tree: dict) -> steps.TrainState:
+    return state.replace(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"], rng=tree["rng"])
 
 
 def _validation_distances(model, params, dataset, config: TrainConfig, progress: curriculum.Curriculum):
@@ -127,7 +127,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     restored = checkpoints.restore_state(latest, _state_tree(state))
     if restored is not None:
         tree, meta = restored
-        state, progress = _from_tree(tree), curriculum.from_json(meta["curriculum"])
+        state, progress = _from_tree(state, tree), curriculum.from_json(meta["curriculum"])
         print(f"resumed from step {int(state.step)} of {workdir}", flush=True)
     state = steps.set_learning_rates(state, curriculum.learning_rates(progress, optim, int(state.step)))
     devices = jax.local_devices()

@@ -128,7 +128,7 @@ def test_objects_that_cannot_be_estimated_are_lost_with_a_reason(predictor, test
     "change, message",
     [
         (lambda f: (f.rgb.astype(np.float32), f.depth, f.K), "uint8"),
-        (lambda f: (f.rgb, f.depth[:-1], f.K), "depth must be"),
+        (lambda f: (f.rgb, f.depth[:-1], f.K), "differ in size"),
         (lambda f: (f.rgb, (f.depth * 1000).astype(np.uint16), f.K), "float metres"),
         (lambda f: (f.rgb, f.depth, np.full((3, 3), np.nan)), "finite"),
         (lambda f: (f.rgb, np.zeros_like(f.depth), f.K), "no valid"),
