@@ -1,7 +1,7 @@
 """Evaluates a trained checkpoint on a dataset, or scores a BOP results file.
 
     python evaluate.py --checkpoint DIR --dataset PATH [--split test] [--masks predicted|gt]
-                       [--iterations 0 2 10] [--overlays 8] [--out DIR]
+                       [--iterations 0 2 10] [--icp N [--icp-points 1000]] [--overlays 8] [--out DIR]
     python evaluate.py --results estimates.csv --dataset PATH [--split test] [--out DIR]
 
 ``--checkpoint``: a training workdir (``model/``, and ``segmenter/`` for predicted
@@ -10,16 +10,19 @@ masks) or a model directory. ``--dataset``: a BOP dataset root (``models/``,
 DenseFusion's ``Linemod_preprocessed`` layout (``data/``, ``models/models_info.yml``;
 ``--split eval`` uses its ``segnet_results`` masks as given masks). Every frame
 goes through segmentation (or the given masks), preparation, estimation and
-refinement; ground-truth instances without a pose count as failures.
+refinement (and, with ``--icp N``, N ICP iterations against the observed cloud
+from the largest refinement count, on ``--icp-points`` points of each model: stage
+``"N+icp"``); ground-truth instances without a pose count as failures.
 
 Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/overlays/*.png`` (GT boxes
 green, estimates coloured with axes). ``results.json`` schema::
 
     {"objects": {obj_id: {"symmetric", "instances", "lost",
-                          "iterations": {"0"|"2"|"10": {"add_accuracy", "adds_auc", "ar_mssd",
-                                                        "ar_mspd", "median_error_m"}}}},
-     "mean": {"0"|"2"|"10": {"add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"}},   # over objects
-     "iterations": [...], "masks": "predicted"|"gt", "k": 0.1, "frames", "instances", "lost",
+                          "iterations": {STAGE: {"add_accuracy", "adds_auc", "ar_mssd",
+                                             "ar_mspd", "median_error_m"}}}},
+     "mean": {STAGE: {"add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"}},   # over objects
+     "iterations": [...], "stages": [STAGE, ...],   # "0", "2", "10" (and "10+icp")
+     "icp_iterations", "masks": "predicted"|"gt", "k": 0.1, "frames", "instances", "lost",
      "lost_reasons": {reason: count},
      "seconds_per_frame_median": {"segmentation", "preparation", "estimation", "refinement", "total"},
      "refinement_iterations_timed", "overlays": [paths], "checkpoint", "dataset", "split"}

@@ -8,12 +8,14 @@ held-out synthetic scenes (same generator settings, new scenes).
 
 The recipe of docs/learning.md on top of the paper's networks: the centred cloud,
 dense model coordinates with a rigid fit for the non-symmetric objects, bfloat16
-products where the CPU has BF16 units, batches of one object type, 128 points.
-Result on the 2-core development machine (Intel Xeon, AMX-BF16; fresh clone): 3,400
-steps in 16.7 min of training, 0.2 min of evaluation, 51.3 % mean ADD(-S) < 0.1 d
-after 2 refinement iterations on the held-out scenes (symmetric objects 74.4 %,
-non-symmetric 39.7 %, their median rotation error 18.8 degrees); see README.md,
-"Results of the demo", and docs/learning.md.
+products where the CPU has BF16 units, batches of one object type, 128 points, and 60
+ICP iterations on 2,000 model points after the refinement at test time.
+Result on the 2-core development machine (Intel Xeon, AMX-BF16; fresh clone,
+2026-12-15): 2,813 steps in 17.0 min of training (the time limit), 0.8 min of
+evaluation, 79.9 % mean ADD(-S) < 0.1 d after 2 refinement iterations and ICP on the
+held-out scenes (symmetric objects 97.2 %, non-symmetric 71.2 %, their median rotation
+error 5.4 degrees; 55.8 % without ICP); see README.md, "Results of the demo", and
+docs/learning.md.
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig

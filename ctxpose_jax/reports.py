@@ -57,16 +57,13 @@ def pose_report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tupl
     (``test``: :func:`ctxpose_jax.evaluation.evaluate_split`'s arrays; ``seconds``:
     timings and counts copied into the results)."""
     stages = test_stages(config)
-    rows, results = (
-        [],
-        {"objects": {}, "iterations": list(config.eval.test_iterations), "stages": [k for k, _, _ in stages]},
-    )
+    results = {"objects": {}, "iterations": list(config.eval.test_iterations), "stages": [k for k, _, _ in stages]}
     header = (
         "| object | symmetric | instances | lost | "
         + " | ".join(f"ADD(-S) < 0.1 d, {title}" for _, _, title in stages)
         + " |"
     )
-    rows += [header, "|---|---|---:|---:|" + "---:|" * len(stages)]
+    rows = [header, "|---|---|---:|---:|" + "---:|" * len(stages)]
     means = {k: [] for k, _, _ in stages}
     for o in dataset.object_ids:
         sel = test["obj_id"] == o

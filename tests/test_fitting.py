@@ -35,26 +35,17 @@ def make_cases(n, rng):
     return model, f32(R), f32(t), f32(np.stack(clouds)), f32(dR @ R), f32(t0)
 
 
-def test_fit_recovers_a_perturbed_pose_batched_under_jit():
-    model, R, t, clouds, R0, t0 = make_cases(4, np.random.default_rng(0))
-    fit = jax.jit(jax.vmap(lambda a, b, c: fitting.fit_pose_to_cloud(a, b, c, model, 150)))
-    out = fit(R0, t0, clouds)
-    assert out.rotation.shape == (4, 3, 3) and out.losses.shape == (4, 150)
-    before = metrics.add(R0, t0, R, t, model)
-    after = metrics.add(out.rotation, out.translation, R, t, model)
-    assert np.all(np.asarray(after) < 0.004), after
-    assert np.all(np.asarray(after) < 0.25 * np.asarray(before))
-    assert np.all(np.asarray(out.losses[:, -1]) < np.asarray(out.losses[:, 0]))
-    np.testing.assert_allclose(
-        out.rotation @ jnp.swapaxes(out.rotation, -1, -2), np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5
-    )
-
-
-def test_icp_recovers_a_perturbed_pose_batched_under_jit():
-    model, R, t, clouds, R0, t0 = make_cases(4, np.random.default_rng(1))
-    icp = jax.jit(jax.vmap(lambda a, b, c: fitting.icp(a, b, c, model, 30)))
-    out = icp(R0, t0, clouds)
-    assert out.rotation.shape == (4, 3, 3) and out.translation.shape == (4, 3) and out.losses.shape == (4, 30)
+@pytest.mark.parametrize(
+    "name, fit_one, steps",
+    [
+        ("gradient", lambda R0, t0, cloud, model: fitting.fit_pose_to_cloud(R0, t0, cloud, model, 150), 150),
+        ("icp", lambda R0, t0, cloud, model: fitting.icp(R0, t0, cloud, model, 30), 30),
+    ],
+)
+def test_fits_recover_a_perturbed_pose_batched_under_jit(name, fit_one, steps):
+    model, R, t, clouds, R0, t0 = make_cases(4, np.random.default_rng(0 if name == "gradient" else 1))
+    out = jax.jit(jax.vmap(lambda a, b, c: fit_one(a, b, c, model)))(R0, t0, clouds)
+    assert out.rotation.shape == (4, 3, 3) and out.translation.shape == (4, 3) and out.losses.shape == (4, steps)
     before = metrics.add(R0, t0, R, t, model)
     after = metrics.add(out.rotation, out.translation, R, t, model)
     assert np.all(np.asarray(after) < 0.004), after

@@ -145,18 +145,20 @@ def test_bop_dataset_reads_synthetic_output(synthetic_dataset):
 
 
 def test_real_frame_clouds_lie_on_the_gt_models(lmo_path):
+    """Masks rendered from the GT poses keep only what the real depth agrees with:
+    the bench vise (not annotated) in front of the eggbox and the glue stays out."""
     ds = bop.BopDataset(lmo_path, "test", render_missing_masks=True)
-    info = json.loads((lmo_path / "test" / "000002" / "scene_gt_info.json").read_text())["3"]
     checked = 0
     for i in range(len(ds)):
-        _, _, k = ds.key(i)
-        if info[k]["visib_fract"] < 0.8:
-            continue
         s = ds.sample(i, ip.PipelineConfig(), np.random.default_rng(0))
+        if isinstance(s, ip.Lost):
+            continue
         posed = ds.model_vertices[ds.object_ids[s.obj]] @ s.R_gt.T + s.t_gt
-        assert np.median(np.asarray(geometry.nearest_neighbor_distances(s.points, posed))) < 0.01
+        distances = np.asarray(geometry.nearest_neighbor_distances(s.points, posed))
+        # Before the visibility test: eggbox median 7.7 mm, 90th percentile 45 mm.
+        assert np.median(distances) < 0.005 and np.percentile(distances, 90) < 0.02, ds.object_ids[s.obj]
         checked += 1
-    assert checked >= 5
+    assert checked >= 7
     with pytest.raises(FileNotFoundError, match="mask_visib"):
         bop.BopDataset(lmo_path, "test").instance(0)
 
