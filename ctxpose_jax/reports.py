@@ -14,7 +14,7 @@ import numpy as np
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.evaluation import add_accuracy
 
-__all__ = ["plot_curves", "test_stages", "pose_report", "segmenter_report", "scores_table", "results_table"]
+__all__ = ["plot_curves", "reported_stages", "pose_report", "segmenter_report", "scores_table", "results_table"]
 
 
 def plot_curves(history: list[dict], path: pathlib.Path) -> None:
@@ -38,7 +38,7 @@ def plot_curves(history: list[dict], path: pathlib.Path) -> None:
     cv2.imwrite(str(path), image)
 
 
-def test_stages(config: TrainConfig) -> list[tuple[str, int, str]]:
+def reported_stages(config: TrainConfig) -> list[tuple[str, int, str]]:
     """``(key, row of evaluate_split's arrays, column title)`` of each reported pose stage."""
     stages = [(str(i), i, f"{i} it.") for i in config.eval.test_iterations]
     if config.eval.test_icp_iterations:
@@ -56,7 +56,7 @@ def pose_report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tupl
     """``(report.md text, results.json dict)`` of a training run's test evaluation
     (``test``: :func:`ctxpose_jax.evaluation.evaluate_split`'s arrays; ``seconds``:
     timings and counts copied into the results)."""
-    stages = test_stages(config)
+    stages = reported_stages(config)
     results = {"objects": {}, "iterations": list(config.eval.test_iterations), "stages": [k for k, _, _ in stages]}
     header = (
         "| object | symmetric | instances | lost | "
