@@ -49,8 +49,14 @@ def training_manager(path, max_to_keep: int = 1) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(pathlib.Path(path).resolve(), options=options)
 
 
+#: Layout of saved training states (bumped when the state tree changes, e.g. the
+#: optimiser's): an older checkpoint is refused with a clear error, not half-read.
+STATE_FORMAT = 2
+
+
 def save_state(manager: ocp.CheckpointManager, step: int, state: dict, meta: dict) -> None:
     """Saves the ``state`` tree and the JSON-serialisable ``meta`` as ``step`` (waits until written)."""
+    meta = dict(meta, state_format=STATE_FORMAT)
     manager.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
@@ -65,6 +71,12 @@ def restore_state(manager: ocp.CheckpointManager, like: dict, step: int | None =
     step = manager.latest_step() if step is None else step
     if step is None:
         return None
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    if meta.get("state_format") != STATE_FORMAT:
+        raise ValueError(
+            f"{manager.directory}: step {step} is a training state of format {meta.get('state_format', 1)}, "
+            f"this ctxpose-jax reads format {STATE_FORMAT} (an older version wrote it); train in a new workdir"
+        )
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
     restored = manager.restore(
         step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())

@@ -273,3 +273,20 @@ def test_config_overrides():
         config_lib.parse_override(c, "pipeline.augment=1")
     nested = config_lib.to_dict(c)
     assert nested["optim"]["steps"] == 10 and nested["model"]["mode"] == "densefusion"
+
+
+def test_training_states_of_another_format_are_refused_clearly(tmp_path):
+    from ctxpose_jax import checkpoints
+
+    manager = checkpoints.training_manager(tmp_path / "latest")
+    state = {"step": jnp.zeros((), jnp.int32), "params": {"w": jnp.ones(3)}}
+    checkpoints.save_state(manager, 1, state, {"history": []})
+    restored, meta = checkpoints.restore_state(manager, state)
+    np.testing.assert_array_equal(restored["params"]["w"], np.ones(3))
+    assert meta["history"] == []
+    # A state written before the format was recorded (an older release).
+    args = checkpoints.ocp.args
+    manager.save(2, args=args.Composite(state=args.StandardSave(state), meta=args.JsonSave({"history": []})))
+    manager.wait_until_finished()
+    with pytest.raises(ValueError, match="step 2 is a training state of format 1.*train in a new workdir"):
+        checkpoints.restore_state(manager, state)
