@@ -3,7 +3,7 @@
     python scripts/paper_claim.py [--seeds 0] [--variants densefusion context_aware ...] [--timing]
                                   [--workdir workdir/paper_claim] [--out workdir/paper_claim/table.md]
 
-Trains every variant with the ``lmo8_synth`` config (synthetic scenes of the 8 real
+Trains every variant with the ``lmo8_synth_baseline`` config (synthetic scenes of the 8 real
 LineMOD-Occlusion models, one fixed dataset, the same steps, batch size and seed for
 all; light encoder), evaluates each on the same held-out scenes after 0, 2 and 10
 refinement iterations, and writes the comparison table to ``--out``. Variants:
@@ -44,7 +44,7 @@ VARIANTS = {
 
 
 def variant_config(name: str, seed: int, overrides=()):
-    config = train_script.load_config("lmo8_synth")._replace(seed=seed)
+    config = train_script.load_config("lmo8_synth_baseline")._replace(seed=seed)
     for assignment in [*VARIANTS[name], *overrides]:
         config = config_lib.parse_override(config, assignment)
     return config
