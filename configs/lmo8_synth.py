@@ -12,7 +12,14 @@ products where the CPU has BF16 units, batches of one object type, 128 points, I
 after the refinement) with an hour of training instead of 17 minutes.
 ``lmo8_synth_baseline`` keeps the paper's settings without the recipe.
 
-Result: see RESULT below (filled in from the measured run).
+Result on the 2-core development machine (Intel Xeon, AMX-BF16; 2026-12-15; a few
+short test runs shared the cores for about 3 of the minutes): 9,000 steps in 41.7 min
+of training, 0.7 min of evaluation, **68.8 % mean ADD(-S) < 0.1 d** after 2 refinement
+iterations and ICP on the held-out scenes (symmetric objects 98.6 %, non-symmetric
+58.8 %: ape 30.5, can 75.0, cat 70.2, driller 88.4, duck 38.9, holepuncher 50.0; their
+median rotation error 8.6 degrees, translation 0.46 cm); 50.9 % without ICP, and 32.2 %
+after 10 refinement iterations (the refiners, trained over the last 20 % of the steps,
+drift).
 """
 
 from configs import demo
