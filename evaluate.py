@@ -3,6 +3,7 @@
     python evaluate.py --checkpoint DIR --dataset PATH [--split test] [--masks predicted|gt]
                        [--iterations 0 2 10] [--icp N [--icp-points 1000]] [--overlays 8] [--out DIR]
     python evaluate.py --results estimates.csv --dataset PATH [--split test] [--out DIR]
+    python evaluate.py --segmentation --checkpoint DIR --dataset PATH [--split test] [--overlays 6]
 
 ``--checkpoint``: a training workdir (``model/``, and ``segmenter/`` for predicted
 masks) or a model directory. ``--dataset``: a BOP dataset root (``models/``,
@@ -34,6 +35,16 @@ half are lost). Times are medians over frames after one untimed warm-up call (wh
 compiles); refinement time is for ``max(iterations)`` steps.
 
 With ``--results``: scores a BOP results CSV (mm) instead (ADD(-S), AUC, MSSD, MSPD).
+
+With ``--segmentation``: scores the checkpoint's segmenter alone, on a split that
+needs no depth (e.g. LM-O's RGB-only frames: ``--dataset ../shared/data/lmo --split
+test_rgb``): per-object IoU, precision, recall and detection rate (IoU >= 0.5 with
+the visible mask, instances at least ``--min-visib`` visible) against visible masks
+rendered from the GT poses (without depth, occluders that are not annotated count as
+visible). Writes ``OUT/segmentation.json``, ``OUT/segmentation.md`` and
+``OUT/segmentation/`` (``--overlays`` frames: truth, prediction and error map; the
+confusion matrix ``confusion.png``); schema of the JSON in
+:func:`ctxpose_jax.evaluation.evaluate_segmentation`.
 """
 
 import argparse
@@ -45,11 +56,11 @@ from ctxpose_jax.config import DataConfig
 from ctxpose_jax.datasets import bop, linemod
 
 
-def open_dataset(path, split: str, object_ids, min_visib_fract: float):
+def open_dataset(path, split: str, object_ids, min_visib_fract: float, depth_optional: bool = False):
     """A BOP or ``Linemod_preprocessed`` dataset (told apart by its layout), with
     masks rendered from the GT poses where a BOP split has none."""
     config = DataConfig(kind=data.detect_kind(path), root=str(path), min_visib_fract=min_visib_fract)
-    return data.open_split(config, split, object_ids, render_missing_masks=True)
+    return data.open_split(config, split, object_ids, render_missing_masks=True, depth_optional=depth_optional)
 
 
 def main(argv=None):
@@ -57,6 +68,9 @@ def main(argv=None):
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="training workdir or model directory to evaluate")
     source.add_argument("--results", help="BOP results CSV to score")
+    parser.add_argument(
+        "--segmentation", action="store_true", help="score the checkpoint's segmenter only (no depth needed)"
+    )
     parser.add_argument("--dataset", required=True, help="BOP dataset root or Linemod_preprocessed directory")
     parser.add_argument("--split", default="test", help="split directory (BOP) or list (LineMOD)")
     parser.add_argument(
@@ -84,6 +98,8 @@ def main(argv=None):
     parser.add_argument("--out", default=None, help="output directory (default: CHECKPOINT/eval_SPLIT)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.segmentation and args.results:
+        parser.error("--segmentation scores a --checkpoint's segmenter, not a results file")
 
     if args.results:
         scores = evaluation.score_estimates(args.dataset, bop.load_results_csv(args.results), split=args.split)
@@ -99,11 +115,13 @@ def main(argv=None):
     from ctxpose_jax.predict import Predictor, sample_model_points
 
     predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations))
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"
+    if args.segmentation:
+        return evaluate_segmentation(predictor, args, out)
     dataset = open_dataset(args.dataset, args.split, predictor.object_ids, args.min_visib)
     if args.icp:
         predictor = predictor.with_icp(args.icp, sample_model_points(dataset.model_vertices, args.icp_points))
     masks = "gt" if isinstance(dataset, linemod.LinemodDataset) and args.split == "eval" else args.masks
-    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"
     results = evaluation.evaluate_predictor(
         predictor,
         dataset,
@@ -120,6 +138,30 @@ def main(argv=None):
     (out / "results.md").write_text(table)
     print(table)
     print(f"wrote {out / 'results.json'}, {out / 'results.md'} and {len(results['overlays'])} overlays")
+    return results
+
+
+def evaluate_segmentation(predictor, args, out: pathlib.Path) -> dict:
+    if predictor.segmenter is None:
+        raise SystemExit(f"{args.checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
+    dataset = open_dataset(args.dataset, args.split, predictor.object_ids, 0.0, depth_optional=True)
+    if isinstance(dataset, linemod.LinemodDataset):
+        raise SystemExit(f"{args.dataset}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
+    results = evaluation.evaluate_segmentation(
+        predictor.segment,
+        dataset,
+        min_visib_fract=args.min_visib,
+        picture_dir=out / "segmentation",
+        pictures=args.overlays,
+        progress=not args.no_progress,
+    )
+    results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json_atomically(out / "segmentation.json", results)
+    table = reports.segmentation_table(results)
+    (out / "segmentation.md").write_text(table)
+    print(table)
+    print(f"wrote {out / 'segmentation.json'}, {out / 'segmentation.md'} and {len(results['pictures'])} pictures")
     return results
 
 

@@ -36,6 +36,8 @@ class DataConfig(NamedTuple):
     synth_val_scenes: int = 3  # synthetic only: validation scenes
     synth_test_scenes: int = 8  # synthetic only: held-out test scenes
     synth_frames_per_scene: int = 12  # synthetic only: views per scene
+    #: synthetic only: "plain" or "randomised" (textures, light and camera randomised for sim-to-real)
+    synth_appearance: str = "plain"
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)
@@ -68,6 +70,7 @@ class SegmenterTrainConfig(NamedTuple):
     learning_rate: float = 2e-3  # Adam's step size, cosine-decayed to 0 over the steps
     scale: float = 0.4  # the segmenter sees the image downscaled by this factor
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
+    widths: tuple = (12, 24, 48, 96)  # channels of the four encoder stages (the network's capacity)
 
 
 class EvalConfig(NamedTuple):

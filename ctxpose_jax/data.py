@@ -47,11 +47,14 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             seed=data.synth_seed,
             split=split,
             first_scene=offset * 100000,
+            appearance=data.synth_appearance,
         )
         writer.generate(data.root, gen, progress=progress)
 
 
-def open_split(data: DataConfig, split: str, object_ids=None, render_missing_masks: bool = False) -> PoseDataset:
+def open_split(
+    data: DataConfig, split: str, object_ids=None, render_missing_masks: bool = False, depth_optional: bool = False
+) -> PoseDataset:
     """The reader of one split (nothing is generated; see :func:`open_splits`).
 
     Args:
@@ -61,6 +64,8 @@ def open_split(data: DataConfig, split: str, object_ids=None, render_missing_mas
       object_ids: objects to read (default: all; LineMOD: those present).
       render_missing_masks: BOP data without ``mask_visib/`` get masks rendered
         from the GT poses.
+      depth_optional: BOP scenes without ``depth/`` are read with zero depth (see
+        :class:`~ctxpose_jax.datasets.bop.BopDataset`; segmentation needs none).
     """
     if data.kind not in KINDS:
         raise ValueError(f"data.kind must be one of {KINDS}, got {data.kind!r}")
@@ -84,6 +89,7 @@ def open_split(data: DataConfig, split: str, object_ids=None, render_missing_mas
         symmetric_ids=data.symmetric_ids,
         min_visib_fract=data.min_visib_fract,
         render_missing_masks=render_missing_masks,
+        depth_optional=depth_optional,
     )
 
 

@@ -1,11 +1,13 @@
-"""Scoring pose estimates against a BOP dataset's ground truth.
+"""Scoring pose estimates and segmentations against a dataset's ground truth.
 
 Protocol (LineMOD, as the paper's Table I): ADD for non-symmetric and ADD-S for
 symmetric objects, a pose is correct when the error is below ``k`` times the
 object diameter (``k = 0.1``). Unlike the reference DenseFusion evaluation, a
 ground-truth instance without an estimate (a lost detection) is counted as a
 failure, and also reported separately. Also reported: the ADD-S AUC up to 10 cm
-(YCB-Video) and BOP's average recalls of MSSD and MSPD.
+(YCB-Video) and BOP's average recalls of MSSD and MSPD. Segmentations
+(:func:`evaluate_segmentation`): per-object IoU, precision, recall and detection
+rate of the predicted labels against the visible masks.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ __all__ = [
     "evaluate_split",
     "score_estimates",
     "evaluate_predictor",
+    "evaluate_segmentation",
 ]
 
 # BOP 2019+ thresholds: MSSD at 5 % .. 50 % of the diameter, MSPD at 5 .. 50 px
@@ -380,3 +383,118 @@ def evaluate_predictor(
         overlays=written,
     )
     return result
+
+
+def evaluate_segmentation(
+    segment,
+    dataset,
+    min_visib_fract: float = 0.1,
+    iou_threshold: float = 0.5,
+    picture_dir=None,
+    pictures: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Scores a segmenter's labels on every frame of ``dataset`` (which needs no depth).
+
+    The true labels of a frame are the visible masks of all its annotated instances
+    (open ``dataset`` with ``min_visib_fract=0`` so that barely visible objects
+    are labelled too). Per object, over all frames: IoU, precision and recall of
+    its class's pixels; the detection rate is the fraction of its instances at
+    least ``min_visib_fract`` visible (BOP's protocol; every instance where the
+    dataset has no visibility annotation) whose visible mask the predicted class
+    mask overlaps with IoU >= ``iou_threshold`` (the mask the
+    :class:`~ctxpose_jax.predict.Predictor` crops). Means are over the objects
+    present in the ground truth.
+
+    Args:
+      segment: ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int labels, 0 background and
+        ``k + 1`` the object ``dataset.object_ids[k]`` (e.g.
+        :meth:`~ctxpose_jax.predict.Predictor.segment`).
+      dataset: a :class:`~ctxpose_jax.datasets.base.PoseDataset`.
+      picture_dir, pictures: write that many frames (spread over the dataset) as
+        :func:`~ctxpose_jax.visualization.segmentation_panel` pictures and the
+        confusion matrix as ``confusion.png`` into ``picture_dir``.
+
+    Returns:
+      ``{"objects": {obj_id: {"iou", "precision", "recall", "instances", "detected",
+      "detection_rate"}}, "mean": {"iou", "precision", "recall", "detection_rate"},
+      "background_iou", "mean_iou_with_background", "confusion" (rows true, columns
+      predicted, class order background then ``object_ids``), "frames",
+      "instances", "min_visib_fract", "iou_threshold", "pictures": [paths]}``.
+    """
+    import cv2
+    from tqdm import tqdm
+
+    from ctxpose_jax import segmentation, visualization
+
+    num_classes = len(dataset.object_ids) + 1
+    names = ["background"] + [str(o) for o in dataset.object_ids]
+    groups = dataset.frame_groups()
+    picked = (
+        set(np.linspace(0, len(groups) - 1, pictures).round().astype(int).tolist()) if pictures and groups else set()
+    )
+    confusion = np.zeros((num_classes, num_classes), np.int64)
+    instances, detected, written = defaultdict(int), defaultdict(int), []
+    for g, group in enumerate(tqdm(groups, desc="segmentation", unit="frame", disable=not progress)):
+        frame, annotated = dataset.frame_instances(group)
+        truth = segmentation.label_image(frame.rgb.shape[:2], [(dataset.index_of(i.obj_id), i.mask) for i in annotated])
+        predicted = np.asarray(segment(frame.rgb))
+        if predicted.shape != truth.shape:
+            raise ValueError(f"{frame.source}: segment gave labels {predicted.shape} for an image {truth.shape}")
+        confusion += segmentation.confusion_matrix(predicted, truth, num_classes)
+        for i, inst in zip(group, annotated):
+            visib = dataset.visib_fract(i)
+            if visib is not None and visib < min_visib_fract:
+                continue
+            instances[inst.obj_id] += 1
+            found = predicted == dataset.index_of(inst.obj_id) + 1
+            union = np.count_nonzero(found | inst.mask)
+            if union and np.count_nonzero(found & inst.mask) / union >= iou_threshold:
+                detected[inst.obj_id] += 1
+        if g in picked and picture_dir is not None:
+            picture_dir = pathlib.Path(picture_dir)
+            picture_dir.mkdir(parents=True, exist_ok=True)
+            path = picture_dir / f"{g:05d}_{'_'.join(pathlib.Path(frame.source).parts[-2:])}.png"
+            cv2.imwrite(str(path), visualization.segmentation_panel(frame.rgb, truth, predicted, names)[..., ::-1])
+            written.append(str(path))
+    iou = segmentation.intersection_over_union(confusion)
+    inter = np.diag(confusion).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(confusion.sum(0) > 0, inter / confusion.sum(0), 0.0)
+        recall = np.where(confusion.sum(1) > 0, inter / confusion.sum(1), np.nan)
+    objects = {}
+    for k, obj_id in enumerate(dataset.object_ids):
+        if confusion[k + 1].sum() == 0:  # never in the ground truth
+            continue
+        n = instances[obj_id]
+        objects[obj_id] = {
+            "iou": float(iou[k + 1]),
+            "precision": float(precision[k + 1]),
+            "recall": float(recall[k + 1]),
+            "instances": n,
+            "detected": detected[obj_id],
+            "detection_rate": detected[obj_id] / n if n else None,
+        }
+    mean = {
+        key: float(np.mean([v[key] for v in objects.values()])) if objects else None
+        for key in ("iou", "precision", "recall")
+    }
+    rates = [v["detection_rate"] for v in objects.values() if v["detection_rate"] is not None]
+    mean["detection_rate"] = float(np.mean(rates)) if rates else None
+    if picture_dir is not None and groups:
+        path = pathlib.Path(picture_dir) / "confusion.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), visualization.confusion_picture(confusion, names)[..., ::-1])
+        written.append(str(path))
+    return {
+        "objects": objects,
+        "mean": mean,
+        "background_iou": float(iou[0]),
+        "mean_iou_with_background": float(np.nanmean(iou)),
+        "confusion": confusion.tolist(),
+        "frames": len(groups),
+        "instances": int(sum(instances.values())),
+        "min_visib_fract": min_visib_fract,
+        "iou_threshold": iou_threshold,
+        "pictures": written,
+    }

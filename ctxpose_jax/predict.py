@@ -159,9 +159,7 @@ class Predictor:
             if seg_ids != self.object_ids:
                 raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
             self.segmenter = (seg_config, seg_params)
-            self._segment = functools.lru_cache(maxsize=4)(
-                lambda shape: jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=shape))
-            )
+            self._label = segmentation.labeller(seg_params, seg_config)
 
     @classmethod
     def load(cls, checkpoint, iterations: int = 2, **kwargs) -> Predictor:
@@ -190,9 +188,7 @@ class Predictor:
         ``k + 1``: the object of index ``k``)."""
         if self.segmenter is None:
             raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter)")
-        seg_config, seg_params = self.segmenter
-        size = segmentation.network_size(*rgb.shape[:2], seg_config.scale)
-        return np.asarray(self._segment(rgb.shape[:2])(seg_params, segmentation.prepare_image(rgb, size)[None]))[0]
+        return self._label(rgb)
 
     # -- input checks ------------------------------------------------------------------------
     def _check(self, rgb, depth, K, object_ids, masks):

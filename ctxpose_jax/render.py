@@ -285,8 +285,12 @@ def shade(
     ambient: float,
     specular: float = 0.15,
     shininess: float = 20.0,
+    light_colour: np.ndarray | None = None,
+    ambient_colour: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Lambertian shading with a Blinn-Phong highlight; ``albedo`` (H, W, 3) in [0, 1]."""
+    """Lambertian shading with a Blinn-Phong highlight; ``albedo`` (H, W, 3) in [0, 1];
+    ``light_colour`` and ``ambient_colour`` (3,) tint the light and the ambient (white
+    by default)."""
     light = (light_dir / np.linalg.norm(light_dir)).astype(render.normal.dtype)
     dot = lambda a, b: a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
     view = -render.point / np.maximum(np.sqrt(dot(render.point, render.point)), 1e-9)[..., None]
@@ -298,7 +302,12 @@ def shade(
     half = light + view
     half /= np.maximum(np.sqrt(dot(half, half)), 1e-9)[..., None]
     spec = specular * np.clip(dot(n, half), 0, None) ** shininess
-    return albedo * (ambient + intensity * diffuse)[..., None] + (intensity * spec)[..., None]
+    if light_colour is None and ambient_colour is None:
+        return albedo * (ambient + intensity * diffuse)[..., None] + (intensity * spec)[..., None]
+    light_rgb = np.ones(3, albedo.dtype) if light_colour is None else np.asarray(light_colour, albedo.dtype)
+    ambient_rgb = np.ones(3, albedo.dtype) if ambient_colour is None else np.asarray(ambient_colour, albedo.dtype)
+    lit = ambient * ambient_rgb + (intensity * diffuse)[..., None] * light_rgb
+    return albedo * lit + (intensity * spec)[..., None] * light_rgb
 
 
 def sensor_depth(render: SceneRender, rng: np.random.Generator, holes: int | None = None) -> np.ndarray:

@@ -14,7 +14,15 @@ import numpy as np
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.evaluation import add_accuracy
 
-__all__ = ["plot_curves", "reported_stages", "pose_report", "segmenter_report", "scores_table", "results_table"]
+__all__ = [
+    "plot_curves",
+    "reported_stages",
+    "pose_report",
+    "segmentation_table",
+    "segmenter_report",
+    "scores_table",
+    "results_table",
+]
 
 
 def plot_curves(history: list[dict], path: pathlib.Path) -> None:
@@ -148,31 +156,55 @@ def pose_report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tupl
     return text, results
 
 
+def _pct(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
+
+
+def segmentation_table(results: dict) -> str:
+    """Per-object table of :func:`~ctxpose_jax.evaluation.evaluate_segmentation` output."""
+    pct = _pct
+    lines = [
+        f"| object | instances | IoU | precision | recall | detected (IoU >= {results['iou_threshold']:g}) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for obj_id, v in results["objects"].items():
+        lines.append(
+            f"| {obj_id} | {v['instances']} | {pct(v['iou'])} | {pct(v['precision'])} | {pct(v['recall'])} | "
+            f"{v['detected']} ({pct(v['detection_rate'])} %) |"
+        )
+    m = results["mean"]
+    lines.append(
+        f"| mean | {results['instances']} | {pct(m['iou'])} | {pct(m['precision'])} | {pct(m['recall'])} | "
+        f"{pct(m['detection_rate'])} % |"
+    )
+    lines += [
+        "",
+        f"Background IoU {pct(results['background_iou'])} %; {results['frames']} frames; detection over the "
+        f"instances at least {100 * results['min_visib_fract']:g} % visible.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def segmenter_report(results: dict, config: TrainConfig) -> str:
     """The markdown report of :func:`~ctxpose_jax.train_segmenter.train_and_evaluate_segmenter`."""
-    rows = ["| class | IoU |", "|---|---:|"] + [
-        f"| {n} | {'-' if v is None else f'{100 * v:.1f}'} |" for n, v in results["iou"].items()
-    ]
-    text = "\n".join(
+    return "\n".join(
         [
             "# ctxpose-jax segmenter report",
             "",
             f"{config.segmenter.steps} steps of {config.segmenter.batch_size} frames "
             f"at scale {config.segmenter.scale}, "
             f"data `{config.data.kind}` ({config.data.root}); "
-            f"IoU at full resolution on the {results['frames']} frames of "
+            f"scored at full resolution on the {results['frames']} frames of "
             f"split '{config.data.test_split}'.",
             "",
-            *rows,
-            "",
-            f"mean IoU {100 * results['mean_iou_objects']:.1f} % over the objects "
-            f"({100 * results['mean_iou']:.1f} % with the background)",
+            segmentation_table(results),
+            f"Mean IoU {_pct(results['mean']['iou'])} % over the objects, detection rate "
+            f"{_pct(results['mean']['detection_rate'])} %.",
             "",
             f"Training {results['train_seconds'] / 60:.1f} min, evaluation {results['eval_seconds'] / 60:.1f} min.",
             "",
         ]
     )
-    return text
 
 
 def scores_table(scores: dict) -> str:

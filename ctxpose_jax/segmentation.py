@@ -31,6 +31,7 @@ __all__ = [
     "resize_labels",
     "segmentation_loss",
     "segment",
+    "labeller",
     "masks_from_labels",
     "confusion_matrix",
     "intersection_over_union",
@@ -95,6 +96,26 @@ def segment(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[
     logits = Segmenter(config.num_objects + 1, tuple(config.widths)).apply(params, images)
     logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
     return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+
+
+def labeller(params, config: SegmenterConfig):
+    """A host-side ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int32 labels function of a
+    trained segmenter: :func:`prepare_image`, then :func:`segment` compiled once
+    per image size (the last four kept)."""
+    import functools
+
+    compiled = functools.lru_cache(maxsize=4)(
+        lambda shape: jax.jit(functools.partial(segment, config=config, out_size=shape))
+    )
+
+    def label(rgb: np.ndarray) -> np.ndarray:
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        size = network_size(*rgb.shape[:2], config.scale)
+        return np.asarray(compiled(rgb.shape[:2])(params, prepare_image(rgb, size)[None]))[0]
+
+    return label
 
 
 def masks_from_labels(labels: np.ndarray, num_objects: int, min_pixels: int = 1) -> dict[int, ObjectRegion]:

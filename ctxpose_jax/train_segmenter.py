@@ -5,11 +5,14 @@ config's training split (every annotated object's visible mask; the synthetic
 data are generated first if missing), with per-pixel cross-entropy (object
 pixels weighted up), Adam and a
 cosine learning-rate decay, then measures the IoU of every class on the
-held-out split at full image resolution. Writes into ``WORKDIR``:
+held-out split at full image resolution
+(:func:`~ctxpose_jax.evaluation.evaluate_segmentation`: IoU, precision, recall,
+detection rate). Writes into ``WORKDIR``:
 ``segmenter/`` (for :class:`~ctxpose_jax.predict.Predictor`),
 ``segmenter_checkpoints/`` (orbax, atomic; rerunning resumes exactly: the batch
-of step ``k`` depends only on the seed and ``k``), ``segmenter_report.md`` and
-``segmenter_results.json``.
+of step ``k`` depends only on the seed and ``k``), ``segmenter_report.md``,
+``segmenter_results.json`` and ``segmenter_pictures/`` (four held-out frames and
+the confusion matrix).
 
 Needs frames in which every visible object is annotated (BOP datasets and the
 synthetic data); LineMOD's preprocessed frames annotate one object each.
@@ -17,10 +20,12 @@ synthetic data); LineMOD's preprocessed frames annotate one object each.
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import pathlib
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -28,12 +33,12 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, data, files, reports, segmentation
+from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
 from ctxpose_jax.models.segmenter import Segmenter
 
-__all__ = ["train_and_evaluate_segmenter", "evaluate_segmenter"]
+__all__ = ["train_and_evaluate_segmenter"]
 
 _JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentation
 
@@ -68,33 +73,6 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     return np.stack(images), np.stack(labels)
 
 
-def evaluate_segmenter(params, seg_config: segmentation.SegmenterConfig, dataset, progress: bool = False) -> dict:
-    """Per-class IoU on every frame of ``dataset`` at full resolution.
-
-    Returns ``{"iou": {class name: IoU}, "mean_iou_objects": ..., "mean_iou": ...
-    (background included), "frames": n}``; class names are ``background`` and the
-    object ids.
-    """
-    groups = dataset.frame_groups()
-    confusion = np.zeros((seg_config.num_objects + 1,) * 2, np.int64)
-    fn = None
-    for group in tqdm(groups, desc="segmenter eval", disable=not progress):
-        frame, truth = _labelled(dataset, group)
-        size = segmentation.network_size(*truth.shape, seg_config.scale)
-        if fn is None:
-            fn = jax.jit(functools.partial(segmentation.segment, config=seg_config, out_size=truth.shape))
-        predicted = np.asarray(fn(params, segmentation.prepare_image(frame.rgb, size)[None]))[0]
-        confusion += segmentation.confusion_matrix(predicted, truth, seg_config.num_objects + 1)
-    iou = segmentation.intersection_over_union(confusion)
-    names = ["background"] + [str(o) for o in dataset.object_ids]
-    return {
-        "iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(names, iou)},
-        "mean_iou_objects": float(np.nanmean(iou[1:])),
-        "mean_iou": float(np.nanmean(iou)),
-        "frames": len(groups),
-    }
-
-
 def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     """Trains the segmenter (resuming from ``WORKDIR/segmenter_checkpoints``),
     evaluates it on the test split and writes the report. Returns the results."""
@@ -105,7 +83,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     groups = train_ds.frame_groups()
     first, _ = train_ds.frame_instances(groups[0])
     size = segmentation.network_size(*first.depth.shape, config.segmenter.scale)
-    seg_config = segmentation.SegmenterConfig(len(train_ds.object_ids), config.segmenter.scale)
+    seg_config = segmentation.SegmenterConfig(
+        len(train_ds.object_ids), config.segmenter.scale, tuple(config.segmenter.widths)
+    )
     net = Segmenter(seg_config.num_objects + 1, seg_config.widths)
     params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
     schedule = optax.cosine_decay_schedule(config.segmenter.learning_rate, max(config.segmenter.steps, 1))
@@ -136,9 +116,18 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     step = int(state["step"])
     bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
-    with open(workdir / "segmenter_metrics.jsonl", "a") as log:
+    # Batches are prepared ahead in threads (decoding, jitter and resizing release
+    # the GIL) while the step runs; batch k depends only on the seed and k.
+    workers = max(config.loader_workers, 1)
+    with open(workdir / "segmenter_metrics.jsonl", "a") as log, ThreadPoolExecutor(workers) as pool:
+        ahead = collections.deque(
+            pool.submit(_batch, train_ds, groups, config, size, k)
+            for k in range(step, min(step + workers + 1, config.segmenter.steps))
+        )
         while step < config.segmenter.steps:
-            images, labels = _batch(train_ds, groups, config, size, step)
+            images, labels = ahead.popleft().result()
+            if step + len(ahead) + 1 < config.segmenter.steps:
+                ahead.append(pool.submit(_batch, train_ds, groups, config, size, step + len(ahead) + 1))
             state, loss = train_step(state, images, labels)
             step += 1
             loss = float(loss)
@@ -156,7 +145,13 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     meta["train_seconds"] += time.perf_counter() - started
 
     eval_start = time.perf_counter()
-    results = evaluate_segmenter(state["params"], seg_config, test_ds, progress=config.progress)
+    results = evaluation.evaluate_segmentation(
+        segmentation.labeller(state["params"], seg_config),
+        test_ds,
+        picture_dir=workdir / "segmenter_pictures",
+        pictures=4,
+        progress=config.progress,
+    )
     results.update(
         train_seconds=meta["train_seconds"],
         eval_seconds=time.perf_counter() - eval_start,

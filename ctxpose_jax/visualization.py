@@ -1,4 +1,5 @@
-"""Overlay pictures of poses: projected 3D bounding boxes and axes on the colour image.
+"""Overlay pictures: poses (projected 3D bounding boxes and axes on the colour
+image) and segmentations (label tints, error maps, confusion matrices).
 
 Host-side drawing with OpenCV (numpy in, uint8 RGB out). Poses map model to
 camera (``x_cam = R x_model + t``, metres); ``K`` is an OpenCV pinhole matrix.
@@ -12,7 +13,16 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-__all__ = ["PALETTE", "PoseDrawing", "box_extents", "box_corners", "draw_poses", "mask_tint"]
+__all__ = [
+    "PALETTE",
+    "PoseDrawing",
+    "box_extents",
+    "box_corners",
+    "draw_poses",
+    "mask_tint",
+    "segmentation_panel",
+    "confusion_picture",
+]
 
 PALETTE = [
     (255, 160, 0),
@@ -90,4 +100,84 @@ def draw_poses(rgb: np.ndarray, K: np.ndarray, drawings: Sequence[PoseDrawing]) 
                 1,
                 cv2.LINE_AA,
             )
+    return image
+
+
+#: RGB colours of the segmentation error map: an object pixel labelled with its
+#: class, with another object's, object labelled on background, object pixel missed
+ERROR_COLOURS = {"correct": (0, 200, 0), "other object": (255, 220, 0), "false": (230, 0, 0), "missed": (0, 90, 255)}
+
+
+def _label_tint(rgb: np.ndarray, labels: np.ndarray, alpha: float = 0.55) -> np.ndarray:
+    out = rgb.copy()
+    for k in range(1, int(labels.max(initial=0)) + 1):
+        out = mask_tint(out, labels == k, PALETTE[(k - 1) % len(PALETTE)], alpha)
+    return out
+
+
+def _caption(image: np.ndarray, text: str) -> np.ndarray:
+    image = np.ascontiguousarray(image)
+    cv2.putText(image, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(image, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return image
+
+
+def segmentation_panel(rgb: np.ndarray, truth: np.ndarray, predicted: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """One row of three pictures of an ``(H, W, 3)`` uint8 image: the true labels, the
+    predicted ones (class ``k`` tinted ``PALETTE[k - 1]``, named in a legend) and the
+    error map (:data:`ERROR_COLOURS` over the grey image). ``names[k]`` names class
+    ``k`` (0: background). Returns uint8 RGB ``(H + legend, 3 W, 3)``."""
+    if truth.shape != predicted.shape or truth.shape != rgb.shape[:2]:
+        raise ValueError(f"image {rgb.shape}, true labels {truth.shape} and predicted {predicted.shape} differ")
+    grey = np.repeat(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=2)
+    errors = grey.copy()
+    on_object, predicted_object = truth > 0, predicted > 0
+    for name, mask in (
+        ("correct", on_object & (predicted == truth)),
+        ("other object", on_object & predicted_object & (predicted != truth)),
+        ("false", ~on_object & predicted_object),
+        ("missed", on_object & ~predicted_object),
+    ):
+        errors = mask_tint(errors, mask, ERROR_COLOURS[name], 0.75)
+    row = np.concatenate(
+        [
+            _caption(_label_tint(rgb, truth), "ground truth"),
+            _caption(_label_tint(rgb, predicted), "predicted"),
+            _caption(errors, "errors"),
+        ],
+        axis=1,
+    )
+    legend = np.full((28, row.shape[1], 3), 255, np.uint8)
+    x = 6
+    entries = [(names[k], PALETTE[(k - 1) % len(PALETTE)]) for k in range(1, len(names))]
+    for text, colour in entries + list(ERROR_COLOURS.items()):
+        cv2.rectangle(legend, (x, 8), (x + 12, 20), tuple(int(c) for c in colour), -1)
+        cv2.putText(legend, text, (x + 16, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 24 + 8 * len(text)
+    return np.concatenate([row, legend], axis=0)
+
+
+def confusion_picture(confusion: np.ndarray, names: Sequence[str], cell: int = 44) -> np.ndarray:
+    """A ``(C, C)`` pixel confusion matrix (rows the true class, columns the predicted
+    one) drawn as a heat map of each row's fractions, with the percentages written
+    in. Returns uint8 RGB."""
+    confusion = np.asarray(confusion, np.float64)
+    if confusion.ndim != 2 or confusion.shape[0] != confusion.shape[1] or confusion.shape[0] != len(names):
+        raise ValueError(f"confusion {confusion.shape} must be square with one row per name ({len(names)})")
+    rows = confusion / np.maximum(confusion.sum(1, keepdims=True), 1)
+    margin, c = 110, len(names)
+    image = np.full((margin + c * cell + 10, margin + c * cell + 10, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for i in range(c):
+        y = margin + i * cell
+        cv2.putText(image, names[i], (6, y + cell // 2 + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        x = margin + i * cell
+        cv2.putText(image, names[i][:6], (x + 2, margin - 10), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        for j in range(c):
+            x = margin + j * cell
+            shade = int(round(255 * (1 - rows[i, j])))
+            cv2.rectangle(image, (x, y), (x + cell - 1, y + cell - 1), (shade, shade, 255), -1)
+            text = f"{100 * rows[i, j]:.0f}"
+            cv2.putText(image, text, (x + 6, y + cell // 2 + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(image, "true \\ predicted (% of each row)", (6, 20), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return image

@@ -67,9 +67,10 @@ def test_segmenter_stage_writes_model_report_and_resumes(trained):
     workdir, data_dir = trained
     assert (workdir / "segmenter" / "segmenter.json").is_file()
     report = (workdir / "segmenter_report.md").read_text()
-    assert "mean IoU" in report
+    assert "Mean IoU" in report and report.count("| mean |") == 1
     results = json.loads((workdir / "segmenter_results.json").read_text())
-    assert 0.0 <= results["mean_iou"] <= 1.0 and results["iou"]["background"] > 0.5
+    assert 0.0 <= results["mean"]["iou"] <= 1.0 and results["background_iou"] > 0.5
+    assert len(list((workdir / "segmenter_pictures").glob("*.png"))) == 3  # two test frames and the confusion
     losses = [json.loads(line)["loss"] for line in (workdir / "segmenter_metrics.jsonl").read_text().splitlines()]
     assert len(losses) == 12 and np.mean(losses[-3:]) < np.mean(losses[:3])
     run = train(workdir, data_dir, "--stage", "segmenter", "segmenter.steps=14")
@@ -343,3 +344,89 @@ def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
     assert results["frames"] == results["instances"] == len(dataset) <= sum(counts.values())
     table = reports.results_table(results)
     assert table.count("\n| ") == len(results["objects"]) + 1  # a row per object, then the mean
+
+
+class _LabelsOf:
+    """A segmenter that returns given labels for each frame (looked up by its image)."""
+
+    def __init__(self, dataset, relabel):
+        from ctxpose_jax import segmentation
+
+        self.labels = {}
+        for group in dataset.frame_groups():
+            frame, instances = dataset.frame_instances(group)
+            truth = segmentation.label_image(
+                frame.rgb.shape[:2], [(dataset.index_of(i.obj_id), i.mask) for i in instances]
+            )
+            self.labels[frame.rgb.tobytes()] = relabel(truth)
+
+    def __call__(self, rgb):
+        return self.labels[rgb.tobytes()]
+
+
+def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path):
+    dataset = bop.BopDataset(trained[1], "test")
+    perfect = evaluation.evaluate_segmentation(
+        _LabelsOf(dataset, lambda t: t), dataset, picture_dir=tmp_path, pictures=2, progress=False
+    )
+    assert perfect["objects"] and perfect["frames"] == 2 and perfect["background_iou"] == 1.0
+    for v in perfect["objects"].values():
+        assert v["iou"] == v["precision"] == v["recall"] == 1.0 and v["detected"] == v["instances"]
+    visible = sum(dataset.visib_fract(i) >= 0.1 for i in range(len(dataset)))
+    assert perfect["instances"] == visible and perfect["mean"]["detection_rate"] == 1.0
+    assert sorted(p.name for p in tmp_path.glob("*.png"))[-1] == "confusion.png" and len(perfect["pictures"]) == 3
+    panel = cv2.imread(perfect["pictures"][0])
+    frame = dataset.instance(0)[0]
+    assert panel.shape[1] == 3 * frame.rgb.shape[1] and panel.shape[0] > frame.rgb.shape[0]
+
+    empty = evaluation.evaluate_segmentation(_LabelsOf(dataset, np.zeros_like), dataset, progress=False)
+    for v in empty["objects"].values():
+        assert v["iou"] == v["precision"] == v["recall"] == v["detection_rate"] == 0.0
+    assert empty["mean"]["iou"] == 0.0 and 0.5 < empty["background_iou"] < 1.0
+
+    # The first object's pixels labelled as the second's: both lose, the others keep 1.0.
+    first, second = list(perfect["objects"])[:2]
+    a, b = dataset.index_of(first) + 1, dataset.index_of(second) + 1
+    swapped = evaluation.evaluate_segmentation(
+        _LabelsOf(dataset, lambda t: np.where(t == a, b, t)), dataset, progress=False
+    )
+    assert swapped["objects"][first]["iou"] == 0.0 and swapped["objects"][first]["recall"] == 0.0
+    assert swapped["objects"][second]["precision"] < 1.0 and swapped["objects"][second]["recall"] == 1.0
+    assert swapped["confusion"][a][b] > 0 and swapped["confusion"][a][a] == 0
+    table = reports.segmentation_table(swapped)
+    assert table.count("| mean |") == 1 and f"| {first} |" in table
+
+
+def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
+    """evaluate.py --segmentation on RGB-only frames (as LM-O's test_rgb): masks rendered
+    from the GT poses, no depth read; pose evaluation of the same split names the depth."""
+    import shutil
+
+    workdir, data_dir = trained
+    rgb_only = tmp_path / "rgb_only"
+    shutil.copytree(data_dir / "models", rgb_only / "models")
+    for scene in (data_dir / "test").iterdir():
+        shutil.copytree(scene, rgb_only / "test_rgb" / scene.name, ignore=shutil.ignore_patterns("depth", "mask*"))
+    dataset = bop.BopDataset(rgb_only, "test_rgb", render_missing_masks=True, depth_optional=True)
+    with_depth = bop.BopDataset(data_dir, "test")
+    for i in range(len(dataset)):
+        frame, inst = dataset.instance(i)
+        assert not frame.depth.any()
+        given = with_depth.instance(i)[1].mask  # the generator's, occluded by unannotated clutter too
+        assert np.count_nonzero(inst.mask & given) >= 0.95 * np.count_nonzero(given)
+    with pytest.raises(FileNotFoundError, match="depth"):
+        bop.BopDataset(rgb_only, "test_rgb", render_missing_masks=True).instance(0)
+
+    out = tmp_path / "eval"
+    command = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(workdir), "--dataset", str(rgb_only)]
+    command += ["--split", "test_rgb", "--overlays", "1", "--out", str(out), "--no-progress"]
+    run = subprocess.run([*command, "--segmentation"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    results = json.loads((out / "segmentation.json").read_text())
+    assert results["split"] == "test_rgb" and results["frames"] == 2 and results["instances"] > 0
+    for v in results["objects"].values():
+        assert 0.0 <= v["iou"] <= 1.0 and 0 <= v["detected"] <= v["instances"]
+    assert (out / "segmentation.md").read_text().count("| mean |") == 1
+    assert sorted(p.name for p in (out / "segmentation").glob("*.png"))[-1] == "confusion.png"
+    run = subprocess.run(command, capture_output=True, text=True)
+    assert run.returncode != 0 and "depth" in run.stderr and "missing image" in run.stderr

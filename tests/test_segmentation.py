@@ -72,3 +72,39 @@ def test_object_weight_shifts_the_loss_towards_object_pixels():
     wrong, right = np.log1p(np.exp(5.0)), np.log1p(np.exp(-5.0))  # object pixel, background pixels
     np.testing.assert_allclose(plain, (wrong + 15 * right) / 16, rtol=1e-5)
     np.testing.assert_allclose(weighted, (5 * wrong + 15 * right) / 20, rtol=1e-5)
+
+
+def test_labeller_labels_full_size_images_and_rejects_wrong_ones():
+    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
+    net = Segmenter(3, config.widths)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 32, 48, 3)))
+    label = segmentation.labeller(params, config)
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    labels = label(rgb)
+    assert labels.shape == (64, 96) and labels.dtype == np.int32 and set(np.unique(labels)) <= {0, 1, 2}
+    size = segmentation.network_size(64, 96, 0.5)
+    direct = segmentation.segment(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))[0]
+    np.testing.assert_array_equal(labels, np.asarray(direct))
+    for bad in (rgb[..., 0], rgb.astype(np.float32), rgb[..., :2]):
+        with pytest.raises(ValueError, match="rgb must be"):
+            label(bad)
+
+
+def test_segmentation_pictures_and_their_shape_checks():
+    from ctxpose_jax import visualization
+
+    rgb = np.full((40, 60, 3), 128, np.uint8)
+    truth = np.zeros((40, 60), np.int32)
+    truth[10:20, 10:30] = 1
+    predicted = np.roll(truth, 5, axis=1)
+    panel = visualization.segmentation_panel(rgb, truth, predicted, ["background", "5"])
+    assert panel.dtype == np.uint8 and panel.shape[1] == 180 and panel.shape[0] > 40
+    errors = panel[:40, 120:]
+    assert np.any(errors[15, 12] != 128) and np.all(errors[35, 50] == 128)  # a missed pixel tinted, background not
+    with pytest.raises(ValueError, match="differ"):
+        visualization.segmentation_panel(rgb, truth, predicted[:30], ["background", "5"])
+    confusion = segmentation.confusion_matrix(predicted, truth, 2)
+    picture = visualization.confusion_picture(confusion, ["background", "5"])
+    assert picture.dtype == np.uint8 and picture.ndim == 3
+    with pytest.raises(ValueError, match="square"):
+        visualization.confusion_picture(confusion[:1], ["background", "5"])

@@ -277,3 +277,50 @@ def test_fallback_without_embree_gives_the_same_depth(monkeypatch):
     same = with_embree.instance == without.instance
     assert same.mean() > 0.99
     np.testing.assert_allclose(with_embree.depth[same], without.depth[same], atol=1e-5)
+
+
+def test_appearance_textures_repeat_and_look_ups_take_any_number_of_points():
+    from ctxpose_jax.synth import appearance
+
+    rng = np.random.default_rng(0)
+    picture = appearance.dead_leaves(rng, 128)
+    assert picture.shape == (128, 128, 3) and picture.dtype == np.float32
+    assert 0.0 <= picture.min() and picture.max() <= 1.0 and picture.std() > 0.05
+    np.testing.assert_array_equal(picture, appearance.dead_leaves(np.random.default_rng(0), 128))
+    table = appearance.table_texture(rng)
+    xy = np.random.default_rng(1).uniform(-2, 2, (40000, 2))  # more points than OpenCV's map side
+    albedo = appearance.look_up(table, xy)
+    assert albedo.shape == (40000, 3)
+    np.testing.assert_allclose(albedo, appearance.look_up(table, xy + table.extent), atol=2e-3)
+    wrapped = appearance.look_up_wrapped(appearance.distractor_texture(rng), np.zeros((0, 3)))
+    assert wrapped.shape == (0, 3)
+    image = appearance.camera_effects(np.full((48, 64, 3), 0.5, np.float32), rng)
+    assert image.shape == (48, 64, 3) and image.dtype == np.uint8
+
+
+def test_randomised_appearance_generates_consistent_deterministic_frames(tmp_path):
+    config = small_config(frames_per_scene=1, appearance="randomised")
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    writer.generate(tmp_path / "b", config, workers=1, progress=False)
+    scene_a, scene_b = tmp_path / "a" / "train" / "000000", tmp_path / "b" / "train" / "000000"
+    rgb = cv2.imread(str(scene_a / "rgb" / "000000.png"))
+    np.testing.assert_array_equal(rgb, cv2.imread(str(scene_b / "rgb" / "000000.png")))
+    info = json.loads((scene_a / "scene_gt_info.json").read_text())["0"]
+    for k, entry in enumerate(info):
+        visib = cv2.imread(str(scene_a / "mask_visib" / f"000000_{k:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+        assert entry["px_count_visib"] == visib.sum()
+    with pytest.raises(ValueError, match="appearance"):
+        writer.generate(tmp_path / "a", small_config(frames_per_scene=1), workers=1, progress=False)
+    with pytest.raises(ValueError, match="appearance must be one of"):
+        writer.generate(tmp_path / "c", small_config(appearance="photographic"), workers=1, progress=False)
+
+
+def test_directories_written_before_the_appearance_setting_read_as_plain(generated):
+    settings = generated / ".synth_settings.json"
+    saved = json.loads(settings.read_text())
+    legacy = {k: v for k, v in saved.items() if k != "appearance"}
+    try:
+        settings.write_text(json.dumps(legacy))
+        assert writer.generate(generated, small_config(), workers=1, progress=False)["rendered"] == 0
+    finally:
+        settings.write_text(json.dumps(saved))

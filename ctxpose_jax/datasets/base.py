@@ -46,6 +46,10 @@ class PoseDataset:
         """A key naming instance ``i`` in its dataset (e.g. BOP's ``(scene_id, im_id, gt_index)``)."""
         raise NotImplementedError
 
+    def visib_fract(self, i: int) -> float | None:
+        """The visible fraction of instance ``i`` from the annotations (None: not annotated)."""
+        return None
+
     def frame_groups(self) -> list[list[int]]:
         """Instance indices grouped by frame, frames in dataset order."""
         groups: dict[tuple, list[int]] = {}

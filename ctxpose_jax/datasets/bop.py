@@ -213,6 +213,11 @@ class BopDataset(PoseDataset):
         ``scene_gt_info.json``).
       render_missing_masks: where ``mask_visib/`` is absent, render the visible
         masks from the GT poses with the synthetic renderer instead of failing.
+      depth_optional: a scene without ``depth/`` (e.g. RGB-only test images, for
+        segmentation) gives frames whose depth is all zeros (no measurement), so
+        every pose instance of it is lost for lack of depth; its rendered masks then
+        skip the depth visibility test (occluders that are not annotated count as
+        visible). Otherwise a missing depth image is an error.
       cached_frames: decoded frames kept in memory.
     """
 
@@ -225,6 +230,7 @@ class BopDataset(PoseDataset):
         symmetric_ids=None,
         min_visib_fract: float = 0.0,
         render_missing_masks: bool = False,
+        depth_optional: bool = False,
         cached_frames: int = 2048,
     ):
         self.root = pathlib.Path(root)
@@ -242,6 +248,7 @@ class BopDataset(PoseDataset):
         self.model_vertices = {o: load_model_points(models_dir, o) for o in self.object_ids}
         self._models_dir = models_dir
         self.render_missing_masks = render_missing_masks
+        self.depth_optional = depth_optional
         split_dir = self.root / split
         if not split_dir.is_dir():
             raise BopFormatError(f"{split_dir}: split directory not found")
@@ -289,7 +296,10 @@ class BopDataset(PoseDataset):
         gt, cameras, _ = self._scenes[scene_dir]
         bgr = read_image(self._image_path(scene_dir, "rgb", im_id), cv2.IMREAD_COLOR)
         cam = cameras[im_id]
-        depth = read_depth(self._image_path(scene_dir, "depth", im_id), cam["depth_scale"], bgr.shape[:2])
+        if self.depth_optional and not (scene_dir / "depth").is_dir():
+            depth = np.zeros(bgr.shape[:2], np.float32)
+        else:
+            depth = read_depth(self._image_path(scene_dir, "depth", im_id), cam["depth_scale"], bgr.shape[:2])
         frame = Frame(np.ascontiguousarray(bgr[..., ::-1]), depth, cam["K"], str(scene_dir / f"{im_id:06d}"))
         masks = None
         if not (scene_dir / "mask_visib").is_dir():
@@ -346,6 +356,11 @@ class BopDataset(PoseDataset):
     def obj_id(self, i: int) -> int:
         scene_dir, im_id, k = self._instances[i]
         return int(self._scenes[scene_dir][0][im_id][k]["obj_id"])
+
+    def visib_fract(self, i: int) -> float | None:
+        scene_dir, im_id, k = self._instances[i]
+        info = self._scenes[scene_dir][2]
+        return None if info is None else info[im_id][k]["visib_fract"]
 
     def key(self, i: int) -> tuple[int, int, int]:
         """``(scene_id, im_id, gt_index)`` of instance ``i``."""

@@ -27,6 +27,9 @@ def main(argv=None):
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
+    parser.add_argument(
+        "--appearance", default="plain", choices=["plain", "randomised"], help="randomised: domain randomisation"
+    )
     args = parser.parse_args(argv)
     config = GenerationConfig(
         objects=args.objects,
@@ -37,6 +40,7 @@ def main(argv=None):
         first_scene=args.first_scene,
         width=args.width,
         height=args.height,
+        appearance=args.appearance,
     )
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")

@@ -4,7 +4,10 @@ A scene is a set of catalogue objects and distractor primitives resting on a
 textured table (world frame: z up, table at z = 0) without interpenetration
 (their footprint circles do not overlap). A frame is one view of it from a
 random viewpoint on the upper hemisphere, 0.4 to 1.5 m away (LineMOD's range),
-under random lighting, with a depth-sensor model and colour noise.
+under random lighting, with a depth-sensor model and colour noise. The
+``"randomised"`` appearance (:mod:`ctxpose_jax.synth.appearance`) adds more and
+larger distractors, pictures on the table, the distractors and the background,
+coloured light and a camera model; ``"plain"`` is the original look.
 
 Everything is deterministic given the rng passed in.
 """
@@ -18,9 +21,11 @@ import numpy as np
 import trimesh
 
 from ctxpose_jax import render
+from ctxpose_jax.synth import appearance as appearance_lib
 from ctxpose_jax.synth.catalogue import CatalogueObject
 
 __all__ = [
+    "APPEARANCES",
     "LINEMOD_K",
     "Placement",
     "Scene",
@@ -32,6 +37,7 @@ __all__ = [
     "gt_info",
 ]
 
+APPEARANCES = ("plain", "randomised")
 LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 
 
@@ -49,6 +55,9 @@ class Scene(NamedTuple):
     table_hues: np.ndarray  #: (2,) hues of the table's texture
     background_seed: int
     world: render.SceneMesh  #: objects, then clutter, merged in the world frame
+    #: randomised appearance only: the table's texture and one per distractor (clutter order)
+    table: appearance_lib.SurfaceTexture | None = None
+    distractor_textures: tuple = ()
 
 
 class Frame(NamedTuple):
@@ -69,9 +78,9 @@ def _rotation_z(angle):
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _distractor(rng) -> trimesh.Trimesh:
+def _distractor(rng, sizes=(0.03, 0.09)) -> trimesh.Trimesh:
     kind = rng.integers(0, 4)
-    size = rng.uniform(0.03, 0.09)
+    size = rng.uniform(*sizes)
     if kind == 0:
         mesh = trimesh.creation.box(rng.uniform(0.4, 1.0, 3) * size * 1.5)
     elif kind == 1:
@@ -106,9 +115,20 @@ def sample_scene(
     rng: np.random.Generator,
     min_objects: int = 3,
     max_objects: int = 6,
-    distractors: tuple[int, int] = (3, 8),
+    distractors: tuple[int, int] | None = None,
+    appearance: str = "plain",
 ) -> Scene:
-    """Chooses objects and distractors and places them on the table."""
+    """Chooses objects and distractors and places them on the table.
+
+    ``distractors``: how many, at least and at most (default: 3 to 8 plain, 6 to 16
+    randomised, those also up to 16 cm instead of 9 cm: LineMOD's object sizes).
+    """
+    if appearance not in APPEARANCES:
+        raise ValueError(f"appearance must be one of {APPEARANCES}, got {appearance!r}")
+    randomised = appearance == "randomised"
+    if distractors is None:
+        distractors = (6, 16) if randomised else (3, 8)
+    sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
     n = int(rng.integers(min(min_objects, len(catalogue)), min(max_objects, len(catalogue)) + 1))
     chosen = [catalogue[i] for i in rng.choice(len(catalogue), n, replace=False)]
     items = []
@@ -116,7 +136,7 @@ def sample_scene(
         rest = o.rest_poses[rng.choice(len(o.rest_poses), p=o.rest_probabilities)]
         items.append((o.mesh, rest, o.obj_id))
     for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
-        items.append((_distractor(rng), np.eye(4), 0))
+        items.append((_distractor(rng, sizes), np.eye(4), 0))
     placed, circles, radius = [], [], 0.06
     for mesh, rest, obj_id in items:
         yaw = rng.uniform(0, 2 * np.pi)
@@ -140,7 +160,11 @@ def sample_scene(
     world = render.SceneMesh(
         [p.mesh for p in everything], [(p.R, p.t) for p in everything], flat=[p.obj_id == -1 for p in everything]
     )
-    return Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
+    scene = Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
+    if randomised:
+        textures = tuple(appearance_lib.distractor_texture(rng) for p in clutter if p.obj_id == 0)
+        scene = scene._replace(table=appearance_lib.table_texture(rng), distractor_textures=textures)
+    return scene
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
@@ -212,24 +236,52 @@ def render_frame(
     hit = rendered.instance >= 0
     albedo = rendered.colour.copy()
     world = (rendered.point - t_wc) @ R_wc
-    albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
-    light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0], np.float32)
-    shaded = render.shade(
-        rendered,
-        albedo,
-        light,
-        intensity=np.float32(rng.uniform(0.5, 1.0)),
-        ambient=np.float32(rng.uniform(0.15, 0.45)),
-    )
-    rgb = np.where(hit[..., None], shaded, _background(scene.background_seed, height, width))
+    if scene.table is None:
+        albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
+        light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0], np.float32)
+        shaded = render.shade(
+            rendered,
+            albedo,
+            light,
+            intensity=np.float32(rng.uniform(0.5, 1.0)),
+            ambient=np.float32(rng.uniform(0.15, 0.45)),
+        )
+        background = _background(scene.background_seed, height, width)
+    else:
+        albedo[on_table] = appearance_lib.look_up(scene.table, world[on_table][:, :2])
+        first_distractor = len(scene.objects)
+        for k, texture in enumerate(scene.distractor_textures):
+            p = placements[first_distractor + k]
+            on = rendered.instance == first_distractor + k
+            if np.any(on):
+                albedo[on] = appearance_lib.look_up_wrapped(texture, (world[on] - p.t) @ p.R)
+        style = appearance_lib.sample_light(rng)
+        shaded = render.shade(
+            rendered,
+            albedo,
+            style.direction,
+            intensity=np.float32(style.intensity),
+            ambient=np.float32(style.ambient),
+            specular=style.specular,
+            shininess=style.shininess,
+            light_colour=style.colour,
+            ambient_colour=style.ambient_colour,
+        )
+        background = appearance_lib.dead_leaves(np.random.default_rng(scene.background_seed), max(width, height))
+        background = background[:height, :width]
+    rgb = np.where(hit[..., None], shaded, background)
+    if noise and scene.table is not None:
+        rgb8 = appearance_lib.camera_effects(rgb, rng)
+    else:
+        if noise:
+            gain = (rng.uniform(0.85, 1.15, 3) * rng.uniform(0.8, 1.2)).astype(np.float32)
+            rgb = rgb * gain + np.float32(rng.uniform(-0.05, 0.05))
+            rgb = rgb + rng.uniform(0.005, 0.02) * rng.standard_normal(rgb.shape, dtype=np.float32)
+        rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
     if noise:
-        gain = (rng.uniform(0.85, 1.15, 3) * rng.uniform(0.8, 1.2)).astype(np.float32)
-        rgb = rgb * gain + np.float32(rng.uniform(-0.05, 0.05))
-        rgb = rgb + rng.uniform(0.005, 0.02) * rng.standard_normal(rgb.shape, dtype=np.float32)
         depth = render.sensor_depth(rendered, rng)
     else:
         depth = np.clip(np.round(rendered.depth * 1000.0), 0, 65535).astype(np.uint16)
-    rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
 
     gt, visib, full, px_all, bbox_obj = [], [], [], [], []
     intersectors = {} if intersectors is None else intersectors

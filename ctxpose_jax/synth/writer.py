@@ -51,6 +51,8 @@ class GenerationConfig(NamedTuple):
     height: int = 480
     min_objects: int = 3  #: annotated objects per scene, at least
     max_objects: int = 6  #: and at most
+    #: "plain" or "randomised" (domain randomisation: :mod:`ctxpose_jax.synth.appearance`)
+    appearance: str = "plain"
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -71,7 +73,9 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
     if scene_id not in cache:
         cache.clear()
         rng = np.random.default_rng([config.seed, scene_id])
-        cache[scene_id] = scenes.sample_scene(_WORKER["catalogue"], rng, config.min_objects, config.max_objects)
+        cache[scene_id] = scenes.sample_scene(
+            _WORKER["catalogue"], rng, config.min_objects, config.max_objects, appearance=config.appearance
+        )
     return cache[scene_id]
 
 
@@ -122,6 +126,10 @@ def _assemble_scene(d: pathlib.Path, frames: int) -> None:
     write_json_atomically(d / "scene_gt_info.json", {str(im): r["gt_info"] for im, r in records.items()})
 
 
+#: settings added after directories were written, with the value those had
+_ADDED_SETTINGS = {"appearance": "plain"}
+
+
 def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
     """Refuses to mix frames of different generator settings in one directory."""
     path = out / ".synth_settings.json"
@@ -133,9 +141,10 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "min_objects": config.min_objects,
         "max_objects": config.max_objects,
         "annotation_version": ANNOTATION_VERSION,
+        "appearance": config.appearance,
     }
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
         changed = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if changed:
             raise ValueError(
@@ -158,6 +167,8 @@ def generate(
     Returns:
       ``{"rendered": frames rendered now, "kept": frames found complete}``.
     """
+    if config.appearance not in scenes.APPEARANCES:
+        raise ValueError(f"appearance must be one of {scenes.APPEARANCES}, got {config.appearance!r}")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_same_generator(out, config)

@@ -1,0 +1,125 @@
+"""Sim-to-real study of the segmenter: synthetic recipes scored on real LM-O frames.
+
+    python scripts/sim_to_real.py [--variants plain randomised ...] [--workdir workdir/sim_to_real]
+                                  [--real ../shared/data/lmo] [--split test_rgb] [--set PART.FIELD=VALUE ...]
+
+Every variant is the ``lmo8_synth`` config's segmenter stage with its own overrides
+(its own synthetic data directory when the generator changes). Each is trained with
+``train_and_evaluate_segmenter`` into ``WORKDIR/<variant>`` (resumed, or skipped when
+its ``segmenter/`` exists with the same settings), then scored on the real frames with
+:func:`ctxpose_jax.evaluation.evaluate_segmentation` (masks rendered from the GT poses;
+the frames are never trained or tuned on). Writes ``WORKDIR/<variant>/real_<split>/``
+(``segmentation.json``, pictures) and the comparison to ``WORKDIR/table.md`` and
+``table.json``, with the machine, the training minutes and the held-out synthetic
+scores beside the real ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import train as train_script  # noqa: E402
+from ctxpose_jax import config as config_lib  # noqa: E402
+
+import common  # noqa: E402  (benchmarks/common.py: machine description)
+
+RANDOMISED = ["data.synth_appearance=randomised", "data.root=data/lmo8_synth_randomised"]
+VARIANTS = {
+    "plain": [],  # the generator's original look, the default segmenter
+    "randomised": RANDOMISED,  # domain randomisation (ctxpose_jax.synth.appearance)
+    "randomised_wide": [*RANDOMISED, "segmenter.widths=(24, 48, 96, 192)"],  # twice the channels
+    "randomised_long": [*RANDOMISED, "segmenter.steps=4000"],  # 2.7 times the steps
+}
+
+
+def variant_config(name: str, overrides=()) -> config_lib.TrainConfig:
+    config = train_script.load_config("lmo8_synth")
+    for assignment in [*VARIANTS[name], *overrides]:
+        config = config_lib.parse_override(config, assignment)
+    return config
+
+
+def _trained(config, workdir: pathlib.Path) -> bool:
+    saved = workdir / "segmenter_config.json"
+    if not (workdir / "segmenter" / "segmenter.json").is_file() or not saved.is_file():
+        return False
+    return json.loads(json.dumps(config_lib.to_dict(config))) == json.loads(saved.read_text())
+
+
+def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int) -> dict:
+    import evaluate
+    from ctxpose_jax import checkpoints, evaluation, files, segmentation
+
+    seg_config, params, metadata = checkpoints.load_segmenter(workdir / "segmenter")
+    ids = [int(o) for o in metadata["object_ids"]]
+    dataset = evaluate.open_dataset(real, split, ids, 0.0, depth_optional=True)
+    out = workdir / f"real_{split}"
+    results = evaluation.evaluate_segmentation(
+        segmentation.labeller(params, seg_config), dataset, picture_dir=out, pictures=pictures, progress=False
+    )
+    results.update(dataset=str(real), split=split)
+    files.write_json_atomically(out / "segmentation.json", results)
+    return results
+
+
+def write_table(rows: dict, machine: dict) -> str:
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
+    names = list(next(iter(rows.values()))["real"]["objects"])
+    lines = [
+        "| variant | training (min) | synthetic IoU | real IoU | real precision | real recall | real detection | "
+        + " | ".join(f"IoU {n}" for n in names)
+        + " |",
+        "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(names),
+    ]
+    for name, r in rows.items():
+        real, synthetic = r["real"], r["synthetic"]
+        lines.append(
+            f"| {name} | {synthetic['train_seconds'] / 60:.1f} | {pct(synthetic['mean']['iou'])} | "
+            f"{pct(real['mean']['iou'])} | {pct(real['mean']['precision'])} | {pct(real['mean']['recall'])} | "
+            f"{pct(real['mean']['detection_rate'])} | "
+            + " | ".join(pct(real["objects"][n]["iou"]) for n in names)
+            + " |"
+        )
+    lines += ["", f"Machine: {machine['cpu']}, {machine['cores_available']} cores, jax {machine['jax']}."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--workdir", default="workdir/sim_to_real")
+    parser.add_argument("--real", default=str(ROOT.parent / "shared" / "data" / "lmo"), help="BOP dataset root")
+    parser.add_argument("--split", default="test_rgb", help="real split (RGB only is enough)")
+    parser.add_argument("--pictures", type=int, default=4, help="real frames drawn per variant")
+    parser.add_argument("--set", action="append", default=[], metavar="PART.FIELD=VALUE", help="for every variant")
+    args = parser.parse_args(argv)
+    from ctxpose_jax import train_segmenter
+
+    rows = {}
+    for name in args.variants:
+        workdir = pathlib.Path(args.workdir) / name
+        config = variant_config(name, args.set)
+        if not _trained(config, workdir):
+            print(f"== {name} -> {workdir}", flush=True)
+            train_segmenter.train_and_evaluate_segmenter(config, workdir)
+        synthetic = json.loads((workdir / "segmenter_results.json").read_text())
+        rows[name] = {"synthetic": synthetic, "real": score_on_real(workdir, args.real, args.split, args.pictures)}
+        print(f"{name}: real mean IoU {rows[name]['real']['mean']['iou']:.3f}", flush=True)
+    machine = common.machine()
+    table = write_table(rows, machine)
+    out = pathlib.Path(args.workdir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table)
+    (out / "table.json").write_text(json.dumps({"machine": machine, "variants": rows}, indent=2))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
