@@ -132,13 +132,16 @@ def main(argv=None):
         progress=not args.no_progress,
     )
     results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
-    out.mkdir(parents=True, exist_ok=True)
-    files.write_json_atomically(out / "results.json", results)
-    table = reports.results_table(results)
-    (out / "results.md").write_text(table)
-    print(table)
-    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and {len(results['overlays'])} overlays")
+    _write(out, "results", results, reports.results_table(results), f"{len(results['overlays'])} overlays")
     return results
+
+
+def _write(out: pathlib.Path, name: str, results: dict, table: str, pictures: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json_atomically(out / f"{name}.json", results)
+    (out / f"{name}.md").write_text(table)
+    print(table)
+    print(f"wrote {out / f'{name}.json'}, {out / f'{name}.md'} and {pictures}")
 
 
 def evaluate_segmentation(predictor, args, out: pathlib.Path) -> dict:
@@ -156,12 +159,7 @@ def evaluate_segmentation(predictor, args, out: pathlib.Path) -> dict:
         progress=not args.no_progress,
     )
     results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
-    out.mkdir(parents=True, exist_ok=True)
-    files.write_json_atomically(out / "segmentation.json", results)
-    table = reports.segmentation_table(results)
-    (out / "segmentation.md").write_text(table)
-    print(table)
-    print(f"wrote {out / 'segmentation.json'}, {out / 'segmentation.md'} and {len(results['pictures'])} pictures")
+    _write(out, "segmentation", results, reports.segmentation_table(results), f"{len(results['pictures'])} pictures")
     return results
 
 

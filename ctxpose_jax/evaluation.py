@@ -427,6 +427,7 @@ def evaluate_segmentation(
 
     from ctxpose_jax import segmentation, visualization
 
+    picture_dir = None if picture_dir is None else pathlib.Path(picture_dir)
     num_classes = len(dataset.object_ids) + 1
     names = ["background"] + [str(o) for o in dataset.object_ids]
     groups = dataset.frame_groups()
@@ -436,8 +437,7 @@ def evaluate_segmentation(
     confusion = np.zeros((num_classes, num_classes), np.int64)
     instances, detected, written = defaultdict(int), defaultdict(int), []
     for g, group in enumerate(tqdm(groups, desc="segmentation", unit="frame", disable=not progress)):
-        frame, annotated = dataset.frame_instances(group)
-        truth = segmentation.label_image(frame.rgb.shape[:2], [(dataset.index_of(i.obj_id), i.mask) for i in annotated])
+        frame, annotated, truth = dataset.frame_labels(group)
         predicted = np.asarray(segment(frame.rgb))
         if predicted.shape != truth.shape:
             raise ValueError(f"{frame.source}: segment gave labels {predicted.shape} for an image {truth.shape}")
@@ -452,7 +452,6 @@ def evaluate_segmentation(
             if union and np.count_nonzero(found & inst.mask) / union >= iou_threshold:
                 detected[inst.obj_id] += 1
         if g in picked and picture_dir is not None:
-            picture_dir = pathlib.Path(picture_dir)
             picture_dir.mkdir(parents=True, exist_ok=True)
             path = picture_dir / f"{g:05d}_{'_'.join(pathlib.Path(frame.source).parts[-2:])}.png"
             cv2.imwrite(str(path), visualization.segmentation_panel(frame.rgb, truth, predicted, names)[..., ::-1])
@@ -482,8 +481,8 @@ def evaluate_segmentation(
     rates = [v["detection_rate"] for v in objects.values() if v["detection_rate"] is not None]
     mean["detection_rate"] = float(np.mean(rates)) if rates else None
     if picture_dir is not None and groups:
-        path = pathlib.Path(picture_dir) / "confusion.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path = picture_dir / "confusion.png"
+        picture_dir.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), visualization.confusion_picture(confusion, names)[..., ::-1])
         written.append(str(path))
     return {

@@ -56,17 +56,11 @@ def _datasets(config: TrainConfig):
     return data.open_split(every, every.train_split), data.open_split(every, every.test_split)
 
 
-def _labelled(dataset, group):
-    frame, instances = dataset.frame_instances(group)
-    labels = segmentation.label_image(frame.depth.shape, [(dataset.index_of(i.obj_id), i.mask) for i in instances])
-    return frame, labels
-
-
 def _batch(dataset, groups, config: TrainConfig, size, step: int):
     rng = np.random.default_rng([config.seed, step])
     images, labels = [], []
     for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
-        frame, full = _labelled(dataset, groups[g])
+        frame, _, full = dataset.frame_labels(groups[g])
         rgb = _colour_jitter(frame.rgb, rng, _JITTER) if config.pipeline.augment else frame.rgb
         images.append(segmentation.prepare_image(rgb, size))
         labels.append(segmentation.resize_labels(full, size))

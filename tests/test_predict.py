@@ -350,14 +350,9 @@ class _LabelsOf:
     """A segmenter that returns given labels for each frame (looked up by its image)."""
 
     def __init__(self, dataset, relabel):
-        from ctxpose_jax import segmentation
-
         self.labels = {}
         for group in dataset.frame_groups():
-            frame, instances = dataset.frame_instances(group)
-            truth = segmentation.label_image(
-                frame.rgb.shape[:2], [(dataset.index_of(i.obj_id), i.mask) for i in instances]
-            )
+            frame, _, truth = dataset.frame_labels(group)
             self.labels[frame.rgb.tobytes()] = relabel(truth)
 
     def __call__(self, rgb):

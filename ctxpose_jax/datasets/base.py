@@ -62,6 +62,15 @@ class PoseDataset:
         pairs = [self.instance(i) for i in group]
         return pairs[0][0], [inst for _, inst in pairs]
 
+    def frame_labels(self, group: Sequence[int]):
+        """:meth:`frame_instances` plus the frame's ``(H, W)`` int32 segmentation labels
+        (0 background, ``k + 1`` the visible pixels of object index ``k``)."""
+        from ctxpose_jax import segmentation
+
+        frame, instances = self.frame_instances(group)
+        labels = segmentation.label_image(frame.rgb.shape[:2], [(self.index_of(i.obj_id), i.mask) for i in instances])
+        return frame, instances, labels
+
     def _init_cache(self, frames: int):
         self._frames = functools.lru_cache(maxsize=frames)(self._read_frame)
 
