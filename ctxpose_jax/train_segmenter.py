@@ -20,12 +20,10 @@ synthetic data); LineMOD's preprocessed frames annotate one object each.
 
 from __future__ import annotations
 
-import collections
 import functools
 import json
 import pathlib
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -110,18 +108,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     step = int(state["step"])
     bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
-    # Batches are prepared ahead in threads (decoding, jitter and resizing release
-    # the GIL) while the step runs; batch k depends only on the seed and k.
-    workers = max(config.loader_workers, 1)
-    with open(workdir / "segmenter_metrics.jsonl", "a") as log, ThreadPoolExecutor(workers) as pool:
-        ahead = collections.deque(
-            pool.submit(_batch, train_ds, groups, config, size, k)
-            for k in range(step, min(step + workers + 1, config.segmenter.steps))
-        )
+    with open(workdir / "segmenter_metrics.jsonl", "a") as log:
         while step < config.segmenter.steps:
-            images, labels = ahead.popleft().result()
-            if step + len(ahead) + 1 < config.segmenter.steps:
-                ahead.append(pool.submit(_batch, train_ds, groups, config, size, step + len(ahead) + 1))
+            images, labels = _batch(train_ds, groups, config, size, step)
             state, loss = train_step(state, images, labels)
             step += 1
             loss = float(loss)
