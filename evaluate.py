@@ -36,7 +36,8 @@ compiles); refinement time is for ``max(iterations)`` steps.
 
 With ``--results``: scores a BOP results CSV (mm) instead (ADD(-S), AUC, MSSD, MSPD).
 
-With ``--segmentation``: scores the checkpoint's segmenter alone, on a split that
+With ``--segmentation``: scores the checkpoint's segmenter alone (a workdir with
+``segmenter/`` or a segmenter directory; no pose model needed), on a split that
 needs no depth (e.g. LM-O's RGB-only frames: ``--dataset ../shared/data/lmo --split
 test_rgb``): per-object IoU, precision, recall and detection rate (IoU >= 0.5 with
 the visible mask, instances at least ``--min-visib`` visible) against visible masks
@@ -112,12 +113,14 @@ def main(argv=None):
             (out / "results.md").write_text(table)
         return scores
 
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"
+    if args.segmentation:
+        return evaluate_segmentation(
+            args.checkpoint, args.dataset, args.split, out, args.min_visib, args.overlays, not args.no_progress
+        )
     from ctxpose_jax.predict import Predictor, sample_model_points
 
     predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations))
-    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"
-    if args.segmentation:
-        return evaluate_segmentation(predictor, args, out)
     dataset = open_dataset(args.dataset, args.split, predictor.object_ids, args.min_visib)
     if args.icp:
         predictor = predictor.with_icp(args.icp, sample_model_points(dataset.model_vertices, args.icp_points))
@@ -144,21 +147,33 @@ def _write(out: pathlib.Path, name: str, results: dict, table: str, pictures: st
     print(f"wrote {out / f'{name}.json'}, {out / f'{name}.md'} and {pictures}")
 
 
-def evaluate_segmentation(predictor, args, out: pathlib.Path) -> dict:
-    if predictor.segmenter is None:
-        raise SystemExit(f"{args.checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
-    dataset = open_dataset(args.dataset, args.split, predictor.object_ids, 0.0, depth_optional=True)
+def evaluate_segmentation(
+    checkpoint, dataset_path, split: str, out: pathlib.Path, min_visib: float = 0.1, pictures: int = 4,
+    progress: bool = True,
+) -> dict:  # fmt: skip
+    """Scores the segmenter of ``checkpoint`` (a workdir with ``segmenter/``, or a
+    segmenter directory; no pose model needed) on a BOP split and writes
+    ``OUT/segmentation.json``, ``.md`` and pictures. Returns the results."""
+    from ctxpose_jax import checkpoints, segmentation
+
+    root = pathlib.Path(checkpoint)
+    seg_dir = root if (root / "segmenter.json").is_file() else root / "segmenter"
+    if not (seg_dir / "segmenter.json").is_file():
+        raise SystemExit(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
+    seg_config, params, metadata = checkpoints.load_segmenter(seg_dir)
+    object_ids = [int(o) for o in metadata["object_ids"]]
+    dataset = open_dataset(dataset_path, split, object_ids, 0.0, depth_optional=True)
     if isinstance(dataset, linemod.LinemodDataset):
-        raise SystemExit(f"{args.dataset}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
+        raise SystemExit(f"{dataset_path}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
     results = evaluation.evaluate_segmentation(
-        predictor.segment,
+        segmentation.labeller(params, seg_config),
         dataset,
-        min_visib_fract=args.min_visib,
+        min_visib_fract=min_visib,
         picture_dir=out / "segmentation",
-        pictures=args.overlays,
-        progress=not args.no_progress,
+        pictures=pictures,
+        progress=progress,
     )
-    results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
+    results.update(checkpoint=str(checkpoint), dataset=str(dataset_path), split=split)
     _write(out, "segmentation", results, reports.segmentation_table(results), f"{len(results['pictures'])} pictures")
     return results
 

@@ -9,7 +9,7 @@ Every variant is the ``lmo8_synth`` config's segmenter stage with its own overri
 its ``segmenter/`` exists with the same settings), then scored on the real frames with
 :func:`ctxpose_jax.evaluation.evaluate_segmentation` (masks rendered from the GT poses;
 the frames are never trained or tuned on). Writes ``WORKDIR/<variant>/real_<split>/``
-(``segmentation.json``, pictures) and the comparison to ``WORKDIR/table.md`` and
+(``segmentation.json``, ``segmentation.md``, ``segmentation/`` pictures) and the comparison to ``WORKDIR/table.md`` and
 ``table.json``, with the machine, the training minutes and the held-out synthetic
 scores beside the real ones.
 """
@@ -55,18 +55,8 @@ def _trained(config, workdir: pathlib.Path) -> bool:
 
 def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int) -> dict:
     import evaluate
-    from ctxpose_jax import checkpoints, evaluation, files, segmentation
 
-    seg_config, params, metadata = checkpoints.load_segmenter(workdir / "segmenter")
-    ids = [int(o) for o in metadata["object_ids"]]
-    dataset = evaluate.open_dataset(real, split, ids, 0.0, depth_optional=True)
-    out = workdir / f"real_{split}"
-    results = evaluation.evaluate_segmentation(
-        segmentation.labeller(params, seg_config), dataset, picture_dir=out, pictures=pictures, progress=False
-    )
-    results.update(dataset=str(real), split=split)
-    files.write_json_atomically(out / "segmentation.json", results)
-    return results
+    return evaluate.evaluate_segmentation(workdir, real, split, workdir / f"real_{split}", 0.1, pictures, False)
 
 
 def write_table(rows: dict, machine: dict) -> str:

@@ -423,5 +423,11 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
         assert 0.0 <= v["iou"] <= 1.0 and 0 <= v["detected"] <= v["instances"]
     assert (out / "segmentation.md").read_text().count("| mean |") == 1
     assert sorted(p.name for p in (out / "segmentation").glob("*.png"))[-1] == "confusion.png"
+    # A segmenter directory alone (no pose model) scores the same.
+    alone = [*command[:3], str(workdir / "segmenter"), *command[4:-3], "--out", str(tmp_path / "alone")]
+    run = subprocess.run([*alone, "--segmentation"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    again = json.loads((tmp_path / "alone" / "segmentation.json").read_text())
+    assert again["objects"] == results["objects"] and again["confusion"] == results["confusion"]
     run = subprocess.run(command, capture_output=True, text=True)
     assert run.returncode != 0 and "depth" in run.stderr and "missing image" in run.stderr

@@ -185,8 +185,8 @@ def look_up(texture: SurfaceTexture, xy: np.ndarray) -> np.ndarray:
 
 def look_up_wrapped(texture: SurfaceTexture, points: np.ndarray) -> np.ndarray:
     """``(N, 3)`` albedo at ``(N, 3)`` model-frame points (metres) of a texture wrapped
-    around the model's z axis: ``u`` follows the angle (its circumference one
-    ``extent``), ``v`` the height."""
+    around the model's z axis: ``u`` follows the angle (one turn is the image's
+    width), ``v`` the height (``extent`` metres per image side)."""
     scale = texture.image.shape[0] / texture.extent
     angle = np.arctan2(points[:, 1], points[:, 0])
     return _sample(texture.image, angle / (2 * np.pi) * texture.image.shape[0], points[:, 2] * scale)
