@@ -1,12 +1,15 @@
 """The paper's claim on one benchmark: context-aware vs DenseFusion, same data and budget.
 
-    python scripts/paper_claim.py [--seeds 0] [--variants densefusion context_aware ...] [--timing]
-                                  [--workdir workdir/paper_claim] [--out workdir/paper_claim/table.md]
+    python scripts/paper_claim.py [--config lmo8_synth] [--seeds 0] [--variants densefusion ...]
+                                  [--timing] [--workdir workdir/paper_claim/CONFIG] [--out WORKDIR/table.md]
 
-Trains every variant with the ``lmo8_synth_baseline`` config (synthetic scenes of the 8 real
-LineMOD-Occlusion models, one fixed dataset, the same steps, batch size and seed for
-all; light encoder), evaluates each on the same held-out scenes after 0, 2 and 10
-refinement iterations, and writes the comparison table to ``--out``. Variants:
+Trains every variant with the ``--config`` experiment (default ``lmo8_synth``, the
+learning recipe of docs/learning.md; ``lmo8_synth_baseline`` is the paper's settings:
+synthetic scenes of the 8 real LineMOD-Occlusion models, one fixed dataset, the same
+steps, batch size and seed for all; light encoder), evaluates each on the same
+held-out scenes after 0, 2 and 10 refinement iterations (and ICP, where the config's
+``eval.test_icp_iterations`` asks for it), and writes the comparison table to
+``--out``. Variants:
 
 - ``densefusion``: one estimator head and one refiner for all objects (the baseline);
 - ``context_aware``: the paper, separate (deeper non-symmetric) heads and refiners;
@@ -43,8 +46,8 @@ VARIANTS = {
 }
 
 
-def variant_config(name: str, seed: int, overrides=()):
-    config = train_script.load_config("lmo8_synth_baseline")._replace(seed=seed)
+def variant_config(name: str, seed: int, overrides=(), experiment: str = "lmo8_synth"):
+    config = train_script.load_config(experiment)._replace(seed=seed)
     for assignment in [*VARIANTS[name], *overrides]:
         config = config_lib.parse_override(config, assignment)
     return config
@@ -67,18 +70,23 @@ def write_table(runs: dict) -> str:
     """``runs``: variant -> list of results dicts (one per seed)."""
     first = next(iter(runs.values()))[0]
     objects = list(first["objects"])
-    iterations = [i for i in ("2", "10") if i in first["mean"]]
+    iterations = [i for i in first["mean"] if i != "0"]
 
     def cell(values):
         values = 100 * np.asarray(values)
         return f"{values.mean():.1f}" if len(values) == 1 else f"{values.mean():.1f} ± {values.std(ddof=1):.1f}"
 
-    header = "| object | sym. | " + " | ".join(f"{v} {i} it." for v in runs for i in iterations) + " |"
+    label = lambda i: i.replace("+icp", " it. + ICP") if i.endswith("+icp") else f"{i} it."
+    header = "| object | sym. | " + " | ".join(f"{v} {label(i)}" for v in runs for i in iterations) + " |"
     lines = [header, "|---|---|" + "---:|" * (len(runs) * len(iterations))]
     for o in objects:
         sym = first["objects"][o]["symmetric"]
         row = [cell([r["objects"][o]["accuracy"][i] for r in results]) for results in runs.values() for i in iterations]
         lines.append(f"| {o} | {'yes' if sym else ''} | " + " | ".join(row) + " |")
+    if "mean_by_type" in first:
+        for kind in ("symmetric", "nonsymmetric"):
+            row = [cell([r["mean_by_type"][kind][i] for r in results]) for results in runs.values() for i in iterations]
+            lines.append(f"| mean, {kind.replace('nons', 'non-s')} | | " + " | ".join(row) + " |")
     means = [cell([r["mean"][i] for r in results]) for results in runs.values() for i in iterations]
     lines.append("| **mean** | | " + " | ".join(f"**{m}**" for m in means) + " |")
     timing = [
@@ -94,7 +102,7 @@ def write_table(runs: dict) -> str:
     return "\n".join([*lines, "", *timing, ""])
 
 
-def time_variants(variants, repeats: int = 10) -> dict:
+def time_variants(variants, experiment: str, repeats: int = 10) -> dict:
     """Median ms of one training step (estimator phase, then refiner phase) and of
     inference per object (2 and 10 refinement iterations), every variant on the
     same batch of 8 training samples, one after the other in this process: the
@@ -113,7 +121,7 @@ def time_variants(variants, repeats: int = 10) -> dict:
 
     out = {}
     for name in variants:
-        config = variant_config(name, 0)
+        config = variant_config(name, 0, experiment=experiment)
         train_ds, _, _ = data.open_splits(config.data)
         pipeline = config.pipeline._replace(augment=False)
         _, batch = next(evaluation.evaluation_batches(train_ds, pipeline, config.optim.batch_size, 0))
@@ -152,8 +160,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--workdir", default="workdir/paper_claim")
-    parser.add_argument("--out", default="workdir/paper_claim/table.md", help="where the Markdown table goes")
+    parser.add_argument("--config", default="lmo8_synth", help="base experiment (configs/NAME)")
+    parser.add_argument("--workdir", default=None, help="default: workdir/paper_claim/CONFIG")
+    parser.add_argument("--out", default=None, help="where the Markdown table goes (default: WORKDIR/table.md)")
     parser.add_argument(
         "--set",
         action="append",
@@ -166,6 +175,8 @@ def main(argv=None):
         "--timing", action="store_true", help="also time a training step and inference of every variant in this process"
     )
     args = parser.parse_args(argv)
+    args.workdir = args.workdir or f"workdir/paper_claim/{args.config}"
+    args.out = args.out or f"{args.workdir}/table.md"
     from ctxpose_jax import train
 
     runs = {}
@@ -173,7 +184,7 @@ def main(argv=None):
         for seed in args.seeds:
             workdir = pathlib.Path(args.workdir) / f"{name}_seed{seed}"
             results_file = workdir / "results.json"
-            config = variant_config(name, seed, args.set)
+            config = variant_config(name, seed, args.set, args.config)
             if not args.report_only:
                 current = json.loads(json.dumps(config_lib.to_dict(config)))
                 done = results_file.is_file() and _same_settings(
@@ -187,7 +198,7 @@ def main(argv=None):
     if not runs:
         raise SystemExit(f"no finished runs under {args.workdir}")
     table = write_table(runs)
-    timing = time_variants(list(runs)) if args.timing else {}
+    timing = time_variants(list(runs), args.config) if args.timing else {}
     if timing:
         table += (
             "\n".join(
@@ -207,7 +218,7 @@ def main(argv=None):
         )
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(f"Machine: {_machine()}\n\n{table}")
+    out.write_text(f"Machine: {_machine()}; config {args.config}\n\n{table}")
     (out.with_suffix(".json")).write_text(json.dumps({"machine": _machine(), "runs": runs, "timing": timing}, indent=2))
     print(table)
 

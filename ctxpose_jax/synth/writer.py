@@ -37,7 +37,7 @@ from ctxpose_jax.synth import scenes
 #: image border and BOP's box widths (x_max - x_min).
 ANNOTATION_VERSION = 2
 
-__all__ = ["GenerationConfig", "generate", "frame_dir"]
+__all__ = ["GenerationConfig", "generate", "frame_dir", "write_frame", "assemble_scene"]
 
 
 class GenerationConfig(NamedTuple):
@@ -95,7 +95,17 @@ def _render_task(task) -> tuple[int, int]:
     frame = scenes.render_frame(
         scene, camera, rng, width=config.width, height=config.height, intersectors=_WORKER["intersectors"]
     )
-    d = frame_dir(out, config, scene_id)
+    write_frame(frame_dir(out, config, scene_id), im_id, frame, camera)
+    return scene_id, im_id
+
+
+def write_frame(d: pathlib.Path, im_id: int, frame: scenes.Frame, camera, K: np.ndarray = scenes.LINEMOD_K) -> None:
+    """Writes one frame's images and masks into the scene directory ``d`` and its
+    annotations (camera ``(R_w2c, t_w2c)`` in metres, GT poses, ``gt_info``) into
+    ``d/.frames/<im>.json``, last and atomically: a frame with that file is complete.
+    :func:`assemble_scene` gathers those into the scene's BOP files."""
+    for sub in ("rgb", "depth", "mask", "mask_visib", ".frames"):
+        (d / sub).mkdir(parents=True, exist_ok=True)
     _write_png(d / "rgb" / f"{im_id:06d}.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     _write_png(d / "depth" / f"{im_id:06d}.png", frame.depth)
     for k, (full, visib) in enumerate(zip(frame.masks_full, frame.masks_visib)):
@@ -104,7 +114,7 @@ def _render_task(task) -> tuple[int, int]:
     R_wc, t_wc = camera
     record = {
         "camera": {
-            "cam_K": scenes.LINEMOD_K.ravel().tolist(),
+            "cam_K": np.asarray(K, np.float64).ravel().tolist(),
             "depth_scale": 1.0,
             "cam_R_w2c": R_wc.ravel().tolist(),
             "cam_t_w2c": (t_wc * 1000.0).tolist(),
@@ -116,10 +126,11 @@ def _render_task(task) -> tuple[int, int]:
         "gt_info": scenes.gt_info(frame),
     }
     write_json_atomically(d / ".frames" / f"{im_id:06d}.json", record)
-    return scene_id, im_id
 
 
-def _assemble_scene(d: pathlib.Path, frames: int) -> None:
+def assemble_scene(d: pathlib.Path, frames: int) -> None:
+    """Writes ``scene_camera.json``, ``scene_gt.json`` and ``scene_gt_info.json`` of the
+    scene directory ``d`` from its frames' records (see :func:`write_frame`)."""
     records = {im: json.loads((d / ".frames" / f"{im:06d}.json").read_text()) for im in range(frames)}
     write_json_atomically(d / "scene_camera.json", {str(im): r["camera"] for im, r in records.items()})
     write_json_atomically(d / "scene_gt.json", {str(im): r["gt"] for im, r in records.items()})
@@ -203,5 +214,5 @@ def generate(
                 bar.update()
     bar.close()
     for scene_id in scene_ids:
-        _assemble_scene(frame_dir(out, config, scene_id), config.frames_per_scene)
+        assemble_scene(frame_dir(out, config, scene_id), config.frames_per_scene)
     return {"rendered": len(tasks), "kept": kept}
