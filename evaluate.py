@@ -22,6 +22,8 @@ green, estimates coloured with axes). ``results.json`` schema::
                           "iterations": {STAGE: {"add_accuracy", "adds_auc", "ar_mssd",
                                              "ar_mspd", "median_error_m"}}}},
      "mean": {STAGE: {"add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"}},   # over objects
+     "mean_by_type": {"symmetric"|"nonsymmetric": {STAGE: add_accuracy or null}},
+     "median_rotation_error_deg_nonsymmetric", "median_translation_error_m": {STAGE: value or null},
      "iterations": [...], "stages": [STAGE, ...],   # "0", "2", "10" (and "10+icp")
      "icp_iterations", "masks": "predicted"|"gt", "k": 0.1, "frames", "instances", "lost",
      "lost_reasons": {reason: count},

@@ -281,7 +281,29 @@ def _scores(rows, dataset, stages, k, image_width) -> dict:
         }
         for it in stages
     }
-    return {"objects": objects, "mean": mean}
+    by_type = {}
+    for name, want in (("symmetric", True), ("nonsymmetric", False)):
+        of_type = [v["iterations"] for v in objects.values() if v["symmetric"] == want]
+        by_type[name] = {
+            str(it): float(np.mean([i[str(it)]["add_accuracy"] for i in of_type])) if of_type else None for it in stages
+        }
+    rotation, translation = {str(it): [] for it in stages}, {str(it): [] for it in stages}
+    for obj_id, r in rows.items():
+        found = ~np.asarray(r["lost"], bool)
+        Rs, ts = np.stack(r["Rs"])[found], np.stack(r["ts"])[found]
+        R_gt, t_gt = np.stack(r["R_gt"])[found], np.stack(r["t_gt"])[found]
+        for j, it in enumerate(stages):
+            translation[str(it)] += np.linalg.norm(ts[:, j] - t_gt, axis=-1).tolist()
+            if obj_id not in dataset.symmetric_ids and len(R_gt):
+                rotation[str(it)] += np.asarray(metrics.rotation_error(Rs[:, j], R_gt)).tolist()
+    median = lambda x: float(np.median(x)) if x else None
+    return {
+        "objects": objects,
+        "mean": mean,
+        "mean_by_type": by_type,
+        "median_rotation_error_deg_nonsymmetric": {it: median(v) for it, v in rotation.items()},
+        "median_translation_error_m": {it: median(v) for it, v in translation.items()},
+    }
 
 
 def evaluate_predictor(

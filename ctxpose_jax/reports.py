@@ -244,6 +244,10 @@ def results_table(results: dict) -> str:
             + " | ".join(pct(it[i]["add_accuracy"]) for i in its)
             + f" | {pct(it[detail]['adds_auc'])} | {pct(it[detail]['ar_mssd'])} | {pct(it[detail]['ar_mspd'])} |"
         )
+    for name, kind in (("symmetric", "symmetric"), ("nonsymmetric", "non-symmetric")):
+        by_type = results.get("mean_by_type", {}).get(name)
+        if by_type and by_type[its[0]] is not None:
+            lines.append(f"| mean, {kind} | | | | " + " | ".join(pct(by_type[i]) for i in its) + " | | | |")
     m = results["mean"]
     lines.append(
         "| mean | | {} | {} | ".format(results["instances"], results["lost"])
@@ -252,6 +256,15 @@ def results_table(results: dict) -> str:
     )
     t = results["seconds_per_frame_median"]
     ms = lambda x: "-" if x is None or math.isnan(x) else f"{1000 * x:.1f}"
+    rotation = results.get("median_rotation_error_deg_nonsymmetric", {}).get(its[-1])
+    translation = results.get("median_translation_error_m", {}).get(its[-1])
+    if translation is not None:
+        lines += [
+            "",
+            f"Median errors, {title(its[-1])} (found instances): rotation "
+            + ("-" if rotation is None else f"{rotation:.1f} degrees")
+            + f" (non-symmetric objects), translation {100 * translation:.2f} cm.",
+        ]
     lines += [
         "",
         f"Masks: {results['masks']}; {results['frames']} frames; lost detections count as failures "

@@ -233,6 +233,12 @@ def test_evaluation_counts_lost_instances_as_failures(trained):
         assert v["lost"] == (v["instances"] if o == lost_object else 0)
     assert results["lost"] == results["objects"][lost_object]["instances"] > 0
     assert results["lost_reasons"] == {"not found by the segmenter": results["lost"]}
+    for name, want in (("symmetric", True), ("nonsymmetric", False)):
+        expected = [0.0 if o == lost_object else 1.0 for o, v in results["objects"].items() if v["symmetric"] == want]
+        assert results["mean_by_type"][name]["2"] == pytest.approx(np.mean(expected))
+    # Errors are medians over the instances found: the GT poses, so zero.
+    assert results["median_translation_error_m"]["2"] == pytest.approx(0.0, abs=1e-9)
+    assert results["median_rotation_error_deg_nonsymmetric"]["2"] == pytest.approx(0.0, abs=0.1)
 
 
 def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
@@ -343,7 +349,10 @@ def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
     # LineMOD annotates one object per frame: one frame per instance.
     assert results["frames"] == results["instances"] == len(dataset) <= sum(counts.values())
     table = reports.results_table(results)
-    assert table.count("\n| ") == len(results["objects"]) + 1  # a row per object, then the mean
+    types = {v["symmetric"] for v in results["objects"].values()}
+    # A row per object, one per object type present, then the mean.
+    assert table.count("\n| ") == len(results["objects"]) + len(types) + 1
+    assert "Median errors, 2 it." in table
 
 
 class _LabelsOf:
