@@ -15,7 +15,9 @@ Result on the 2-core development machine (Intel Xeon, AMX-BF16; fresh clone,
 evaluation, 79.9 % mean ADD(-S) < 0.1 d after 2 refinement iterations and ICP on the
 held-out scenes (symmetric objects 97.2 %, non-symmetric 71.2 %, their median rotation
 error 5.4 degrees; 55.8 % without ICP); see README.md, "Results of the demo", and
-docs/learning.md.
+docs/learning.md. On scenes of the same objects drawn by the independent renderer
+(``python -m ctxpose_jax.synth.crosscheck``), a model trained by this config (80.0 %
+held-out) reaches 79.9 % (non-symmetric 71.6 %).
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
