@@ -1,12 +1,14 @@
 """Jitted pose inference: estimator + 2 refinement iterations, 120x120 crops,
 500 points, K objects of one frame in one call (K = 1, 4, 8), for the PSPNet
 and the light encoder (context-aware mode, symmetric and non-symmetric objects
-mixed). The reference DenseFusion takes 137 ms for one object on the project's
-2-core machine. Also reports the achieved GFLOP/s (XLA's count of the compiled
+mixed). Also reports the achieved GFLOP/s (XLA's count of the compiled
 program over its median time) against this machine's measured float32
 matrix-multiply rate (2048 x 2048 float32).
 
     python benchmarks/inference_benchmark.py
+
+Ours alone; the comparison with the reference DenseFusion is timed in the same run
+by ``benchmarks/vs_reference.py``.
 """
 
 from __future__ import annotations
@@ -18,8 +20,6 @@ import numpy as np
 from ctxpose_jax.models import ModelConfig, PoseBatch, estimator, pose_model, refiner
 
 import common
-
-REFERENCE_ONE_OBJECT_MS = 137.0
 
 
 def flops_of(fn, *args) -> float:
@@ -85,7 +85,6 @@ def main():
                 "gflop": flops / 1e9,
                 "achieved_gflops": flops / (timing["median_ms"] * 1e6),
                 "fraction_of_matmul_rate": flops / (timing["median_ms"] * 1e6) / peak["gflops"],
-                "speedup_vs_reference_per_object": REFERENCE_ONE_OBJECT_MS / (timing["median_ms"] / k),
             }
             results[f"{encoder}_K{k}"] = entry
             print(
@@ -97,7 +96,6 @@ def main():
         "inference",
         {
             "workload": "estimate_pose, 2 refinement iterations, 120x120 crop, 500 points, context-aware",
-            "reference_one_object_ms": REFERENCE_ONE_OBJECT_MS,
             "matmul_peak": peak,
             "results": results,
         },

@@ -3,8 +3,8 @@
 500 pose hypotheses x 500 model points, jitted, on this machine. Variants: ADD
 (non-symmetric objects), DenseFusion's nearest-point ADD-S, and the
 symmetry-aware ADD with 2 symmetries (egg box) and 36 (a discretised can).
-The reference DenseFusion spends 401 ms on its ADD-S loss and 3.7 ms on ADD for
-this workload on the project's 2-core machine (shared/reference/cpu_measurements.md).
+Ours alone: the reference's training step, its loss included, is timed beside ours
+in the same run by ``benchmarks/vs_reference.py``.
 
     python benchmarks/losses_benchmark.py
 """
@@ -18,8 +18,6 @@ import numpy as np
 from ctxpose_jax import geometry, losses
 
 import common
-
-REFERENCE_MS = {"add": 3.7, "nearest_adds": 401.0}
 
 
 def make_sample(n=500, m=500, seed=0):
@@ -63,11 +61,6 @@ def main():
         fwd_bwd = jax.jit(jax.value_and_grad(objective, argnums=(0, 1, 2)))
         args = (s["pred_r"], s["pred_t"], s["pred_c"])
         entry = {"forward": common.time_call(fwd, *args), "forward_backward": common.time_call(fwd_bwd, *args)}
-        if name in REFERENCE_MS:
-            entry["reference_ms"] = REFERENCE_MS[name]
-            entry["speedup_forward_backward_vs_reference_loss"] = (
-                REFERENCE_MS[name] / entry["forward_backward"]["median_ms"]
-            )
         results[name] = entry
     common.save("losses", {"hypotheses": 500, "model_points": 500, "results": results})
 

@@ -2,9 +2,8 @@
 
 1. One estimator training step (forward, loss, backward, Adam) for the PSPNet
    and the light encoder, B = 1 and 8, symmetric and non-symmetric samples,
-   120x120 crops and 500 points as the reference. The reference takes 385 ms
-   (non-symmetric) and 812 ms (symmetric) for a single-sample step on the
-   project's 2-core machine.
+   120x120 crops and 500 points as the reference (whose step is timed beside ours,
+   in the same run, by ``benchmarks/vs_reference.py``).
 2. The demo's training loop (light encoder, its crop and point counts, B = 8) fed
    by the real threaded loader from a synthetic BOP dataset, against the same loop
    fed one batch held in memory: the loader must cost at most 10 %.
@@ -28,8 +27,6 @@ from ctxpose_jax import steps
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 
 import common
-
-REFERENCE_MS = {"nonsymmetric": 385.0, "symmetric": 812.0}
 
 
 def synthetic_batch(b, crop, n, symmetric, seed=0):
@@ -135,8 +132,6 @@ def main():
         for b in (1, 8):
             for kind in ("nonsymmetric", "symmetric"):
                 r = step_timing(encoder, b, kind == "symmetric")
-                if b == 1:
-                    r["speedup_vs_reference"] = REFERENCE_MS[kind] / r["median_ms"]
                 results[f"{encoder}_B{b}_{kind}"] = r
                 print(
                     f"{encoder} B={b} {kind}: {r['median_ms']:.0f} ms/step, {r['samples_per_second']:.1f} samples/s",
@@ -144,7 +139,7 @@ def main():
                 )
     overhead = loader_overhead(args.dataset)
     print(f"loader slowdown: {100 * overhead['slowdown']:.1f} %", flush=True)
-    common.save("train", {"reference_ms": REFERENCE_MS, "steps": results, "loader": overhead})
+    common.save("train", {"steps": results, "loader": overhead})
 
 
 if __name__ == "__main__":
