@@ -202,14 +202,19 @@ def our_train_batch(x, symmetric: bool, k: int):
     )
 
 
-def alternate(contestants: dict, rounds: int, calls: int) -> dict:
-    """Median ms per call of each contestant over ``rounds`` rounds of ``calls`` calls."""
+def alternate(contestants: dict, rounds: int, calls: int, settle: float = 0.5) -> dict:
+    """Median ms per call of each contestant over ``rounds`` rounds of ``calls`` calls.
+
+    Before each contestant's calls the process sleeps ``settle`` seconds: thread pools
+    (PyTorch's OpenMP, XLA's) keep spinning for a while after their last work, and
+    would otherwise take cores from whichever contestant comes next."""
     for fn in contestants.values():
         fn()  # warm (compiled, allocated)
     per_round = {name: [] for name in contestants}
     names = list(contestants)
     for r in range(rounds):
         for name in names[r % len(names) :] + names[: r % len(names)]:
+            time.sleep(settle)
             times = []
             for _ in range(calls):
                 start = time.perf_counter()
@@ -242,7 +247,8 @@ def main(argv=None):
     ours = {}
     for mode in ("densefusion", "context-aware"):
         config, params = densefusion_import.from_densefusion(state(estimator), state(refiner), mode)
-        ours[mode] = (config, params)
+        # On the device once: NumPy arguments would be copied in at every call.
+        ours[mode] = (config, jax.device_put(params))
 
     if "pose" not in args.skip:
         estimator.eval(), refiner.eval()
