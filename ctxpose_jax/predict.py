@@ -125,7 +125,8 @@ class Predictor:
         icp_iterations: int = 0,
         model_points: dict | None = None,
     ):
-        self.model_config, self.params, self.metadata = model_config, params, metadata
+        # On the device once: host (NumPy) parameters would be copied in at every call.
+        self.model_config, self.params, self.metadata = model_config, jax.device_put(params), metadata
         self.object_ids = [int(o) for o in metadata["object_ids"]]
         self.symmetric_ids = set(int(o) for o in metadata.get("symmetric_ids", []))
         self.diameters = {int(k): float(v) for k, v in metadata.get("diameters", {}).items()}
@@ -155,6 +156,7 @@ class Predictor:
         self.segmenter = None
         if segmenter is not None:
             seg_config, seg_params, seg_meta = segmenter
+            seg_params = jax.device_put(seg_params)
             seg_ids = [int(o) for o in seg_meta["object_ids"]]
             if seg_ids != self.object_ids:
                 raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
