@@ -21,7 +21,9 @@ import with :func:`ctxpose_jax.models.densefusion_import.from_densefusion`):
    identity, so the poses are the same), float32 and bfloat16 products, and the
    light encoder (no reference counterpart: its ratio is to the reference's PSPNet).
    The float32 poses must equal the reference's to 1e-4 before anything is timed;
-   the bfloat16 difference is reported.
+   the bfloat16 difference is reported, and so are the bfloat16 per-point outputs'
+   difference to float32 and whether the same point's hypothesis wins (with random
+   weights the top confidences differ by ~1e-5, so a tie may break the other way).
 2. **a 640 x 480 frame with 6 objects** through :class:`ctxpose_jax.predict.Predictor`
    (segmentation network, preparation, one batched estimate of all objects, 2
    iterations; the masks are the rendered ones, the weights random), against six
@@ -257,7 +259,7 @@ def main(argv=None):
         R_ref, t_ref = reference_pose(estimator, refiner, tf, xt)
         batch = our_batch(x, False)
         contestants = {"reference": lambda: reference_pose(estimator, refiner, tf, xt)}
-        parity = {}
+        parity, per_point = {}, {}
         for mode, dtype in (("densefusion", "float32"), ("densefusion", "bfloat16"), ("context-aware", "float32"),
                             ("context-aware", "bfloat16")):  # fmt: skip
             config, params = ours[mode]
@@ -271,6 +273,18 @@ def main(argv=None):
             parity[f"{mode} {dtype}"] = error
             if dtype == "float32" and error > 1e-4:
                 raise SystemExit(f"ours ({mode}) and the reference disagree by {error:.2e}: not timing")
+            if dtype == "bfloat16":
+                # With random weights the top confidences differ by ~1e-5, so bfloat16
+                # may pick another point's hypothesis: the per-point outputs say more.
+                f32_out = pose_model(config._replace(compute_dtype="float32")).estimate(params, batch)
+                bf16_out = jax.jit(pose_model(config).estimate)(params, batch)
+                per_point[f"{mode} {dtype}"] = {
+                    "max_abs_difference": max(
+                        float(jnp.abs(getattr(f32_out, k) - getattr(bf16_out, k)).max())
+                        for k in ("pred_r", "pred_t", "pred_c")
+                    ),
+                    "same_hypothesis_chosen": bool(jnp.argmax(f32_out.pred_c[0]) == jnp.argmax(bf16_out.pred_c[0])),
+                }
             contestants[f"ours {mode} {dtype}"] = functools.partial(
                 lambda f, p: jax.block_until_ready(f(p, batch, 2)), fn, params
             )
@@ -284,10 +298,15 @@ def main(argv=None):
         ref_ms = timed["reference"]["median_ms"]
         for entry in timed.values():
             entry["speedup_over_reference"] = ref_ms / entry["median_ms"]
-        results["pose_one_object"] = {"timings": timed, "max_abs_difference_to_reference": parity}
+        results["pose_one_object"] = {
+            "timings": timed,
+            "max_abs_difference_to_reference": parity,
+            "bfloat16_per_point_vs_float32": per_point,
+        }
         for name, entry in timed.items():
             print(f"one object's pose, {name}: {entry['median_ms']:.1f} ms ({entry['speedup_over_reference']:.2f}x)")
         print("pose difference to the reference (max |R|, |t| entry):", {k: f"{v:.1e}" for k, v in parity.items()})
+        print("bfloat16 per-point outputs vs float32:", per_point)
 
     if "frame" not in args.skip:
         from end_to_end_benchmark import synthetic_frame

@@ -1,6 +1,6 @@
 """Networks of ctxpose-jax, one file per part:
 
-* :mod:`.colour_encoder` - PSPNet / light colour encoders (image -> 32-d per pixel)
+* :mod:`.colour_encoder` - PSPNet / light colour encoders (image -> 32-d per pixel, or at chosen pixels)
 * :mod:`.geometry_encoder` - PointNet-like point branch
 * :mod:`.fusion` - dense fusion of colour and geometry, global features
 * :mod:`.heads` - estimator and refiner heads (symmetric / non-symmetric depths)
@@ -9,7 +9,7 @@
   (= ``initial_pose`` then ``refine_pose``)
 * :mod:`.segmenter` - the encoder-decoder segmentation network
 * :mod:`.densefusion_import` - parameters from reference DenseFusion weights
-* :mod:`.layers` - PyTorch-exact pooling and resampling, the (mixed-precision) dense layer
+* :mod:`.layers` - PyTorch-exact pooling and resampling, the (mixed-precision) dense and conv layers
 """
 
 from ctxpose_jax.models.pose_model import (

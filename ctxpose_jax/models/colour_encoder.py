@@ -1,4 +1,5 @@
-"""Colour encoders: image crop ``(B, H, W, 3)`` -> per-pixel embedding ``(B, H, W, 32)``.
+"""Colour encoders: image crop ``(B, H, W, 3)`` -> per-pixel embedding ``(B, H, W, 32)``,
+or ``(B, N, 32)`` at ``N`` chosen pixels.
 
 * :class:`PSPNetEncoder` - DenseFusion's ``ModifiedResnet``: PSPNet on a dilated
   ResNet-18 without batch norm and without conv biases, a three-stage bilinear
@@ -8,7 +9,10 @@
 * :class:`LightEncoder` - the same interface with about 3 % of the FLOPs (0.35 vs
   12.0 GFLOP for a 120x120 crop, as XLA counts them), for fast training on CPUs.
 
-``H`` and ``W`` must be multiples of 8. Dropout (channel-wise, as PyTorch's
+``H`` and ``W`` must be multiples of 8. ``compute_dtype`` ``"bfloat16"`` runs the
+convolutions of 128 or more input channels as bfloat16 products with float32
+accumulation (:func:`~ctxpose_jax.models.layers.conv`); parameters and the
+embedding stay float32. Dropout (channel-wise, as PyTorch's
 ``Dropout2d``) needs a ``'dropout'`` rng when ``train`` is True.
 """
 
@@ -30,19 +34,35 @@ def _check_image(x):
         raise ValueError(f"image must be (B, H, W, 3) with H and W multiples of 8, got {x.shape}")
 
 
+def embedding_at_pixels(embedding, pixels):
+    """``embedding`` ``(B, H, W, C)`` at the flat row-major pixel indices
+    ``pixels`` ``(B, N)`` -> ``(B, N, C)``."""
+    b, h, w, c = embedding.shape
+    if pixels.ndim != 2 or pixels.shape[0] != b:
+        raise ValueError(f"pixels must be (B, N) with B = {b}, got {pixels.shape}")
+    return jnp.take_along_axis(embedding.reshape(b, h * w, c), pixels[..., None].astype(jnp.int32), axis=1)
+
+
+def _check_pixels(image, pixels):
+    if pixels is not None and (pixels.ndim != 2 or pixels.shape[0] != image.shape[0]):
+        raise ValueError(f"pixels must be (B, N) with B = {image.shape[0]}, got {pixels.shape}")
+
+
 class BasicBlock(nn.Module):
     features: int
     stride: int = 1
     dilation: int = 1
     downsample: bool = False
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         d = self.dilation
-        conv = lambda s, name: nn.Conv(
+        conv = lambda s, name: layers.conv(
             self.features,
             (3, 3),
-            (s, s),
+            self.compute_dtype,
+            strides=(s, s),
             padding=((d, d), (d, d)),
             kernel_dilation=(d, d),
             use_bias=False,
@@ -52,10 +72,11 @@ class BasicBlock(nn.Module):
         y = nn.relu(conv(self.stride, "conv1")(x))
         y = conv(1, "conv2")(y)
         if self.downsample:
-            x = nn.Conv(
+            x = layers.conv(
                 self.features,
                 (1, 1),
-                (self.stride, self.stride),
+                self.compute_dtype,
+                strides=(self.stride, self.stride),
                 use_bias=False,
                 kernel_init=_he_fan_out,
                 name="downsample",
@@ -67,6 +88,8 @@ class DilatedResNet18(nn.Module):
     """ResNet-18 with output stride 8: layer3 and layer4 keep the resolution and
     dilate their *second* block only (2 and 4), as the reference's ``_make_layer``."""
 
+    compute_dtype: str = "float32"
+
     @nn.compact
     def __call__(self, x):
         x = nn.Conv(
@@ -77,8 +100,9 @@ class DilatedResNet18(nn.Module):
         plan = [("layer1", 64, 1, 1), ("layer2", 128, 2, 1), ("layer3", 256, 1, 2), ("layer4", 512, 1, 4)]
         channels = 64
         for name, features, stride, dilation in plan:
-            x = BasicBlock(features, stride, 1, stride != 1 or channels != features, name=f"{name}_0")(x)
-            x = BasicBlock(features, 1, dilation, name=f"{name}_1")(x)
+            downsample = stride != 1 or channels != features
+            x = BasicBlock(features, stride, 1, downsample, self.compute_dtype, name=f"{name}_0")(x)
+            x = BasicBlock(features, 1, dilation, compute_dtype=self.compute_dtype, name=f"{name}_1")(x)
             channels = features
         return x
 
@@ -89,46 +113,80 @@ class PyramidPooling(nn.Module):
 
     sizes: tuple[int, ...] = (1, 2, 3, 6)
     features: int = 1024
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         _, h, w, c = x.shape
         priors = []
         for i, s in enumerate(self.sizes):
-            p = nn.Conv(c, (1, 1), use_bias=False, name=f"stage{i}")(layers.adaptive_avg_pool(x, s))
+            p = layers.conv(c, (1, 1), self.compute_dtype, use_bias=False, name=f"stage{i}")(
+                layers.adaptive_avg_pool(x, s)
+            )
             priors.append(layers.resize_bilinear(p, h, w, align_corners=False))
-        y = nn.Conv(self.features, (1, 1), name="bottleneck")(jnp.concatenate(priors + [x], axis=-1))
+        y = layers.conv(self.features, (1, 1), self.compute_dtype, name="bottleneck")(
+            jnp.concatenate(priors + [x], axis=-1)
+        )
         return nn.relu(y)
 
 
 class UpsampleBlock(nn.Module):
-    """x2 bilinear (``align_corners=True``) -> 3x3 conv -> PReLU."""
+    """x2 bilinear (``align_corners=True``) -> 3x3 conv -> PReLU.
+
+    With ``pixels`` ``(B, N)`` (flat indices into the upsampled map), the block is
+    evaluated at those pixels only and returns ``(B, N, features)``: the same
+    values, from each pixel's 3 x 3 neighbourhood of the upsampled map
+    (:func:`~ctxpose_jax.models.layers.bilinear_neighbourhoods`), with the same
+    parameters.
+    """
 
     features: int
+    compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, x):
-        _, h, w, _ = x.shape
-        x = layers.resize_bilinear(x, 2 * h, 2 * w, align_corners=True)
-        x = nn.Conv(self.features, (3, 3), padding=((1, 1), (1, 1)), name="conv")(x)
+    def __call__(self, x, pixels=None):
+        b, h, w, c = x.shape
+        if pixels is None:
+            x = layers.resize_bilinear(x, 2 * h, 2 * w, align_corners=True)
+            x = layers.conv(self.features, (3, 3), self.compute_dtype, padding=((1, 1), (1, 1)), name="conv")(x)
+        else:
+            n = pixels.shape[1]
+            x = layers.bilinear_neighbourhoods(x, pixels, 2 * h, 2 * w, align_corners=True)
+            x = layers.conv(self.features, (3, 3), self.compute_dtype, padding="VALID", name="conv")(
+                x.reshape(b * n, 3, 3, c)
+            ).reshape(b, n, self.features)
         return layers.PReLU(name="prelu")(x)
 
 
 class PSPNetEncoder(nn.Module):
-    """DenseFusion's colour embedding network (16.9 GFLOP for a 120x120 crop)."""
+    """DenseFusion's colour embedding network (16.9 GFLOP for a 120x120 crop).
+
+    With ``pixels`` ``(B, N)`` (flat row-major indices into the crop), returns the
+    embedding at those pixels, ``(B, N, 32)``, and evaluates the last decoder stage
+    (the full-resolution 3 x 3 convolution, a sixth of the FLOPs) and the output
+    layer there only.
+    """
+
+    compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, image, train: bool = False):
+    def __call__(self, image, train: bool = False, pixels=None):
         _check_image(image)
-        x = DilatedResNet18(name="backbone")(image)
-        x = PyramidPooling(name="psp")(x)
+        _check_pixels(image, pixels)
+        dtype = self.compute_dtype
+        x = DilatedResNet18(dtype, name="backbone")(image)
+        x = PyramidPooling(compute_dtype=dtype, name="psp")(x)
         x = layers.ChannelDropout(0.3)(x, deterministic=not train)
-        x = UpsampleBlock(256, name="up1")(x)
+        x = UpsampleBlock(256, dtype, name="up1")(x)
         x = layers.ChannelDropout(0.15)(x, deterministic=not train)
-        x = UpsampleBlock(64, name="up2")(x)
+        x = UpsampleBlock(64, dtype, name="up2")(x)
         x = layers.ChannelDropout(0.15)(x, deterministic=not train)
-        x = UpsampleBlock(64, name="up3")(x)
-        x = nn.Conv(EMBEDDING_CHANNELS, (1, 1), name="final")(x)
+        x = UpsampleBlock(64, dtype, name="up3")(x, pixels)
+        if pixels is not None:
+            x = x[:, :, None]  # (B, N, 1, 64): the points as an N x 1 image for the 1 x 1 conv
+        x = layers.conv(EMBEDDING_CHANNELS, (1, 1), dtype, name="final")(x)
+        if pixels is not None:
+            x = x[:, :, 0]
         return jax.nn.log_softmax(x, axis=-1)
 
 
@@ -138,28 +196,31 @@ class LightEncoder(nn.Module):
     bilinear decoder with skip connections back to full resolution."""
 
     widths: tuple[int, ...] = (16, 32, 64)
+    compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, image, train: bool = False):
+    def __call__(self, image, train: bool = False, pixels=None):
+        """See :class:`PSPNetEncoder`; here ``pixels`` gathers from the full map."""
         _check_image(image)
+        _check_pixels(image, pixels)
+        conv = lambda features, kernel, name, **kw: layers.conv(features, kernel, self.compute_dtype, name=name, **kw)
         skips, x = [], image
-        x = nn.relu(nn.Conv(self.widths[0], (3, 3), padding=1, name="stem")(x))
+        x = nn.relu(conv(self.widths[0], (3, 3), "stem", padding=1)(x))
         for i, f in enumerate(self.widths):
             skips.append(x)
-            x = nn.relu(nn.Conv(f, (3, 3), (2, 2), padding=1, name=f"down{i}")(x))
+            x = nn.relu(conv(f, (3, 3), f"down{i}", strides=(2, 2), padding=1)(x))
         context = jnp.mean(x, axis=(1, 2), keepdims=True)
         x = nn.relu(
-            nn.Conv(self.widths[-1], (1, 1), name="context")(
-                jnp.concatenate([x, jnp.broadcast_to(context, x.shape)], axis=-1)
-            )
+            conv(self.widths[-1], (1, 1), "context")(jnp.concatenate([x, jnp.broadcast_to(context, x.shape)], axis=-1))
         )
         x = layers.ChannelDropout(0.1)(x, deterministic=not train)
         for i, skip in reversed(list(enumerate(skips))):
             _, h, w, _ = skip.shape
             x = layers.resize_bilinear(x, h, w, align_corners=True)
-            x = nn.relu(nn.Conv(skip.shape[-1], (3, 3), padding=1, name=f"up{i}")(jnp.concatenate([x, skip], -1)))
-        x = nn.Conv(EMBEDDING_CHANNELS, (1, 1), name="final")(x)
-        return jax.nn.log_softmax(x, axis=-1)
+            x = nn.relu(conv(skip.shape[-1], (3, 3), f"up{i}", padding=1)(jnp.concatenate([x, skip], -1)))
+        x = conv(EMBEDDING_CHANNELS, (1, 1), "final")(x)
+        x = jax.nn.log_softmax(x, axis=-1)
+        return x if pixels is None else embedding_at_pixels(x, pixels)
 
 
 ENCODERS = {"pspnet": PSPNetEncoder, "light": LightEncoder}

@@ -70,14 +70,16 @@ class EstimatorTrunk(nn.Module):
 
     encoder: str = "pspnet"
     centre_points: bool = False
-    compute_dtype: str = "float32"  #: of the fusion's products (the encoders stay float32)
+    compute_dtype: str = "float32"  #: of the encoder's and the fusion's products
 
     @nn.compact
     def __call__(self, image, points, choose, train: bool = False):
         if self.encoder not in colour_encoder.ENCODERS:
             raise ValueError(f"encoder must be one of {sorted(colour_encoder.ENCODERS)}, got {self.encoder!r}")
-        embedding = colour_encoder.ENCODERS[self.encoder](name="encoder")(image, train=train)
-        colour = fusion.gather_embedding(embedding, choose)
+        if choose.ndim != 2 or choose.shape[0] != image.shape[0]:
+            raise ValueError(f"choose must be (B, N) with B = {image.shape[0]}, got {choose.shape}")
+        encoder = colour_encoder.ENCODERS[self.encoder](compute_dtype=self.compute_dtype, name="encoder")
+        colour = encoder(image, train=train, pixels=choose)
         if self.centre_points:
             points = points - jnp.mean(points, axis=-2, keepdims=True)
         return fusion.DenseFusion(self.compute_dtype, name="fusion")(points, colour), colour

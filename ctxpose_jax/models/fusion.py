@@ -25,15 +25,6 @@ from ctxpose_jax.models.layers import dense
 GLOBAL_FEATURES = 1024
 
 
-def gather_embedding(embedding, choose):
-    """Per-point colour features: ``embedding`` ``(B, H, W, C)`` at the flat
-    row-major pixel indices ``choose`` ``(B, N)`` -> ``(B, N, C)``."""
-    b, h, w, c = embedding.shape
-    if choose.ndim != 2 or choose.shape[0] != b:
-        raise ValueError(f"choose must be (B, N) with B = {b}, got {choose.shape}")
-    return jnp.take_along_axis(embedding.reshape(b, h * w, c), choose[..., None].astype(jnp.int32), axis=1)
-
-
 class _TwoLevelFeatures(nn.Module):
     compute_dtype: str = "float32"
 

@@ -4,11 +4,12 @@ PyTorch's adaptive average pooling uses overlapping bins
 ``[floor(i L / s), ceil((i + 1) L / s))`` and its bilinear resampling has two
 conventions (``align_corners`` False and True); ``jax.image.resize`` matches
 neither. Both are separable linear maps along height and width, built here as
-constant matrices for the static shapes and applied with one ``einsum``.
+constant matrices for the static shapes (:func:`separable`).
 Images are NHWC.
 
-:func:`dense` is the per-point layer of the fusion and the heads, in float32 or in
-mixed precision (``compute_dtype="bfloat16"``).
+:func:`dense` is the per-point layer of the fusion and the heads and :func:`conv`
+the encoders' convolution, each in float32 or in mixed precision
+(``compute_dtype="bfloat16"``).
 """
 
 from __future__ import annotations
@@ -50,9 +51,57 @@ def bilinear_matrix(length_in: int, length_out: int, align_corners: bool) -> np.
     return m
 
 
+def _by_matmul(x, rows, cols):
+    b, h, w, c = x.shape
+    p, q = rows.shape[0], cols.shape[0]
+    batched = (((2,), (1,)), ((0,), (0,)))
+    rows, cols = jnp.asarray(rows, x.dtype), jnp.asarray(cols, x.dtype)
+    y = jax.lax.dot_general(jnp.broadcast_to(rows, (b, p, h)), x.reshape(b, h, w * c), batched)
+    z = jax.lax.dot_general(jnp.broadcast_to(cols, (b * p, q, w)), y.reshape(b * p, w, c), batched)
+    return z.reshape(b, p, q, c)
+
+
+def _two_taps(m: np.ndarray):
+    """``(index, weight)`` ``(rows, 2)`` of a matrix with at most two non-zeros
+    per row, else None."""
+    if np.any(np.count_nonzero(m, axis=1) > 2):
+        return None
+    index = np.zeros((len(m), 2), np.int32)
+    weight = np.zeros((len(m), 2), np.float32)
+    for o, row in enumerate(m):
+        nonzero = np.flatnonzero(row)
+        index[o, : len(nonzero)] = nonzero
+        weight[o, : len(nonzero)] = row[nonzero]
+    return index, weight
+
+
+def _by_gather(x, rows, cols):
+    (ri, rw), (ci, cw) = rows, cols
+    y = x[:, ri[:, 0]] * rw[None, :, 0, None, None] + x[:, ri[:, 1]] * rw[None, :, 1, None, None]
+    return y[:, :, ci[:, 0]] * cw[None, None, :, 0, None] + y[:, :, ci[:, 1]] * cw[None, None, :, 1, None]
+
+
 def separable(x: jnp.ndarray, rows: np.ndarray, cols: np.ndarray) -> jnp.ndarray:
-    """Applies ``rows`` along height and ``cols`` along width of NHWC ``x``."""
-    return jnp.einsum("ph,bhwc,qw->bpqc", jnp.asarray(rows, x.dtype), x, jnp.asarray(cols, x.dtype))
+    """Applies ``rows`` ``(P, H)`` along height and ``cols`` ``(Q, W)`` along width
+    of NHWC ``x`` -> ``(B, P, Q, C)``.
+
+    A linear map, so its gradient is the map of the transposed matrices. Both
+    directions run as batched matrix products, except that matrices with at most
+    two non-zeros per row (bilinear resampling) are applied by gathering those
+    two: on the project's Xeon a batch of 8 maps of 15 x 15 x 1,024 went to
+    30 x 30 in 7.9 ms this way, 16 ms as matrix products and 25 ms as one einsum.
+    """
+    rows, cols = np.asarray(rows, np.float32), np.asarray(cols, np.float32)
+    taps = _two_taps(rows), _two_taps(cols)
+
+    @jax.custom_vjp
+    def apply(x):
+        if taps[0] is not None and taps[1] is not None:
+            return _by_gather(x, *taps)
+        return _by_matmul(x, rows, cols)
+
+    apply.defvjp(lambda x: (apply(x), None), lambda _, g: (_by_matmul(g, rows.T, cols.T),))
+    return apply(x)
 
 
 def adaptive_avg_pool(x: jnp.ndarray, size: int) -> jnp.ndarray:
@@ -65,6 +114,40 @@ def resize_bilinear(x: jnp.ndarray, height: int, width: int, align_corners: bool
     """PyTorch bilinear ``interpolate`` of NHWC ``x`` to ``(height, width)``."""
     _, h, w, _ = x.shape
     return separable(x, bilinear_matrix(h, height, align_corners), bilinear_matrix(w, width, align_corners))
+
+
+def _bilinear_taps(length_in: int, length_out: int, align_corners: bool, pad: int):
+    """Each output position's two source indices and weights, for positions
+    ``-pad .. length_out + pad - 1`` (outside the map: weight 0, zero padding)."""
+    return _two_taps(np.pad(bilinear_matrix(length_in, length_out, align_corners), ((pad, pad), (0, 0))))
+
+
+def bilinear_neighbourhoods(x, pixels, height: int, width: int, align_corners: bool, size: int = 3):
+    """The ``size x size`` neighbourhoods of chosen pixels in the bilinear resize
+    of NHWC ``x`` to ``(height, width)`` (:func:`resize_bilinear`), zero outside
+    the resized map, without computing the resized map.
+
+    ``pixels`` ``(B, N)`` are flat row-major indices into ``height x width``.
+    Returns ``(B, N, size, size, C)``: what a ``size x size`` convolution with
+    ``size // 2`` zero padding reads at those pixels. Each value is a weighted sum
+    of at most 4 source pixels, so the cost grows with ``N``, not with the map.
+    """
+    b, h, w, c = x.shape
+    if pixels.ndim != 2 or pixels.shape[0] != b:
+        raise ValueError(f"pixels must be (B, N) with B = {b}, got {pixels.shape}")
+    pad = size // 2
+    offsets = jnp.arange(size)
+    rows = (pixels // width)[..., None] + offsets  # index into the padded tables
+    cols = (pixels % width)[..., None] + offsets
+    row_index, row_weight = (jnp.asarray(t)[rows] for t in _bilinear_taps(h, height, align_corners, pad))
+    col_index, col_weight = (jnp.asarray(t)[cols] for t in _bilinear_taps(w, width, align_corners, pad))
+    # (B, N, size, size, 2, 2): source pixel and weight of each tap's 4 corners.
+    flat = row_index[:, :, :, None, :, None] * w + col_index[:, :, None, :, None, :]
+    weight = row_weight[:, :, :, None, :, None] * col_weight[:, :, None, :, None, :]
+    n = pixels.shape[1]
+    corners = jnp.take_along_axis(x.reshape(b, h * w, c), flat.reshape(b, -1, 1), axis=1)
+    corners = corners.reshape(b, n, size, size, 2, 2, c)
+    return jnp.einsum("bnijuv,bnijuvc->bnijc", weight.astype(x.dtype), corners)
 
 
 class PReLU(nn.Module):
@@ -98,7 +181,8 @@ def _bf16_product(a, b, dimension_numbers):
 @jax.custom_vjp
 def bfloat16_matmul(x, kernel):
     """``x @ kernel`` (``(..., K) @ (K, F)``) with bfloat16 operands and float32
-    accumulation and result, in the forward and both backward products.
+    accumulation and result, in the forward and the input-gradient products (the
+    kernel gradient's product runs in float32 on the bfloat16-rounded operands).
 
     XLA's CPU backend runs such products on the AMX / AVX-512-BF16 units where the
     processor has them (on the project's Xeon a 2,048 x 1,408 x 640 product took
@@ -117,7 +201,13 @@ def _bfloat16_matmul_fwd(x, kernel):
 def _bfloat16_matmul_bwd(residuals, g):
     x, kernel, (x_dtype, kernel_dtype) = residuals
     dx = _bf16_product(g, kernel, (((g.ndim - 1,), (1,)), ((), ())))
-    dk = _bf16_product(x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1]), (((0,), (0,)), ((), ())))
+    # XLA's CPU backend has no fast bfloat16 path for products that contract the
+    # leading (row) axis of both operands, as this one does; float32 is faster there.
+    dk = jax.lax.dot_general(
+        x.reshape(-1, x.shape[-1]).astype(jnp.float32),
+        g.reshape(-1, g.shape[-1]).astype(jnp.float32),
+        (((0,), (0,)), ((), ())),
+    )
     return dx.astype(x_dtype.dtype), dk.astype(kernel_dtype.dtype)
 
 
@@ -167,3 +257,85 @@ def dense(features: int, compute_dtype: str = "float32", **kwargs) -> nn.Dense:
     if compute_dtype == "bfloat16":
         kwargs["dot_general"] = _bfloat16_dot_general
     return nn.Dense(features, **kwargs)
+
+
+#: Convolutions with fewer input channels stay float32 under ``"bfloat16"``: for them
+#: XLA's float32 convolution beat every bfloat16 form measured on the project's Xeon
+#: (e.g. 64 -> 64 channels at 120 x 120: 4.1 ms float32, 13.3 ms as bfloat16 products).
+BFLOAT16_CONV_MIN_CHANNELS = 128
+
+
+def _spatial_pads(padding, kernel_shape, strides, dilation, spatial_shape):
+    if isinstance(padding, str):
+        dilated = [(k - 1) * d + 1 for k, d in zip(kernel_shape, dilation)]
+        return jax.lax.padtype_to_pads(spatial_shape, dilated, strides, padding)
+    return [tuple(int(v) for v in p) for p in padding]
+
+
+def _float32_conv(x, kernel, strides, pads, dilation):
+    return jax.lax.conv_general_dilated(
+        x, kernel, strides, pads, rhs_dilation=dilation, dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+def _tap_conv(x, kernel, strides, pads, dilation):
+    kh, kw = kernel.shape[:2]
+    xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+    (sh, sw), (dh, dw) = strides, dilation
+    out_h = (xp.shape[1] - (kh - 1) * dh - 1) // sh + 1
+    out_w = (xp.shape[2] - (kw - 1) * dw - 1) // sw + 1
+    y = None
+    for i in range(kh):
+        for j in range(kw):
+            tap = xp[:, i * dh : i * dh + (out_h - 1) * sh + 1 : sh, j * dw : j * dw + (out_w - 1) * sw + 1 : sw]
+            product = bfloat16_matmul(tap, kernel[i, j])
+            y = product if y is None else y + product
+    return y
+
+
+def bfloat16_conv_general_dilated(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count=1,
+    precision=None,
+):
+    """``lax.conv_general_dilated`` of an NHWC image and an HWIO kernel (as
+    ``nn.Conv`` calls it) in mixed precision: the sum over the kernel's taps of
+    bfloat16 products of the shifted, strided image with the tap's ``(in, out)``
+    matrix (:func:`bfloat16_matmul`, so the gradients are bfloat16 products too),
+    accumulated in float32.
+
+    XLA's CPU backend has no fast bfloat16 convolution, but its bfloat16 matrix
+    products with float32 accumulation run on AMX / AVX-512-BF16: a 3 x 3
+    convolution of 1,024 -> 256 channels at 30 x 30 took 5.4 ms this way against
+    19.1 ms as a float32 convolution. Convolutions with fewer than
+    :data:`BFLOAT16_CONV_MIN_CHANNELS` input channels, which that does not speed
+    up, run as float32 convolutions. With a batch of 8 the taps' gradients took
+    391 ms for that convolution against 796 ms for the float32 convolution's.
+    """
+    spec = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
+    if lhs.ndim != 4 or (dimension_numbers is not None and dimension_numbers != spec):
+        raise ValueError(f"the bfloat16 convolution handles NHWC images and HWIO kernels only, got {lhs.shape}")
+    if feature_group_count != 1 or any(d != 1 for d in (lhs_dilation or (1, 1))):
+        raise ValueError("the bfloat16 convolution handles ungrouped convolutions without input dilation only")
+    strides, dilation = tuple(window_strides), tuple(rhs_dilation or (1, 1))
+    kh, kw, cin, _ = rhs.shape
+    pads = tuple(_spatial_pads(padding, (kh, kw), strides, dilation, lhs.shape[1:3]))
+    if cin < BFLOAT16_CONV_MIN_CHANNELS:
+        return _float32_conv(lhs, rhs, strides, pads, dilation)
+    return _tap_conv(lhs, rhs, strides, pads, dilation).astype(lhs.dtype)
+
+
+def conv(features: int, kernel_size, compute_dtype: str = "float32", **kwargs) -> nn.Conv:
+    """An encoder convolution: ``nn.Conv`` in float32, or with
+    :func:`bfloat16_conv_general_dilated` for ``"bfloat16"``. The parameters
+    (float32) and their names are the same either way."""
+    check_compute_dtype(compute_dtype)
+    if compute_dtype == "bfloat16":
+        kwargs["conv_general_dilated"] = bfloat16_conv_general_dilated
+    return nn.Conv(features, kernel_size, **kwargs)

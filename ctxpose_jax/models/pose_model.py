@@ -44,7 +44,7 @@ class ModelConfig(NamedTuple):
     #: an extra head branch predicts each point's model-frame coordinates; the pose of
     #: non-symmetric objects is then the weighted rigid fit of those to the cloud
     dense_coordinates: bool = False
-    #: precision of the fusion's, heads' and refiners' matrix products ("float32" or
+    #: precision of the encoder's, fusion's, heads' and refiners' products ("float32" or
     #: "bfloat16" with float32 accumulation); parameters and outputs stay float32
     compute_dtype: str = "float32"
 

@@ -1,0 +1,116 @@
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ctxpose_jax.models import colour_encoder, layers
+
+
+def rel(a, b):
+    return float(jnp.linalg.norm(jnp.ravel(a - b)) / jnp.linalg.norm(jnp.ravel(b)))
+
+
+def einsum_separable(x, rows, cols):
+    return jnp.einsum("ph,bhwc,qw->bpqc", jnp.asarray(rows), x, jnp.asarray(cols))
+
+
+@pytest.mark.parametrize(
+    "rows, cols",
+    [
+        (layers.bilinear_matrix(9, 18, True), layers.bilinear_matrix(7, 14, True)),  # gathered
+        (layers.bilinear_matrix(9, 20, False), layers.bilinear_matrix(7, 3, False)),  # downsampling: gathered
+        (layers.adaptive_pool_matrix(9, 3), layers.adaptive_pool_matrix(7, 2)),  # dense: matrix products
+    ],
+)
+def test_separable_map_and_its_gradient(rows, cols):
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((2, 9, 7, 5)), jnp.float32)
+    f = jax.jit(lambda x: layers.separable(x, rows, cols))
+    np.testing.assert_allclose(f(x), einsum_separable(x, rows, cols), atol=1e-5)
+    # The gradient is the map of the transposed matrices.
+    g = jnp.asarray(np.random.default_rng(1).standard_normal(f(x).shape), jnp.float32)
+    np.testing.assert_allclose(jax.vjp(f, x)[1](g)[0], einsum_separable(g, rows.T, cols.T), atol=1e-5)
+    # Batched with vmap like any other function.
+    np.testing.assert_allclose(jax.vmap(f)(x[:, None])[:, 0], f(x), atol=1e-6)
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_bilinear_neighbourhoods_read_the_resized_map(align_corners):
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.standard_normal((2, 6, 5, 3)), jnp.float32)
+    h, w = 12, 10
+    pixels = (
+        jnp.asarray(rng.integers(0, h * w, (2, 20)), jnp.int32)
+        .at[0, :4]
+        .set(jnp.array([0, w - 1, h * w - w, h * w - 1]))
+    )
+    got = jax.jit(lambda x, p: layers.bilinear_neighbourhoods(x, p, h, w, align_corners))(x, pixels)
+    padded = np.pad(np.asarray(layers.resize_bilinear(x, h, w, align_corners)), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    r, c = np.divmod(np.asarray(pixels), w)
+    want = np.array(
+        [
+            [[[padded[b, r[b, n] + i, c[b, n] + j] for j in range(3)] for i in range(3)] for n in range(20)]
+            for b in range(2)
+        ]
+    )
+    assert got.shape == (2, 20, 3, 3, 3)
+    np.testing.assert_allclose(got, want, atol=1e-6)  # corners included: zero outside the map
+    with pytest.raises(ValueError, match="pixels must be"):
+        layers.bilinear_neighbourhoods(x, pixels[0], h, w, align_corners)
+
+
+@pytest.mark.parametrize(
+    "cin, kernel, stride, dilation, padding",
+    [
+        (128, 3, 1, 1, ((1, 1), (1, 1))),
+        (128, 3, 2, 1, "SAME"),
+        (160, 3, 1, 2, ((2, 2), (2, 2))),
+        (128, 1, 1, 1, "SAME"),
+        (128, 1, 2, 1, "VALID"),
+    ],
+)
+def test_bfloat16_convolution_matches_float32(cin, kernel, stride, dilation, padding):
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((2, 9, 11, cin)), jnp.float32)
+    kwargs = dict(strides=(stride, stride), padding=padding, kernel_dilation=(dilation, dilation))
+    f32, bf16 = nn.Conv(16, (kernel, kernel), **kwargs), layers.conv(16, (kernel, kernel), "bfloat16", **kwargs)
+    params = f32.init(jax.random.key(0), x)
+    assert jax.tree.map(jnp.shape, bf16.init(jax.random.key(0), x)) == jax.tree.map(jnp.shape, params)
+    a, b = f32.apply(params, x), jax.jit(bf16.apply)(params, x)
+    assert b.shape == a.shape and b.dtype == jnp.float32
+    assert rel(b, a) < 1e-2
+    loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))
+    for ga, gb in zip(
+        jax.grad(loss(f32), argnums=(0, 1))(params, x), jax.jit(jax.grad(loss(bf16), argnums=(0, 1)))(params, x)
+    ):
+        for la, lb in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+            assert lb.dtype == jnp.float32 and rel(lb, la) < 2e-2
+
+
+def test_bfloat16_convolution_keeps_few_channels_in_float32():
+    x = jnp.asarray(np.random.default_rng(4).standard_normal((1, 8, 8, layers.BFLOAT16_CONV_MIN_CHANNELS - 1)))
+    f32, bf16 = nn.Conv(4, (3, 3)), layers.conv(4, (3, 3), "bfloat16")
+    params = f32.init(jax.random.key(0), x)
+    np.testing.assert_array_equal(bf16.apply(params, x), f32.apply(params, x))
+    with pytest.raises(ValueError, match="ungrouped"):
+        layers.conv(4, (3, 3), "bfloat16", feature_group_count=3).init(jax.random.key(0), x[..., :126])
+    with pytest.raises(ValueError, match="compute_dtype must be"):
+        layers.conv(4, (3, 3), "float16")
+
+
+@pytest.mark.parametrize("name", sorted(colour_encoder.ENCODERS))
+def test_encoder_at_pixels_equals_the_full_map_there(name):
+    rng = np.random.default_rng(5)
+    image = jnp.asarray(rng.standard_normal((2, 24, 32, 3)), jnp.float32)
+    pixels = jnp.asarray(rng.integers(0, 24 * 32, (2, 40)), jnp.int32).at[:, 0].set(0)
+    encoder = colour_encoder.ENCODERS[name]()
+    params = encoder.init(jax.random.key(0), image)
+    full = lambda p: colour_encoder.embedding_at_pixels(encoder.apply(p, image), pixels)
+    at = jax.jit(lambda p: encoder.apply(p, image, pixels=pixels))
+    assert at(params).shape == (2, 40, colour_encoder.EMBEDDING_CHANNELS)
+    np.testing.assert_allclose(at(params), full(params), atol=1e-5)
+    loss = lambda f: lambda p: jnp.sum(f(p)[..., :4] ** 2)
+    for a, b in zip(jax.tree.leaves(jax.grad(loss(full))(params)), jax.tree.leaves(jax.grad(loss(at))(params))):
+        assert rel(b, a) < 1e-4
+    with pytest.raises(ValueError, match="pixels must be"):
+        encoder.apply(params, image, pixels=pixels[0])
