@@ -289,10 +289,12 @@ def main(argv=None):
                 lambda f, p: jax.block_until_ready(f(p, batch, 2)), fn, params
             )
         light = ours["densefusion"][0]._replace(encoder="light")
-        light_model = pose_model(light)
-        light_params = light_model.init(jax.random.key(0), batch)
-        light_fn = jax.jit(light_model.estimate_pose, static_argnums=2)
-        contestants["ours light float32"] = lambda: jax.block_until_ready(light_fn(light_params, batch, 2))
+        light_params = pose_model(light).init(jax.random.key(0), batch)
+        for dtype in ("float32", "bfloat16"):
+            light_fn = jax.jit(pose_model(light._replace(compute_dtype=dtype)).estimate_pose, static_argnums=2)
+            contestants[f"ours light {dtype}"] = functools.partial(
+                lambda f: jax.block_until_ready(f(light_params, batch, 2)), light_fn
+            )
         busy["pose"] = require_idle("one object's pose", args.allow_busy)
         timed = alternate(contestants, args.rounds, args.calls)
         ref_ms = timed["reference"]["median_ms"]

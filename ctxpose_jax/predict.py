@@ -12,9 +12,11 @@ PNG. Writes ``OUT/predictions.json`` (per object: id, R, t in metres, confidence
 box, or the reason it was lost) and ``OUT/overlay.png``.
 
 The pipeline per frame: segmentation (or given masks), then one sample per
-object (crop, cloud; :mod:`ctxpose_jax.input_pipeline`), then every object of
-the frame through the estimator and the refiner in one batched, jitted call
-(the batch is padded to a power of two, so a handful of shapes compile). An
+object (crop, cloud; :mod:`ctxpose_jax.input_pipeline`), then the frame's
+objects through the estimator and the refiner in one batched, jitted call (in
+context-aware mode one per object type, so that each type's head runs on a whole
+batch; the batch is padded to a power of two or three times one, so a handful
+of shapes compile). An
 object the segmenter does not find, or whose mask has too few valid depth
 points, is returned with ``lost`` set to the reason, never with a made-up pose.
 
@@ -79,7 +81,10 @@ class StageTimes(NamedTuple):
 
 
 def _bucket(n: int) -> int:
-    return 1 << max(n - 1, 0).bit_length()
+    """The padded batch size: the smallest of 1, 2, 3, 4, 6, 8, 12, 16, ... (powers of
+    two and three times them) that holds ``n``, so padding wastes at most a third."""
+    power = 1 << max(n - 1, 0).bit_length()
+    return 3 * power // 4 if power >= 4 and 3 * power // 4 >= n else power
 
 
 def _resolve(checkpoint) -> tuple[pathlib.Path, pathlib.Path | None]:
@@ -162,6 +167,19 @@ class Predictor:
                 raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
             self.segmenter = (seg_config, seg_params)
             self._label = segmentation.labeller(seg_params, seg_config)
+
+    def _type_groups(self, samples) -> list[list[int]]:
+        """Indices of the samples that go through the networks as one batch: all of
+        them, or in context-aware mode one batch per object type (each type's head
+        and refiner then run on a whole batch instead of sample by sample)."""
+        if not samples:
+            return []
+        if self.model_config.mode != "context-aware":
+            return [list(range(len(samples)))]
+        by_type = {}
+        for i, sample in enumerate(samples):
+            by_type.setdefault(bool(sample.symmetric), []).append(i)
+        return list(by_type.values())
 
     @classmethod
     def load(cls, checkpoint, iterations: int = 2, **kwargs) -> Predictor:
@@ -293,26 +311,30 @@ class Predictor:
                 continue
             samples.append(sample)
             order.append((o, bbox))
-        est_time = ref_time = 0.0
-        if samples:
-            padded = samples + [input_pipeline.Lost(0, "padding")] * (_bucket(len(samples)) - len(samples))
+        groups = self._type_groups(samples)
+        batches = []
+        for group in groups:
+            members = [samples[i] for i in group]
+            padded = members + [input_pipeline.Lost(0, "padding")] * (_bucket(len(members)) - len(members))
             batch = input_pipeline.stack_samples(padded, self.pipeline)
-            pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+            batches.append((group, PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)))
         prep_time = time.perf_counter() - start
-        if samples:
+        est_time = ref_time = 0.0
+        for group, pose_batch in batches:
             start = time.perf_counter()
             initial = jax.block_until_ready(self._initial(self.params, pose_batch))
-            est_time = time.perf_counter() - start
+            est_time += time.perf_counter() - start
             start = time.perf_counter()
             Rs, ts = self._refine(self.params, pose_batch, initial, iterations)
             if self.icp_iterations:
-                fit = self._icp(Rs[-1], ts[-1], pose_batch.points, self._model_points[batch.obj])
+                fit = self._icp(Rs[-1], ts[-1], pose_batch.points, self._model_points[np.asarray(pose_batch.obj)])
                 Rs = jax.numpy.concatenate([Rs, fit.rotation[None]])
                 ts = jax.numpy.concatenate([ts, fit.translation[None]])
             Rs, ts = jax.device_get((Rs, ts))
-            ref_time = time.perf_counter() - start
+            ref_time += time.perf_counter() - start
             conf = np.asarray(initial.confidence)
-            for b, (o, bbox) in enumerate(order):
+            for b, i in enumerate(group):
+                o, bbox = order[i]
                 detections[o] = Detection(
                     o,
                     Rs[-1, b].astype(np.float64),

@@ -12,7 +12,7 @@ import pytest
 
 from ctxpose_jax import evaluation, reports
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.predict import Detection, Predictor, read_camera
+from ctxpose_jax.predict import Detection, Predictor, _bucket, read_camera
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = [
@@ -95,6 +95,12 @@ def test_predict_with_masks_returns_one_pose_per_object(predictor, test_frame):
     together = next(d for d in detections if d.obj_id == first.obj_id)
     np.testing.assert_allclose(alone.t, together.t, atol=1e-5)
     np.testing.assert_allclose(alone.R, together.R, atol=1e-4)
+
+
+def test_batches_pad_to_few_sizes_and_waste_at_most_a_third():
+    sizes = [_bucket(n) for n in range(1, 50)]
+    assert sorted(set(sizes)) == [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64]
+    assert all(n <= b and b - n <= b / 3 for n, b in zip(range(1, 50), sizes))
 
 
 def test_predict_with_the_segmenter(predictor, test_frame):

@@ -200,7 +200,8 @@ class LightEncoder(nn.Module):
 
     @nn.compact
     def __call__(self, image, train: bool = False, pixels=None):
-        """See :class:`PSPNetEncoder`; here ``pixels`` gathers from the full map."""
+        """See :class:`PSPNetEncoder` (with ``pixels``, the full-resolution stage and the
+        output layer run at those pixels only)."""
         _check_image(image)
         _check_pixels(image, pixels)
         conv = lambda features, kernel, name, **kw: layers.conv(features, kernel, self.compute_dtype, name=name, **kw)
@@ -214,13 +215,23 @@ class LightEncoder(nn.Module):
             conv(self.widths[-1], (1, 1), "context")(jnp.concatenate([x, jnp.broadcast_to(context, x.shape)], axis=-1))
         )
         x = layers.ChannelDropout(0.1)(x, deterministic=not train)
-        for i, skip in reversed(list(enumerate(skips))):
+        stages = list(enumerate(skips))[::-1]
+        for i, skip in stages if pixels is None else stages[:-1]:
             _, h, w, _ = skip.shape
             x = layers.resize_bilinear(x, h, w, align_corners=True)
             x = nn.relu(conv(skip.shape[-1], (3, 3), f"up{i}", padding=1)(jnp.concatenate([x, skip], -1)))
+        if pixels is not None:
+            # The full-resolution stage at the pixels only: the 3 x 3 neighbourhoods of
+            # the upsampled map and of the skip (an identity resampling) feed the same conv.
+            b, n = pixels.shape
+            _, h, w, c = skips[0].shape
+            up = layers.bilinear_neighbourhoods(x, pixels, h, w, align_corners=True)
+            near = layers.bilinear_neighbourhoods(skips[0], pixels, h, w, align_corners=True)
+            x = jnp.concatenate([up, near], -1).reshape(b * n, 3, 3, -1)
+            x = nn.relu(conv(c, (3, 3), "up0", padding="VALID")(x)).reshape(b, n, 1, c)
         x = conv(EMBEDDING_CHANNELS, (1, 1), "final")(x)
         x = jax.nn.log_softmax(x, axis=-1)
-        return x if pixels is None else embedding_at_pixels(x, pixels)
+        return x if pixels is None else x[:, :, 0]
 
 
 ENCODERS = {"pspnet": PSPNetEncoder, "light": LightEncoder}
