@@ -101,16 +101,27 @@ def test_bfloat16_convolution_keeps_few_channels_in_float32():
 @pytest.mark.parametrize("name", sorted(colour_encoder.ENCODERS))
 def test_encoder_at_pixels_equals_the_full_map_there(name):
     rng = np.random.default_rng(5)
-    image = jnp.asarray(rng.standard_normal((2, 24, 32, 3)), jnp.float32)
-    pixels = jnp.asarray(rng.integers(0, 24 * 32, (2, 40)), jnp.int32).at[:, 0].set(0)
+    image = jnp.asarray(rng.standard_normal((2, 16, 24, 3)), jnp.float32)
+    pixels = jnp.asarray(rng.integers(0, 16 * 24, (2, 30)), jnp.int32).at[:, :2].set(jnp.array([0, 16 * 24 - 1]))
     encoder = colour_encoder.ENCODERS[name]()
     params = encoder.init(jax.random.key(0), image)
-    full = lambda p: colour_encoder.embedding_at_pixels(encoder.apply(p, image), pixels)
     at = jax.jit(lambda p: encoder.apply(p, image, pixels=pixels))
-    assert at(params).shape == (2, 40, colour_encoder.EMBEDDING_CHANNELS)
+    full = jax.jit(lambda p: colour_encoder.embedding_at_pixels(encoder.apply(p, image), pixels))
+    assert at(params).shape == (2, 30, colour_encoder.EMBEDDING_CHANNELS)
     np.testing.assert_allclose(at(params), full(params), atol=1e-5)
-    loss = lambda f: lambda p: jnp.sum(f(p)[..., :4] ** 2)
-    for a, b in zip(jax.tree.leaves(jax.grad(loss(full))(params)), jax.tree.leaves(jax.grad(loss(at))(params))):
-        assert rel(b, a) < 1e-4
     with pytest.raises(ValueError, match="pixels must be"):
         encoder.apply(params, image, pixels=pixels[0])
+
+
+def test_upsample_block_at_pixels_has_the_full_maps_gradients():
+    rng = np.random.default_rng(6)
+    x = jnp.asarray(rng.standard_normal((2, 5, 6, 4)), jnp.float32)
+    pixels = jnp.asarray(rng.integers(0, 10 * 12, (2, 25)), jnp.int32).at[:, :2].set(jnp.array([0, 119]))
+    block = colour_encoder.UpsampleBlock(3)
+    params = block.init(jax.random.key(0), x)
+    full = lambda p, x: colour_encoder.embedding_at_pixels(block.apply(p, x), pixels)
+    at = lambda p, x: block.apply(p, x, pixels)
+    np.testing.assert_allclose(at(params, x), full(params, x), atol=1e-5)
+    grad = lambda f: jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(f(p, x))), argnums=(0, 1)))(params, x)
+    for a, b in zip(jax.tree.leaves(grad(full)), jax.tree.leaves(grad(at))):
+        np.testing.assert_allclose(b, a, atol=1e-5)
