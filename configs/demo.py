@@ -17,7 +17,8 @@ held-out scenes (symmetric objects 97.2 %, non-symmetric 71.2 %, their median ro
 error 5.4 degrees; 55.8 % without ICP); see README.md, "Results of the demo", and
 docs/learning.md. On scenes of the same objects drawn by the independent renderer
 (``python -m ctxpose_jax.synth.crosscheck``), a model trained by this config (80.0 %
-held-out) reaches 79.9 % (non-symmetric 71.6 %).
+held-out) reaches 79.9 % (non-symmetric 71.6 %). After the speed changes of
+docs/speed.md one run (3,400 steps in 17.0 min) reached 77.7 % (non-symmetric 67.3 %).
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
