@@ -25,7 +25,7 @@ import with :func:`ctxpose_jax.models.densefusion_import.from_densefusion`):
    difference to float32 and whether the same point's hypothesis wins (with random
    weights the top confidences differ by ~1e-5, so a tie may break the other way).
 2. **a 640 x 480 frame with 6 objects** through :class:`ctxpose_jax.predict.Predictor`
-   (segmentation network, preparation, one batched estimate of all objects, 2
+   (segmentation network, preparation, one batched estimate per object type, 2
    iterations; the masks are the rendered ones, the weights random), against six
    times the reference's one-object time (the reference has no frame pipeline).
 3. **one estimator training step** (forward, loss, backward, Adam) per object type:

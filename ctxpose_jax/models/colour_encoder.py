@@ -163,7 +163,7 @@ class PSPNetEncoder(nn.Module):
 
     With ``pixels`` ``(B, N)`` (flat row-major indices into the crop), returns the
     embedding at those pixels, ``(B, N, 32)``, and evaluates the last decoder stage
-    (the full-resolution 3 x 3 convolution, a sixth of the FLOPs) and the output
+    (the full-resolution 3 x 3 convolution, about 1.1 of its 12 GFLOP) and the output
     layer there only.
     """
 
