@@ -18,7 +18,8 @@ error 5.4 degrees; 55.8 % without ICP); see README.md, "Results of the demo", an
 docs/learning.md. On scenes of the same objects drawn by the independent renderer
 (``python -m ctxpose_jax.synth.crosscheck``), a model trained by this config (80.0 %
 held-out) reaches 79.9 % (non-symmetric 71.6 %). After the speed changes of
-docs/speed.md one run (3,400 steps in 17.0 min) reached 77.7 % (non-symmetric 67.3 %).
+docs/speed.md two runs (3,232 and 3,217 steps in 17.0 min) both reached 77.7 %
+(non-symmetric 67.3 %).
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
