@@ -19,7 +19,8 @@ docs/learning.md. On scenes of the same objects drawn by the independent rendere
 (``python -m ctxpose_jax.synth.crosscheck``), a model trained by this config (80.0 %
 held-out) reaches 79.9 % (non-symmetric 71.6 %). After the speed changes of
 docs/speed.md two runs (3,232 and 3,217 steps in 17.0 min) both reached 77.7 %
-(non-symmetric 67.3 %).
+(non-symmetric 67.3 %), before the light encoder's 128-channel convolution returned to
+float32 (not re-run since).
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig

@@ -196,6 +196,8 @@ class LightEncoder(nn.Module):
     bilinear decoder with skip connections back to full resolution."""
 
     widths: tuple[int, ...] = (16, 32, 64)
+    #: accepted for the common interface; the convolutions stay float32 (with its widest,
+    #: 128 input channels, as bfloat16 products the encoder took 3.4 against 3.0 ms per crop)
     compute_dtype: str = "float32"
 
     @nn.compact
@@ -204,7 +206,7 @@ class LightEncoder(nn.Module):
         output layer run at those pixels only)."""
         _check_image(image)
         _check_pixels(image, pixels)
-        conv = lambda features, kernel, name, **kw: layers.conv(features, kernel, self.compute_dtype, name=name, **kw)
+        conv = lambda features, kernel, name, **kw: nn.Conv(features, kernel, name=name, **kw)
         skips, x = [], image
         x = nn.relu(conv(self.widths[0], (3, 3), "stem", padding=1)(x))
         for i, f in enumerate(self.widths):
