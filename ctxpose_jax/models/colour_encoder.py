@@ -9,7 +9,7 @@ or ``(B, N, 32)`` at ``N`` chosen pixels.
 * :class:`LightEncoder` - the same interface with about 3 % of the FLOPs (0.35 vs
   12.0 GFLOP for a 120x120 crop, as XLA counts them), for fast training on CPUs.
 
-``H`` and ``W`` must be multiples of 8. ``compute_dtype`` ``"bfloat16"`` runs the
+``H`` and ``W`` must be multiples of 8. ``compute_dtype`` ``"bfloat16"`` runs the PSPNet's
 convolutions of 128 or more input channels as bfloat16 products with float32
 accumulation (:func:`~ctxpose_jax.models.layers.conv`); parameters and the
 embedding stay float32. Dropout (channel-wise, as PyTorch's
