@@ -1,11 +1,36 @@
-"""Shared fixtures: the read-only ``../shared`` material, skipped when absent."""
+"""Shared fixtures: the read-only ``../shared`` material, skipped when absent.
 
+The suite compiles the same programs many times (each training run in a
+subprocess, every ``jax.jit`` of a new partial), so it shares one persistent
+XLA compilation cache for the session, in-process and in the subprocesses,
+unless the caller has set ``JAX_COMPILATION_CACHE_DIR`` already.
+"""
+
+import os
 import pathlib
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
+_OWN_CACHE = None
+
+
+def pytest_configure(config):
+    global _OWN_CACHE
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _OWN_CACHE = tempfile.mkdtemp(prefix="ctxpose-test-xla-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def _shared_path(*parts):

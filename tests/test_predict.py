@@ -9,37 +9,18 @@ import sys
 import cv2
 import numpy as np
 import pytest
+import tiny_training
 
 from ctxpose_jax import evaluation, reports
 from ctxpose_jax.datasets import bop
 from ctxpose_jax.predict import Detection, Predictor, _bucket, read_camera
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-TINY = [
-    "data.synth_train_scenes=2",
-    "data.synth_val_scenes=1",
-    "data.synth_test_scenes=1",
-    "data.synth_frames_per_scene=2",
-    "pipeline.crop_size=32",
-    "pipeline.num_points=64",
-    "pipeline.num_model_points=64",
-    "optim.batch_size=4",
-    "eval.every=4",
-    "checkpoint_every=4",
-    "progress=False",
-    "eval.test_iterations=(0, 2)",
-    "segmenter.batch_size=2",
-    "segmenter.scale=0.25",
-]
+SEGMENTER = ["segmenter.batch_size=2", "segmenter.scale=0.25"]
 
 
 def train(workdir, data_dir, *extra):
-    args = [sys.executable, str(ROOT / "train.py"), "--workdir", str(workdir), "--set", f"data.root={data_dir}"]
-    for a in TINY + list(extra):
-        args += ["--set", a] if "=" in a else [a]
-    run = subprocess.run(args, capture_output=True, text=True)
-    assert run.returncode == 0, run.stdout + run.stderr
-    return run
+    return tiny_training.train(workdir, data_dir, *SEGMENTER, *extra)
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_training import train, train_command
 
 from ctxpose_jax import config as config_lib
 from ctxpose_jax import input_pipeline as ip
@@ -22,45 +23,13 @@ from ctxpose_jax import steps
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-TINY = [
-    "data.synth_train_scenes=2",
-    "data.synth_val_scenes=1",
-    "data.synth_test_scenes=1",
-    "data.synth_frames_per_scene=2",
-    "pipeline.crop_size=32",
-    "pipeline.num_points=64",
-    "pipeline.num_model_points=64",
-    "optim.batch_size=4",
-    "eval.every=4",
-    "checkpoint_every=4",
-    "optim.refine_start_fraction=0.5",
-    "progress=False",
-    "max_train_minutes=0.0",
-    "eval.test_iterations=(0, 2)",
-    "optim.learning_rate=0.001",
-    "eval.test_icp_iterations=3",
-    "eval.test_model_points=100",
-]
 
 
-def run_train(workdir, data_dir, steps_, extra=(), wait=True):
-    args = [
-        sys.executable,
-        str(ROOT / "train.py"),
-        "--workdir",
-        str(workdir),
-        "--set",
-        f"data.root={data_dir}",
-        "--set",
-        f"optim.steps={steps_}",
-    ]
-    for a in TINY + list(extra):
-        args += ["--set", a]
+def run_train(workdir, data_dir, steps_, wait=True):
+    args = train_command(workdir, data_dir, f"optim.steps={steps_}")
     if not wait:
         return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    run = subprocess.run(args, capture_output=True, text=True)
-    assert run.returncode == 0, run.stdout + run.stderr
-    return run
+    return train(workdir, data_dir, f"optim.steps={steps_}")
 
 
 def final_params(workdir):
@@ -222,34 +191,37 @@ def test_eval_step_appends_icp_from_the_chosen_refinement_stage():
 
 DATA_PARALLEL = textwrap.dedent("""
     import functools, json, sys
-    import jax, jax.numpy as jnp, numpy as np
+    import jax, jax.numpy as jnp
     from jax.sharding import NamedSharding, PartitionSpec as P
     sys.path.insert(0, {tests!r})
-    from test_train import tiny_setup
+    from test_train import tiny_setup, loss_and_kernel_sum
     from ctxpose_jax import steps
     mc, model, params, batch, sym, phases = tiny_setup()
     step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
-    out = {{}}
-    for n in (1, 2):
-        mesh = jax.make_mesh((n,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:n])
-        state = jax.device_put(steps.init_state(params, mc.mode, 0), NamedSharding(mesh, P()))
-        b = jax.device_put(batch, NamedSharding(mesh, P("data")))
-        new, m = step(state, b, phases, sym)
-        out[n] = [float(m.loss), float(jnp.sum(new.params["trunk"]["params"]["fusion"]["conv5"]["kernel"]))]
-        out[str(n) + "_devices"] = len(b.points.sharding.device_set)
+    mesh = jax.make_mesh((2,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:2])
+    state = jax.device_put(steps.init_state(params, mc.mode, 0), NamedSharding(mesh, P()))
+    b = jax.device_put(batch, NamedSharding(mesh, P("data")))
+    out = {{"devices": len(b.points.sharding.device_set), "values": loss_and_kernel_sum(*step(state, b, phases, sym))}}
     print(json.dumps(out))
 """)
 
 
+def loss_and_kernel_sum(new_state, metrics):
+    return [float(metrics.loss), float(jnp.sum(new_state.params["trunk"]["params"]["fusion"]["conv5"]["kernel"]))]
+
+
 def test_data_parallel_matches_one_device(tmp_path):
+    mc, model, params, batch, sym, phases = tiny_setup()
+    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    one_device = loss_and_kernel_sum(*step(steps.init_state(params, mc.mode, 0), batch, phases, sym))
     script = tmp_path / "dp.py"
     script.write_text(DATA_PARALLEL.format(tests=str(ROOT / "tests")))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert run.returncode == 0, run.stderr
     out = json.loads(run.stdout.strip().splitlines()[-1])
-    assert out["2_devices"] == 2 and out["1_devices"] == 1
-    np.testing.assert_allclose(out["1"], out["2"], rtol=1e-4)
+    assert out["devices"] == 2
+    np.testing.assert_allclose(out["values"], one_device, rtol=1e-4)
 
 
 def test_config_overrides():
