@@ -1,3 +1,5 @@
+import re
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -125,3 +127,22 @@ def test_upsample_block_at_pixels_has_the_full_maps_gradients():
     grad = lambda f: jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(f(p, x))), argnums=(0, 1)))(params, x)
     for a, b in zip(jax.tree.leaves(grad(full)), jax.tree.leaves(grad(at))):
         np.testing.assert_allclose(b, a, atol=1e-5)
+
+
+def test_bfloat16_kernel_gradient_is_a_bfloat16_product_not_contracting_rows_of_both():
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((4, 8, 24)), jnp.float32)
+    k = jnp.asarray(np.random.default_rng(1).standard_normal((24, 16)), jnp.float32)
+    grad = jax.jit(jax.grad(lambda k, x: jnp.sum(jnp.cos(layers.bfloat16_matmul(x, k))), argnums=0))
+    # The rounding is the forward's (bfloat16 operands), the sum float32: to accumulation order.
+    xb, kb = (a.astype(jnp.bfloat16).astype(jnp.float32) for a in (x, k))
+    g = -jnp.sin(xb @ kb).astype(jnp.bfloat16).astype(jnp.float32)
+    np.testing.assert_allclose(grad(k, x), xb.reshape(-1, 24).T @ g.reshape(-1, 16), rtol=1e-5, atol=1e-5)
+    # Every product of the gradient is a bfloat16 one (the kernel gradient included) ...
+    lowered = grad.lower(k, x).as_text()
+    products = re.findall(r"stablehlo.dot_general.*?:\s*\(([^)]*)\)", lowered)
+    assert products and all("bf16" in p and "f32" not in p for p in products), products
+    # ... and after XLA's optimisation none contracts the leading axis of both operands
+    # (XLA's CPU backend has no fast bfloat16 path for that form: docs/speed.md).
+    optimised = grad.lower(k, x).compile().as_text()
+    assert "dot(" in optimised
+    assert not re.search(r"lhs_contracting_dims=\{0\}, rhs_contracting_dims=\{0\}", optimised)

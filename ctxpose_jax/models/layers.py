@@ -178,16 +178,30 @@ def _bf16_product(a, b, dimension_numbers):
     )
 
 
+def _rows_to_columns(a):
+    """``a.reshape(-1, K).T``, ``(K, R)``, as a transposed copy.
+
+    Written as reshape, transpose, reshape because XLA folds a plain transpose into
+    the product it feeds, which then contracts the leading axis of both operands:
+    for such products its CPU backend has no fast bfloat16 path (a 4,096-row kernel
+    gradient of 1,408 x 640: 37.6 ms in float32, 8.4 ms this way, transpose included).
+    """
+    a = a.reshape(-1, a.shape[-1])
+    rows, k = a.shape
+    return a.reshape(rows, 1, k).transpose(2, 0, 1).reshape(k, rows)
+
+
 @jax.custom_vjp
 def bfloat16_matmul(x, kernel):
     """``x @ kernel`` (``(..., K) @ (K, F)``) with bfloat16 operands and float32
-    accumulation and result, in the forward and the input-gradient products (the
-    kernel gradient's product runs in float32 on the bfloat16-rounded operands).
+    accumulation and result, in the forward and both gradient products.
 
     XLA's CPU backend runs such products on the AMX / AVX-512-BF16 units where the
     processor has them (on the project's Xeon a 2,048 x 1,408 x 640 product took
-    4.4 ms against 13.1 in float32); the default VJP of a mixed-precision product would fall back to
-    float32 for the two backward products.
+    4.4 ms against 13.1 in float32); the default VJP of a mixed-precision product
+    would fall back to float32 for the two backward products. The kernel gradient
+    ``x^T g`` contracts the rows of both operands, which that fast path does not
+    take, so ``x`` is transposed into a copy first (:func:`_rows_to_columns`).
     """
     return _bf16_product(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
 
@@ -201,13 +215,7 @@ def _bfloat16_matmul_fwd(x, kernel):
 def _bfloat16_matmul_bwd(residuals, g):
     x, kernel, (x_dtype, kernel_dtype) = residuals
     dx = _bf16_product(g, kernel, (((g.ndim - 1,), (1,)), ((), ())))
-    # XLA's CPU backend has no fast bfloat16 path for products that contract the
-    # leading (row) axis of both operands, as this one does; float32 is faster there.
-    dk = jax.lax.dot_general(
-        x.reshape(-1, x.shape[-1]).astype(jnp.float32),
-        g.reshape(-1, g.shape[-1]).astype(jnp.float32),
-        (((0,), (0,)), ((), ())),
-    )
+    dk = _bf16_product(_rows_to_columns(x), g.reshape(-1, g.shape[-1]), (((1,), (0,)), ((), ())))
     return dx.astype(x_dtype.dtype), dk.astype(kernel_dtype.dtype)
 
 
