@@ -146,3 +146,34 @@ def test_bfloat16_kernel_gradient_is_a_bfloat16_product_not_contracting_rows_of_
     optimised = grad.lower(k, x).compile().as_text()
     assert "dot(" in optimised
     assert not re.search(r"lhs_contracting_dims=\{0\}, rhs_contracting_dims=\{0\}", optimised)
+
+
+@pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
+def test_fused_dense_is_a_dense_layer_on_the_concatenated_features(compute_dtype):
+    from ctxpose_jax.models import fusion
+
+    rng = np.random.default_rng(3)
+    features = fusion.FusedFeatures(
+        jnp.asarray(rng.standard_normal((2, 5, 6)), jnp.float32), jnp.asarray(rng.standard_normal((2, 4)), jnp.float32)
+    )
+    assert features.size == 10 and features.concatenated().shape == (2, 5, 10)
+    fused, plain = fusion.FusedDense(7, compute_dtype), layers.dense(7, compute_dtype)
+    params = fused.init(jax.random.key(0), features)
+    # The same parameter tree and initial values as the dense layer it replaces.
+    reference = plain.init(jax.random.key(0), features.concatenated())
+    assert jax.tree.structure(params) == jax.tree.structure(reference)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference)):
+        np.testing.assert_array_equal(a, b)
+    tol = 1e-6 if compute_dtype == "float32" else 2e-2
+    out = jax.jit(fused.apply)(params, features)
+    np.testing.assert_allclose(out, plain.apply(params, features.concatenated()), rtol=tol, atol=tol)
+    loss = lambda p, f, module, concat: jnp.sum(jnp.sin(module.apply(p, f.concatenated() if concat else f)))
+    ours = jax.grad(loss, argnums=(0, 1))(params, features, fused, False)
+    theirs = jax.grad(loss, argnums=(0, 1))(params, features, plain, True)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+        assert rel(a, b) < tol * 10
+    index = jnp.array([4, 1])
+    picked = features.at_points(index)
+    np.testing.assert_array_equal(picked.concatenated()[:, 0], features.concatenated()[jnp.arange(2), index])
+    batched = jax.vmap(fused.apply, in_axes=(None, 0))(params, jax.tree.map(lambda a: jnp.stack([a, a]), features))
+    np.testing.assert_allclose(batched[1], out, rtol=1e-6, atol=1e-6)

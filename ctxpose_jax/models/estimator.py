@@ -59,8 +59,9 @@ class EstimatorTrunk(nn.Module):
     * ``points`` ``(B, N, 3)`` observed cloud, camera frame, metres;
     * ``choose`` ``(B, N)`` flat row-major indices of the points' pixels in the crop.
 
-    Returns ``(features (B, N, 1408), colour (B, N, 32))``: the fused per-point
-    features and the colour embedding at the points (which the refiner reuses).
+    Returns ``(features, colour (B, N, 32))``: the fused per-point features
+    (:class:`~ctxpose_jax.models.fusion.FusedFeatures`, 1408 per point) and the
+    colour embedding at the points (which the refiner reuses).
 
     With ``centre_points``, the geometry branch sees the cloud minus its centroid:
     the object's shape is then the signal, not a few-percent ripple on its

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from ctxpose_jax.geometry import ROTATION
+from ctxpose_jax.models.fusion import FusedDense, FusedFeatures
 from ctxpose_jax.models.layers import dense
 
 ESTIMATOR_HIDDEN = (640, 256, 128)
@@ -28,7 +29,9 @@ EXTRA_LAYERS = (128, 128)
 
 def _branch(x, hidden, outputs, name, compute_dtype, out_init=None):
     for i, f in enumerate(hidden):
-        x = nn.relu(dense(f, compute_dtype, name=f"{name}_hidden{i}")(x))
+        # The estimator's first layer takes the fused features, the global one unrepeated.
+        layer = FusedDense if isinstance(x, FusedFeatures) else dense
+        x = nn.relu(layer(f, compute_dtype, name=f"{name}_hidden{i}")(x))
     # The few outputs per object (quaternion, offset, confidence) keep float32's digits.
     if out_init is None:
         return dense(outputs, name=f"{name}_out")(x)
@@ -48,7 +51,8 @@ def _select(out, obj, k):
 
 
 class EstimatorHead(nn.Module):
-    """``(B, N, F)`` fused features, ``(B,)`` object indices -> a dict with the
+    """``(B, N, F)`` features (an array or :class:`~ctxpose_jax.models.fusion.FusedFeatures`),
+    ``(B,)`` object indices -> a dict with the
     requested ``branches`` of: ``"r"`` quaternions ``(B, N, 4)``, ``"t"`` translation
     offsets ``(B, N, 3)``, ``"c"`` confidences ``(B, N)`` and, for models with dense
     coordinates, ``"x"``: each point's predicted model-frame coordinates ``(B, N, 3)``

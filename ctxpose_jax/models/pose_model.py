@@ -167,7 +167,7 @@ def pose_model(config: ModelConfig) -> PoseModel:
         out = apply_heads(config.mode, confidence_heads, params["heads"], features, batch.obj, batch.symmetric)
         c = out["c"]
         best = jnp.argmax(c, axis=1)
-        rt = apply_heads(config.mode, pose_heads, params["heads"], _at(features, best), batch.obj, batch.symmetric)
+        rt = apply_heads(config.mode, pose_heads, params["heads"], features.at_points(best), batch.obj, batch.symmetric)
         R = geometry.ROTATION.to_matrix(rt["r"][:, 0])
         t = _at(batch.points, best)[:, 0] + rt["t"][:, 0]
         if config.dense_coordinates:
