@@ -10,7 +10,9 @@ A model directory holds ``params/`` (an orbax-checkpoint, written to a temporary
 name and renamed when complete, so a crash never leaves a half-written one) and
 ``model.json`` (the :class:`~ctxpose_jax.models.ModelConfig` and free-form
 metadata such as the image normalisation the model expects), also written
-atomically. A segmenter directory is the same with ``segmenter.json``.
+atomically. A segmenter directory is the same with ``segmenter.json``. Its
+floating-point parameters are stored in float32 or, for a released model, in
+float16 (``storage_dtype``: half the size); they are float32 once loaded.
 """
 
 from __future__ import annotations
@@ -37,9 +39,35 @@ __all__ = [
     "save_segmenter",
     "load_segmenter",
     "export_segmenter",
+    "STORAGE_DTYPES",
 ]
 
 FORMAT_VERSION = 1
+#: How a model directory may store its floating-point parameters.
+STORAGE_DTYPES = ("float32", "float16")
+
+
+def _stored(params, storage_dtype: str):
+    """``params`` as NumPy arrays, floating leaves in ``storage_dtype``; a value that
+    float16 cannot hold is an error naming its parameter."""
+    if storage_dtype not in STORAGE_DTYPES:
+        raise ValueError(f"storage_dtype must be one of {STORAGE_DTYPES}, got {storage_dtype!r}")
+
+    def cast(path, leaf):
+        leaf = np.asarray(leaf)
+        if not np.issubdtype(leaf.dtype, np.floating):
+            return leaf
+        stored = leaf.astype(storage_dtype)
+        if not np.all(np.isfinite(stored[np.isfinite(leaf)])):
+            name = jax.tree_util.keystr(path)
+            raise ValueError(f"parameter {name} has values beyond {storage_dtype}'s range; store it as float32")
+        return stored
+
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
+def _as_float32(params):
+    return jax.tree.map(lambda a: a.astype(np.float32) if np.issubdtype(a.dtype, np.floating) else a, params)
 
 
 def training_manager(path, max_to_keep: int = 1) -> ocp.CheckpointManager:
@@ -96,18 +124,20 @@ def _export(directory, save_fn, *args) -> pathlib.Path:
     return directory
 
 
-def _save(directory, info_name: str, config, params, metadata) -> pathlib.Path:
+def _save(directory, info_name: str, config, params, metadata, storage_dtype: str = "float32") -> pathlib.Path:
+    stored = _stored(params, storage_dtype)
     directory = pathlib.Path(directory).resolve()
     directory.mkdir(parents=True, exist_ok=True)
     if (directory / info_name).exists() or (directory / "params").exists():
         raise FileExistsError(f"{directory} already holds a model; choose another directory")
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(directory / "params", jax.tree.map(np.asarray, params))
+    checkpointer.save(directory / "params", stored)
     checkpointer.wait_until_finished()
     write_json_atomically(
         directory / info_name,
         {
             "format_version": FORMAT_VERSION,
+            "storage_dtype": storage_dtype,
             "config": config._asdict(),
             "metadata": metadata or {},
         },
@@ -127,18 +157,23 @@ def _load(directory, info_name: str, config_type):
         config = config_type(**info["config"])
     except (KeyError, TypeError) as err:
         raise ValueError(f"{info_path}: field 'config' is malformed ({err})") from err
-    params = ocp.StandardCheckpointer().restore(directory / "params")
+    params = _as_float32(ocp.StandardCheckpointer().restore(directory / "params"))
     return config, params, info.get("metadata", {})
 
 
-def save_model(directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
-    """Writes pose-model ``params`` and ``config`` to ``directory`` (created; must not hold a model)."""
-    return _save(directory, "model.json", config, params, metadata)
+def save_model(
+    directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+) -> pathlib.Path:
+    """Writes pose-model ``params`` and ``config`` to ``directory`` (created; must not
+    hold a model), the parameters stored in ``storage_dtype`` (:data:`STORAGE_DTYPES`)."""
+    return _save(directory, "model.json", config, params, metadata, storage_dtype)
 
 
-def export_model(directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
+def export_model(
+    directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+) -> pathlib.Path:
     """:func:`save_model` to ``directory``, replacing the model it may hold."""
-    return _export(directory, save_model, config, params, metadata)
+    return _export(directory, save_model, config, params, metadata, storage_dtype)
 
 
 def load_model(directory):
@@ -146,14 +181,19 @@ def load_model(directory):
     return _load(directory, "model.json", ModelConfig)
 
 
-def save_segmenter(directory, config, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
-    """Writes a segmenter (:class:`~ctxpose_jax.segmentation.SegmenterConfig`) to ``directory``."""
-    return _save(directory, "segmenter.json", config, params, metadata)
+def save_segmenter(
+    directory, config, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+) -> pathlib.Path:
+    """Writes a segmenter (:class:`~ctxpose_jax.segmentation.SegmenterConfig`) to
+    ``directory``, the parameters stored in ``storage_dtype``."""
+    return _save(directory, "segmenter.json", config, params, metadata, storage_dtype)
 
 
-def export_segmenter(directory, config, params, metadata: dict[str, Any] | None = None) -> pathlib.Path:
+def export_segmenter(
+    directory, config, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+) -> pathlib.Path:
     """:func:`save_segmenter` to ``directory``, replacing the segmenter it may hold."""
-    return _export(directory, save_segmenter, config, params, metadata)
+    return _export(directory, save_segmenter, config, params, metadata, storage_dtype)
 
 
 def load_segmenter(directory):

@@ -427,3 +427,56 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     assert again["objects"] == results["objects"] and again["confusion"] == results["confusion"]
     run = subprocess.run(command, capture_output=True, text=True)
     assert run.returncode != 0 and "depth" in run.stderr and "missing image" in run.stderr
+
+
+def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor, test_frame, tmp_path, capsys):
+    import jax
+
+    from ctxpose_jax import checkpoints, release
+    from ctxpose_jax.models import PoseBatch, pose_model
+
+    workdir, _ = trained
+    out = tmp_path / "released"
+    release.main([str(workdir), str(out), "--name", "tiny"])
+    report = json.loads(capsys.readouterr().out)
+    assert report["sizes"]["segmenter_params"] > 0 and report["rounding"]["max_rel"] < 1e-3
+    card = (out / "MODEL_CARD.md").read_text()
+    assert card.startswith("# tiny") and "stored in float16" in card and "| 2 |" in card and "Segmenter" in card
+    assert (out / "training_config.json").is_file()
+    source_bytes = sum(p.stat().st_size for p in (workdir / "model").rglob("*") if p.is_file())
+    assert report["sizes"]["model_bytes"] < 0.7 * source_bytes
+    # Loaded back as float32, equal to the source parameters rounded to float16.
+    config, params, _ = checkpoints.load_model(out / "model")
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(predictor.params)):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, np.asarray(b).astype(np.float16).astype(b.dtype))
+    # The networks compute nearly the same per-point hypotheses and labels.
+    rng = np.random.default_rng(0)
+    n, size = 64, 32
+    batch = PoseBatch(
+        rng.standard_normal((2, size, size, 3)).astype(np.float32),
+        (rng.standard_normal((2, n, 3)) * 0.03 + [0, 0, 0.7]).astype(np.float32),
+        rng.integers(0, size * size, (2, n)).astype(np.int32),
+        np.array([0, 1], np.int32),
+        np.array([False, True]),
+    )
+    model = pose_model(config)
+    ours, theirs = model.estimate(params, batch), model.estimate(predictor.params, batch)
+    for a, b in zip(ours[:3], theirs[:3]):
+        assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-2 * max(1.0, float(np.max(np.abs(b))))
+    released = Predictor.load(out)
+    frame, _ = test_frame
+    assert np.mean(released.segment(frame.rgb) == predictor.segment(frame.rgb)) > 0.99
+
+
+def test_parameters_float16_cannot_hold_are_refused_by_name(tmp_path):
+    from ctxpose_jax import checkpoints
+    from ctxpose_jax.segmentation import SegmenterConfig
+
+    params = {"params": {"conv": {"kernel": np.full((2, 2), 1e6, np.float32)}}}
+    with pytest.raises(ValueError, match=r"\['params'\]\['conv'\]\['kernel'\].*beyond float16"):
+        checkpoints.save_segmenter(tmp_path / "a", SegmenterConfig(1), params, storage_dtype="float16")
+    with pytest.raises(ValueError, match="storage_dtype must be one of"):
+        checkpoints.save_segmenter(tmp_path / "b", SegmenterConfig(1), params, storage_dtype="bfloat16")
+    checkpoints.save_segmenter(tmp_path / "c", SegmenterConfig(1), params)  # float32 holds it
+    assert checkpoints.load_segmenter(tmp_path / "c")[1]["params"]["conv"]["kernel"][0, 0] == 1e6

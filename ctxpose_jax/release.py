@@ -1,0 +1,198 @@
+"""Releasing a trained model: one self-contained directory for users.
+
+    python -m ctxpose_jax.release WORKDIR OUT [--segmenter DIR] [--storage float16]
+                                  [--real-segmentation FILE] [--name NAME]
+
+``OUT`` gets ``model/`` (the pose model of ``WORKDIR``), ``segmenter/`` (``WORKDIR``'s
+or ``--segmenter``'s, where there is one), their parameters stored in
+``--storage`` (float16 by default: half the size, float32 again once loaded), and
+``MODEL_CARD.md``: what the networks are, how they were trained (``WORKDIR``'s
+``config.json``), what they reached on their held-out data (``results.json``,
+``segmenter_results.json``; these were measured with the float32 parameters), what
+the storage precision changed, and the commands that use the model.
+``Predictor.load(OUT)`` and ``python -m ctxpose_jax.predict --checkpoint OUT`` read
+it as they read a training workdir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import shutil
+
+import jax
+import numpy as np
+
+from ctxpose_jax import checkpoints
+
+__all__ = ["release", "main"]
+
+
+def _directory_bytes(path: pathlib.Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def _rounding(params, storage_dtype: str) -> dict:
+    """Largest change the storage precision makes to any parameter (absolute, and
+    relative to the largest magnitude of that parameter)."""
+    worst_abs, worst_rel = 0.0, 0.0
+    for leaf in jax.tree.leaves(params):
+        leaf = np.asarray(leaf)
+        if not np.issubdtype(leaf.dtype, np.floating) or leaf.size == 0:
+            continue
+        change = np.abs(leaf.astype(storage_dtype).astype(np.float32) - leaf)
+        worst_abs = max(worst_abs, float(change.max()))
+        worst_rel = max(worst_rel, float(change.max() / max(np.abs(leaf).max(), 1e-30)))
+    return {"max_abs": worst_abs, "max_rel": worst_rel}
+
+
+def _read_json(path: pathlib.Path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _percent(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _card(name, workdir, config, seg_config, sizes, rounding, storage_dtype, real_segmentation) -> str:
+    results = _read_json(workdir / "results.json")
+    seg_results = _read_json(workdir / "segmenter_results.json")
+    train_config = _read_json(workdir / "config.json") or {}
+    lines = [
+        f"# {name}",
+        "",
+        f"Released {datetime.date.today().isoformat()} from `{workdir}` by `python -m ctxpose_jax.release`.",
+        "",
+        "## The networks",
+        "",
+        f"- Pose model: mode `{config.mode}`, colour encoder `{config.encoder}`, {config.num_objects} objects, "
+        f"{sizes['model_params']:,} parameters ({sizes['model_bytes'] / 1e6:.1f} MB on disk).",
+    ]
+    if seg_config is not None:
+        lines.append(
+            f"- Segmenter: widths {tuple(seg_config.widths)}, image scale {seg_config.scale}, "
+            f"{sizes['segmenter_params']:,} parameters ({sizes['segmenter_bytes'] / 1e6:.1f} MB on disk)."
+        )
+    lines += [
+        f"- Parameters stored in {storage_dtype} (float32 once loaded): the largest change to a parameter "
+        f"is {rounding['max_abs']:.2e} ({rounding['max_rel']:.2e} of that parameter's largest magnitude). "
+        "The accuracy below was measured with the float32 parameters.",
+        "",
+        "## Training",
+        "",
+    ]
+    data, optim = train_config.get("data", {}), train_config.get("optim", {})
+    if train_config:
+        lines.append(
+            f"Data `{data.get('source', '?')}` at `{data.get('root', '?')}`"
+            f" (appearance `{data.get('synth_appearance', '-')}`), {optim.get('steps', '?')} steps of "
+            f"{optim.get('batch_size', '?')}, seed {train_config.get('seed', '?')}; the full configuration "
+            "is `training_config.json` beside this card."
+        )
+    else:
+        lines.append("The workdir has no `config.json`; the training settings are unknown.")
+    lines += ["", "## What it reaches", ""]
+    if results:
+        lines += [
+            "Pose, held-out split of the training data, ADD(-S) < 0.1 d (mean over objects):",
+            "",
+            "| stage | all | symmetric | non-symmetric |",
+            "|---|---:|---:|---:|",
+        ]
+        by_type = results.get("mean_by_type", {})
+        for stage in results.get("stages", sorted(results.get("mean", {}))):
+            kinds = by_type.get(stage, {})
+            lines.append(
+                f"| {stage} | {_percent(results['mean'].get(stage))} | {_percent(kinds.get('symmetric'))} "
+                f"| {_percent(kinds.get('nonsymmetric'))} |"
+            )
+        lines.append("")
+    if seg_results:
+        m = seg_results["mean"]
+        lines.append(
+            f"Segmenter, held-out synthetic frames: mean IoU {_percent(m.get('iou'))}, precision "
+            f"{_percent(m.get('precision'))}, recall {_percent(m.get('recall'))}, detection rate "
+            f"{_percent(m.get('detection_rate'))}."
+        )
+    if real_segmentation:
+        m = real_segmentation["mean"]
+        lines.append(
+            f"Segmenter, real frames (`{real_segmentation.get('split', '?')}`): mean IoU {_percent(m.get('iou'))}, "
+            f"detection rate {_percent(m.get('detection_rate'))}."
+        )
+    lines += [
+        "",
+        "## Use",
+        "",
+        "```bash",
+        f"python -m ctxpose_jax.predict --checkpoint {name} --rgb RGB.png --depth DEPTH.png --camera CAMERA.json "
+        "--out OUT",
+        f"python evaluate.py --checkpoint {name} --dataset BOP_ROOT --masks predicted",
+        "```",
+        "",
+        "Conventions: metres, `x_cam = R x_model + t`, OpenCV pinhole cameras, object ids of the training data.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def release(
+    workdir,
+    out,
+    segmenter=None,
+    storage_dtype: str = "float16",
+    real_segmentation=None,
+    name: str | None = None,
+) -> dict:
+    """Writes the release directory ``out`` (replacing one there) from ``workdir``;
+    returns the sizes and the rounding the storage made."""
+    from ctxpose_jax.predict import _resolve
+
+    workdir, out = pathlib.Path(workdir).resolve(), pathlib.Path(out)
+    model_dir, segmenter_dir = _resolve(workdir)
+    if segmenter is not None:
+        segmenter_dir = pathlib.Path(segmenter)
+    config, params, metadata = checkpoints.load_model(model_dir)
+    segmenter = checkpoints.load_segmenter(segmenter_dir) if segmenter_dir is not None else None
+    real = _read_json(pathlib.Path(real_segmentation)) if real_segmentation else None
+    sizes = {"model_params": int(sum(np.size(x) for x in jax.tree.leaves(params)))}
+    rounding = _rounding(params, storage_dtype)
+
+    def write(staging: pathlib.Path):
+        checkpoints.save_model(staging / "model", config, params, metadata, storage_dtype)
+        sizes["model_bytes"] = _directory_bytes(staging / "model")
+        if segmenter is not None:
+            seg_config, seg_params, seg_metadata = segmenter
+            checkpoints.save_segmenter(staging / "segmenter", seg_config, seg_params, seg_metadata, storage_dtype)
+            sizes["segmenter_params"] = int(sum(np.size(x) for x in jax.tree.leaves(seg_params)))
+            sizes["segmenter_bytes"] = _directory_bytes(staging / "segmenter")
+            seg_rounding = _rounding(seg_params, storage_dtype)
+            rounding.update({k: max(rounding[k], seg_rounding[k]) for k in rounding})
+        if (workdir / "config.json").is_file():
+            shutil.copyfile(workdir / "config.json", staging / "training_config.json")
+        seg_config = segmenter[0] if segmenter is not None else None
+        card = _card(name or out.name, workdir, config, seg_config, sizes, rounding, storage_dtype, real)
+        (staging / "MODEL_CARD.md").write_text(card)
+
+    checkpoints._export(out, write)  # written beside OUT, then swapped in
+    sizes["total_bytes"] = _directory_bytes(out)
+    return {"sizes": sizes, "rounding": rounding}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("workdir", help="training workdir (model/, optionally segmenter/)")
+    parser.add_argument("out", help="release directory to write (replaced if it exists)")
+    parser.add_argument("--segmenter", default=None, help="segmenter directory, if not the workdir's")
+    parser.add_argument("--storage", default="float16", choices=checkpoints.STORAGE_DTYPES, help="parameter storage")
+    parser.add_argument("--real-segmentation", default=None, help="evaluate.py --segmentation's JSON on real frames")
+    parser.add_argument("--name", default=None, help="name in the card (default: OUT's name)")
+    args = parser.parse_args(argv)
+    report = release(args.workdir, args.out, args.segmenter, args.storage, args.real_segmentation, args.name)
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
