@@ -57,7 +57,8 @@ def _stored(params, storage_dtype: str):
         leaf = np.asarray(leaf)
         if not np.issubdtype(leaf.dtype, np.floating):
             return leaf
-        stored = leaf.astype(storage_dtype)
+        with np.errstate(over="ignore"):  # reported below, naming the parameter
+            stored = leaf.astype(storage_dtype)
         if not np.all(np.isfinite(stored[np.isfinite(leaf)])):
             name = jax.tree_util.keystr(path)
             raise ValueError(f"parameter {name} has values beyond {storage_dtype}'s range; store it as float32")
