@@ -86,7 +86,7 @@ def _card(name, workdir, config, seg_config, sizes, rounding, storage_dtype, rea
     data, optim = train_config.get("data", {}), train_config.get("optim", {})
     if train_config:
         lines.append(
-            f"Data `{data.get('source', '?')}` at `{data.get('root', '?')}`"
+            f"Data `{data.get('kind', '?')}` at `{data.get('root', '?')}`"
             f" (appearance `{data.get('synth_appearance', '-')}`), {optim.get('steps', '?')} steps of "
             f"{optim.get('batch_size', '?')}, seed {train_config.get('seed', '?')}; the full configuration "
             "is `training_config.json` beside this card."

@@ -442,7 +442,7 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     assert report["sizes"]["segmenter_params"] > 0 and report["rounding"]["max_rel"] < 1e-3
     card = (out / "MODEL_CARD.md").read_text()
     assert card.startswith("# tiny") and "stored in float16" in card and "| 2 |" in card and "Segmenter" in card
-    assert (out / "training_config.json").is_file()
+    assert (out / "training_config.json").is_file() and "Data `synthetic` at" in card
     source_bytes = sum(p.stat().st_size for p in (workdir / "model").rglob("*") if p.is_file())
     assert report["sizes"]["model_bytes"] < 0.7 * source_bytes
     # Loaded back as float32, equal to the source parameters rounded to float16.

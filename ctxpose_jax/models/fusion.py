@@ -68,6 +68,7 @@ class FusedDense(nn.Module):
 
     @nn.compact
     def __call__(self, x: FusedFeatures) -> jax.Array:
+        layers.check_compute_dtype(self.compute_dtype)
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.size, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         split = x.local.shape[-1]
