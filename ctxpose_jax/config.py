@@ -71,6 +71,7 @@ class SegmenterTrainConfig(NamedTuple):
     scale: float = 0.4  # the segmenter sees the image downscaled by this factor
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
     widths: tuple = (12, 24, 48, 96)  # channels of the four encoder stages (the network's capacity)
+    norm: str = "none"  # "group": group normalisation after each 3x3 convolution (docs/sim_to_real.md)
 
 
 class EvalConfig(NamedTuple):

@@ -42,6 +42,7 @@ class SegmenterConfig(NamedTuple):
     num_objects: int  #: N; the network has N + 1 classes
     scale: float = 0.4  #: image downscaling before the network
     widths: tuple = (12, 24, 48, 96)  #: encoder stage widths
+    norm: str = "none"  #: normalisation layers (:data:`ctxpose_jax.models.segmenter.NORMS`)
 
 
 def network_size(height: int, width: int, scale: float) -> tuple[int, int]:
@@ -93,7 +94,7 @@ class ObjectRegion(NamedTuple):
 def segment(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
     """``(B, H, W)`` int32 labels at ``out_size``: the segmenter's logits on the
     network-size ``images``, resized bilinearly to ``out_size``, then argmax."""
-    logits = Segmenter(config.num_objects + 1, tuple(config.widths)).apply(params, images)
+    logits = Segmenter(config.num_objects + 1, tuple(config.widths), config.norm).apply(params, images)
     logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
     return jnp.argmax(logits, axis=-1).astype(jnp.int32)
 

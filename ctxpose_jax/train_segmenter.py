@@ -76,9 +76,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     first, _ = train_ds.frame_instances(groups[0])
     size = segmentation.network_size(*first.depth.shape, config.segmenter.scale)
     seg_config = segmentation.SegmenterConfig(
-        len(train_ds.object_ids), config.segmenter.scale, tuple(config.segmenter.widths)
+        len(train_ds.object_ids), config.segmenter.scale, tuple(config.segmenter.widths), config.segmenter.norm
     )
-    net = Segmenter(seg_config.num_objects + 1, seg_config.widths)
+    net = Segmenter(seg_config.num_objects + 1, seg_config.widths, seg_config.norm)
     params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
     schedule = optax.cosine_decay_schedule(config.segmenter.learning_rate, max(config.segmenter.steps, 1))
     tx = optax.adam(schedule)

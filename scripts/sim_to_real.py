@@ -36,6 +36,7 @@ VARIANTS = {
     "randomised": RANDOMISED,  # domain randomisation (ctxpose_jax.synth.appearance)
     "randomised_wide": [*RANDOMISED, "segmenter.widths=(24, 48, 96, 192)"],  # twice the channels
     "randomised_long": [*RANDOMISED, "segmenter.steps=4000"],  # 2.7 times the steps
+    "randomised_groupnorm": [*RANDOMISED, "segmenter.norm=group"],  # group normalisation layers
 }
 
 

@@ -64,6 +64,39 @@ def test_segmenter_shapes_and_network_size():
     assert int(labels.max()) <= 3
 
 
+def test_group_normalised_segmenter_is_per_image_and_checks_its_widths():
+    net = Segmenter(num_classes=3, widths=(4, 8, 8, 8), norm="group")
+    images = jax.random.normal(jax.random.PRNGKey(1), (3, 32, 32, 3))
+    params = net.init(jax.random.PRNGKey(0), images[:1])
+    norms = [k for k in jax.tree_util.tree_leaves_with_path(params) if "GroupNorm" in jax.tree_util.keystr(k[0])]
+    assert len(norms) == 2 * 2 * 9  # scale and bias after each of the 18 3x3 convolutions
+    batched = jax.jit(net.apply)(params, images)
+    alone = jnp.concatenate([net.apply(params, images[i : i + 1]) for i in range(3)])
+    np.testing.assert_allclose(batched, alone, atol=1e-5)  # statistics per image, not per batch
+    scaled = net.apply(params, 3.0 * images)  # normalised after the first convolution: contrast-invariant
+    np.testing.assert_allclose(scaled, batched, atol=1e-3)
+    plain = Segmenter(num_classes=3, widths=(4, 8, 8, 8)).init(jax.random.PRNGKey(0), images[:1])
+    assert not any("GroupNorm" in jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(plain))
+    with pytest.raises(ValueError, match="multiples of 4"):
+        Segmenter(num_classes=3, widths=(6, 8, 8, 8), norm="group").init(jax.random.PRNGKey(0), images[:1])
+    with pytest.raises(ValueError, match="norm must be one of"):
+        Segmenter(num_classes=3, widths=(4, 8, 8, 8), norm="batch").init(jax.random.PRNGKey(0), images[:1])
+
+
+def test_segmenter_directory_keeps_the_normalisation(tmp_path):
+    from ctxpose_jax import checkpoints
+
+    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4), norm="group")
+    params = Segmenter(3, config.widths, config.norm).init(jax.random.PRNGKey(0), jnp.zeros((1, 32, 48, 3)))
+    checkpoints.export_segmenter(tmp_path / "seg", config, params)
+    loaded, loaded_params, _ = checkpoints.load_segmenter(tmp_path / "seg")
+    assert loaded == config
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(
+        segmentation.labeller(loaded_params, loaded)(rgb), segmentation.labeller(params, config)(rgb)
+    )
+
+
 def test_object_weight_shifts_the_loss_towards_object_pixels():
     labels = jnp.zeros((1, 4, 4), jnp.int32).at[0, 0, 0].set(1)
     wrong_on_object = jnp.zeros((1, 4, 4, 2)).at[..., 0].set(5.0)  # says background everywhere

@@ -8,6 +8,11 @@ upsample by 2 (bilinear) and concatenate the encoder feature of the same scale
 (U-Net skips, which keep object boundaries sharp at this small width), then a
 1x1 classifier. ``H`` and ``W`` must be multiples of 16.
 
+``norm="group"`` puts a group normalisation (groups of :data:`GROUP_SIZE`
+channels, statistics per image, so it behaves the same at batch 1 and in
+training) between every 3x3 convolution and its ReLU; ``"none"`` is the plain
+network of the first releases.
+
 The network runs on a downscaled image (see
 :func:`ctxpose_jax.segmentation.prepare_image`); masks are taken back to full
 resolution before the crops are cut.
@@ -21,34 +26,49 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Segmenter"]
+__all__ = ["Segmenter", "NORMS", "GROUP_SIZE"]
+
+NORMS = ("none", "group")  #: normalisation layers the segmenter can use
+GROUP_SIZE = 4  #: channels per group of ``norm="group"``; every width must be a multiple of it
 
 
 class _DoubleConv(nn.Module):
     features: int
+    norm: str
 
     @nn.compact
     def __call__(self, x):
-        x = nn.relu(nn.Conv(self.features, (3, 3), padding="SAME")(x))
-        return nn.relu(nn.Conv(self.features, (3, 3), padding="SAME")(x))
+        for _ in range(2):
+            if self.norm == "group":
+                x = nn.Conv(self.features, (3, 3), padding="SAME", use_bias=False)(x)
+                x = nn.GroupNorm(num_groups=None, group_size=GROUP_SIZE)(x)
+            else:
+                x = nn.Conv(self.features, (3, 3), padding="SAME")(x)
+            x = nn.relu(x)
+        return x
 
 
 class Segmenter(nn.Module):
     num_classes: int  #: objects + 1 (background is class 0)
     widths: Sequence[int] = (12, 24, 48, 96)  #: channels of the encoder stages
+    norm: str = "none"  #: normalisation after each 3x3 convolution, one of :data:`NORMS`
 
     @nn.compact
     def __call__(self, image):
         if image.ndim != 4 or image.shape[-1] != 3 or image.shape[1] % 16 or image.shape[2] % 16:
             raise ValueError(f"image must be (B, H, W, 3) with H and W multiples of 16, got {image.shape}")
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
+        if self.norm == "group" and any(w % GROUP_SIZE for w in self.widths):
+            raise ValueError(f"norm='group' needs widths that are multiples of {GROUP_SIZE}, got {tuple(self.widths)}")
         skips, x = [], image
         for w in self.widths:
-            x = _DoubleConv(w)(x)
+            x = _DoubleConv(w, self.norm)(x)
             skips.append(x)
             x = nn.max_pool(x, (2, 2), (2, 2))
-        x = _DoubleConv(self.widths[-1])(x)
+        x = _DoubleConv(self.widths[-1], self.norm)(x)
         for w, skip in zip(reversed(self.widths), reversed(skips)):
             b, h, wd, c = skip.shape
             x = jax.image.resize(x, (b, h, wd, x.shape[-1]), "bilinear")
-            x = _DoubleConv(w)(jnp.concatenate([x, skip], axis=-1))
+            x = _DoubleConv(w, self.norm)(jnp.concatenate([x, skip], axis=-1))
         return nn.Conv(self.num_classes, (1, 1))(x)
