@@ -3,7 +3,10 @@
 The suite compiles the same programs many times (each training run in a
 subprocess, every ``jax.jit`` of a new partial), so it shares one persistent
 XLA compilation cache for the session, in-process and in the subprocesses,
-unless the caller has set ``JAX_COMPILATION_CACHE_DIR`` already.
+unless the caller has set ``JAX_COMPILATION_CACHE_DIR`` already. It keeps
+compilations from 0.2 s on (JAX's default is 1 s, which left out most of the
+tiny training run's programs), unless ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``
+is set.
 """
 
 import os
@@ -23,9 +26,13 @@ def pytest_configure(config):
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         _OWN_CACHE = tempfile.mkdtemp(prefix="ctxpose-test-xla-cache-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
     import jax
 
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+    )
 
 
 def pytest_unconfigure(config):
