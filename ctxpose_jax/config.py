@@ -72,6 +72,9 @@ class SegmenterTrainConfig(NamedTuple):
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
     widths: tuple = (12, 24, 48, 96)  # channels of the four encoder stages (the network's capacity)
     norm: str = "none"  # "group": group normalisation after each 3x3 convolution (docs/sim_to_real.md)
+    #: training frames zoomed by a random factor in [1 / (1 + zoom), 1 + zoom] (log-uniform) about a
+    #: random point and shifted, edges reflected (0: the frames as rendered)
+    zoom: float = 0.0
 
 
 class EvalConfig(NamedTuple):

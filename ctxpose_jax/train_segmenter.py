@@ -25,6 +25,7 @@ import json
 import pathlib
 import time
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,7 +37,7 @@ from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
 from ctxpose_jax.models.segmenter import Segmenter
 
-__all__ = ["train_and_evaluate_segmenter"]
+__all__ = ["train_and_evaluate_segmenter", "random_zoom"]
 
 _JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentation
 
@@ -54,12 +55,40 @@ def _datasets(config: TrainConfig):
     return data.open_split(every, every.train_split), data.open_split(every, every.test_split)
 
 
+def random_zoom(rgb: np.ndarray, labels: np.ndarray, rng: np.random.Generator, zoom: float):
+    """``(rgb, labels)`` zoomed by a log-uniform factor in ``[1 / (1 + zoom), 1 + zoom]``
+    about a random pixel, which moves to a random place (the same map for both;
+    bilinear colour, nearest labels, edges reflected so that no blank border
+    appears). Objects then appear at the sizes and places of nearer and farther
+    views than the rendered ones."""
+    if rgb.shape[:2] != labels.shape:
+        raise ValueError(f"rgb {rgb.shape} and labels {labels.shape} differ in size")
+    if zoom <= 0:
+        return rgb, labels
+    h, w = labels.shape
+    factor = float(np.exp(rng.uniform(-np.log1p(zoom), np.log1p(zoom))))
+    centre, target = rng.uniform((0, 0), (w, h)), rng.uniform((0, 0), (w, h))
+    affine = np.array([[factor, 0, 0], [0, factor, 0]], np.float64)
+    affine[:, 2] = target - factor * centre
+    border = cv2.BORDER_REFLECT_101
+    return (
+        cv2.warpAffine(rgb, affine, (w, h), flags=cv2.INTER_LINEAR, borderMode=border),
+        # float32 carries the class numbers exactly (warpAffine takes no int32 image)
+        cv2.warpAffine(labels.astype(np.float32), affine, (w, h), flags=cv2.INTER_NEAREST, borderMode=border).astype(
+            labels.dtype
+        ),
+    )
+
+
 def _batch(dataset, groups, config: TrainConfig, size, step: int):
     rng = np.random.default_rng([config.seed, step])
     images, labels = [], []
     for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
         frame, _, full = dataset.frame_labels(groups[g])
-        rgb = _colour_jitter(frame.rgb, rng, _JITTER) if config.pipeline.augment else frame.rgb
+        rgb = frame.rgb
+        if config.segmenter.zoom > 0:
+            rgb, full = random_zoom(rgb, full, rng, config.segmenter.zoom)
+        rgb = _colour_jitter(rgb, rng, _JITTER) if config.pipeline.augment else rgb
         images.append(segmentation.prepare_image(rgb, size))
         labels.append(segmentation.resize_labels(full, size))
     return np.stack(images), np.stack(labels)

@@ -37,6 +37,7 @@ VARIANTS = {
     "randomised_wide": [*RANDOMISED, "segmenter.widths=(24, 48, 96, 192)"],  # twice the channels
     "randomised_long": [*RANDOMISED, "segmenter.steps=4000"],  # 2.7 times the steps
     "randomised_groupnorm": [*RANDOMISED, "segmenter.norm=group"],  # group normalisation layers
+    "randomised_groupnorm_zoom": [*RANDOMISED, "segmenter.norm=group", "segmenter.zoom=0.5"],  # and random zoom
 }
 
 

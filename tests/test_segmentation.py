@@ -97,6 +97,34 @@ def test_segmenter_directory_keeps_the_normalisation(tmp_path):
     )
 
 
+def test_random_zoom_moves_colours_and_labels_together():
+    from ctxpose_jax.train_segmenter import random_zoom
+
+    labels = np.zeros((60, 80), np.int32)
+    labels[10:30, 20:50], labels[35:55, 5:25] = 1, 7
+    palette = np.array([[0, 0, 0]] + [[30 * k, 255 - 30 * k, 100] for k in range(1, 8)], np.uint8)
+    rgb = palette[labels]
+    same = random_zoom(rgb, labels, np.random.default_rng(0), 0.0)
+    assert same[0] is rgb and same[1] is labels
+    areas = []
+    for seed in range(20):
+        zoomed_rgb, zoomed = random_zoom(rgb, labels, np.random.default_rng(seed), 0.5)
+        assert zoomed.shape == labels.shape and zoomed.dtype == np.int32 and set(np.unique(zoomed)) <= {0, 1, 7}
+        # away from class edges (where the colour is interpolated) each pixel shows its label's colour
+        inner = np.ones_like(labels, bool)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                inner &= np.roll(zoomed, (dy, dx), (0, 1)) == zoomed
+        inner[[0, -1]], inner[:, [0, -1]] = False, False
+        np.testing.assert_allclose(zoomed_rgb[inner], palette[zoomed[inner]], atol=2)
+        areas.append((zoomed > 0).mean())
+        again = random_zoom(rgb, labels, np.random.default_rng(seed), 0.5)
+        np.testing.assert_array_equal(again[1], zoomed)
+    assert np.std(areas) > 0.02  # the object pixels' share changes with the zoom
+    with pytest.raises(ValueError, match="differ in size"):
+        random_zoom(rgb, labels[:50], np.random.default_rng(0), 0.5)
+
+
 def test_object_weight_shifts_the_loss_towards_object_pixels():
     labels = jnp.zeros((1, 4, 4), jnp.int32).at[0, 0, 0].set(1)
     wrong_on_object = jnp.zeros((1, 4, 4, 2)).at[..., 0].set(5.0)  # says background everywhere
