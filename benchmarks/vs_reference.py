@@ -1,7 +1,7 @@
 """ctxpose-jax against the reference DenseFusion, timed side by side in one process.
 
     pip install '.[torch]'        # PyTorch, CPU build, beside JAX
-    python benchmarks/vs_reference.py --densefusion PATH [--rounds 12] [--calls 4]
+    python benchmarks/vs_reference.py --densefusion PATH [--rounds 12] [--calls 4] [--dtypes float32 bfloat16]
 
 ``PATH`` is a checkout of github:j96w/DenseFusion kept outside this repository
 (nothing of it is copied here or committed). Its ``PoseNet``, ``PoseRefineNet``,
@@ -31,6 +31,10 @@ import with :func:`ctxpose_jax.models.densefusion_import.from_densefusion`):
 3. **one estimator training step** (forward, loss, backward, Adam) per object type:
    B = 1, and the reference's 8 samples accumulated before one update against our
    batch of 8.
+
+Our bfloat16 contestants run by default only where the CPU has BF16 units
+(:func:`ctxpose_jax.models.layers.bfloat16_is_fast`; elsewhere bfloat16 is
+emulated and the library's ``"auto"`` picks float32); ``--dtypes`` chooses.
 
 Rounds alternate the contestants (their order rotating every round); each round
 times ``--calls`` calls of each (the frame: half the rounds and calls; the training
@@ -234,7 +238,16 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)), help="PyTorch's threads")
     parser.add_argument("--allow-busy", action="store_true", help="measure even when the CPU is not idle")
     parser.add_argument("--skip", nargs="*", default=[], choices=["pose", "frame", "train"])
+    parser.add_argument(
+        "--dtypes",
+        nargs="+",
+        choices=["float32", "bfloat16"],
+        help="our compute dtypes to time (default: float32, and bfloat16 where the CPU has BF16 units)",
+    )
     args = parser.parse_args(argv)
+    from ctxpose_jax.models.layers import bfloat16_is_fast
+
+    dtypes = args.dtypes or ["float32", *(["bfloat16"] if bfloat16_is_fast() else [])]
     import torch
 
     torch.set_num_threads(args.threads)
@@ -244,7 +257,9 @@ def main(argv=None):
     state = lambda m: {k: v.detach().numpy().copy() for k, v in m.state_dict().items()}
     to_torch = lambda x: {k: torch.from_numpy(v) for k, v in x.items()}
     results = {"settings": {"crop": CROP, "points": POINTS, "model_points": MODEL_POINTS, "objects": OBJECTS}}
-    results["settings"].update(rounds=args.rounds, calls=args.calls, torch=torch.__version__, threads=args.threads)
+    results["settings"].update(
+        rounds=args.rounds, calls=args.calls, torch=torch.__version__, threads=args.threads, dtypes=dtypes
+    )
     busy = {}
     ours = {}
     for mode in ("densefusion", "context-aware"):
@@ -260,8 +275,7 @@ def main(argv=None):
         batch = our_batch(x, False)
         contestants = {"reference": lambda: reference_pose(estimator, refiner, tf, xt)}
         parity, per_point = {}, {}
-        for mode, dtype in (("densefusion", "float32"), ("densefusion", "bfloat16"), ("context-aware", "float32"),
-                            ("context-aware", "bfloat16")):  # fmt: skip
+        for mode, dtype in [(m, d) for m in ("densefusion", "context-aware") for d in dtypes]:
             config, params = ours[mode]
             config = config._replace(compute_dtype=dtype)
             fn = jax.jit(pose_model(config).estimate_pose, static_argnums=2)
@@ -290,7 +304,7 @@ def main(argv=None):
             )
         light = ours["densefusion"][0]._replace(encoder="light")
         light_params = pose_model(light).init(jax.random.key(0), batch)
-        for dtype in ("float32", "bfloat16"):
+        for dtype in dtypes:
             light_fn = jax.jit(pose_model(light._replace(compute_dtype=dtype)).estimate_pose, static_argnums=2)
             contestants[f"ours light {dtype}"] = functools.partial(
                 lambda f: jax.block_until_ready(f(light_params, batch, 2)), light_fn
@@ -328,7 +342,7 @@ def main(argv=None):
         estimator.eval(), refiner.eval()
         xt = to_torch(reference_inputs(0, symmetric=False))
         contestants = {"reference, one object": lambda: reference_pose(estimator, refiner, tf, xt)}
-        for dtype in ("float32", "bfloat16"):
+        for dtype in dtypes:
             config, params = ours["context-aware"]
             predictor = Predictor(
                 config._replace(compute_dtype=dtype),
@@ -366,11 +380,7 @@ def main(argv=None):
                     reference_train_step, estimator, criterion, optimiser, xt, k
                 )
             sym = (jnp.tile(jnp.eye(3), (OBJECTS, 1, 1, 1)), jnp.zeros((OBJECTS, 1, 3)))
-            for mode, dtype in (
-                ("densefusion", "float32"),
-                ("context-aware", "float32"),
-                ("context-aware", "bfloat16"),
-            ):
+            for mode, dtype in [("densefusion", "float32")] + [("context-aware", d) for d in dtypes]:
                 config, params = ours[mode]
                 config = config._replace(compute_dtype=dtype)
                 types_ = 1 if mode == "densefusion" else 2
