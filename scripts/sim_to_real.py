@@ -38,6 +38,8 @@ VARIANTS = {
     "randomised_long": [*RANDOMISED, "segmenter.steps=4000"],  # 2.7 times the steps
     "randomised_groupnorm": [*RANDOMISED, "segmenter.norm=group"],  # group normalisation layers
     "randomised_groupnorm_zoom": [*RANDOMISED, "segmenter.norm=group", "segmenter.zoom=0.5"],  # and random zoom
+    # group normalisation and twice the learning rate
+    "randomised_groupnorm_lr4e-3": [*RANDOMISED, "segmenter.norm=group", "segmenter.learning_rate=0.004"],
 }
 
 
