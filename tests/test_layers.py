@@ -100,6 +100,48 @@ def test_bfloat16_convolution_keeps_few_channels_in_float32():
         layers.conv(4, (3, 3), "float16")
 
 
+@pytest.mark.parametrize(
+    "cin, kernel, stride, dilation, padding",
+    [(64, 3, 1, 1, "SAME"), (64, 3, 2, 1, ((1, 1), (1, 1))), (72, 3, 1, 2, ((2, 2), (2, 2))), (64, 1, 2, 1, "VALID")],
+)
+def test_float32_convolution_with_tap_kernel_gradient_matches_xla(cin, kernel, stride, dilation, padding):
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.standard_normal((2, 9, 11, cin)), jnp.float32)
+    kwargs = dict(strides=(stride, stride), padding=padding, kernel_dilation=(dilation, dilation))
+    xla, ours = nn.Conv(8, (kernel, kernel), **kwargs), layers.conv(8, (kernel, kernel), **kwargs)
+    params = xla.init(jax.random.key(0), x)
+    np.testing.assert_array_equal(jax.jit(ours.apply)(params, x), xla.apply(params, x))  # XLA's forward
+    loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))
+    grad = lambda m: jax.jit(jax.grad(loss(m), argnums=(0, 1)))
+    for a, b in zip(jax.tree.leaves(grad(xla)(params, x)), jax.tree.leaves(grad(ours)(params, x))):
+        assert b.dtype == jnp.float32 and rel(b, a) < 1e-5
+    # Batched over an outer axis of images (vmap through the custom gradient).
+    many = jnp.stack([x, 2 * x])
+    per = jax.vmap(lambda x: grad(ours)(params, x)[0])(many)
+    for i in range(2):
+        for a, b in zip(jax.tree.leaves(grad(xla)(params, many[i])[0]), jax.tree.leaves(per)):
+            assert rel(b[i], a) < 1e-5
+    # The kernel gradient is products, not a third convolution (forward and input gradient).
+    hlo = lambda m: jax.jit(jax.grad(loss(m), argnums=(0, 1))).lower(params, x).as_text()
+    assert hlo(xla).count("stablehlo.convolution") == 3 and hlo(ours).count("stablehlo.convolution") == 2
+
+
+def test_float32_convolution_below_the_threshold_is_xla_s_and_checks_its_input():
+    x = jnp.asarray(np.random.default_rng(8).standard_normal((1, 8, 8, layers.FLOAT32_TAP_GRADIENT_MIN_CHANNELS - 1)))
+    xla, ours = nn.Conv(4, (3, 3)), layers.conv(4, (3, 3))
+    params = xla.init(jax.random.key(0), x)
+    loss = lambda m: lambda p: jnp.sum(m.apply(p, x) ** 2)
+    # forward and kernel gradient both XLA's convolutions
+    assert jax.jit(jax.grad(loss(ours))).lower(params).as_text().count("stablehlo.convolution") == 2
+    np.testing.assert_array_equal(
+        jax.grad(loss(ours))(params)["params"]["kernel"], jax.grad(loss(xla))(params)["params"]["kernel"]
+    )
+    with pytest.raises(ValueError, match="float32 convolution handles ungrouped"):
+        layers.conv(4, (3, 3), feature_group_count=3).init(jax.random.key(0), x[..., :6])
+    with pytest.raises(ValueError, match="NHWC images"):
+        layers.float32_conv_general_dilated(x[0], jnp.zeros((3, 3, 63, 4)), (1, 1), "SAME")
+
+
 @pytest.mark.parametrize("name", sorted(colour_encoder.ENCODERS))
 def test_encoder_at_pixels_equals_the_full_map_there(name):
     rng = np.random.default_rng(5)

@@ -14,6 +14,7 @@ the encoders' convolution, each in float32 or in mixed precision
 
 from __future__ import annotations
 
+import functools
 import math
 
 import flax.linen as nn
@@ -286,19 +287,98 @@ def _float32_conv(x, kernel, strides, pads, dilation):
     )
 
 
-def _tap_conv(x, kernel, strides, pads, dilation):
-    kh, kw = kernel.shape[:2]
+def _taps(x, kernel_hw, strides, pads, dilation):
+    """The shifted, strided views of the zero-padded NHWC ``x`` that each kernel tap
+    ``(i, j)`` multiplies, each ``(B, out_h, out_w, C)``, in row-major tap order."""
+    (kh, kw), (sh, sw), (dh, dw) = kernel_hw, strides, dilation
     xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
-    (sh, sw), (dh, dw) = strides, dilation
     out_h = (xp.shape[1] - (kh - 1) * dh - 1) // sh + 1
     out_w = (xp.shape[2] - (kw - 1) * dw - 1) // sw + 1
-    y = None
-    for i in range(kh):
-        for j in range(kw):
-            tap = xp[:, i * dh : i * dh + (out_h - 1) * sh + 1 : sh, j * dw : j * dw + (out_w - 1) * sw + 1 : sw]
-            product = bfloat16_matmul(tap, kernel[i, j])
-            y = product if y is None else y + product
-    return y
+    return [
+        xp[:, i * dh : i * dh + (out_h - 1) * sh + 1 : sh, j * dw : j * dw + (out_w - 1) * sw + 1 : sw]
+        for i in range(kh)
+        for j in range(kw)
+    ]
+
+
+def _tap_conv(x, kernel, strides, pads, dilation):
+    kh, kw, cin, cout = kernel.shape
+    products = [
+        bfloat16_matmul(tap, k)
+        for tap, k in zip(_taps(x, (kh, kw), strides, pads, dilation), kernel.reshape(kh * kw, cin, cout))
+    ]
+    return functools.reduce(jnp.add, products)
+
+
+#: float32 convolutions with at least this many input channels take their kernel
+#: gradient as a sum of tap products (:func:`float32_conv_general_dilated`).
+FLOAT32_TAP_GRADIENT_MIN_CHANNELS = 64
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_with_tap_kernel_gradient(x, kernel, strides, pads, dilation):
+    return _float32_conv(x, kernel, strides, pads, dilation)
+
+
+def _conv_with_tap_kernel_gradient_fwd(x, kernel, strides, pads, dilation):
+    return _float32_conv(x, kernel, strides, pads, dilation), (x, kernel)
+
+
+def _conv_with_tap_kernel_gradient_bwd(strides, pads, dilation, residuals, g):
+    x, kernel = residuals
+    kh, kw, cin, cout = kernel.shape
+    _, input_gradient = jax.vjp(lambda x: _float32_conv(x, kernel, strides, pads, dilation), x)
+    rows = g.reshape(-1, cout)
+    contract_rows = (((0,), (0,)), ((), ()))
+    taps = _taps(x, (kh, kw), strides, pads, dilation)
+    dk = jnp.stack([jax.lax.dot_general(t.reshape(-1, cin), rows, contract_rows) for t in taps])
+    return input_gradient(g)[0], dk.reshape(kernel.shape)
+
+
+_conv_with_tap_kernel_gradient.defvjp(_conv_with_tap_kernel_gradient_fwd, _conv_with_tap_kernel_gradient_bwd)
+
+
+def _check_conv_arguments(lhs, rhs, dimension_numbers, feature_group_count, lhs_dilation, what: str):
+    if lhs.ndim != 4 or rhs.ndim != 4:
+        raise ValueError(f"the {what} convolution handles NHWC images and HWIO kernels only, got {lhs.shape}")
+    spec = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
+    if dimension_numbers is not None and dimension_numbers != spec:
+        raise ValueError(f"the {what} convolution handles NHWC images and HWIO kernels only, got {lhs.shape}")
+    if feature_group_count != 1 or any(d != 1 for d in (lhs_dilation or (1, 1))):
+        raise ValueError(f"the {what} convolution handles ungrouped convolutions without input dilation only")
+
+
+def float32_conv_general_dilated(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count=1,
+    precision=None,
+):
+    """``lax.conv_general_dilated`` of an NHWC image and an HWIO kernel (as
+    ``nn.Conv`` calls it) in float32: XLA's convolution and input gradient, and,
+    from :data:`FLOAT32_TAP_GRADIENT_MIN_CHANNELS` input channels on, the kernel
+    gradient as one product per tap, ``tap^T g`` (the same values to float32
+    rounding).
+
+    XLA's CPU kernel-gradient convolution is its slow part: on the project's AMD
+    EPYC (AVX2) a batch of 8 took 800-860 ms for the kernel gradient of a 3 x 3
+    convolution of 1,024 -> 256 channels at 30 x 30 (the input gradient 219 ms, the
+    forward 384 ms) and 1,867 ms for 64 -> 64 channels at 120 x 120; the tap products
+    took 470-510 and 368 ms. Below 48 input channels the tap products were slower
+    (12 -> 12 channels at 192 x 256: 79 against 23 ms), hence the threshold.
+    """
+    _check_conv_arguments(lhs, rhs, dimension_numbers, feature_group_count, lhs_dilation, "float32")
+    strides, dilation = tuple(window_strides), tuple(rhs_dilation or (1, 1))
+    kh, kw, cin, _ = rhs.shape
+    pads = tuple(_spatial_pads(padding, (kh, kw), strides, dilation, lhs.shape[1:3]))
+    if cin < FLOAT32_TAP_GRADIENT_MIN_CHANNELS:
+        return _float32_conv(lhs, rhs, strides, pads, dilation)
+    return _conv_with_tap_kernel_gradient(lhs, rhs, strides, pads, dilation)
 
 
 def bfloat16_conv_general_dilated(
@@ -326,24 +406,21 @@ def bfloat16_conv_general_dilated(
     up, run as float32 convolutions. With a batch of 8 the taps' gradients took
     391 ms for that convolution against 796 ms for the float32 convolution's.
     """
-    spec = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
-    if lhs.ndim != 4 or (dimension_numbers is not None and dimension_numbers != spec):
-        raise ValueError(f"the bfloat16 convolution handles NHWC images and HWIO kernels only, got {lhs.shape}")
-    if feature_group_count != 1 or any(d != 1 for d in (lhs_dilation or (1, 1))):
-        raise ValueError("the bfloat16 convolution handles ungrouped convolutions without input dilation only")
+    _check_conv_arguments(lhs, rhs, dimension_numbers, feature_group_count, lhs_dilation, "bfloat16")
     strides, dilation = tuple(window_strides), tuple(rhs_dilation or (1, 1))
     kh, kw, cin, _ = rhs.shape
     pads = tuple(_spatial_pads(padding, (kh, kw), strides, dilation, lhs.shape[1:3]))
     if cin < BFLOAT16_CONV_MIN_CHANNELS:
-        return _float32_conv(lhs, rhs, strides, pads, dilation)
+        return float32_conv_general_dilated(lhs, rhs, strides, pads, rhs_dilation=dilation)
     return _tap_conv(lhs, rhs, strides, pads, dilation).astype(lhs.dtype)
 
 
 def conv(features: int, kernel_size, compute_dtype: str = "float32", **kwargs) -> nn.Conv:
-    """An encoder convolution: ``nn.Conv`` in float32, or with
-    :func:`bfloat16_conv_general_dilated` for ``"bfloat16"``. The parameters
-    (float32) and their names are the same either way."""
+    """An encoder convolution: ``nn.Conv`` with :func:`float32_conv_general_dilated`
+    for ``"float32"`` or :func:`bfloat16_conv_general_dilated` for ``"bfloat16"``.
+    The parameters (float32) and their names are the same either way."""
     check_compute_dtype(compute_dtype)
-    if compute_dtype == "bfloat16":
-        kwargs["conv_general_dilated"] = bfloat16_conv_general_dilated
+    kwargs["conv_general_dilated"] = (
+        bfloat16_conv_general_dilated if compute_dtype == "bfloat16" else float32_conv_general_dilated
+    )
     return nn.Conv(features, kernel_size, **kwargs)
