@@ -339,10 +339,9 @@ _conv_with_tap_kernel_gradient.defvjp(_conv_with_tap_kernel_gradient_fwd, _conv_
 
 
 def _check_conv_arguments(lhs, rhs, dimension_numbers, feature_group_count, lhs_dilation, what: str):
-    if lhs.ndim != 4 or rhs.ndim != 4:
-        raise ValueError(f"the {what} convolution handles NHWC images and HWIO kernels only, got {lhs.shape}")
-    spec = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
-    if dimension_numbers is not None and dimension_numbers != spec:
+    nhwc = lhs.ndim == 4 and rhs.ndim == 4
+    spec = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC")) if nhwc else None
+    if not nhwc or (dimension_numbers is not None and dimension_numbers != spec):
         raise ValueError(f"the {what} convolution handles NHWC images and HWIO kernels only, got {lhs.shape}")
     if feature_group_count != 1 or any(d != 1 for d in (lhs_dilation or (1, 1))):
         raise ValueError(f"the {what} convolution handles ungrouped convolutions without input dilation only")
@@ -369,8 +368,9 @@ def float32_conv_general_dilated(
     EPYC (AVX2) a batch of 8 took 800-860 ms for the kernel gradient of a 3 x 3
     convolution of 1,024 -> 256 channels at 30 x 30 (the input gradient 219 ms, the
     forward 384 ms) and 1,867 ms for 64 -> 64 channels at 120 x 120; the tap products
-    took 470-510 and 368 ms. Below 48 input channels the tap products were slower
-    (12 -> 12 channels at 192 x 256: 79 against 23 ms), hence the threshold.
+    took 470-510 and 368 ms. At 48 input channels the tap products were still
+    faster (8.4 against 25 ms), at 36 and below slower (12 -> 12 channels at
+    192 x 256: 79 against 23 ms); the threshold of 64 keeps a margin.
     """
     _check_conv_arguments(lhs, rhs, dimension_numbers, feature_group_count, lhs_dilation, "float32")
     strides, dilation = tuple(window_strides), tuple(rhs_dilation or (1, 1))
