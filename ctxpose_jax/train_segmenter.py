@@ -85,9 +85,7 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     images, labels = [], []
     for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
         frame, _, full = dataset.frame_labels(groups[g])
-        rgb = frame.rgb
-        if config.segmenter.zoom > 0:
-            rgb, full = random_zoom(rgb, full, rng, config.segmenter.zoom)
+        rgb, full = random_zoom(frame.rgb, full, rng, config.segmenter.zoom)
         rgb = _colour_jitter(rgb, rng, _JITTER) if config.pipeline.augment else rgb
         images.append(segmentation.prepare_image(rgb, size))
         labels.append(segmentation.resize_labels(full, size))
