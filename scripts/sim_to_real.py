@@ -40,6 +40,7 @@ VARIANTS = {
     "randomised_groupnorm_zoom": [*RANDOMISED, "segmenter.norm=group", "segmenter.zoom=0.5"],  # and random zoom
     # group normalisation and twice the learning rate
     "randomised_groupnorm_lr4e-3": [*RANDOMISED, "segmenter.norm=group", "segmenter.learning_rate=0.004"],
+    "randomised_groupnorm_long": [*RANDOMISED, "segmenter.norm=group", "segmenter.steps=3000"],  # and twice the steps
 }
 
 
