@@ -52,7 +52,7 @@ def create_train_state(config: TrainConfig, dataset) -> tuple[ModelConfig, PoseM
     model = pose_model(model_config)
     pipeline = config.pipeline._replace(augment=False)
     _, example = next(evaluation.evaluation_batches(dataset, pipeline, config.optim.batch_size, 0))
-    params = model.init(
+    params = jax.jit(model.init)(
         jax.random.PRNGKey(config.seed),
         PoseBatch(example.image, example.points, example.choose, example.obj, example.symmetric),
     )
@@ -129,29 +129,38 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         tree, meta = restored
         state, progress = _from_tree(state, tree), curriculum.from_json(meta["curriculum"])
         print(f"resumed from step {int(state.step)} of {workdir}", flush=True)
-    state = steps.set_learning_rates(state, curriculum.learning_rates(progress, optim, int(state.step)))
     devices = jax.local_devices()
     if optim.batch_size % len(devices):
         raise ValueError(f"optim.batch_size {optim.batch_size} must be a multiple of the {len(devices)} local devices")
     mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
-    state = jax.device_put(state, NamedSharding(mesh, P()))
+
+    def with_rates(state, progress, step, reset=()):
+        # New rates and fresh optimiser states are placed like the step's outputs
+        # (replicated): an array of another sharding would retrace and recompile it.
+        rates = curriculum.learning_rates(progress, optim, step)
+        return jax.device_put(steps.set_learning_rates(state, rates, reset), NamedSharding(mesh, P()))
+
+    state = with_rates(state, progress, int(state.step))
     sym_arrays = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(optim.sym_disc_step))
 
-    @functools.cache
+    step_functions = {}
+
     def step_fn(estimator_on: bool, refiner_on: bool):
-        return jax.jit(
-            functools.partial(
-                steps.train_step,
-                model=model,
-                config=model_config,
-                symmetric_loss=optim.symmetric_loss,
-                train_estimator=estimator_on,
-                train_refiner=refiner_on,
-                refine_iterations=optim.refine_iterations,
-                coordinate_weight=optim.coordinate_weight,
-            ),  # fmt: skip
-            donate_argnums=0,
-        )
+        if (estimator_on, refiner_on) not in step_functions:
+            step_functions[estimator_on, refiner_on] = jax.jit(
+                functools.partial(
+                    steps.train_step,
+                    model=model,
+                    config=model_config,
+                    symmetric_loss=optim.symmetric_loss,
+                    train_estimator=estimator_on,
+                    train_refiner=refiner_on,
+                    refine_iterations=optim.refine_iterations,
+                    coordinate_weight=optim.coordinate_weight,
+                ),  # fmt: skip
+                donate_argnums=0,
+            )
+        return step_functions[estimator_on, refiner_on]
 
     def save(manager, step):
         checkpoints.save_state(manager, step, _state_tree(state), dict(meta, curriculum=curriculum.to_json(progress)))
@@ -195,7 +204,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         if step % config.eval.every == 0 or step == optim.steps:
             distances = _validation_distances(model, state.params, val_ds, config, progress)
             progress, restart = curriculum.update(progress, optim, distances, step)
-            state = steps.set_learning_rates(state, curriculum.learning_rates(progress, optim, step), tuple(restart))
+            state = with_rates(state, progress, step, tuple(restart))
             val = float(np.mean(list(distances.values()))) if distances else math.inf
             record.update(
                 val_distance=val,
@@ -206,7 +215,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
                 progress = progress._replace(best_overall=val)
                 save(best, step)
         elif optim.lr_schedule != "constant":
-            state = steps.set_learning_rates(state, curriculum.learning_rates(progress, optim, step))
+            state = with_rates(state, progress, step)
         meta["history"].append(record)
         metrics_file.write(json.dumps(record) + "\n")
         metrics_file.flush()
@@ -227,6 +236,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         "eval_seconds": time.perf_counter() - eval_start,
         "inference_seconds_per_instance": test["seconds_per_instance"],
         "nonfinite_skipped": meta["nonfinite_skipped"],
+        # One program per curriculum phase pair; more means something retraced.
+        "train_step_programs": sum(f._cache_size() for f in step_functions.values()),
         "lost_in_training": dict(loader.lost),
         "lost_instances_in_training": [list(k) + [v] for k, v in sorted(loader.lost_instances.items())],
     }

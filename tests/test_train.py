@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tiny_training import train, train_command
+import tiny_training
+from tiny_training import train_command
 
 from ctxpose_jax import config as config_lib
 from ctxpose_jax import input_pipeline as ip
@@ -25,13 +26,6 @@ from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def run_train(workdir, data_dir, steps_, wait=True):
-    args = train_command(workdir, data_dir, f"optim.steps={steps_}")
-    if not wait:
-        return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    return train(workdir, data_dir, f"optim.steps={steps_}")
-
-
 def final_params(workdir):
     from ctxpose_jax import checkpoints
 
@@ -39,37 +33,30 @@ def final_params(workdir):
     return params
 
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("train_data")
-
-
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory, data_dir):
-    workdir = tmp_path_factory.mktemp("uninterrupted")
-    run_train(workdir, data_dir, 12)
-    return workdir
-
-
-def test_training_writes_report_checkpoints_and_curves(uninterrupted):
-    report = (uninterrupted / "report.md").read_text()
+def test_training_writes_report_checkpoints_and_curves(tiny_pose_run):
+    workdir = tiny_pose_run
+    report = (workdir / "report.md").read_text()
     assert any(line.startswith("mean ") for line in report.splitlines())
-    results = json.loads((uninterrupted / "results.json").read_text())
+    results = json.loads((workdir / "results.json").read_text())
     assert set(results["mean"]) == {"0", "2", "2+icp"} and results["objects"]
     assert results["final_stage"] == "2+icp" and "ADD(-S) < 0.1 d, 2 it. + ICP" in report
+    # New learning rates every step and the refiner's fresh optimiser state kept
+    # the step's shardings: one program for each of the two phases.
+    assert results["train_step_programs"] == 2
     assert "Errors on 100 model points" in report
-    records = [json.loads(line) for line in (uninterrupted / "metrics.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(1, 13))
     assert all(np.isfinite(r["loss"]) for r in records)
     assert any("val_distance" in r for r in records)
     # The forced refiner start at half the steps trained the refiner.
     assert records[-1]["refiner_distance"] > 0
-    assert (uninterrupted / "curves.png").stat().st_size > 1000
-    assert (uninterrupted / "checkpoints" / "latest").is_dir() and (uninterrupted / "checkpoints" / "best").is_dir()
+    assert (workdir / "curves.png").stat().st_size > 1000
+    assert (workdir / "checkpoints" / "latest").is_dir() and (workdir / "checkpoints" / "best").is_dir()
 
 
-def test_exact_resume_after_sigkill(uninterrupted, data_dir, tmp_path):
-    proc = run_train(tmp_path, data_dir, 12, wait=False)
+def test_exact_resume_after_sigkill(tiny_pose_run, tiny_data_dir, tmp_path):
+    command = train_command(tmp_path, tiny_data_dir, *tiny_training.POSE_RUN)
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     latest = tmp_path / "checkpoints" / "latest"
     deadline = time.time() + 600
     while time.time() < deadline:
@@ -82,9 +69,9 @@ def test_exact_resume_after_sigkill(uninterrupted, data_dir, tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (tmp_path / "model").exists()
-    run = run_train(tmp_path, data_dir, 12)
+    run = tiny_training.train(tmp_path, tiny_data_dir, *tiny_training.POSE_RUN)
     assert "resumed from step" in run.stdout
-    a, b = final_params(uninterrupted), final_params(tmp_path)
+    a, b = final_params(tiny_pose_run), final_params(tmp_path)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_allclose(x, y, atol=1e-6, rtol=1e-6)
 
