@@ -133,7 +133,10 @@ def pose_model(config: ModelConfig) -> PoseModel:
         """Random parameters for inputs shaped like ``batch``."""
         keys = iter(jax.random.split(rng, 1 + 2 * len(head_modules)))
         trunk_vars = trunk.init(next(keys), batch.image, batch.points, batch.choose)
-        features, colour = trunk.apply(trunk_vars, batch.image, batch.points, batch.choose)
+        # The heads' and refiners' parameters depend on the trunk's output shapes
+        # only: no second forward pass of the encoder.
+        shapes = jax.eval_shape(trunk.apply, trunk_vars, batch.image, batch.points, batch.choose)
+        features, colour = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         return {
             "trunk": trunk_vars,
             "heads": {n: m.init(next(keys), features, batch.obj) for n, m in head_modules.items()},
