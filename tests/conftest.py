@@ -1,4 +1,5 @@
-"""Shared fixtures: the read-only ``../shared`` material, skipped when absent.
+"""Shared fixtures: the read-only ``../shared`` material (skipped when absent),
+a small synthetic dataset and the tiny pose training run of ``tiny_training.py``.
 
 The suite compiles the same programs many times (each training run in a
 subprocess, every ``jax.jit`` of a new partial), so it shares one persistent
@@ -16,6 +17,7 @@ import tempfile
 
 import numpy as np
 import pytest
+import tiny_training
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
 _OWN_CACHE = None
@@ -104,3 +106,17 @@ def synthetic_dataset(tmp_path_factory):
         progress=False,
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_data_dir(tmp_path_factory):
+    """The synthetic data of the tiny training runs (rendered by the first of them)."""
+    return tmp_path_factory.mktemp("tiny_data")
+
+
+@pytest.fixture(scope="session")
+def tiny_pose_run(tmp_path_factory, tiny_data_dir):
+    """The workdir of :data:`tiny_training.POSE_RUN` on ``tiny_data_dir``; copy it before writing to it."""
+    workdir = tmp_path_factory.mktemp("tiny_pose_run")
+    tiny_training.train(workdir, tiny_data_dir, *tiny_training.POSE_RUN)
+    return workdir

@@ -3,6 +3,7 @@ end to end on tiny synthetic data."""
 
 import json
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -24,12 +25,12 @@ def train(workdir, data_dir, *extra):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny pose model and segmenter in one workdir, and their data."""
-    data_dir, workdir = tmp_path_factory.mktemp("predict_data"), tmp_path_factory.mktemp("predict_work")
-    train(workdir, data_dir, "optim.steps=4")
-    train(workdir, data_dir, "--stage", "segmenter", "segmenter.steps=12")
-    return workdir, data_dir
+def trained(tmp_path_factory, tiny_pose_run, tiny_data_dir):
+    """The tiny pose run's workdir with a tiny segmenter trained into it, and their data."""
+    workdir = tmp_path_factory.mktemp("predict_work") / "workdir"
+    shutil.copytree(tiny_pose_run, workdir)
+    train(workdir, tiny_data_dir, "--stage", "segmenter", "segmenter.steps=12")
+    return workdir, tiny_data_dir
 
 
 @pytest.fixture(scope="module")
@@ -391,8 +392,6 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
 def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     """evaluate.py --segmentation on RGB-only frames (as LM-O's test_rgb): masks rendered
     from the GT poses, no depth read; pose evaluation of the same split names the depth."""
-    import shutil
-
     workdir, data_dir = trained
     rgb_only = tmp_path / "rgb_only"
     shutil.copytree(data_dir / "models", rgb_only / "models")
@@ -439,7 +438,9 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     out = tmp_path / "released"
     release.main([str(workdir), str(out), "--name", "tiny"])
     report = json.loads(capsys.readouterr().out)
-    assert report["sizes"]["segmenter_params"] > 0 and report["rounding"]["max_rel"] < 1e-3
+    # Absolute: the refiner's biases, a few steps from zero, lie below float16's
+    # normal range, where the change relative to their magnitude is a few 1e-3.
+    assert report["sizes"]["segmenter_params"] > 0 and 0 < report["rounding"]["max_abs"] < 1e-3
     card = (out / "MODEL_CARD.md").read_text()
     assert card.startswith("# tiny") and "stored in float16" in card and "| 2 |" in card and "Segmenter" in card
     assert (out / "training_config.json").is_file() and "Data `synthetic` at" in card

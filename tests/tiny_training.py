@@ -1,8 +1,10 @@
 """The tiny training run that the end-to-end tests share.
 
-Both ``test_train.py`` and ``test_predict.py`` train with these settings, so the
-session's persistent compilation cache (``conftest.py``) compiles their programs
-once for all the training subprocesses.
+Both ``test_train.py`` and ``test_predict.py`` train with these settings on one
+rendered dataset: ``conftest.py``'s session fixtures ``tiny_data_dir`` and
+``tiny_pose_run`` (:data:`POSE_RUN`) train once for both, and the session's
+persistent compilation cache compiles the programs once for all the training
+subprocesses.
 """
 
 import pathlib
@@ -19,8 +21,8 @@ TINY = [
     "pipeline.num_points=64",
     "pipeline.num_model_points=64",
     "optim.batch_size=4",
-    "eval.every=4",
-    "checkpoint_every=4",
+    "eval.every=6",
+    "checkpoint_every=6",
     "optim.refine_start_fraction=0.5",
     "progress=False",
     "max_train_minutes=0.0",
@@ -29,6 +31,9 @@ TINY = [
     "eval.test_icp_iterations=3",
     "eval.test_model_points=100",
 ]
+# The shared pose run: the refiner starts at half the steps and the cosine
+# schedule sets new learning rates every step.
+POSE_RUN = ("optim.steps=12", "optim.lr_schedule=cosine")
 
 
 def train_command(workdir, data_dir, *settings) -> list[str]:
