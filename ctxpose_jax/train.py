@@ -143,24 +143,27 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     state = with_rates(state, progress, int(state.step))
     sym_arrays = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(optim.sym_disc_step))
 
-    step_functions = {}
+    traces = {"train_step": 0}
 
+    def traced_train_step(*args, **kwargs):
+        traces["train_step"] += 1  # runs when jit traces: once per compiled program
+        return steps.train_step(*args, **kwargs)
+
+    @functools.cache
     def step_fn(estimator_on: bool, refiner_on: bool):
-        if (estimator_on, refiner_on) not in step_functions:
-            step_functions[estimator_on, refiner_on] = jax.jit(
-                functools.partial(
-                    steps.train_step,
-                    model=model,
-                    config=model_config,
-                    symmetric_loss=optim.symmetric_loss,
-                    train_estimator=estimator_on,
-                    train_refiner=refiner_on,
-                    refine_iterations=optim.refine_iterations,
-                    coordinate_weight=optim.coordinate_weight,
-                ),  # fmt: skip
-                donate_argnums=0,
-            )
-        return step_functions[estimator_on, refiner_on]
+        return jax.jit(
+            functools.partial(
+                traced_train_step,
+                model=model,
+                config=model_config,
+                symmetric_loss=optim.symmetric_loss,
+                train_estimator=estimator_on,
+                train_refiner=refiner_on,
+                refine_iterations=optim.refine_iterations,
+                coordinate_weight=optim.coordinate_weight,
+            ),  # fmt: skip
+            donate_argnums=0,
+        )
 
     def save(manager, step):
         checkpoints.save_state(manager, step, _state_tree(state), dict(meta, curriculum=curriculum.to_json(progress)))
@@ -237,7 +240,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         "inference_seconds_per_instance": test["seconds_per_instance"],
         "nonfinite_skipped": meta["nonfinite_skipped"],
         # One program per curriculum phase pair; more means something retraced.
-        "train_step_programs": sum(f._cache_size() for f in step_functions.values()),
+        "train_step_programs": traces["train_step"],
         "lost_in_training": dict(loader.lost),
         "lost_instances_in_training": [list(k) + [v] for k, v in sorted(loader.lost_instances.items())],
     }
