@@ -41,6 +41,13 @@ VARIANTS = {
     # group normalisation and twice the learning rate
     "randomised_groupnorm_lr4e-3": [*RANDOMISED, "segmenter.norm=group", "segmenter.learning_rate=0.004"],
     "randomised_groupnorm_long": [*RANDOMISED, "segmenter.norm=group", "segmenter.steps=3000"],  # and twice the steps
+    # group normalisation and four times the training frames (160 scenes; the 40 of RANDOMISED are its first)
+    "randomised_groupnorm_frames4x": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_160",
+        "data.synth_train_scenes=160",
+        "segmenter.norm=group",
+    ],
 }
 
 
