@@ -127,14 +127,22 @@ def init_state(params, mode: str, seed: int) -> TrainState:
     return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), jax.random.PRNGKey(seed), tx)
 
 
-def set_learning_rates(state: TrainState, rates: dict[str, float], reset: tuple[str, ...] = ()) -> TrainState:
+def set_learning_rates(
+    state: TrainState, rates: dict[str, float], reset: tuple[str, ...] = (), placement=None
+) -> TrainState:
     """New learning rates per group; groups in ``reset`` get a fresh Adam state
-    (the reference builds a new optimiser when it decays and when the refiner starts)."""
-    fresh = state.tx.init(state.params).inner_states if reset else {}
+    (the reference builds a new optimiser when it decays and when the refiner starts).
+
+    ``placement`` (a ``jax.sharding.Sharding``, e.g. the replicated sharding of a
+    training loop's state) is where the new arrays go: a jitted step given arrays
+    placed unlike its last call's retraces and recompiles. ``None``: JAX's default.
+    """
+    place = (lambda tree: tree) if placement is None else (lambda tree: jax.device_put(tree, placement))
+    fresh = place(state.tx.init(state.params).inner_states) if reset else {}
     inner = dict(state.opt_state.inner_states)
     for g, rate in rates.items():
         masked = fresh[g] if g in reset else inner[g]
-        hyper = dict(masked.inner_state.hyperparams, learning_rate=jnp.asarray(rate, jnp.float32))
+        hyper = dict(masked.inner_state.hyperparams, learning_rate=place(jnp.asarray(rate, jnp.float32)))
         inner[g] = masked._replace(inner_state=masked.inner_state._replace(hyperparams=hyper))
     return state.replace(opt_state=state.opt_state._replace(inner_states=inner))
 

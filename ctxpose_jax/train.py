@@ -134,13 +134,13 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         raise ValueError(f"optim.batch_size {optim.batch_size} must be a multiple of the {len(devices)} local devices")
     mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
-    def with_rates(state, progress, step, reset=()):
-        # New rates and fresh optimiser states are placed like the step's outputs
-        # (replicated): an array of another sharding would retrace and recompile it.
-        rates = curriculum.learning_rates(progress, optim, step)
-        return jax.device_put(steps.set_learning_rates(state, rates, reset), NamedSharding(mesh, P()))
+    replicated = NamedSharding(mesh, P())
 
-    state = with_rates(state, progress, int(state.step))
+    def with_rates(state, progress, step, reset=()):
+        rates = curriculum.learning_rates(progress, optim, step)
+        return steps.set_learning_rates(state, rates, reset, placement=replicated)
+
+    state = jax.device_put(with_rates(state, progress, int(state.step)), replicated)
     sym_arrays = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(optim.sym_disc_step))
 
     traces = {"train_step": 0}
