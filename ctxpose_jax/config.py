@@ -38,6 +38,9 @@ class DataConfig(NamedTuple):
     synth_frames_per_scene: int = 12  # synthetic only: views per scene
     #: synthetic only: "plain" or "randomised" (textures, light and camera randomised for sim-to-real)
     synth_appearance: str = "plain"
+    #: synthetic, randomised only: probability that a distractor wears the objects' colours (docs/sim_to_real.md)
+    synth_object_coloured_distractors: float = 0.0
+    synth_shadows: bool = False  # synthetic only: the light casts shadows (docs/sim_to_real.md)
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

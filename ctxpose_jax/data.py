@@ -48,6 +48,8 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             split=split,
             first_scene=offset * 100000,
             appearance=data.synth_appearance,
+            object_coloured_distractors=data.synth_object_coloured_distractors,
+            shadows=data.synth_shadows,
         )
         writer.generate(data.root, gen, progress=progress)
 

@@ -31,6 +31,7 @@ __all__ = [
     "SceneRender",
     "render_depth",
     "shade",
+    "light_visibility",
     "sensor_depth",
     "full_mask",
 ]
@@ -287,10 +288,13 @@ def shade(
     shininess: float = 20.0,
     light_colour: np.ndarray | None = None,
     ambient_colour: np.ndarray | None = None,
+    lit: np.ndarray | None = None,
 ) -> np.ndarray:
     """Lambertian shading with a Blinn-Phong highlight; ``albedo`` (H, W, 3) in [0, 1];
+    ``light_dir`` (3,) points from the surface towards the light (camera frame);
     ``light_colour`` and ``ambient_colour`` (3,) tint the light and the ambient (white
-    by default)."""
+    by default); ``lit`` (H, W) in [0, 1] is the fraction of the light that reaches
+    each pixel's surface (cast shadows, :func:`light_visibility`; 1 by default)."""
     light = (light_dir / np.linalg.norm(light_dir)).astype(render.normal.dtype)
     dot = lambda a, b: a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
     view = -render.point / np.maximum(np.sqrt(dot(render.point, render.point)), 1e-9)[..., None]
@@ -302,12 +306,33 @@ def shade(
     half = light + view
     half /= np.maximum(np.sqrt(dot(half, half)), 1e-9)[..., None]
     spec = specular * np.clip(dot(n, half), 0, None) ** shininess
+    if lit is not None:
+        if lit.shape != diffuse.shape:
+            raise ValueError(f"lit must have the image's shape {diffuse.shape}, got {lit.shape}")
+        diffuse, spec = diffuse * lit, spec * lit
     if light_colour is None and ambient_colour is None:
         return albedo * (ambient + intensity * diffuse)[..., None] + (intensity * spec)[..., None]
     light_rgb = np.ones(3, albedo.dtype) if light_colour is None else np.asarray(light_colour, albedo.dtype)
     ambient_rgb = np.ones(3, albedo.dtype) if ambient_colour is None else np.asarray(ambient_colour, albedo.dtype)
     lit = ambient * ambient_rgb + (intensity * diffuse)[..., None] * light_rgb
     return albedo * lit + (intensity * spec)[..., None] * light_rgb
+
+
+def light_visibility(
+    scene: SceneMesh, render: SceneRender, R: np.ndarray, t: np.ndarray, light_dir: np.ndarray, offset: float = 1e-3
+) -> np.ndarray:
+    """``(H, W)`` bool: whether the surface seen at each pixel of ``render`` (rendered
+    from the camera ``x_c = R x + t``) sees a directional light, ``light_dir`` (3,)
+    pointing from the surfaces towards it in the camera frame. One shadow ray per
+    pixel, started ``offset`` metres towards the light so that a surface does not
+    shadow itself; pixels without a surface are lit."""
+    direction = np.asarray(light_dir, np.float64) / np.linalg.norm(light_dir)
+    hit = render.instance >= 0
+    world_dir = (direction @ R).astype(_FLOAT)
+    origins = (render.point[hit] - t) @ R + offset * world_dir
+    lit = np.ones(render.instance.shape, bool)
+    lit[hit] = ~scene.tracer.any_hit(origins, np.broadcast_to(world_dir, origins.shape))
+    return lit
 
 
 def sensor_depth(render: SceneRender, rng: np.random.Generator, holes: int | None = None) -> np.ndarray:

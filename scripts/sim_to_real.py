@@ -48,6 +48,20 @@ VARIANTS = {
         "data.synth_train_scenes=160",
         "segmenter.norm=group",
     ],
+    # group normalisation, half the distractors painted in the objects' colours (own data directory)
+    "randomised_groupnorm_objcolour": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_objcolour",
+        "data.synth_object_coloured_distractors=0.5",
+        "segmenter.norm=group",
+    ],
+    # group normalisation, the light casting shadows (own data directory)
+    "randomised_groupnorm_shadows": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_shadows",
+        "data.synth_shadows=True",
+        "segmenter.norm=group",
+    ],
 }
 
 

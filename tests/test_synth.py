@@ -99,6 +99,46 @@ def test_rendered_depth_matches_analytic_scene():
     np.testing.assert_allclose(out.depth[out.instance == 0], 1.0, atol=1e-6)
 
 
+def test_cast_shadows_fall_where_the_geometry_puts_them():
+    plane, box = trimesh.creation.box((3.0, 3.0, 0.01)), trimesh.creation.box((0.1, 0.1, 0.1))
+    scene = render.SceneMesh([plane, box], [(np.eye(3), np.array([0, 0, 1.005])), (np.eye(3), np.array([0, 0, 0.7]))])
+    small_K = K * np.array([[0.25], [0.25], [1.0]])
+    out = scene.render(np.eye(3), np.zeros(3), small_K, 160, 120)
+    light = np.array([0.3, 0.0, -1.0])  # towards the light: the camera's side and +x
+    lit = render.light_visibility(scene, out, np.eye(3), np.zeros(3), light)
+    assert lit.shape == (120, 160) and lit.dtype == bool
+    x, y, on_plane = out.point[..., 0], out.point[..., 1], out.instance == 0
+    # The box (z 0.65-0.75) shades plane points (z = 1) whose ray to the light passes
+    # through it: x in [-0.155, -0.025], |y| <= 0.05; the box hides x in [-0.077, 0.077].
+    shadowed = on_plane & (x > -0.14) & (x < -0.04) & (np.abs(y) < 0.04)
+    assert shadowed.sum() > 20 and not lit[shadowed].any()
+    assert lit[on_plane & ((x > 0.0) | (np.abs(y) > 0.07))].all()
+    assert lit[out.instance == 1].all() and lit[out.instance < 0].all()
+    np.testing.assert_array_equal(lit, render.light_visibility(scene, out, np.eye(3), np.zeros(3), 5 * light))
+    albedo = np.full((120, 160, 3), 0.5, np.float32)
+    full = render.shade(out, albedo, light, 0.8, 0.2)
+    dimmed = render.shade(out, albedo, light, 0.8, 0.2, lit=lit.astype(np.float32))
+    np.testing.assert_array_equal(dimmed[lit], full[lit])
+    np.testing.assert_allclose(dimmed[~lit], 0.5 * 0.2, atol=1e-6)  # the ambient only
+    with pytest.raises(ValueError, match="lit must have the image's shape"):
+        render.shade(out, albedo, light, 0.8, 0.2, lit=np.ones((60, 80), np.float32))
+
+
+def test_frames_with_shadows_differ_only_in_their_shading(builtin):
+    scene = scenes.sample_scene(builtin, np.random.default_rng([0, 1]), appearance="randomised")
+    camera = scenes.sample_camera(scene, np.random.default_rng(5))
+    small_K = K * np.array([[0.5], [0.5], [1.0]])
+    draw = lambda shadows: scenes.render_frame(
+        scene, camera, np.random.default_rng(7), K=small_K, width=320, height=240, noise=False, shadows=shadows
+    )
+    plain, shadowed = draw(False), draw(True)
+    np.testing.assert_array_equal(plain.depth, shadowed.depth)
+    for a, b in zip(plain.masks_visib, shadowed.masks_visib):
+        np.testing.assert_array_equal(a, b)
+    assert np.all(shadowed.rgb <= plain.rgb)  # less light, never more
+    assert np.mean(shadowed.rgb < plain.rgb) > 0.01
+
+
 def test_sensor_model():
     plane = trimesh.creation.box((3.0, 3.0, 0.01))
     near = render.render_depth([plane], [(np.eye(3), np.array([0, 0, 0.505]))], K, 160, 120)
@@ -313,6 +353,46 @@ def test_randomised_appearance_generates_consistent_deterministic_frames(tmp_pat
         writer.generate(tmp_path / "a", small_config(frames_per_scene=1), workers=1, progress=False)
     with pytest.raises(ValueError, match="appearance must be one of"):
         writer.generate(tmp_path / "c", small_config(appearance="photographic"), workers=1, progress=False)
+
+
+def test_object_coloured_distractors_wear_the_objects_colours():
+    from ctxpose_jax.synth import appearance
+
+    vertex_colours = np.zeros((50, 4), np.uint8)
+    vertex_colours[:25, :3], vertex_colours[25:, :3] = (230, 200, 20), (20, 40, 200)  # yellow, blue
+    palette = appearance.object_palette(vertex_colours, np.random.default_rng(0), 64)
+    assert palette.shape == (64, 3) and palette.dtype == np.float32
+    picture = appearance.dead_leaves(np.random.default_rng(1), 128, palette=palette)
+    nearest = np.min(np.linalg.norm(picture.reshape(-1, 1, 3) - np.unique(palette, axis=0)[None], axis=-1), axis=1)
+    # Brightness jittered by up to 15 %, antialiased edges: most pixels near a palette colour.
+    assert np.median(nearest) < 0.2 and np.mean(nearest < 0.3) > 0.9
+    anything = appearance.dead_leaves(np.random.default_rng(1), 128)
+    assert np.mean(np.min(np.linalg.norm(anything.reshape(-1, 1, 3) - palette[None], axis=-1), axis=1) < 0.3) < 0.2
+    texture = appearance.object_coloured_texture(np.random.default_rng(2), palette)
+    assert texture.image.ndim == 3 and texture.image.shape[-1] == 3
+    with pytest.raises(ValueError, match=r"palette must have shape \(N, 3\)"):
+        appearance.dead_leaves(np.random.default_rng(0), 32, palette=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="vertex_colours"):
+        appearance.object_palette(np.zeros((0, 4), np.uint8), np.random.default_rng(0))
+
+
+def test_object_coloured_distractors_are_a_randomised_setting_of_their_own(builtin, tmp_path):
+    rng = lambda: np.random.default_rng([0, 3])
+    before = scenes.sample_scene(builtin, rng(), appearance="randomised")
+    zero = scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=0.0)
+    for a, b in zip(before.distractor_textures, zero.distractor_textures):  # 0 draws the scenes of before
+        np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(before.table.image, zero.table.image)
+    coloured = scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=1.0)
+    assert len(coloured.distractor_textures) == len(before.distractor_textures)
+    with pytest.raises(ValueError, match="need the randomised appearance"):
+        scenes.sample_scene(builtin, rng(), object_coloured=0.5)
+    with pytest.raises(ValueError, match="probability"):
+        scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=1.5)
+    config = small_config(frames_per_scene=1, appearance="randomised", object_coloured_distractors=0.5)
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    with pytest.raises(ValueError, match="object_coloured_distractors"):
+        writer.generate(tmp_path / "a", config._replace(object_coloured_distractors=0.0), workers=1, progress=False)
 
 
 def test_directories_written_before_the_appearance_setting_read_as_plain(generated):

@@ -30,6 +30,14 @@ def main(argv=None):
     parser.add_argument(
         "--appearance", default="plain", choices=["plain", "randomised"], help="randomised: domain randomisation"
     )
+    parser.add_argument(
+        "--object-coloured-distractors",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="randomised only: probability that a distractor is painted in the objects' colours",
+    )
+    parser.add_argument("--shadows", action="store_true", help="the light casts shadows")
     args = parser.parse_args(argv)
     config = GenerationConfig(
         objects=args.objects,
@@ -41,6 +49,8 @@ def main(argv=None):
         width=args.width,
         height=args.height,
         appearance=args.appearance,
+        object_coloured_distractors=args.object_coloured_distractors,
+        shadows=args.shadows,
     )
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")

@@ -11,7 +11,9 @@ frame, as in Tobin et al. (2017) and the BOP challenge's PBR training images:
   power-law size distribution, whose statistics resemble natural images;
   Baradad et al., 2021, "Learning to see by looking at noise");
 * distractor textures: each distractor painted with its own picture (dead leaves,
-  stripes, checks) wrapped around it;
+  stripes, checks) wrapped around it; optionally in the colours of the annotated
+  objects (:func:`object_coloured_texture`), so that colour alone does not tell an
+  object from the clutter;
 * light: colour of the light and the ambient, direction, strength of the highlights;
 * camera: white balance, exposure and gamma, Gaussian or motion blur, sensor noise
   and JPEG artefacts.
@@ -35,6 +37,8 @@ __all__ = [
     "random_picture",
     "table_texture",
     "distractor_texture",
+    "object_palette",
+    "object_coloured_texture",
     "look_up",
     "look_up_wrapped",
     "LightStyle",
@@ -59,19 +63,31 @@ def _colour8(rng: np.random.Generator) -> tuple[int, int, int]:
     return tuple(int(round(255 * c)) for c in _colour(rng))
 
 
-def dead_leaves(rng: np.random.Generator, size: int = TEXTURE_SIZE, shapes: int = 400) -> np.ndarray:
+def dead_leaves(
+    rng: np.random.Generator, size: int = TEXTURE_SIZE, shapes: int = 400, palette: np.ndarray | None = None
+) -> np.ndarray:
     """A ``(size, size, 3)`` float32 dead-leaves picture: ``shapes`` discs and rotated
     rectangles of random colours, radii drawn from ``p(r) ~ r^-3`` between 1/100 and
-    1/4 of the side, painted one over the other."""
+    1/4 of the side, painted one over the other.
+
+    ``palette``: ``(N, 3)`` RGB colours in [0, 1] to draw each shape's colour from
+    (default: any colour)."""
+    if palette is None:
+        draw_colour = _colour8
+    else:
+        palette = np.asarray(palette, np.float32)
+        if palette.ndim != 2 or palette.shape[1] != 3 or len(palette) == 0:
+            raise ValueError(f"palette must have shape (N, 3) with N > 0, got {palette.shape}")
+        draw_colour = lambda rng: tuple(int(round(255 * c)) for c in _palette_colour(rng, palette))
     canvas = np.empty((size, size, 3), np.uint8)
-    canvas[:] = _colour8(rng)
+    canvas[:] = draw_colour(rng)
     r_min, r_max = size / 100.0, size / 4.0
     # Inverse-CDF sampling of p(r) ~ r^-3 on [r_min, r_max].
     u = rng.uniform(0, 1, shapes)
     radii = 1.0 / np.sqrt(1 / r_min**2 - u * (1 / r_min**2 - 1 / r_max**2))
     for r in np.sort(radii)[::-1]:  # large shapes first, small ones on top
         cx, cy = rng.uniform(0, size, 2)
-        colour = _colour8(rng)
+        colour = draw_colour(rng)
         if rng.uniform() < 0.5:
             cv2.circle(canvas, (int(cx), int(cy)), max(int(r), 1), colour, -1, cv2.LINE_AA)
         else:
@@ -164,6 +180,33 @@ def distractor_texture(rng: np.random.Generator) -> SurfaceTexture:
     return SurfaceTexture(random_picture(rng, 256), float(rng.uniform(0.05, 0.4)))
 
 
+def object_palette(vertex_colours: np.ndarray, rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """``(size, 3)`` float32 RGB colours in [0, 1] drawn from an object's ``(V, 3 or 4)``
+    uint8 vertex colours (its albedo, as the renderer reads it)."""
+    colours = np.asarray(vertex_colours)
+    if colours.ndim != 2 or colours.shape[1] not in (3, 4) or len(colours) == 0:
+        raise ValueError(f"vertex_colours must have shape (V, 3) or (V, 4) with V > 0, got {colours.shape}")
+    return colours[rng.integers(0, len(colours), size), :3].astype(np.float32) / 255.0
+
+
+def _palette_colour(rng: np.random.Generator, palette: np.ndarray) -> np.ndarray:
+    """One palette colour, its brightness and each channel jittered by a few per cent."""
+    colour = palette[rng.integers(0, len(palette))] * rng.uniform(0.85, 1.15) + rng.normal(0, 0.03, 3)
+    return np.clip(colour, 0, 1).astype(np.float32)
+
+
+def object_coloured_texture(rng: np.random.Generator, palette: np.ndarray) -> SurfaceTexture:
+    """A distractor's paint in an annotated object's colours (``palette``, see
+    :func:`object_palette`): one colour of it (one time in four) or a dead-leaves
+    picture of its colours, wrapped around the distractor at a random scale. Clutter
+    the colour of the duck or the eggbox makes the segmenter look at shapes."""
+    if rng.uniform() < 0.25:
+        image = np.empty((8, 8, 3), np.float32)
+        image[:] = _palette_colour(rng, palette)
+        return SurfaceTexture(image, 1.0)
+    return SurfaceTexture(dead_leaves(rng, 256, palette=palette), float(rng.uniform(0.05, 0.4)))
+
+
 def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear, repeating look-up of ``image`` at ``(u, v)`` in pixels."""
     shape, n = np.shape(u), np.size(u)
@@ -193,7 +236,7 @@ def look_up_wrapped(texture: SurfaceTexture, points: np.ndarray) -> np.ndarray:
 
 
 class LightStyle(NamedTuple):
-    direction: np.ndarray  #: (3,) camera frame, towards the scene
+    direction: np.ndarray  #: (3,) camera frame, from the surfaces towards the light
     colour: np.ndarray  #: (3,) RGB gain of the light
     ambient_colour: np.ndarray  #: (3,) RGB gain of the ambient light
     intensity: float

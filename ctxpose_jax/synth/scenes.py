@@ -117,15 +117,24 @@ def sample_scene(
     max_objects: int = 6,
     distractors: tuple[int, int] | None = None,
     appearance: str = "plain",
+    object_coloured: float = 0.0,
 ) -> Scene:
     """Chooses objects and distractors and places them on the table.
 
     ``distractors``: how many, at least and at most (default: 3 to 8 plain, 6 to 16
     randomised, those also up to 16 cm instead of 9 cm: LineMOD's object sizes).
+    ``object_coloured``: randomised appearance only, the probability that a distractor
+    is painted in the colours of one of the catalogue's objects
+    (:func:`~ctxpose_jax.synth.appearance.object_coloured_texture`) instead of any
+    colours; 0 draws exactly the scenes of before the option.
     """
     if appearance not in APPEARANCES:
         raise ValueError(f"appearance must be one of {APPEARANCES}, got {appearance!r}")
     randomised = appearance == "randomised"
+    if not 0.0 <= object_coloured <= 1.0:
+        raise ValueError(f"object_coloured must be a probability in [0, 1], got {object_coloured}")
+    if object_coloured > 0 and not randomised:
+        raise ValueError("object_coloured distractors need the randomised appearance (plain ones have no textures)")
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
@@ -162,9 +171,17 @@ def sample_scene(
     )
     scene = Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
     if randomised:
-        textures = tuple(appearance_lib.distractor_texture(rng) for p in clutter if p.obj_id == 0)
+        textures = tuple(_distractor_texture(catalogue, rng, object_coloured) for p in clutter if p.obj_id == 0)
         scene = scene._replace(table=appearance_lib.table_texture(rng), distractor_textures=textures)
     return scene
+
+
+def _distractor_texture(catalogue, rng: np.random.Generator, object_coloured: float):
+    if object_coloured > 0 and rng.uniform() < object_coloured:
+        source = catalogue[int(rng.integers(0, len(catalogue)))]
+        palette = appearance_lib.object_palette(source.mesh.visual.vertex_colors, rng)
+        return appearance_lib.object_coloured_texture(rng, palette)
+    return appearance_lib.distractor_texture(rng)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
@@ -222,11 +239,14 @@ def render_frame(
     height: int = 480,
     noise: bool = True,
     intersectors: dict | None = None,
+    shadows: bool = False,
 ) -> Frame:
     """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
 
     ``intersectors`` caches the per-object :class:`~ctxpose_jax.render.RayTracer`
-    used for the amodal masks (keyed by object id) between frames.
+    used for the amodal masks (keyed by object id) between frames. ``shadows``: the
+    light casts shadows (:func:`_cast_shadows`); without, the frame is exactly the one
+    of before the option.
     """
     R_wc, t_wc = camera
     placements = scene.objects + scene.clutter
@@ -239,13 +259,9 @@ def render_frame(
     if scene.table is None:
         albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
         light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0], np.float32)
-        shaded = render.shade(
-            rendered,
-            albedo,
-            light,
-            intensity=np.float32(rng.uniform(0.5, 1.0)),
-            ambient=np.float32(rng.uniform(0.15, 0.45)),
-        )
+        intensity, ambient = np.float32(rng.uniform(0.5, 1.0)), np.float32(rng.uniform(0.15, 0.45))
+        lit = _cast_shadows(scene, rendered, camera, light, rng) if shadows else None
+        shaded = render.shade(rendered, albedo, light, intensity=intensity, ambient=ambient, lit=lit)
         background = _background(scene.background_seed, height, width)
     else:
         albedo[on_table] = appearance_lib.look_up(scene.table, world[on_table][:, :2])
@@ -256,6 +272,7 @@ def render_frame(
             if np.any(on):
                 albedo[on] = appearance_lib.look_up_wrapped(texture, (world[on] - p.t) @ p.R)
         style = appearance_lib.sample_light(rng)
+        lit = _cast_shadows(scene, rendered, camera, style.direction, rng) if shadows else None
         shaded = render.shade(
             rendered,
             albedo,
@@ -266,6 +283,7 @@ def render_frame(
             shininess=style.shininess,
             light_colour=style.colour,
             ambient_colour=style.ambient_colour,
+            lit=lit,
         )
         background = appearance_lib.dead_leaves(np.random.default_rng(scene.background_seed), max(width, height))
         background = background[:height, :width]
@@ -303,6 +321,18 @@ def render_frame(
         px_all.append(int(canvas.sum()))
         bbox_obj.append(_bbox(canvas, offset=(width, height)))
     return Frame(rgb8, depth, rendered.depth, gt, visib, full, px_all, bbox_obj)
+
+
+def _cast_shadows(scene: Scene, rendered: render.SceneRender, camera, light: np.ndarray, rng) -> np.ndarray:
+    """``(H, W)`` float32 fraction of the direct light reaching each pixel's surface:
+    the shadows of a directional light (one shadow ray per pixel, Embree), darkened by
+    a random 50-95 % (the rest stands for the light an extended lamp and the room still
+    send) and blurred by a random 0.5-2.5 pixels (penumbrae)."""
+    R_wc, t_wc = camera
+    visible = render.light_visibility(scene.world, rendered, R_wc, t_wc, light)
+    strength, blur = rng.uniform(0.5, 0.95), rng.uniform(0.5, 2.5)
+    lit = np.where(visible, np.float32(1.0), np.float32(1.0 - strength))
+    return cv2.GaussianBlur(lit, (0, 0), blur)
 
 
 def _bbox(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:

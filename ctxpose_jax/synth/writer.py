@@ -53,6 +53,9 @@ class GenerationConfig(NamedTuple):
     max_objects: int = 6  #: and at most
     #: "plain" or "randomised" (domain randomisation: :mod:`ctxpose_jax.synth.appearance`)
     appearance: str = "plain"
+    #: randomised only: probability of a distractor painted in the objects' colours
+    object_coloured_distractors: float = 0.0
+    shadows: bool = False  #: the light casts shadows (one shadow ray per pixel)
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -74,7 +77,12 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
         cache.clear()
         rng = np.random.default_rng([config.seed, scene_id])
         cache[scene_id] = scenes.sample_scene(
-            _WORKER["catalogue"], rng, config.min_objects, config.max_objects, appearance=config.appearance
+            _WORKER["catalogue"],
+            rng,
+            config.min_objects,
+            config.max_objects,
+            appearance=config.appearance,
+            object_coloured=config.object_coloured_distractors,
         )
     return cache[scene_id]
 
@@ -93,7 +101,13 @@ def _render_task(task) -> tuple[int, int]:
     rng = np.random.default_rng([config.seed, scene_id, im_id])
     camera = scenes.sample_camera(scene, rng)
     frame = scenes.render_frame(
-        scene, camera, rng, width=config.width, height=config.height, intersectors=_WORKER["intersectors"]
+        scene,
+        camera,
+        rng,
+        width=config.width,
+        height=config.height,
+        intersectors=_WORKER["intersectors"],
+        shadows=config.shadows,
     )
     write_frame(frame_dir(out, config, scene_id), im_id, frame, camera)
     return scene_id, im_id
@@ -138,7 +152,7 @@ def assemble_scene(d: pathlib.Path, frames: int) -> None:
 
 
 #: settings added after directories were written, with the value those had
-_ADDED_SETTINGS = {"appearance": "plain"}
+_ADDED_SETTINGS = {"appearance": "plain", "object_coloured_distractors": 0.0, "shadows": False}
 
 
 def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
@@ -153,6 +167,8 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "max_objects": config.max_objects,
         "annotation_version": ANNOTATION_VERSION,
         "appearance": config.appearance,
+        "object_coloured_distractors": config.object_coloured_distractors,
+        "shadows": config.shadows,
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
