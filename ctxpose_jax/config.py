@@ -78,6 +78,9 @@ class SegmenterTrainConfig(NamedTuple):
     #: training frames zoomed by a random factor in [1 / (1 + zoom), 1 + zoom] (log-uniform) about a
     #: random point and shifted, edges reflected (0: the frames as rendered)
     zoom: float = 0.0
+    #: (h, w), multiples of 16: train on random crops of this size of the network-size frame, so that a
+    #: larger scale costs no more per step (the test frames are seen whole); (): whole frames
+    crop: tuple = ()
 
 
 class EvalConfig(NamedTuple):

@@ -37,7 +37,7 @@ from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
 from ctxpose_jax.models.segmenter import Segmenter
 
-__all__ = ["train_and_evaluate_segmenter", "random_zoom"]
+__all__ = ["train_and_evaluate_segmenter", "random_zoom", "random_crop"]
 
 _JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentation
 
@@ -80,6 +80,27 @@ def random_zoom(rgb: np.ndarray, labels: np.ndarray, rng: np.random.Generator, z
     )
 
 
+def random_crop(image: np.ndarray, labels: np.ndarray, rng: np.random.Generator, crop: tuple[int, int]):
+    """The same random ``crop = (h, w)`` window of ``image`` ``(H, W, C)`` and
+    ``labels`` ``(H, W)``, every position equally likely."""
+    if image.shape[:2] != labels.shape:
+        raise ValueError(f"image {image.shape} and labels {labels.shape} differ in size")
+    (h, w), (height, width) = crop, labels.shape
+    if h > height or w > width:
+        raise ValueError(f"crop {tuple(crop)} is larger than the image {labels.shape}")
+    y, x = int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1))
+    return image[y : y + h, x : x + w], labels[y : y + h, x : x + w]
+
+
+def _check_crop(crop, size: tuple[int, int] | None = None) -> None:
+    if not crop:
+        return
+    if len(crop) != 2 or any(not isinstance(c, int) or c <= 0 or c % 16 for c in crop):
+        raise ValueError(f"segmenter.crop must be () or (h, w) with positive multiples of 16, got {crop!r}")
+    if size is not None and (crop[0] > size[0] or crop[1] > size[1]):
+        raise ValueError(f"segmenter.crop {tuple(crop)} is larger than the network's image {size} at this scale")
+
+
 def _batch(dataset, groups, config: TrainConfig, size, step: int):
     rng = np.random.default_rng([config.seed, step])
     images, labels = [], []
@@ -87,8 +108,11 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
         frame, _, full = dataset.frame_labels(groups[g])
         rgb, full = random_zoom(frame.rgb, full, rng, config.segmenter.zoom)
         rgb = _colour_jitter(rgb, rng, _JITTER) if config.pipeline.augment else rgb
-        images.append(segmentation.prepare_image(rgb, size))
-        labels.append(segmentation.resize_labels(full, size))
+        image, label = segmentation.prepare_image(rgb, size), segmentation.resize_labels(full, size)
+        if config.segmenter.crop:
+            image, label = random_crop(image, label, rng, tuple(config.segmenter.crop))
+        images.append(image)
+        labels.append(label)
     return np.stack(images), np.stack(labels)
 
 
@@ -97,11 +121,13 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     evaluates it on the test split and writes the report. Returns the results."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    _check_crop(config.segmenter.crop)
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()
     first, _ = train_ds.frame_instances(groups[0])
     size = segmentation.network_size(*first.depth.shape, config.segmenter.scale)
+    _check_crop(config.segmenter.crop, size)
     seg_config = segmentation.SegmenterConfig(
         len(train_ds.object_ids), config.segmenter.scale, tuple(config.segmenter.widths), config.segmenter.norm
     )

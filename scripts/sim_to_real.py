@@ -48,6 +48,15 @@ VARIANTS = {
         "data.synth_train_scenes=160",
         "segmenter.norm=group",
     ],
+    # the group-normalised row with another seed (initialisation and batch order): the rows' spread
+    "randomised_groupnorm_seed1": [*RANDOMISED, "segmenter.norm=group", "seed=1"],
+    # group normalisation, 1.5 times the resolution (scale 0.6) trained on crops of the old size: same step cost
+    "randomised_groupnorm_scale0.6_crops": [
+        *RANDOMISED,
+        "segmenter.norm=group",
+        "segmenter.scale=0.6",
+        "segmenter.crop=(192, 256)",
+    ],
     # group normalisation, half the distractors painted in the objects' colours (own data directory)
     "randomised_groupnorm_objcolour": [
         "data.synth_appearance=randomised",

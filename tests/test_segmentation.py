@@ -169,3 +169,30 @@ def test_segmentation_pictures_and_their_shape_checks():
     assert picture.dtype == np.uint8 and picture.ndim == 3
     with pytest.raises(ValueError, match="square"):
         visualization.confusion_picture(confusion[:1], ["background", "5"])
+
+
+def test_random_crop_cuts_colours_and_labels_together(tmp_path):
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import random_crop, train_and_evaluate_segmenter
+
+    labels = np.arange(60 * 80, dtype=np.int32).reshape(60, 80)
+    image = np.stack([labels, -labels], -1).astype(np.float32)
+    corners = set()
+    for seed in range(300):
+        crop_image, crop_labels = random_crop(image, labels, np.random.default_rng(seed), (32, 48))
+        assert crop_image.shape == (32, 48, 2) and crop_labels.shape == (32, 48)
+        np.testing.assert_array_equal(crop_image[..., 0], crop_labels)
+        y, x = divmod(int(crop_labels[0, 0]), 80)
+        assert 0 <= y <= 28 and 0 <= x <= 32
+        np.testing.assert_array_equal(crop_labels, labels[y : y + 32, x : x + 48])
+        corners.add((y in (0, 28), x in (0, 32)))
+    assert (True, True) in corners and (False, False) in corners  # the edges are reachable, the middle too
+    with pytest.raises(ValueError, match="larger than the image"):
+        random_crop(image, labels, np.random.default_rng(0), (64, 48))
+    with pytest.raises(ValueError, match="differ in size"):
+        random_crop(image, labels[:50], np.random.default_rng(0), (32, 48))
+    config = config_lib.TrainConfig()
+    bad = config._replace(segmenter=config.segmenter._replace(crop=(30, 64)))
+    with pytest.raises(ValueError, match=r"segmenter.crop must be \(\) or \(h, w\)"):
+        train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
+    assert not (tmp_path / "segmenter_config.json").exists()
