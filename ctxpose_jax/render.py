@@ -314,8 +314,8 @@ def shade(
         return albedo * (ambient + intensity * diffuse)[..., None] + (intensity * spec)[..., None]
     light_rgb = np.ones(3, albedo.dtype) if light_colour is None else np.asarray(light_colour, albedo.dtype)
     ambient_rgb = np.ones(3, albedo.dtype) if ambient_colour is None else np.asarray(ambient_colour, albedo.dtype)
-    lit = ambient * ambient_rgb + (intensity * diffuse)[..., None] * light_rgb
-    return albedo * lit + (intensity * spec)[..., None] * light_rgb
+    irradiance = ambient * ambient_rgb + (intensity * diffuse)[..., None] * light_rgb
+    return albedo * irradiance + (intensity * spec)[..., None] * light_rgb
 
 
 def light_visibility(
