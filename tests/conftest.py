@@ -8,6 +8,14 @@ unless the caller has set ``JAX_COMPILATION_CACHE_DIR`` already. It keeps
 compilations from 0.2 s on (JAX's default is 1 s, which left out most of the
 tiny training run's programs), unless ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``
 is set.
+
+The suite's time is mostly XLA compiling small programs, so it compiles at XLA's
+backend optimisation level 0 (LLVM's code generation without its optimisation
+passes; XLA's own graph passes, fusion included, still run). On the project's
+2-core AMD EPYC that halved the compile time of the tiny context-aware training
+step (19 s -> 11 s) for 0.4 -> 0.6 s of running it. A caller whose ``XLA_FLAGS``
+already sets ``--xla_backend_optimization_level`` keeps it (``=2`` tests the
+code as users' default build compiles it).
 """
 
 import os
@@ -29,6 +37,9 @@ def pytest_configure(config):
         _OWN_CACHE = tempfile.mkdtemp(prefix="ctxpose-test-xla-cache-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
     import jax
 
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])

@@ -79,7 +79,7 @@ def mode(request):
 @pytest.fixture(scope="module")
 def light_model():
     model = pose_model(ModelConfig(num_objects=5, encoder="light", mode="context-aware"))
-    return model, model.init(jax.random.key(0), random_batch())
+    return model, jax.jit(model.init)(jax.random.key(0), random_batch())
 
 
 def test_mixed_batch_routes_each_sample_through_its_head(light_model):
@@ -221,7 +221,7 @@ def test_import_rejects_bad_state_dicts(reference_weights):
 @pytest.fixture(scope="module")
 def coordinate_model():
     model = pose_model(ModelConfig(5, "light", "context-aware", centre_points=True, dense_coordinates=True))
-    return model, model.init(jax.random.key(3), random_batch())
+    return model, jax.jit(model.init)(jax.random.key(3), random_batch())
 
 
 def test_dense_coordinates_give_non_symmetric_poses_by_rigid_fit(coordinate_model):

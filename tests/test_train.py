@@ -99,7 +99,7 @@ def tiny_setup(batch_size=4, **model_options):
     batch = ip.stack_samples(samples, cfg)
     mc = ModelConfig(3, "light", "context-aware", **model_options)
     model = pose_model(mc)
-    params = model.init(
+    params = jax.jit(model.init)(
         jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
     )
     sym = (jnp.tile(jnp.eye(3), (3, 2, 1, 1)), jnp.zeros((3, 2, 3)))
@@ -203,7 +203,7 @@ def test_data_parallel_matches_one_device(tmp_path):
     one_device = loss_and_kernel_sum(*step(steps.init_state(params, mc.mode, 0), batch, phases, sym))
     script = tmp_path / "dp.py"
     script.write_text(DATA_PARALLEL.format(tests=str(ROOT / "tests")))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2")
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert run.returncode == 0, run.stderr
     out = json.loads(run.stdout.strip().splitlines()[-1])
