@@ -41,6 +41,8 @@ class DataConfig(NamedTuple):
     #: synthetic, randomised only: probability that a distractor wears the objects' colours (docs/sim_to_real.md)
     synth_object_coloured_distractors: float = 0.0
     synth_shadows: bool = False  # synthetic only: the light casts shadows (docs/sim_to_real.md)
+    #: synthetic, randomised only: probability that a picture is a real photograph (the photos extra)
+    synth_photographs: float = 0.0
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

@@ -50,6 +50,7 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             appearance=data.synth_appearance,
             object_coloured_distractors=data.synth_object_coloured_distractors,
             shadows=data.synth_shadows,
+            photographs=data.synth_photographs,
         )
         writer.generate(data.root, gen, progress=progress)
 

@@ -64,6 +64,22 @@ VARIANTS = {
         "data.synth_object_coloured_distractors=0.5",
         "segmenter.norm=group",
     ],
+    # group normalisation, half the pictures (background, table sheets, distractors) real photographs
+    # (the photos extra; own data directory)
+    "randomised_groupnorm_photos": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_photos",
+        "data.synth_photographs=0.5",
+        "segmenter.norm=group",
+    ],
+    # the same with seed 1: the lever's second seed
+    "randomised_groupnorm_photos_seed1": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_photos",
+        "data.synth_photographs=0.5",
+        "segmenter.norm=group",
+        "seed=1",
+    ],
     # group normalisation, the light casting shadows (own data directory)
     "randomised_groupnorm_shadows": [
         "data.synth_appearance=randomised",

@@ -7,7 +7,7 @@ import trimesh
 
 from ctxpose_jax import geometry, render
 from ctxpose_jax.datasets import bop
-from ctxpose_jax.synth import catalogue, scenes, writer
+from ctxpose_jax.synth import appearance, catalogue, photographs, scenes, writer
 
 K = scenes.LINEMOD_K
 
@@ -320,7 +320,6 @@ def test_fallback_without_embree_gives_the_same_depth(monkeypatch):
 
 
 def test_appearance_textures_repeat_and_look_ups_take_any_number_of_points():
-    from ctxpose_jax.synth import appearance
 
     rng = np.random.default_rng(0)
     picture = appearance.dead_leaves(rng, 128)
@@ -356,7 +355,6 @@ def test_randomised_appearance_generates_consistent_deterministic_frames(tmp_pat
 
 
 def test_object_coloured_distractors_wear_the_objects_colours():
-    from ctxpose_jax.synth import appearance
 
     vertex_colours = np.zeros((50, 4), np.uint8)
     vertex_colours[:25, :3], vertex_colours[25:, :3] = (230, 200, 20), (20, 40, 200)  # yellow, blue
@@ -404,3 +402,47 @@ def test_directories_written_before_the_appearance_setting_read_as_plain(generat
         assert writer.generate(generated, small_config(), workers=1, progress=False)["rendered"] == 0
     finally:
         settings.write_text(json.dumps(saved))
+
+
+def test_photograph_textures_are_crops_of_the_shipped_pictures():
+    pictures = photographs.load_photographs()
+    assert len(pictures) == len(photographs.PHOTOGRAPHS)
+    assert all(p.ndim == 3 and p.shape[2] == 3 and p.dtype == np.float32 and min(p.shape[:2]) >= 128 for p in pictures)
+    crop = photographs.photograph(np.random.default_rng(4), 96)
+    assert crop.shape == (96, 96, 3) and crop.dtype == np.float32
+    assert 0.0 <= crop.min() and crop.max() <= 1.0 and crop.std() > 0.02
+    np.testing.assert_array_equal(crop, photographs.photograph(np.random.default_rng(4), 96))
+    assert not np.array_equal(crop, photographs.photograph(np.random.default_rng(5), 96))
+    # Probability 0 draws the procedural pictures of before the option, 1 a photograph.
+    procedural = appearance.dead_leaves(np.random.default_rng(6), 64)
+    np.testing.assert_array_equal(appearance.background_picture(np.random.default_rng(6), 64), procedural)
+    rng = np.random.default_rng(6)
+    rng.uniform()
+    np.testing.assert_array_equal(
+        appearance.background_picture(np.random.default_rng(6), 64, photographs=1.0), photographs.photograph(rng, 64)
+    )
+
+
+def test_photographs_are_a_randomised_setting_of_their_own(builtin, tmp_path):
+    rng = lambda: np.random.default_rng([0, 3])
+    before = scenes.sample_scene(builtin, rng(), appearance="randomised")
+    zero = scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=0.0)
+    for a, b in zip(before.distractor_textures, zero.distractor_textures):
+        np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(before.table.image, zero.table.image)
+    photo = scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=1.0)
+    assert photo.photographs == 1.0 and len(photo.distractor_textures) == len(before.distractor_textures)
+    assert any(
+        a.image.shape == b.image.shape and not np.array_equal(a.image, b.image)
+        for a, b in zip(before.distractor_textures, photo.distractor_textures)
+    )
+    with pytest.raises(ValueError, match="need the randomised appearance"):
+        scenes.sample_scene(builtin, rng(), photographs=0.5)
+    with pytest.raises(ValueError, match="probability"):
+        scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=-0.1)
+    config = small_config(frames_per_scene=1, appearance="randomised", photographs=1.0)
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    rgb = cv2.imread(str(writer.frame_dir(tmp_path / "a", config, 0) / "rgb" / "000000.png"))
+    assert rgb.shape == (config.height, config.width, 3)
+    with pytest.raises(ValueError, match="photographs"):
+        writer.generate(tmp_path / "a", config._replace(photographs=0.0), workers=1, progress=False)

@@ -38,6 +38,13 @@ def main(argv=None):
         help="randomised only: probability that a distractor is painted in the objects' colours",
     )
     parser.add_argument("--shadows", action="store_true", help="the light casts shadows")
+    parser.add_argument(
+        "--photographs",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="randomised only: probability that a picture is a real photograph (needs the photos extra)",
+    )
     args = parser.parse_args(argv)
     config = GenerationConfig(
         objects=args.objects,
@@ -51,6 +58,7 @@ def main(argv=None):
         appearance=args.appearance,
         object_coloured_distractors=args.object_coloured_distractors,
         shadows=args.shadows,
+        photographs=args.photographs,
     )
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")

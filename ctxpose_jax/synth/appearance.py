@@ -10,6 +10,8 @@ frame, as in Tobin et al. (2017) and the BOP challenge's PBR training images:
 * background: a dead-leaves picture (overlapping discs and rectangles with a
   power-law size distribution, whose statistics resemble natural images;
   Baradad et al., 2021, "Learning to see by looking at noise");
+* optionally real photographs (:mod:`ctxpose_jax.synth.photographs`) in place of a
+  share of the procedural pictures: background, the table's sheets, distractors;
 * distractor textures: each distractor painted with its own picture (dead leaves,
   stripes, checks) wrapped around it; optionally in the colours of the annotated
   objects (:func:`object_coloured_texture`), so that colour alone does not tell an
@@ -29,6 +31,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from ctxpose_jax.synth import photographs as photographs_lib
+
 __all__ = [
     "TEXTURE_SIZE",
     "SurfaceTexture",
@@ -37,6 +41,7 @@ __all__ = [
     "random_picture",
     "table_texture",
     "distractor_texture",
+    "background_picture",
     "object_palette",
     "object_coloured_texture",
     "look_up",
@@ -110,9 +115,15 @@ def stripes(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
     return colours[index % len(colours)]
 
 
-def random_picture(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """A dead-leaves picture (two times in three) or stripes, with some grain."""
-    picture = dead_leaves(rng, size) if rng.uniform() < 2 / 3 else stripes(rng, size)
+def random_picture(rng: np.random.Generator, size: int = TEXTURE_SIZE, photographs: float = 0.0) -> np.ndarray:
+    """A dead-leaves picture (two times in three) or stripes, with some grain; with
+    probability ``photographs`` a crop of a real photograph instead
+    (:func:`~ctxpose_jax.synth.photographs.photograph`; 0 draws exactly the pictures
+    of before the option)."""
+    if photographs > 0 and rng.uniform() < photographs:
+        picture = photographs_lib.photograph(rng, size)
+    else:
+        picture = dead_leaves(rng, size) if rng.uniform() < 2 / 3 else stripes(rng, size)
     grain = rng.uniform(0, 0.08) * rng.standard_normal((size // 8, size // 8, 1)).astype(np.float32)
     picture = picture + cv2.resize(grain, (size, size), interpolation=cv2.INTER_LINEAR)[..., None]
     return np.clip(picture, 0, 1)
@@ -144,9 +155,10 @@ def _fiducial_ring(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return canvas.astype(np.float32) / 255.0
 
 
-def table_texture(rng: np.random.Generator) -> SurfaceTexture:
+def table_texture(rng: np.random.Generator, photographs: float = 0.0) -> SurfaceTexture:
     """The table of one scene: a plain, wooden or tiled board (about 1 m across,
-    repeating), with up to five printed sheets and, one time in two, a fiducial ring."""
+    repeating), with up to five printed sheets and, one time in two, a fiducial ring.
+    ``photographs``: the probability that a sheet is a photograph (:func:`random_picture`)."""
     size = TEXTURE_SIZE
     kind = rng.integers(0, 3)
     if kind == 0:
@@ -162,7 +174,7 @@ def table_texture(rng: np.random.Generator) -> SurfaceTexture:
     image = np.ascontiguousarray(image, np.float32)
     for _ in range(int(rng.integers(0, 6))):
         w, h = (int(v) for v in rng.uniform(size / 6, size / 2.5, 2))
-        sheet = cv2.resize(random_picture(rng, 256), (w, h), interpolation=cv2.INTER_AREA)
+        sheet = cv2.resize(random_picture(rng, 256, photographs), (w, h), interpolation=cv2.INTER_AREA)
         x, y = int(rng.integers(0, size - w)), int(rng.integers(0, size - h))
         image[y : y + h, x : x + w] = sheet
     if rng.uniform() < 0.5:
@@ -170,14 +182,24 @@ def table_texture(rng: np.random.Generator) -> SurfaceTexture:
     return SurfaceTexture(image, float(rng.uniform(0.6, 1.4)))
 
 
-def distractor_texture(rng: np.random.Generator) -> SurfaceTexture:
+def distractor_texture(rng: np.random.Generator, photographs: float = 0.0) -> SurfaceTexture:
     """A distractor's paint: a plain colour (one time in four) or a picture, wrapped
-    around it (:func:`look_up_wrapped`) at a random scale."""
+    around it (:func:`look_up_wrapped`) at a random scale; ``photographs``: the
+    probability that the picture is a photograph (:func:`random_picture`)."""
     if rng.uniform() < 0.25:
         image = np.empty((8, 8, 3), np.float32)
         image[:] = _colour(rng)
         return SurfaceTexture(image, 1.0)
-    return SurfaceTexture(random_picture(rng, 256), float(rng.uniform(0.05, 0.4)))
+    return SurfaceTexture(random_picture(rng, 256, photographs), float(rng.uniform(0.05, 0.4)))
+
+
+def background_picture(rng: np.random.Generator, size: int, photographs: float = 0.0) -> np.ndarray:
+    """The ``(size, size, 3)`` picture behind the scene: dead leaves, or with
+    probability ``photographs`` a photograph (0 draws exactly the pictures of before
+    the option)."""
+    if photographs > 0 and rng.uniform() < photographs:
+        return photographs_lib.photograph(rng, size)
+    return dead_leaves(rng, size)
 
 
 def object_palette(vertex_colours: np.ndarray, rng: np.random.Generator, size: int = 256) -> np.ndarray:

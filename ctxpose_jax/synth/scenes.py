@@ -58,6 +58,7 @@ class Scene(NamedTuple):
     #: randomised appearance only: the table's texture and one per distractor (clutter order)
     table: appearance_lib.SurfaceTexture | None = None
     distractor_textures: tuple = ()
+    photographs: float = 0.0  #: randomised only: probability that the background is a photograph
 
 
 class Frame(NamedTuple):
@@ -118,6 +119,7 @@ def sample_scene(
     distractors: tuple[int, int] | None = None,
     appearance: str = "plain",
     object_coloured: float = 0.0,
+    photographs: float = 0.0,
 ) -> Scene:
     """Chooses objects and distractors and places them on the table.
 
@@ -127,6 +129,9 @@ def sample_scene(
     is painted in the colours of one of the catalogue's objects
     (:func:`~ctxpose_jax.synth.appearance.object_coloured_texture`) instead of any
     colours; 0 draws exactly the scenes of before the option.
+    ``photographs``: randomised appearance only, the probability that a picture (the
+    background, a sheet on the table, a distractor's paint) is a real photograph
+    (:mod:`~ctxpose_jax.synth.photographs`); 0 draws exactly the scenes of before.
     """
     if appearance not in APPEARANCES:
         raise ValueError(f"appearance must be one of {APPEARANCES}, got {appearance!r}")
@@ -135,6 +140,10 @@ def sample_scene(
         raise ValueError(f"object_coloured must be a probability in [0, 1], got {object_coloured}")
     if object_coloured > 0 and not randomised:
         raise ValueError("object_coloured distractors need the randomised appearance (plain ones have no textures)")
+    if not 0.0 <= photographs <= 1.0:
+        raise ValueError(f"photographs must be a probability in [0, 1], got {photographs}")
+    if photographs > 0 and not randomised:
+        raise ValueError("photograph textures need the randomised appearance (plain scenes have no textures)")
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
@@ -171,17 +180,21 @@ def sample_scene(
     )
     scene = Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
     if randomised:
-        textures = tuple(_distractor_texture(catalogue, rng, object_coloured) for p in clutter if p.obj_id == 0)
-        scene = scene._replace(table=appearance_lib.table_texture(rng), distractor_textures=textures)
+        textures = tuple(
+            _distractor_texture(catalogue, rng, object_coloured, photographs) for p in clutter if p.obj_id == 0
+        )
+        scene = scene._replace(
+            table=appearance_lib.table_texture(rng, photographs), distractor_textures=textures, photographs=photographs
+        )
     return scene
 
 
-def _distractor_texture(catalogue, rng: np.random.Generator, object_coloured: float):
+def _distractor_texture(catalogue, rng: np.random.Generator, object_coloured: float, photographs: float):
     if object_coloured > 0 and rng.uniform() < object_coloured:
         source = catalogue[int(rng.integers(0, len(catalogue)))]
         palette = appearance_lib.object_palette(source.mesh.visual.vertex_colors, rng)
         return appearance_lib.object_coloured_texture(rng, palette)
-    return appearance_lib.distractor_texture(rng)
+    return appearance_lib.distractor_texture(rng, photographs)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
@@ -285,7 +298,9 @@ def render_frame(
             ambient_colour=style.ambient_colour,
             lit=lit,
         )
-        background = appearance_lib.dead_leaves(np.random.default_rng(scene.background_seed), max(width, height))
+        background = appearance_lib.background_picture(
+            np.random.default_rng(scene.background_seed), max(width, height), scene.photographs
+        )
         background = background[:height, :width]
     rgb = np.where(hit[..., None], shaded, background)
     if noise and scene.table is not None:

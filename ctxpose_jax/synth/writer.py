@@ -56,6 +56,8 @@ class GenerationConfig(NamedTuple):
     #: randomised only: probability of a distractor painted in the objects' colours
     object_coloured_distractors: float = 0.0
     shadows: bool = False  #: the light casts shadows (one shadow ray per pixel)
+    #: randomised only: probability that a picture is a real photograph (needs the ``photos`` extra)
+    photographs: float = 0.0
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -83,6 +85,7 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
             config.max_objects,
             appearance=config.appearance,
             object_coloured=config.object_coloured_distractors,
+            photographs=config.photographs,
         )
     return cache[scene_id]
 
@@ -152,7 +155,7 @@ def assemble_scene(d: pathlib.Path, frames: int) -> None:
 
 
 #: settings added after directories were written, with the value those had
-_ADDED_SETTINGS = {"appearance": "plain", "object_coloured_distractors": 0.0, "shadows": False}
+_ADDED_SETTINGS = {"appearance": "plain", "object_coloured_distractors": 0.0, "shadows": False, "photographs": 0.0}
 
 
 def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
@@ -169,6 +172,7 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "appearance": config.appearance,
         "object_coloured_distractors": config.object_coloured_distractors,
         "shadows": config.shadows,
+        "photographs": config.photographs,
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
