@@ -4,9 +4,12 @@
 (Flax variable dicts). Nothing here is jitted: wrap what you call in ``jax.jit`` (``iterations`` static).
 
     model = pose_model(ModelConfig(num_objects=13, encoder="light"))
-    params = model.init(jax.random.key(0), batch)
+    params = jax.jit(model.init)(jax.random.key(0), batch)
     poses = jax.jit(model.estimate_pose, static_argnums=2)(params, batch, 2)
     R, t = poses.rotations[-1], poses.translations[-1]   # after 2 refinement iterations
+
+``init`` is jitted too: run eagerly, it compiles each of its operations on its own
+(for the tiny light model of the tests, 25 s on a 2-core AMD EPYC against 12 s jitted).
 
 Conventions: poses map model to camera (``x_cam = R x_model + t``), metres,
 quaternions ``(w, x, y, z)``.
