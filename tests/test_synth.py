@@ -320,7 +320,6 @@ def test_fallback_without_embree_gives_the_same_depth(monkeypatch):
 
 
 def test_appearance_textures_repeat_and_look_ups_take_any_number_of_points():
-
     rng = np.random.default_rng(0)
     picture = appearance.dead_leaves(rng, 128)
     assert picture.shape == (128, 128, 3) and picture.dtype == np.float32
@@ -355,7 +354,6 @@ def test_randomised_appearance_generates_consistent_deterministic_frames(tmp_pat
 
 
 def test_object_coloured_distractors_wear_the_objects_colours():
-
     vertex_colours = np.zeros((50, 4), np.uint8)
     vertex_colours[:25, :3], vertex_colours[25:, :3] = (230, 200, 20), (20, 40, 200)  # yellow, blue
     palette = appearance.object_palette(vertex_colours, np.random.default_rng(0), 64)
