@@ -26,7 +26,6 @@ import numpy as np
 
 from ctxpose_jax import segmentation
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
-from ctxpose_jax.models.segmenter import Segmenter
 from ctxpose_jax.predict import Predictor
 
 import common
@@ -61,9 +60,7 @@ def main():
     frame, masks, object_ids = synthetic_frame()
     seg_config = segmentation.SegmenterConfig(len(object_ids))
     size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
-    seg_params = Segmenter(len(object_ids) + 1, seg_config.widths).init(
-        jax.random.key(1), np.zeros((1, *size, 3), np.float32)
-    )
+    seg_params = segmentation.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
     results = {"frame_objects": len(masks)}
     for encoder, setting in SETTINGS.items():
         config = ModelConfig(len(object_ids), encoder, "context-aware")

@@ -328,16 +328,13 @@ def main(argv=None):
         from end_to_end_benchmark import synthetic_frame
 
         from ctxpose_jax import segmentation
-        from ctxpose_jax.models.segmenter import Segmenter
         from ctxpose_jax.predict import Predictor
 
         frame, masks, object_ids = synthetic_frame(objects=6)
         masks = dict(list(masks.items())[:6])
         seg_config = segmentation.SegmenterConfig(len(object_ids))
         size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
-        seg_params = Segmenter(len(object_ids) + 1, seg_config.widths).init(
-            jax.random.key(1), np.zeros((1, *size, 3), np.float32)
-        )
+        seg_params = segmentation.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
         metadata = {"object_ids": object_ids, "symmetric_ids": [1, 2, 3], "crop_size": CROP, "num_points": POINTS}
         estimator.eval(), refiner.eval()
         xt = to_torch(reference_inputs(0, symmetric=False))

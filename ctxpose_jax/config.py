@@ -77,6 +77,9 @@ class SegmenterTrainConfig(NamedTuple):
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
     widths: tuple = (12, 24, 48, 96)  # channels of the four encoder stages (the network's capacity)
     norm: str = "none"  # "group": group normalisation after each 3x3 convolution (docs/sim_to_real.md)
+    #: 2: the image's 2 x 2 pixel blocks folded into channels, every stage at half resolution and the
+    #: logits upsampled (the full-resolution stages are the step's slowest); 1: the original network
+    stem: int = 1
     #: training frames zoomed by a random factor in [1 / (1 + zoom), 1 + zoom] (log-uniform) about a
     #: random point and shifted, edges reflected (0: the frames as rendered)
     zoom: float = 0.0

@@ -72,7 +72,7 @@ def _card(name, workdir, config, seg_config, sizes, rounding, storage_dtype, rea
     ]
     if seg_config is not None:
         lines.append(
-            f"- Segmenter: widths {tuple(seg_config.widths)}, normalisation {seg_config.norm}, "
+            f"- Segmenter: widths {tuple(seg_config.widths)}, normalisation {seg_config.norm}, stem {seg_config.stem}, "
             f"image scale {seg_config.scale}, "
             f"{sizes['segmenter_params']:,} parameters ({sizes['segmenter_bytes'] / 1e6:.1f} MB on disk)."
         )

@@ -2,7 +2,8 @@
 
 Classes: 0 is the background, ``k + 1`` the object of index ``k`` (its position
 in the model's object list). The network (:class:`~ctxpose_jax.models.segmenter.Segmenter`)
-sees the colour image downscaled by ``scale`` to a size divisible by 16; its
+sees the colour image downscaled by ``scale`` to a size divisible by 16 (32 with
+``stem=2``); its
 labels are resized back (nearest) to the full image. Per object, as the reference
 DenseFusion's evaluation: the mask is every pixel of its class, the bounding box
 that of its largest connected component (the crop then keeps only mask pixels
@@ -25,6 +26,7 @@ from ctxpose_jax.models.segmenter import Segmenter
 __all__ = [
     "SegmenterConfig",
     "ObjectRegion",
+    "network",
     "network_size",
     "prepare_image",
     "label_image",
@@ -43,11 +45,18 @@ class SegmenterConfig(NamedTuple):
     scale: float = 0.4  #: image downscaling before the network
     widths: tuple = (12, 24, 48, 96)  #: encoder stage widths
     norm: str = "none"  #: normalisation layers (:data:`ctxpose_jax.models.segmenter.NORMS`)
+    stem: int = 1  #: space-to-depth factor of the input (:data:`ctxpose_jax.models.segmenter.STEMS`)
 
 
-def network_size(height: int, width: int, scale: float) -> tuple[int, int]:
-    """``(h, w)`` the network sees for a ``height x width`` image: scaled, rounded to multiples of 16."""
-    return max(16, int(round(height * scale / 16)) * 16), max(16, int(round(width * scale / 16)) * 16)
+def network(config: SegmenterConfig) -> Segmenter:
+    """The :class:`~ctxpose_jax.models.segmenter.Segmenter` that ``config`` describes."""
+    return Segmenter(config.num_objects + 1, tuple(config.widths), config.norm, config.stem)
+
+
+def network_size(height: int, width: int, scale: float, multiple: int = 16) -> tuple[int, int]:
+    """``(h, w)`` the network sees for a ``height x width`` image: scaled, rounded to
+    multiples of ``multiple`` (the network's ``size_multiple``)."""
+    return tuple(max(multiple, int(round(n * scale / multiple)) * multiple) for n in (height, width))
 
 
 def prepare_image(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -94,7 +103,7 @@ class ObjectRegion(NamedTuple):
 def segment(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
     """``(B, H, W)`` int32 labels at ``out_size``: the segmenter's logits on the
     network-size ``images``, resized bilinearly to ``out_size``, then argmax."""
-    logits = Segmenter(config.num_objects + 1, tuple(config.widths), config.norm).apply(params, images)
+    logits = network(config).apply(params, images)
     logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
     return jnp.argmax(logits, axis=-1).astype(jnp.int32)
 
@@ -105,6 +114,7 @@ def labeller(params, config: SegmenterConfig):
     per image size (the last four kept)."""
     import functools
 
+    multiple = network(config).size_multiple
     compiled = functools.lru_cache(maxsize=4)(
         lambda shape: jax.jit(functools.partial(segment, config=config, out_size=shape))
     )
@@ -113,7 +123,7 @@ def labeller(params, config: SegmenterConfig):
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        size = network_size(*rgb.shape[:2], config.scale)
+        size = network_size(*rgb.shape[:2], config.scale, multiple)
         return np.asarray(compiled(rgb.shape[:2])(params, prepare_image(rgb, size)[None]))[0]
 
     return label

@@ -35,9 +35,9 @@ from tqdm import tqdm
 from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
-from ctxpose_jax.models.segmenter import Segmenter
+from ctxpose_jax.models.segmenter import STEMS
 
-__all__ = ["train_and_evaluate_segmenter", "random_zoom", "random_crop"]
+__all__ = ["train_and_evaluate_segmenter", "segmenter_train_step", "random_zoom", "random_crop"]
 
 _JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentation
 
@@ -92,11 +92,11 @@ def random_crop(image: np.ndarray, labels: np.ndarray, rng: np.random.Generator,
     return image[y : y + h, x : x + w], labels[y : y + h, x : x + w]
 
 
-def _check_crop(crop, size: tuple[int, int] | None = None) -> None:
+def _check_crop(crop, multiple: int, size: tuple[int, int] | None = None) -> None:
     if not crop:
         return
-    if len(crop) != 2 or any(not isinstance(c, int) or c <= 0 or c % 16 for c in crop):
-        raise ValueError(f"segmenter.crop must be () or (h, w) with positive multiples of 16, got {crop!r}")
+    if len(crop) != 2 or any(not isinstance(c, int) or c <= 0 or c % multiple for c in crop):
+        raise ValueError(f"segmenter.crop must be () or (h, w) with positive multiples of {multiple}, got {crop!r}")
     if size is not None and (crop[0] > size[0] or crop[1] > size[1]):
         raise ValueError(f"segmenter.crop {tuple(crop)} is larger than the network's image {size} at this scale")
 
@@ -116,22 +116,45 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     return np.stack(images), np.stack(labels)
 
 
+def segmenter_train_step(state: dict, images, labels, *, net, tx, object_weight: float):
+    """One optimiser step of the segmenter: ``(state, loss)``, ``state`` a dict of
+    ``step``, ``params`` and ``opt_state``; ``images`` ``(B, h, w, 3)`` network-size,
+    ``labels`` ``(B, h, w)`` (:func:`~ctxpose_jax.segmentation.segmentation_loss`
+    with ``object_weight``). Pure; the caller jits it (the training loop donates ``state``)."""
+    loss, grads = jax.value_and_grad(
+        lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, object_weight)
+    )(state["params"])
+    updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+    return {
+        "step": state["step"] + 1,
+        "params": optax.apply_updates(state["params"], updates),
+        "opt_state": opt_state,
+    }, loss
+
+
 def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     """Trains the segmenter (resuming from ``WORKDIR/segmenter_checkpoints``),
     evaluates it on the test split and writes the report. Returns the results."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    _check_crop(config.segmenter.crop)
+    if config.segmenter.stem not in STEMS:
+        raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
+    multiple = 16 * config.segmenter.stem
+    _check_crop(config.segmenter.crop, multiple)
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()
     first, _ = train_ds.frame_instances(groups[0])
-    size = segmentation.network_size(*first.depth.shape, config.segmenter.scale)
-    _check_crop(config.segmenter.crop, size)
+    size = segmentation.network_size(*first.depth.shape, config.segmenter.scale, multiple)
+    _check_crop(config.segmenter.crop, multiple, size)
     seg_config = segmentation.SegmenterConfig(
-        len(train_ds.object_ids), config.segmenter.scale, tuple(config.segmenter.widths), config.segmenter.norm
+        len(train_ds.object_ids),
+        config.segmenter.scale,
+        tuple(config.segmenter.widths),
+        config.segmenter.norm,
+        config.segmenter.stem,
     )
-    net = Segmenter(seg_config.num_objects + 1, seg_config.widths, seg_config.norm)
+    net = segmentation.network(seg_config)
     params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
     schedule = optax.cosine_decay_schedule(config.segmenter.learning_rate, max(config.segmenter.steps, 1))
     tx = optax.adam(schedule)
@@ -143,17 +166,10 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         state, meta = restored
         print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
 
-    @functools.partial(jax.jit, donate_argnums=0)
-    def train_step(state, images, labels):
-        loss, grads = jax.value_and_grad(
-            lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, config.segmenter.object_weight)
-        )(state["params"])
-        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-        return {
-            "step": state["step"] + 1,
-            "params": optax.apply_updates(state["params"], updates),
-            "opt_state": opt_state,
-        }, loss
+    train_step = jax.jit(
+        functools.partial(segmenter_train_step, net=net, tx=tx, object_weight=config.segmenter.object_weight),
+        donate_argnums=0,
+    )
 
     def save(step):
         checkpoints.save_state(manager, step, state, meta)

@@ -80,6 +80,22 @@ VARIANTS = {
         "segmenter.norm=group",
         "seed=1",
     ],
+    # group normalisation, every stage at half resolution (space-to-depth stem): a cheaper step
+    "randomised_groupnorm_stem2": [*RANDOMISED, "segmenter.norm=group", "segmenter.stem=2"],
+    # the same with twice the widths: the capacity the full-resolution stages cost, at about the base step's cost
+    "randomised_groupnorm_stem2_wide": [
+        *RANDOMISED,
+        "segmenter.norm=group",
+        "segmenter.stem=2",
+        "segmenter.widths=(24, 48, 96, 192)",
+    ],
+    # the half-resolution network on images at twice the scale: the base's stage resolutions, twice the input detail
+    "randomised_groupnorm_stem2_scale0.8": [
+        *RANDOMISED,
+        "segmenter.norm=group",
+        "segmenter.stem=2",
+        "segmenter.scale=0.8",
+    ],
     # group normalisation, the light casting shadows (own data directory)
     "randomised_groupnorm_shadows": [
         "data.synth_appearance=randomised",

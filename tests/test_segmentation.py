@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ctxpose_jax import segmentation
-from ctxpose_jax.models.segmenter import Segmenter
+from ctxpose_jax.models.segmenter import Segmenter, space_to_depth
 
 
 def test_label_image_and_regions_use_the_largest_component_for_the_box():
@@ -95,6 +95,44 @@ def test_segmenter_directory_keeps_the_normalisation(tmp_path):
     np.testing.assert_array_equal(
         segmentation.labeller(loaded_params, loaded)(rgb), segmentation.labeller(params, config)(rgb)
     )
+
+
+def test_space_to_depth_folds_each_block_into_channels():
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 6, 8, 3))
+    folded = jax.jit(space_to_depth, static_argnums=1)(x, 2)
+    assert folded.shape == (2, 3, 4, 12)
+    for a in range(2):
+        for b in range(2):
+            np.testing.assert_array_equal(folded[..., (2 * a + b) * 3 : (2 * a + b + 1) * 3], x[:, a::2, b::2])
+    np.testing.assert_array_equal(space_to_depth(x, 1), x)
+    with pytest.raises(ValueError, match="not divisible by 4"):
+        space_to_depth(x, 4)
+
+
+def test_half_resolution_stem_keeps_the_output_size_and_checks_it(tmp_path):
+    from ctxpose_jax import checkpoints
+
+    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4), norm="group", stem=2)
+    net = segmentation.network(config)
+    assert net.size_multiple == 32
+    images = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 64, 3))
+    params = jax.jit(net.init)(jax.random.PRNGKey(0), images[:1])
+    first = params["params"]["_DoubleConv_0"]["Conv_0"]["kernel"]
+    assert first.shape == (3, 3, 12, 4)  # the first convolution sees the 2 x 2 blocks' 12 channels
+    logits = jax.jit(net.apply)(params, images)
+    assert logits.shape == (2, 32, 64, 3) and np.all(np.isfinite(logits))
+    with pytest.raises(ValueError, match="multiples of 32"):
+        net.apply(params, jnp.zeros((1, 48, 64, 3)))
+    with pytest.raises(ValueError, match="stem must be one of"):
+        Segmenter(num_classes=3, widths=(4, 4, 4, 4), stem=3).init(jax.random.PRNGKey(0), images[:1])
+    assert segmentation.network_size(480, 640, 0.4, 32) == (192, 256)
+    assert segmentation.network_size(480, 640, 0.35, 32) == (160, 224)
+    checkpoints.export_segmenter(tmp_path / "seg", config, params)
+    loaded, loaded_params, _ = checkpoints.load_segmenter(tmp_path / "seg")
+    assert loaded == config
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8)  # network image 32 x 32
+    labels = segmentation.labeller(loaded_params, loaded)(rgb)
+    assert labels.shape == (64, 80) and labels.max() <= 2
 
 
 def test_random_zoom_moves_colours_and_labels_together():
