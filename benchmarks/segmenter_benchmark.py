@@ -42,7 +42,10 @@ def contestant(widths, stem, scale, batch: int):
     labels = jax.random.randint(key, (batch, *size), 0, 9)
     params = jax.jit(net.init)(key, images[:1])
     tx = optax.adam(1e-3)
-    step = jax.jit(functools.partial(segmenter_train_step, net=net, tx=tx, object_weight=5.0), donate_argnums=0)
+    class_weights = jnp.array([1.0] + [5.0] * 8)
+    step = jax.jit(
+        functools.partial(segmenter_train_step, net=net, tx=tx, class_weights=class_weights), donate_argnums=0
+    )
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
     holder = [state]
 

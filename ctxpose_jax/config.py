@@ -75,6 +75,9 @@ class SegmenterTrainConfig(NamedTuple):
     learning_rate: float = 2e-3  # Adam's step size, cosine-decayed to 0 over the steps
     scale: float = 0.4  # the segmenter sees the image downscaled by this factor
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
+    #: True: the objects' weight shared so that every object class weighs the same in total (rare objects'
+    #: pixels more), from the training labels' pixel counts (segmentation.balanced_class_weights)
+    balance: bool = False
     widths: tuple = (12, 24, 48, 96)  # channels of the four encoder stages (the network's capacity)
     norm: str = "none"  # "group": group normalisation after each 3x3 convolution (docs/sim_to_real.md)
     #: 2: the image's 2 x 2 pixel blocks folded into channels, every stage at half resolution and the

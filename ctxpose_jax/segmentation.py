@@ -32,6 +32,7 @@ __all__ = [
     "label_image",
     "resize_labels",
     "segmentation_loss",
+    "balanced_class_weights",
     "segment",
     "labeller",
     "masks_from_labels",
@@ -81,16 +82,44 @@ def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
 
 
-def segmentation_loss(logits: jax.Array, labels: jax.Array, object_weight: float = 1.0) -> jax.Array:
+def segmentation_loss(
+    logits: jax.Array, labels: jax.Array, object_weight: float = 1.0, class_weights: jax.Array | None = None
+) -> jax.Array:
     """Weighted mean per-pixel cross-entropy of ``(..., C)`` logits against ``(...)``
     int labels; object pixels (label > 0) weigh ``object_weight`` times a background
-    pixel (objects cover a few percent of a frame: without it the background wins)."""
+    pixel (objects cover a few percent of a frame: without it the background wins).
+    ``class_weights`` ``(C,)``, if given, is each class's pixel weight instead
+    (:func:`balanced_class_weights`)."""
     if logits.shape[:-1] != labels.shape:
         raise ValueError(f"logits {logits.shape} do not match labels {labels.shape}")
     log_p = jax.nn.log_softmax(logits, axis=-1)
     nll = -jnp.take_along_axis(log_p, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]
-    weight = jnp.where(labels > 0, object_weight, 1.0)
+    if class_weights is None:
+        weight = jnp.where(labels > 0, object_weight, 1.0)
+    elif class_weights.shape != logits.shape[-1:]:
+        raise ValueError(f"class_weights {class_weights.shape} do not match the logits' {logits.shape[-1]} classes")
+    else:
+        weight = class_weights[labels]
     return jnp.sum(weight * nll) / jnp.sum(weight)
+
+
+def balanced_class_weights(pixel_counts: np.ndarray, object_weight: float = 1.0) -> np.ndarray:
+    """``(C,)`` float32 class weights from each class's pixel count in the training
+    labels (class 0 the background): background 1; the objects share
+    ``object_weight`` times their pixels' weight equally, so every object class
+    present has the same total weight (a rare object's pixels weigh more), and the
+    objects together weigh what ``object_weight`` gives them. Absent objects get
+    ``object_weight``."""
+    counts = np.asarray(pixel_counts, np.float64)
+    if counts.ndim != 1 or counts.size < 2 or np.any(counts < 0):
+        raise ValueError(f"pixel_counts must be (C,) non-negative counts with C >= 2, got {counts.shape}")
+    objects = counts[1:]
+    present = objects > 0
+    weights = np.full(counts.shape, object_weight, np.float64)
+    weights[0] = 1.0
+    if present.any():
+        weights[1:][present] = object_weight * objects[present].sum() / (present.sum() * objects[present])
+    return weights.astype(np.float32)
 
 
 class ObjectRegion(NamedTuple):

@@ -116,13 +116,27 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     return np.stack(images), np.stack(labels)
 
 
-def segmenter_train_step(state: dict, images, labels, *, net, tx, object_weight: float):
+def _class_weights(dataset, groups, config: TrainConfig, size, num_classes: int) -> np.ndarray:
+    """The loss's class weights: background 1 and every object ``segmenter.object_weight``,
+    or with ``segmenter.balance`` :func:`~ctxpose_jax.segmentation.balanced_class_weights`
+    of the training frames' label pixels at the network's size."""
+    if not config.segmenter.balance:
+        return np.array([1.0] + [config.segmenter.object_weight] * (num_classes - 1), np.float32)
+    counts = np.zeros(num_classes, np.int64)
+    for group in groups:
+        labels = segmentation.resize_labels(dataset.frame_labels(group)[2], size)
+        counts += np.bincount(labels.ravel(), minlength=num_classes)[:num_classes]
+    return segmentation.balanced_class_weights(counts, config.segmenter.object_weight)
+
+
+def segmenter_train_step(state: dict, images, labels, *, net, tx, class_weights):
     """One optimiser step of the segmenter: ``(state, loss)``, ``state`` a dict of
     ``step``, ``params`` and ``opt_state``; ``images`` ``(B, h, w, 3)`` network-size,
-    ``labels`` ``(B, h, w)`` (:func:`~ctxpose_jax.segmentation.segmentation_loss`
-    with ``object_weight``). Pure; the caller jits it (the training loop donates ``state``)."""
+    ``labels`` ``(B, h, w)``, ``class_weights`` ``(C,)`` each class's pixel weight in
+    :func:`~ctxpose_jax.segmentation.segmentation_loss`. Pure; the caller jits it
+    (the training loop donates ``state``)."""
     loss, grads = jax.value_and_grad(
-        lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, object_weight)
+        lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, class_weights=class_weights)
     )(state["params"])
     updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
     return {
@@ -166,8 +180,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         state, meta = restored
         print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
 
+    class_weights = _class_weights(train_ds, groups, config, size, seg_config.num_objects + 1)
     train_step = jax.jit(
-        functools.partial(segmenter_train_step, net=net, tx=tx, object_weight=config.segmenter.object_weight),
+        functools.partial(segmenter_train_step, net=net, tx=tx, class_weights=jnp.asarray(class_weights)),
         donate_argnums=0,
     )
 
@@ -209,6 +224,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         eval_seconds=time.perf_counter() - eval_start,
         steps=config.segmenter.steps,
         split=config.data.test_split,
+        class_weights=class_weights.tolist(),
     )
     text = reports.segmenter_report(results, config)
     (workdir / "segmenter_report.md").write_text(text)

@@ -96,6 +96,8 @@ VARIANTS = {
         "segmenter.stem=2",
         "segmenter.scale=0.8",
     ],
+    # group normalisation, every object class the same total weight in the loss (rare objects' pixels more)
+    "randomised_groupnorm_balanced": [*RANDOMISED, "segmenter.norm=group", "segmenter.balance=True"],
     # group normalisation, the light casting shadows (own data directory)
     "randomised_groupnorm_shadows": [
         "data.synth_appearance=randomised",
@@ -113,11 +115,23 @@ def variant_config(name: str, overrides=()) -> config_lib.TrainConfig:
     return config
 
 
+def _with_defaults(saved: dict, defaults: dict) -> dict:
+    """``saved`` with the fields it lacks (added to the config after it was written) at their defaults."""
+    merged = dict(saved)
+    for key, value in defaults.items():
+        if key not in merged:
+            merged[key] = value
+        elif isinstance(value, dict) and isinstance(merged[key], dict):
+            merged[key] = _with_defaults(merged[key], value)
+    return merged
+
+
 def _trained(config, workdir: pathlib.Path) -> bool:
     saved = workdir / "segmenter_config.json"
     if not (workdir / "segmenter" / "segmenter.json").is_file() or not saved.is_file():
         return False
-    return json.loads(json.dumps(config_lib.to_dict(config))) == json.loads(saved.read_text())
+    as_json = lambda c: json.loads(json.dumps(config_lib.to_dict(c)))
+    return as_json(config) == _with_defaults(json.loads(saved.read_text()), as_json(config_lib.TrainConfig()))
 
 
 def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int) -> dict:

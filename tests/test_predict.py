@@ -61,6 +61,28 @@ def test_segmenter_stage_writes_model_report_and_resumes(trained):
     assert [json.loads(line)["step"] for line in losses] == list(range(1, 15))
 
 
+def test_balanced_class_weights_come_from_the_training_labels(trained):
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax import segmentation
+    from ctxpose_jax.train_segmenter import _class_weights
+
+    dataset = bop.BopDataset(trained[1], "train")
+    groups = dataset.frame_groups()
+    classes = len(dataset.object_ids) + 1
+    frame, _ = dataset.frame_instances(groups[0])
+    size = segmentation.network_size(*frame.depth.shape, 0.25)
+    config = config_lib.TrainConfig()
+    plain = _class_weights(dataset, groups, config, size, classes)
+    np.testing.assert_array_equal(plain, [1.0] + [5.0] * (classes - 1))
+    config = config._replace(segmenter=config.segmenter._replace(balance=True))
+    balanced = _class_weights(dataset, groups, config, size, classes)
+    counts = sum(np.bincount(dataset.frame_labels(g)[2].ravel(), minlength=classes) for g in groups)  # full size
+    assert balanced[0] == 1.0 and np.ptp(balanced[1:]) > 0
+    totals = (balanced * counts)[1:][counts[1:] > 0]
+    np.testing.assert_allclose(totals, totals.mean(), rtol=0.15)  # every object the same total weight ...
+    np.testing.assert_allclose(totals.sum(), 5.0 * counts[1:].sum(), rtol=0.05)  # ... the objects' total kept
+
+
 def test_predict_with_masks_returns_one_pose_per_object(predictor, test_frame):
     frame, instances = test_frame
     masks = {i.obj_id: i.mask for i in instances}

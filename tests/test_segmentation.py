@@ -133,6 +133,14 @@ def test_half_resolution_stem_keeps_the_output_size_and_checks_it(tmp_path):
     rgb = np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8)  # network image 32 x 32
     labels = segmentation.labeller(loaded_params, loaded)(rgb)
     assert labels.shape == (64, 80) and labels.max() <= 2
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import train_and_evaluate_segmenter
+
+    train_config = config_lib.TrainConfig()
+    for segmenter in (train_config.segmenter._replace(stem=3), train_config.segmenter._replace(stem=2, crop=(48, 64))):
+        with pytest.raises(ValueError, match="segmenter.stem must be one of|positive multiples of 32"):
+            train_and_evaluate_segmenter(train_config._replace(segmenter=segmenter), tmp_path / "work")
+    assert not (tmp_path / "work" / "segmenter_config.json").exists()  # refused before any data is rendered
 
 
 def test_random_zoom_moves_colours_and_labels_together():
@@ -207,6 +215,28 @@ def test_segmentation_pictures_and_their_shape_checks():
     assert picture.dtype == np.uint8 and picture.ndim == 3
     with pytest.raises(ValueError, match="square"):
         visualization.confusion_picture(confusion[:1], ["background", "5"])
+
+
+def test_class_weights_balance_the_objects_and_replace_the_object_weight():
+    weights = segmentation.balanced_class_weights(np.array([1000, 30, 10, 0, 60]), object_weight=5.0)
+    assert weights.dtype == np.float32 and weights[0] == 1.0 and weights[3] == 5.0  # absent: object_weight
+    np.testing.assert_allclose(weights[[1, 2, 4]] * [30, 10, 60], [5.0 * 100 / 3] * 3, rtol=1e-6)  # equal totals
+    np.testing.assert_allclose(segmentation.balanced_class_weights(np.array([9, 4, 4]), 2.0), [1, 2, 2])
+    with pytest.raises(ValueError, match="non-negative counts"):
+        segmentation.balanced_class_weights(np.array([5, -1]))
+    logits = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 4, 3))
+    labels = jax.random.randint(jax.random.PRNGKey(1), (2, 4, 4), 0, 3)
+    as_objects = jnp.array([1.0, 5.0, 5.0])
+    np.testing.assert_allclose(
+        jax.jit(segmentation.segmentation_loss)(logits, labels, class_weights=as_objects),
+        segmentation.segmentation_loss(logits, labels, object_weight=5.0),
+        rtol=1e-6,
+    )
+    only_class_2 = float(segmentation.segmentation_loss(logits, labels, class_weights=jnp.array([0.0, 0.0, 1.0])))
+    nll = -jax.nn.log_softmax(logits)[..., 2]
+    np.testing.assert_allclose(only_class_2, float(nll[labels == 2].mean()), rtol=1e-5)
+    with pytest.raises(ValueError, match="class_weights"):
+        segmentation.segmentation_loss(logits, labels, class_weights=jnp.ones(4))
 
 
 def test_random_crop_cuts_colours_and_labels_together(tmp_path):
