@@ -35,7 +35,7 @@ from tqdm import tqdm
 from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
-from ctxpose_jax.models.segmenter import STEMS
+from ctxpose_jax.models.segmenter import STEMS, Segmenter
 
 __all__ = ["train_and_evaluate_segmenter", "segmenter_train_step", "random_zoom", "random_crop"]
 
@@ -153,7 +153,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     if config.segmenter.stem not in STEMS:
         raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
-    multiple = 16 * config.segmenter.stem
+    multiple = Segmenter(1, stem=config.segmenter.stem).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
