@@ -4,6 +4,7 @@
                        [--iterations 0 2 10] [--icp N [--icp-points 1000]] [--overlays 8] [--out DIR]
     python evaluate.py --results estimates.csv --dataset PATH [--split test] [--out DIR]
     python evaluate.py --segmentation --checkpoint DIR --dataset PATH [--split test] [--overlays 6]
+    (--all-regions with either --checkpoint form: every pixel of an object's class is its mask)
 
 ``--checkpoint``: a training workdir (``model/``, and ``segmenter/`` for predicted
 masks) or a model directory. ``--dataset``: a BOP dataset root (``models/``,
@@ -47,7 +48,12 @@ rendered from the GT poses (without depth, occluders that are not annotated coun
 visible). Writes ``OUT/segmentation.json``, ``OUT/segmentation.md`` and
 ``OUT/segmentation/`` (``--overlays`` frames: truth, prediction and error map; the
 confusion matrix ``confusion.png``); schema of the JSON in
-:func:`ctxpose_jax.evaluation.evaluate_segmentation`.
+:func:`ctxpose_jax.evaluation.evaluate_segmentation`, with ``"one_region"``.
+
+Predicted masks keep each object's most confident connected region only
+(:func:`ctxpose_jax.segmentation.one_region_per_object`: one instance of each
+object per frame, as in LineMOD, LM-O and YCB-V); ``--all-regions`` keeps every
+pixel of its class (how ``docs/sim_to_real.md`` scored its rows before session 14).
 """
 
 import argparse
@@ -97,6 +103,11 @@ def main(argv=None):
         default=0.1,
         help="BOP: leave out GT instances less visible than this (BOP's protocol: 0.1)",
     )
+    parser.add_argument(
+        "--all-regions",
+        action="store_true",
+        help="an object's mask is every pixel of its class (default: its most confident connected region only)",
+    )
     parser.add_argument("--overlays", type=int, default=8, help="overlay pictures for this many frames")
     parser.add_argument("--out", default=None, help="output directory (default: CHECKPOINT/eval_SPLIT)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -118,11 +129,18 @@ def main(argv=None):
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"
     if args.segmentation:
         return evaluate_segmentation(
-            args.checkpoint, args.dataset, args.split, out, args.min_visib, args.overlays, not args.no_progress
+            args.checkpoint,
+            args.dataset,
+            args.split,
+            out,
+            args.min_visib,
+            args.overlays,
+            not args.no_progress,
+            not args.all_regions,
         )
     from ctxpose_jax.predict import Predictor, sample_model_points
 
-    predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations))
+    predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations), one_region=not args.all_regions)
     dataset = open_dataset(args.dataset, args.split, predictor.object_ids, args.min_visib)
     if args.icp:
         predictor = predictor.with_icp(args.icp, sample_model_points(dataset.model_vertices, args.icp_points))
@@ -136,7 +154,9 @@ def main(argv=None):
         overlays=args.overlays,
         progress=not args.no_progress,
     )
-    results.update(checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split)
+    results.update(
+        checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split, one_region=predictor.one_region
+    )
     _write(out, "results", results, reports.results_table(results), f"{len(results['overlays'])} overlays")
     return results
 
@@ -151,11 +171,12 @@ def _write(out: pathlib.Path, name: str, results: dict, table: str, pictures: st
 
 def evaluate_segmentation(
     checkpoint, dataset_path, split: str, out: pathlib.Path, min_visib: float = 0.1, pictures: int = 4,
-    progress: bool = True,
+    progress: bool = True, one_region: bool = True,
 ) -> dict:  # fmt: skip
     """Scores the segmenter of ``checkpoint`` (a workdir with ``segmenter/``, or a
     segmenter directory; no pose model needed) on a BOP split and writes
-    ``OUT/segmentation.json``, ``.md`` and pictures. Returns the results."""
+    ``OUT/segmentation.json``, ``.md`` and pictures. Returns the results
+    (``one_region``: as :func:`ctxpose_jax.segmentation.labeller`; recorded in them)."""
     from ctxpose_jax import checkpoints, segmentation
 
     root = pathlib.Path(checkpoint)
@@ -168,14 +189,14 @@ def evaluate_segmentation(
     if isinstance(dataset, linemod.LinemodDataset):
         raise SystemExit(f"{dataset_path}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
     results = evaluation.evaluate_segmentation(
-        segmentation.labeller(params, seg_config),
+        segmentation.labeller(params, seg_config, one_region),
         dataset,
         min_visib_fract=min_visib,
         picture_dir=out / "segmentation",
         pictures=pictures,
         progress=progress,
     )
-    results.update(checkpoint=str(checkpoint), dataset=str(dataset_path), split=split)
+    results.update(checkpoint=str(checkpoint), dataset=str(dataset_path), split=split, one_region=one_region)
     _write(out, "segmentation", results, reports.segmentation_table(results), f"{len(results['pictures'])} pictures")
     return results
 

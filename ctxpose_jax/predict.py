@@ -116,6 +116,9 @@ class Predictor:
         refinement, against the observed cloud (0: none).
       model_points: ``{obj_id: (M, 3)}`` model points in metres, the same ``M``
         for every object (needed for ICP; e.g. 1,000 vertices of each model).
+      one_region: keep only each object's most confident connected region of the
+        segmentation (:func:`ctxpose_jax.segmentation.one_region_per_object`; scenes
+        with at most one instance of each object); False: every pixel of its class.
     """
 
     def __init__(
@@ -129,6 +132,7 @@ class Predictor:
         seed: int = 0,
         icp_iterations: int = 0,
         model_points: dict | None = None,
+        one_region: bool = True,
     ):
         # On the device once: host (NumPy) parameters would be copied in at every call.
         self.model_config, self.params, self.metadata = model_config, jax.device_put(params), metadata
@@ -157,7 +161,7 @@ class Predictor:
                 raise ValueError(f"model_points must be (M, 3) arrays of one M for every object, got {sorted(shapes)}")
             self._model_points = np.stack([np.asarray(model_points[o], np.float32) for o in self.object_ids])
             self._icp = jax.jit(jax.vmap(functools.partial(fitting.icp, iterations=self.icp_iterations)))
-        self._segmenter_source = segmenter
+        self._segmenter_source, self.one_region = segmenter, one_region
         self.segmenter = None
         if segmenter is not None:
             seg_config, seg_params, seg_meta = segmenter
@@ -166,7 +170,7 @@ class Predictor:
             if seg_ids != self.object_ids:
                 raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
             self.segmenter = (seg_config, seg_params)
-            self._label = segmentation.labeller(seg_params, seg_config)
+            self._label = segmentation.labeller(seg_params, seg_config, one_region)
 
     def _type_groups(self, samples) -> list[list[int]]:
         """Indices of the samples that go through the networks as one batch: all of
@@ -201,6 +205,7 @@ class Predictor:
             self.seed,
             icp_iterations,
             model_points,
+            self.one_region,
         )
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:
@@ -437,6 +442,11 @@ def main(argv=None):
         metavar="N",
         help="N ICP iterations against the observed cloud after the refinement (needs --models)",
     )
+    parser.add_argument(
+        "--all-regions",
+        action="store_true",
+        help="an object's mask is every pixel of its class (default: its most confident connected region only)",
+    )
     args = parser.parse_args(argv)
     if args.icp and not args.models:
         parser.error("--icp needs --models (the object models ICP fits to the cloud)")
@@ -447,7 +457,11 @@ def main(argv=None):
         info = bop.load_models_info(args.models)
         model_points = sample_model_points({o: bop.load_model_points(args.models, o) for o in info})
     predictor = Predictor.load(
-        args.checkpoint, iterations=args.iterations, icp_iterations=args.icp, model_points=model_points
+        args.checkpoint,
+        iterations=args.iterations,
+        icp_iterations=args.icp,
+        model_points=model_points,
+        one_region=not args.all_regions,
     )
     bgr = cv2.imread(args.rgb, cv2.IMREAD_COLOR)
     if bgr is None:

@@ -4,10 +4,16 @@ Classes: 0 is the background, ``k + 1`` the object of index ``k`` (its position
 in the model's object list). The network (:class:`~ctxpose_jax.models.segmenter.Segmenter`)
 sees the colour image downscaled by ``scale`` to a size divisible by 16 (32 with
 ``stem=2``); its
-labels are resized back (nearest) to the full image. Per object, as the reference
-DenseFusion's evaluation: the mask is every pixel of its class, the bounding box
-that of its largest connected component (the crop then keeps only mask pixels
-inside that box's crop window).
+labels are resized back (nearest) to the full image. The scenes of LineMOD,
+LM-O and YCB-V hold each known object at most once, and the pose pipeline
+estimates one pose per object: by default (:func:`one_region_per_object`) each
+object's class keeps only its most confident connected region, the rest of its
+pixels become background (scattered false positives are what a segmenter
+trained on synthetic images gets wrong most on real ones:
+``docs/sim_to_real.md``). Per object, as the reference DenseFusion's evaluation:
+the mask is every remaining pixel of its class, the bounding box that of its
+largest connected component (the crop then keeps only mask pixels inside that
+box's crop window).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ __all__ = [
     "segmentation_loss",
     "balanced_class_weights",
     "segment",
+    "one_region_per_object",
     "labeller",
     "masks_from_labels",
     "confusion_matrix",
@@ -129,18 +136,51 @@ class ObjectRegion(NamedTuple):
     pixels: int  #: pixels of the class
 
 
-def segment(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
-    """``(B, H, W)`` int32 labels at ``out_size``: the segmenter's logits on the
-    network-size ``images``, resized bilinearly to ``out_size``, then argmax."""
+def segment(
+    params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]
+) -> tuple[jax.Array, jax.Array]:
+    """``(labels, confidence)``, both ``(B, H, W)`` at ``out_size``: the segmenter's
+    logits on the network-size ``images``, resized bilinearly to ``out_size``; the
+    int32 labels are their argmax, the float32 confidence the softmax probability
+    of that label."""
     logits = network(config).apply(params, images)
     logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
-    return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    probabilities = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+    return jnp.argmax(logits, axis=-1).astype(jnp.int32), jnp.max(probabilities, axis=-1)
 
 
-def labeller(params, config: SegmenterConfig):
+def one_region_per_object(labels: np.ndarray, num_objects: int, confidence: np.ndarray | None = None) -> np.ndarray:
+    """``(H, W)`` labels where each object class keeps one connected region (8-connected):
+    the one of the largest summed ``confidence`` (its pixel count where
+    ``confidence`` is None); the class's other pixels become background (0).
+
+    For scenes with at most one instance of each object (LineMOD, LM-O, YCB-V);
+    labels of other values than ``1 .. num_objects`` are kept as they are.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise ValueError(f"labels must be (H, W), got {labels.shape}")
+    if confidence is not None and np.shape(confidence) != labels.shape:
+        raise ValueError(f"confidence {np.shape(confidence)} does not match labels {labels.shape}")
+    out = labels.copy()
+    for k in range(1, num_objects + 1):
+        mask = labels == k
+        if not mask.any():
+            continue
+        count, regions = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+        if count <= 2:
+            continue
+        weights = None if confidence is None else np.asarray(confidence, np.float64).ravel()
+        score = np.bincount(regions.ravel(), weights=weights, minlength=count)[1:]
+        out[mask & (regions != 1 + int(np.argmax(score)))] = 0
+    return out
+
+
+def labeller(params, config: SegmenterConfig, one_region: bool = True):
     """A host-side ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int32 labels function of a
     trained segmenter: :func:`prepare_image`, then :func:`segment` compiled once
-    per image size (the last four kept)."""
+    per image size (the last four kept), then (``one_region``)
+    :func:`one_region_per_object` by the labels' confidence."""
     import functools
 
     multiple = network(config).size_multiple
@@ -153,7 +193,11 @@ def labeller(params, config: SegmenterConfig):
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
         size = network_size(*rgb.shape[:2], config.scale, multiple)
-        return np.asarray(compiled(rgb.shape[:2])(params, prepare_image(rgb, size)[None]))[0]
+        labels, confidence = compiled(rgb.shape[:2])(params, prepare_image(rgb, size)[None])
+        labels = np.asarray(labels)[0]
+        if one_region:
+            labels = one_region_per_object(labels, config.num_objects, np.asarray(confidence)[0])
+        return labels
 
     return label
 

@@ -213,7 +213,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
 
     eval_start = time.perf_counter()
     results = evaluation.evaluate_segmentation(
-        segmentation.labeller(state["params"], seg_config),
+        segmentation.labeller(state["params"], seg_config, one_region=True),
         test_ds,
         picture_dir=workdir / "segmenter_pictures",
         pictures=4,
@@ -225,6 +225,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         steps=config.segmenter.steps,
         split=config.data.test_split,
         class_weights=class_weights.tolist(),
+        one_region=True,
     )
     text = reports.segmenter_report(results, config)
     (workdir / "segmenter_report.md").write_text(text)

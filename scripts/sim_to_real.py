@@ -8,10 +8,13 @@ Every variant is the ``lmo8_synth`` config's segmenter stage with its own overri
 ``train_and_evaluate_segmenter`` into ``WORKDIR/<variant>`` (resumed, or skipped when
 its ``segmenter/`` exists with the same settings), then scored on the real frames with
 :func:`ctxpose_jax.evaluation.evaluate_segmentation` (masks rendered from the GT poses;
-the frames are never trained or tuned on). Writes ``WORKDIR/<variant>/real_<split>/``
-(``segmentation.json``, ``segmentation.md``, ``segmentation/`` pictures) and the comparison to ``WORKDIR/table.md`` and
+the frames are never trained or tuned on) twice: with one region per object (the
+default masks) into ``WORKDIR/<variant>/real_<split>/`` (``segmentation.json``,
+``segmentation.md``, ``segmentation/`` pictures) and with every pixel of each class
+into ``real_<split>_all_regions/``. The comparison goes to ``WORKDIR/table.md`` and
 ``table.json``, with the machine, the training minutes and the held-out synthetic
-scores beside the real ones.
+scores (as the training scored them: one region per object since session 14, every
+region before; marked) beside the real ones.
 """
 
 from __future__ import annotations
@@ -134,10 +137,11 @@ def _trained(config, workdir: pathlib.Path) -> bool:
     return as_json(config) == _with_defaults(json.loads(saved.read_text()), as_json(config_lib.TrainConfig()))
 
 
-def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int) -> dict:
+def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int, one_region: bool = True) -> dict:
     import evaluate
 
-    return evaluate.evaluate_segmentation(workdir, real, split, workdir / f"real_{split}", 0.1, pictures, False)
+    out = workdir / (f"real_{split}" if one_region else f"real_{split}_all_regions")
+    return evaluate.evaluate_segmentation(workdir, real, split, out, 0.1, pictures, False, one_region)
 
 
 def write_table(rows: dict, machine: dict) -> str:
@@ -145,20 +149,26 @@ def write_table(rows: dict, machine: dict) -> str:
     names = list(next(iter(rows.values()))["real"]["objects"])
     lines = [
         "| variant | training (min) | synthetic IoU | real IoU | real precision | real recall | real detection | "
-        + " | ".join(f"IoU {n}" for n in names)
-        + " |",
-        "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(names),
+        "real IoU, all regions | real detection, all regions | " + " | ".join(f"IoU {n}" for n in names) + " |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(names),
     ]
     for name, r in rows.items():
-        real, synthetic = r["real"], r["synthetic"]
+        real, every, synthetic = r["real"], r["real_all_regions"], r["synthetic"]
+        marker = "" if synthetic.get("one_region") else "*"
         lines.append(
-            f"| {name} | {synthetic['train_seconds'] / 60:.1f} | {pct(synthetic['mean']['iou'])} | "
+            f"| {name} | {synthetic['train_seconds'] / 60:.1f} | {pct(synthetic['mean']['iou'])}{marker} | "
             f"{pct(real['mean']['iou'])} | {pct(real['mean']['precision'])} | {pct(real['mean']['recall'])} | "
-            f"{pct(real['mean']['detection_rate'])} | "
+            f"{pct(real['mean']['detection_rate'])} | {pct(every['mean']['iou'])} | "
+            f"{pct(every['mean']['detection_rate'])} | "
             + " | ".join(pct(real["objects"][n]["iou"]) for n in names)
             + " |"
         )
-    lines += ["", f"Machine: {machine['cpu']}, {machine['cores_available']} cores, jax {machine['jax']}."]
+    lines += [
+        "",
+        "Real scores with one region per object (the default masks) unless said; per-object IoU likewise. "
+        "* synthetic scores of a training that kept every region of each class (before session 14).",
+        f"Machine: {machine['cpu']}, {machine['cores_available']} cores, jax {machine['jax']}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -181,7 +191,11 @@ def main(argv=None):
             print(f"== {name} -> {workdir}", flush=True)
             train_segmenter.train_and_evaluate_segmenter(config, workdir)
         synthetic = json.loads((workdir / "segmenter_results.json").read_text())
-        rows[name] = {"synthetic": synthetic, "real": score_on_real(workdir, args.real, args.split, args.pictures)}
+        rows[name] = {
+            "synthetic": synthetic,
+            "real": score_on_real(workdir, args.real, args.split, args.pictures),
+            "real_all_regions": score_on_real(workdir, args.real, args.split, args.pictures, one_region=False),
+        }
         print(f"{name}: real mean IoU {rows[name]['real']['mean']['iou']:.3f}", flush=True)
     machine = common.machine()
     table = write_table(rows, machine)

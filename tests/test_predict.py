@@ -107,7 +107,7 @@ def test_batches_pad_to_few_sizes_and_waste_at_most_a_third():
     assert all(n <= b and b - n <= b / 3 for n, b in zip(range(1, 50), sizes))
 
 
-def test_predict_with_the_segmenter(predictor, test_frame):
+def test_predict_with_the_segmenter(trained, predictor, test_frame):
     frame, instances = test_frame
     ids = [i.obj_id for i in instances]
     detections, times = predictor.predict_with_times(frame.rgb, frame.depth, frame.K, object_ids=ids)
@@ -120,6 +120,13 @@ def test_predict_with_the_segmenter(predictor, test_frame):
     assert times.segmentation > 0 and times.total >= times.segmentation
     labels = predictor.segment(frame.rgb)
     assert labels.shape == frame.depth.shape and 0 <= labels.min() and labels.max() <= len(predictor.object_ids)
+    every = Predictor.load(trained[0], one_region=False)
+    assert predictor.one_region and not every.one_region and not every.with_icp(0, {}).one_region
+    all_labels = every.segment(frame.rgb)
+    kept = labels > 0
+    np.testing.assert_array_equal(labels[kept], all_labels[kept])  # one region only removes pixels
+    for k in range(1, len(predictor.object_ids) + 1):
+        assert cv2.connectedComponents((labels == k).astype(np.uint8), connectivity=8)[0] <= 2
 
 
 def test_objects_that_cannot_be_estimated_are_lost_with_a_reason(predictor, test_frame):
@@ -446,6 +453,15 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     assert run.returncode == 0, run.stdout + run.stderr
     again = json.loads((tmp_path / "alone" / "segmentation.json").read_text())
     assert again["objects"] == results["objects"] and again["confusion"] == results["confusion"]
+    assert results["one_region"] is True
+    # Every region of each class: the same pixels or more labelled as each object.
+    run = subprocess.run(
+        [*alone[:-1], str(tmp_path / "every"), "--segmentation", "--all-regions"], capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    every = json.loads((tmp_path / "every" / "segmentation.json").read_text())
+    assert every["one_region"] is False
+    assert np.all(np.sum(every["confusion"], axis=0)[1:] >= np.sum(results["confusion"], axis=0)[1:])
     run = subprocess.run(command, capture_output=True, text=True)
     assert run.returncode != 0 and "depth" in run.stderr and "missing image" in run.stderr
 

@@ -59,9 +59,32 @@ def test_segmenter_shapes_and_network_size():
     assert segmentation.network_size(480, 640, 0.4) == (192, 256)
     assert segmentation.network_size(480, 640, 0.25) == (128, 160)
     config = segmentation.SegmenterConfig(3, 0.5, (4, 8, 8, 8))
-    labels = segmentation.segment(params, image, config, (64, 96))
-    assert labels.shape == (2, 64, 96) and labels.dtype == jnp.int32
-    assert int(labels.max()) <= 3
+    labels, confidence = jax.jit(segmentation.segment, static_argnums=(2, 3))(params, image, config, (64, 96))
+    assert labels.shape == confidence.shape == (2, 64, 96) and labels.dtype == jnp.int32
+    assert int(labels.max()) <= 3 and confidence.dtype == jnp.float32
+    assert float(confidence.min()) >= 1 / 4 - 1e-6 and float(confidence.max()) <= 1.0
+
+
+def test_one_region_per_object_keeps_the_most_confident_region():
+    labels = np.zeros((20, 30), np.int32)
+    labels[2:8, 2:10] = 1  # 48 pixels
+    labels[12:15, 20:23] = 1  # 9 pixels of the same class, elsewhere
+    labels[10, 0] = labels[11, 1] = 2  # diagonal neighbours: one 8-connected region
+    labels[18, 28] = 7  # not an object class of num_objects=3: kept
+    kept = segmentation.one_region_per_object(labels, 3)
+    expected = labels.copy()
+    expected[12:15, 20:23] = 0
+    np.testing.assert_array_equal(kept, expected)
+    confidence = np.full(labels.shape, 0.1, np.float32)
+    confidence[12:15, 20:23] = 0.9  # 8.1 against 4.8: the small, sure region wins
+    kept = segmentation.one_region_per_object(labels, 3, confidence)
+    assert np.count_nonzero(kept == 1) == 9 and kept[13, 21] == 1 and kept[3, 3] == 0
+    np.testing.assert_array_equal(kept == 2, labels == 2)
+    np.testing.assert_array_equal(segmentation.one_region_per_object(np.zeros((4, 4), np.int32), 3), 0)
+    with pytest.raises(ValueError, match=r"labels must be \(H, W\)"):
+        segmentation.one_region_per_object(labels[None], 3)
+    with pytest.raises(ValueError, match="confidence"):
+        segmentation.one_region_per_object(labels, 3, confidence[:5])
 
 
 def test_group_normalised_segmenter_is_per_image_and_checks_its_widths():
@@ -190,8 +213,10 @@ def test_labeller_labels_full_size_images_and_rejects_wrong_ones():
     labels = label(rgb)
     assert labels.shape == (64, 96) and labels.dtype == np.int32 and set(np.unique(labels)) <= {0, 1, 2}
     size = segmentation.network_size(64, 96, 0.5)
-    direct = segmentation.segment(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))[0]
-    np.testing.assert_array_equal(labels, np.asarray(direct))
+    direct, confidence = segmentation.segment(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))
+    np.testing.assert_array_equal(segmentation.labeller(params, config, one_region=False)(rgb), np.asarray(direct[0]))
+    one = segmentation.one_region_per_object(np.asarray(direct[0]), 2, np.asarray(confidence[0]))
+    np.testing.assert_array_equal(labels, one)
     for bad in (rgb[..., 0], rgb.astype(np.float32), rgb[..., :2]):
         with pytest.raises(ValueError, match="rgb must be"):
             label(bad)
