@@ -165,14 +165,16 @@ def one_region_per_object(labels: np.ndarray, num_objects: int, confidence: np.n
     out = labels.copy()
     for k in range(1, num_objects + 1):
         mask = labels == k
-        if not mask.any():
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        if rows.size == 0:
             continue
-        count, regions = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+        window = np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]  # the class's box: a small part of the frame
+        count, regions = cv2.connectedComponents(mask[window].astype(np.uint8), connectivity=8)
         if count <= 2:
             continue
-        weights = None if confidence is None else np.asarray(confidence, np.float64).ravel()
+        weights = None if confidence is None else np.asarray(confidence)[window].astype(np.float64).ravel()
         score = np.bincount(regions.ravel(), weights=weights, minlength=count)[1:]
-        out[mask & (regions != 1 + int(np.argmax(score)))] = 0
+        out[window][mask[window] & (regions != 1 + int(np.argmax(score)))] = 0
     return out
 
 
