@@ -421,6 +421,18 @@ def test_photograph_textures_are_crops_of_the_shipped_pictures():
     )
 
 
+def test_photographs_without_scikit_image_name_the_extra(monkeypatch):
+    import sys
+
+    photographs.load_photographs.cache_clear()
+    monkeypatch.setitem(sys.modules, "skimage", None)  # the import fails as if it were not installed
+    try:
+        with pytest.raises(ModuleNotFoundError, match=r"scikit-image.*ctxpose-jax\[photos\]"):
+            photographs.load_photographs()
+    finally:
+        photographs.load_photographs.cache_clear()
+
+
 def test_photographs_are_a_randomised_setting_of_their_own(builtin, tmp_path):
     rng = lambda: np.random.default_rng([0, 3])
     before = scenes.sample_scene(builtin, rng(), appearance="randomised")
