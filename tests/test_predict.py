@@ -454,13 +454,13 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     again = json.loads((tmp_path / "alone" / "segmentation.json").read_text())
     assert again["objects"] == results["objects"] and again["confusion"] == results["confusion"]
     assert results["one_region"] is True
-    # Every region of each class: the same pixels or more labelled as each object.
-    run = subprocess.run(
-        [*alone[:-1], str(tmp_path / "every"), "--segmentation", "--all-regions"], capture_output=True, text=True
-    )
-    assert run.returncode == 0, run.stdout + run.stderr
-    every = json.loads((tmp_path / "every" / "segmentation.json").read_text())
+    # Every region of each class (in this process: the flag's path through evaluate.main): the same
+    # pixels or more labelled as each object.
+    import evaluate
+
+    every = evaluate.main([*alone[2:-1], str(tmp_path / "every"), "--segmentation", "--all-regions", "--no-progress"])
     assert every["one_region"] is False
+    assert json.loads((tmp_path / "every" / "segmentation.json").read_text())["one_region"] is False
     assert np.all(np.sum(every["confusion"], axis=0)[1:] >= np.sum(results["confusion"], axis=0)[1:])
     run = subprocess.run(command, capture_output=True, text=True)
     assert run.returncode != 0 and "depth" in run.stderr and "missing image" in run.stderr
