@@ -8,7 +8,7 @@
 frames: 40 training scenes x 12 views, 3 validation and 8 held-out test scenes) are
 generated into data/lmo8_synth on the first run and cached. The demo's recipe
 (docs/learning.md: centred cloud, dense model coordinates with a rigid fit, bfloat16
-products where the CPU has BF16 units, batches of one object type, 128 points, ICP
+products where the CPU has AMX-BF16 units, batches of one object type, 128 points, ICP
 after the refinement) with an hour of training instead of 17 minutes.
 ``lmo8_synth_baseline`` keeps the paper's settings without the recipe.
 

@@ -100,6 +100,15 @@ def test_bfloat16_convolution_keeps_few_channels_in_float32():
         layers.conv(4, (3, 3), "float16")
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU's flags decide on CPUs only")
+def test_bfloat16_is_fast_needs_amx_not_avx512_bf16():
+    # AVX-512-BF16 without AMX runs XLA's bfloat16 products slower than float32 ones.
+    assert layers.bfloat16_is_fast(frozenset({"avx2", "avx512f", "amx_tile", "amx_bf16"}))
+    assert not layers.bfloat16_is_fast(frozenset({"avx2", "avx512f", "avx512_bf16", "avx512_fp16"}))
+    assert not layers.bfloat16_is_fast(frozenset())
+    assert layers.resolve_compute_dtype("auto") == ("bfloat16" if layers.bfloat16_is_fast() else "float32")
+
+
 @pytest.mark.parametrize(
     "cin, kernel, stride, dilation, padding",
     [(64, 3, 1, 1, "SAME"), (64, 3, 2, 1, ((1, 1), (1, 1))), (72, 3, 1, 2, ((2, 2), (2, 2))), (64, 1, 2, 1, "VALID")],

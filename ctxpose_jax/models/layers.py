@@ -197,7 +197,7 @@ def bfloat16_matmul(x, kernel):
     """``x @ kernel`` (``(..., K) @ (K, F)``) with bfloat16 operands and float32
     accumulation and result, in the forward and both gradient products.
 
-    XLA's CPU backend runs such products on the AMX / AVX-512-BF16 units where the
+    XLA's CPU backend runs such products on the AMX units where the
     processor has them (on the project's Xeon a 2,048 x 1,408 x 640 product took
     4.4 ms against 13.1 in float32); the default VJP of a mixed-precision product
     would fall back to float32 for the two backward products. The kernel gradient
@@ -230,18 +230,29 @@ def _bfloat16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred
     return bfloat16_matmul(lhs, rhs)
 
 
-def bfloat16_is_fast() -> bool:
+def bfloat16_is_fast(cpu_flags: frozenset[str] | None = None) -> bool:
     """Whether bfloat16 products run faster than float32 here: on GPUs and TPUs, and
-    on CPUs with AMX-BF16 or AVX-512-BF16 (read from ``/proc/cpuinfo``; False where
-    it cannot be read). Elsewhere XLA emulates them, more slowly than float32."""
+    on CPUs with AMX-BF16 (``amx_bf16`` in ``/proc/cpuinfo``'s flags, or in
+    ``cpu_flags`` where given; False where they cannot be read).
+
+    AVX-512-BF16 alone does not count: on a 2-core Xeon with ``avx512_bf16`` and
+    ``avx512_fp16`` but no AMX (2026-12-19), a 2,048^3 product ran at 198 GFLOP/s in
+    float32 and 140-160 in bfloat16 under XLA (PyTorch: 180 and 115), against 270 and
+    1,297 on a Xeon with AMX (docs/speed.md).
+    """
     if jax.default_backend() != "cpu":
         return True
+    if cpu_flags is None:
+        cpu_flags = _cpu_flags()
+    return "amx_bf16" in cpu_flags
+
+
+def _cpu_flags() -> frozenset[str]:
     try:
         with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+            return frozenset(next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), []))
     except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+        return frozenset()
 
 
 def resolve_compute_dtype(compute_dtype: str) -> str:
@@ -399,7 +410,7 @@ def bfloat16_conv_general_dilated(
     accumulated in float32.
 
     XLA's CPU backend has no fast bfloat16 convolution, but its bfloat16 matrix
-    products with float32 accumulation run on AMX / AVX-512-BF16: a 3 x 3
+    products with float32 accumulation run on AMX: a 3 x 3
     convolution of 1,024 -> 256 channels at 30 x 30 took 5.4 ms this way against
     19.1 ms as a float32 convolution. Convolutions with fewer than
     :data:`BFLOAT16_CONV_MIN_CHANNELS` input channels, which that does not speed
