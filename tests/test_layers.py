@@ -228,3 +228,133 @@ def test_fused_dense_is_a_dense_layer_on_the_concatenated_features(compute_dtype
     np.testing.assert_array_equal(picked.concatenated()[:, 0], features.concatenated()[jnp.arange(2), index])
     batched = jax.vmap(fused.apply, in_axes=(None, 0))(params, jax.tree.map(lambda a: jnp.stack([a, a]), features))
     np.testing.assert_allclose(batched[1], out, rtol=1e-6, atol=1e-6)
+
+
+def _conv_after_resize(x, kernel, bias, height, width, align_corners):
+    x = layers.resize_bilinear(x, height, width, align_corners)
+    pad = kernel.shape[0] // 2
+    y = jax.lax.conv_general_dilated(
+        x,
+        kernel,
+        (1, 1),
+        ((pad, pad), (pad, pad)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=jax.lax.Precision.HIGHEST,
+    )
+    return y + bias
+
+
+@pytest.mark.parametrize("k, size, align_corners", [(3, (10, 12), True), (1, (7, 9), False), (5, (8, 5), True)])
+def test_conv_of_resize_is_the_conv_of_the_resized_map_with_its_gradients(k, size, align_corners):
+    rng = np.random.default_rng(k)
+    x = jnp.asarray(rng.standard_normal((2, 5, 6, 4)), jnp.float32)
+    kernel = jnp.asarray(rng.standard_normal((k, k, 4, 3)), jnp.float32)
+    bias = jnp.asarray(rng.standard_normal(3), jnp.float32)
+    ours = jax.jit(lambda x, kernel, bias: layers.conv_of_resize(x, kernel, bias, *size, align_corners))
+    reference = lambda x, kernel, bias: _conv_after_resize(x, kernel, bias, *size, align_corners)
+    np.testing.assert_allclose(ours(x, kernel, bias), reference(x, kernel, bias), rtol=1e-5, atol=1e-5)
+    loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2)))(x, kernel, bias)
+    for a, b in zip(loss(reference), loss(ours)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+    batched = jax.vmap(lambda x: ours(x[None], kernel, bias)[0])(x)
+    np.testing.assert_allclose(batched, ours(x, kernel, bias), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="kernel must be"):
+        layers.conv_of_resize(x, kernel[..., :3, :], bias, *size, align_corners)
+    with pytest.raises(ValueError, match="odd k"):
+        layers.conv_of_resize(x, jnp.zeros((2, 2, 4, 3)), bias, *size, align_corners)
+    with pytest.raises(ValueError, match="bias must be"):
+        layers.conv_of_resize(x, kernel, bias[:2], *size, align_corners)
+
+
+def test_conv_of_resize_in_bfloat16_is_close_and_uses_bfloat16_products():
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((2, 4, 4, 128)), jnp.float32)
+    kernel = jnp.asarray(rng.standard_normal((3, 3, 128, 8)) / 30, jnp.float32)
+    bias = jnp.zeros(8, jnp.float32)
+    f = jax.jit(lambda x: layers.conv_of_resize(x, kernel, bias, 8, 8, True, "bfloat16"))
+    y = f(x)
+    assert y.dtype == jnp.float32
+    np.testing.assert_allclose(y, _conv_after_resize(x, kernel, bias, 8, 8, True), atol=0.05)
+    assert "bf16" in f.lower(x).as_text()
+
+
+def test_channel_product_checks_shapes_and_keeps_few_channels_in_float32():
+    x = jnp.ones((2, 3, 64), jnp.float32)
+    assert "bf16" not in jax.jit(lambda x: layers.channel_product(x, jnp.ones((64, 4)), "bfloat16")).lower(x).as_text()
+    assert "bf16" in jax.jit(lambda x: layers.channel_product(x, jnp.ones((64, 4)), "bfloat16", 128)).lower(x).as_text()
+    with pytest.raises(ValueError, match="do not match"):
+        layers.channel_product(x, jnp.ones((63, 4)))
+
+
+def test_conv_weights_are_nn_conv_parameters():
+    x = jnp.ones((1, 6, 6, 5), jnp.float32)
+    conv = nn.Conv(7, (3, 3)).init(jax.random.key(4), x)
+    weights = layers.ConvWeights(7, (3, 3)).init(jax.random.key(4), 5)
+    assert jax.tree.map(jnp.shape, conv) == jax.tree.map(jnp.shape, weights)
+    for a, b in zip(jax.tree.leaves(conv), jax.tree.leaves(weights)):
+        np.testing.assert_array_equal(a, b)
+
+
+class _ResizeThenConv(nn.Module):
+    """UpsampleBlock in the reference's order of operations."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        _, h, w, _ = x.shape
+        x = layers.resize_bilinear(x, 2 * h, 2 * w, align_corners=True)
+        return layers.PReLU(name="prelu")(nn.Conv(self.features, (3, 3), padding=1, name="conv")(x))
+
+
+class _ConcatenateThenConv(nn.Module):
+    """PyramidPooling in the reference's order of operations."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        _, h, w, c = x.shape
+        priors = [
+            layers.resize_bilinear(
+                nn.Conv(c, (1, 1), use_bias=False, name=f"stage{i}")(layers.adaptive_avg_pool(x, s)), h, w, False
+            )
+            for i, s in enumerate((1, 2, 3, 6))
+        ]
+        return nn.relu(nn.Conv(self.features, (1, 1), name="bottleneck")(jnp.concatenate(priors + [x], -1)))
+
+
+@pytest.mark.parametrize(
+    "ours, reference, shape",
+    [
+        (colour_encoder.UpsampleBlock(16), _ResizeThenConv(16), (2, 5, 6, 8)),
+        (colour_encoder.PyramidPooling(features=16), _ConcatenateThenConv(16), (2, 7, 9, 8)),
+    ],
+    ids=["upsample", "pyramid_pooling"],
+)
+def test_decoder_blocks_are_the_reference_order_of_operations(ours, reference, shape):
+    x = jnp.asarray(np.random.default_rng(8).standard_normal(shape), jnp.float32)
+    params = ours.init(jax.random.key(1), x)
+    assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, reference.init(jax.random.key(1), x))
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference.init(jax.random.key(1), x))):
+        np.testing.assert_array_equal(a, b)
+    params = jax.tree.map(lambda p: p + 0.1 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), params)  # non-zero bias
+    np.testing.assert_allclose(jax.jit(ours.apply)(params, x), reference.apply(params, x), rtol=1e-5, atol=1e-5)
+    loss = lambda m: jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1)))(params, x)
+    for a, b in zip(jax.tree.leaves(loss(reference)), jax.tree.leaves(loss(ours))):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+
+
+def _flops(function, *args):
+    cost = jax.jit(function).lower(*args).compile().cost_analysis()
+    return (cost[0] if isinstance(cost, list) else cost)["flops"]
+
+
+def test_decoder_blocks_cost_less_than_the_reference_order_at_pspnet_widths():
+    for ours, reference, shape, ratio in [
+        (colour_encoder.UpsampleBlock(256), _ResizeThenConv(256), (1, 15, 15, 1024), 0.3),
+        (colour_encoder.PyramidPooling(), _ConcatenateThenConv(1024), (1, 15, 15, 512), 0.3),
+    ]:
+        x = jax.ShapeDtypeStruct(shape, jnp.float32)
+        params = jax.eval_shape(ours.init, jax.random.key(0), x)
+        assert _flops(ours.apply, params, x) < ratio * _flops(reference.apply, params, x)

@@ -199,9 +199,10 @@ def test_light_encoder_is_far_cheaper():
         variables = jax.eval_shape(module.init, jax.random.key(0), image)
         cost = jax.jit(module.apply).lower(variables, image).compile().cost_analysis()
         flops[name] = (cost[0] if isinstance(cost, list) else cost)["flops"]
-    # The reference counts 16.9 GFLOP for the whole PoseNet, about 12 of them in the encoder.
-    assert flops["pspnet"] > 10e9
-    assert flops["light"] < 0.05 * flops["pspnet"], flops
+    # XLA counted 12.0 GFLOP for the PSPNet with the reference's order of operations,
+    # 6.4 with the decoder's products before its upsamplings (colour_encoder).
+    assert 5e9 < flops["pspnet"] < 8e9, flops
+    assert flops["light"] < 0.06 * flops["pspnet"], flops
 
 
 def test_import_rejects_bad_state_dicts(reference_weights):

@@ -6,8 +6,11 @@ or ``(B, N, 32)`` at ``N`` chosen pixels.
   decoder with PReLU, and a log-softmax over the 32 embedding channels. Layer by
   layer as the reference (``shared/reference/densefusion.md`` section 1), so its
   weights load unchanged.
-* :class:`LightEncoder` - the same interface with about 3 % of the FLOPs (0.35 vs
-  12.0 GFLOP for a 120x120 crop, as XLA counts them), for fast training on CPUs.
+  Its decoder runs each convolution's channel products before the bilinear
+  upsampling that precedes it (they commute): the same values to float32 rounding,
+  with 6.4 instead of 12.0 GFLOP for a 120x120 crop, as XLA counts them.
+* :class:`LightEncoder` - the same interface with about 5 % of the FLOPs (0.30
+  GFLOP), for fast training on CPUs.
 
 ``H`` and ``W`` must be multiples of 8. ``compute_dtype`` ``"bfloat16"`` runs the PSPNet's
 convolutions of 128 or more input channels as bfloat16 products with float32
@@ -109,7 +112,15 @@ class DilatedResNet18(nn.Module):
 
 class PyramidPooling(nn.Module):
     """PSP module: pooled priors at sizes (1, 2, 3, 6), upsampled with
-    ``align_corners=False``, concatenated before the features, then a 1x1 conv."""
+    ``align_corners=False``, concatenated before the features, then a 1x1 conv and
+    ReLU.
+
+    The 1x1 conv of the concatenation runs as the sum of its blocks' products, each
+    prior's at its pooled size before the upsampling (which commutes with it): the
+    same values to float32 rounding, with a fifth of the bottleneck's 1.2 GFLOP
+    (120 x 120 crop). Parameters as ``nn.Conv``'s ``bottleneck`` (rows in the order
+    priors, features).
+    """
 
     sizes: tuple[int, ...] = (1, 2, 3, 6)
     features: int = 1024
@@ -118,20 +129,23 @@ class PyramidPooling(nn.Module):
     @nn.compact
     def __call__(self, x):
         _, h, w, c = x.shape
-        priors = []
+        kernel, bias = layers.ConvWeights(self.features, (1, 1), name="bottleneck")(c * (len(self.sizes) + 1))
+        blocks = kernel.reshape(len(self.sizes) + 1, c, self.features)
+        y = layers.channel_product(x, blocks[-1], self.compute_dtype) + bias
         for i, s in enumerate(self.sizes):
             p = layers.conv(c, (1, 1), self.compute_dtype, use_bias=False, name=f"stage{i}")(
                 layers.adaptive_avg_pool(x, s)
             )
-            priors.append(layers.resize_bilinear(p, h, w, align_corners=False))
-        y = layers.conv(self.features, (1, 1), self.compute_dtype, name="bottleneck")(
-            jnp.concatenate(priors + [x], axis=-1)
-        )
+            p = layers.channel_product(p, blocks[i], self.compute_dtype)
+            y = y + layers.resize_bilinear(p, h, w, align_corners=False)
         return nn.relu(y)
 
 
 class UpsampleBlock(nn.Module):
-    """x2 bilinear (``align_corners=True``) -> 3x3 conv -> PReLU.
+    """x2 bilinear (``align_corners=True``) -> 3x3 conv -> PReLU, computed as the
+    resize of the conv's tap products (:func:`~ctxpose_jax.models.layers.conv_of_resize`,
+    the same values with a quarter of the products' FLOPs). Parameters as
+    ``nn.Conv``'s ``conv``.
 
     With ``pixels`` ``(B, N)`` (flat indices into the upsampled map), the block is
     evaluated at those pixels only and returns ``(B, N, features)``: the same
@@ -146,25 +160,27 @@ class UpsampleBlock(nn.Module):
     @nn.compact
     def __call__(self, x, pixels=None):
         b, h, w, c = x.shape
+        kernel, bias = layers.ConvWeights(self.features, (3, 3), name="conv")(c)
         if pixels is None:
-            x = layers.resize_bilinear(x, 2 * h, 2 * w, align_corners=True)
-            x = layers.conv(self.features, (3, 3), self.compute_dtype, padding=((1, 1), (1, 1)), name="conv")(x)
+            x = layers.conv_of_resize(x, kernel, bias, 2 * h, 2 * w, True, self.compute_dtype)
         else:
             n = pixels.shape[1]
             x = layers.bilinear_neighbourhoods(x, pixels, 2 * h, 2 * w, align_corners=True)
-            x = layers.conv(self.features, (3, 3), self.compute_dtype, padding="VALID", name="conv")(
-                x.reshape(b * n, 3, 3, c)
-            ).reshape(b, n, self.features)
+            x = layers.channel_product(
+                x.reshape(b, n, 9 * c), kernel.reshape(9 * c, self.features), self.compute_dtype, c
+            )
+            x = x + bias
         return layers.PReLU(name="prelu")(x)
 
 
 class PSPNetEncoder(nn.Module):
-    """DenseFusion's colour embedding network (16.9 GFLOP for a 120x120 crop).
+    """DenseFusion's colour embedding network (6.4 GFLOP for a 120x120 crop, 12.0
+    in the reference's order of operations).
 
     With ``pixels`` ``(B, N)`` (flat row-major indices into the crop), returns the
     embedding at those pixels, ``(B, N, 32)``, and evaluates the last decoder stage
-    (the full-resolution 3 x 3 convolution, about 1.1 of its 12 GFLOP) and the output
-    layer there only.
+    (the full-resolution 3 x 3 convolution) and the output layer there only (6.0
+    GFLOP at 500 pixels).
     """
 
     compute_dtype: str = "float32"

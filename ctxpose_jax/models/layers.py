@@ -435,3 +435,68 @@ def conv(features: int, kernel_size, compute_dtype: str = "float32", **kwargs) -
         bfloat16_conv_general_dilated if compute_dtype == "bfloat16" else float32_conv_general_dilated
     )
     return nn.Conv(features, kernel_size, **kwargs)
+
+
+class ConvWeights(nn.Module):
+    """The parameters of an ``nn.Conv`` with a bias - ``kernel``
+    ``(*kernel_size, in_features, features)`` (LeCun normal) and ``bias``
+    ``(features,)`` (zeros) - under the same names, initialisers and rng order, for
+    layers that apply them in another order of operations (:func:`conv_of_resize`).
+    Checkpoints and imported weights fit either form."""
+
+    features: int
+    kernel_size: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, in_features, self.features), jnp.float32
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return kernel, bias
+
+
+def channel_product(x, kernel, compute_dtype: str = "float32", in_channels: int | None = None):
+    """``x @ kernel`` (``(..., K) @ (K, F)``) as an encoder convolution of
+    ``in_channels`` input channels (default ``K``) runs its products: with
+    :func:`bfloat16_matmul` for ``"bfloat16"`` from :data:`BFLOAT16_CONV_MIN_CHANNELS`
+    input channels on, else in float32."""
+    check_compute_dtype(compute_dtype)
+    if x.shape[-1] != kernel.shape[0] or kernel.ndim != 2:
+        raise ValueError(f"x (..., K) and kernel (K, F) do not match: {x.shape} and {kernel.shape}")
+    in_channels = kernel.shape[0] if in_channels is None else in_channels
+    if compute_dtype == "bfloat16" and in_channels >= BFLOAT16_CONV_MIN_CHANNELS:
+        return bfloat16_matmul(x, kernel)
+    return jnp.matmul(x, kernel)
+
+
+def conv_of_resize(x, kernel, bias, height: int, width: int, align_corners: bool, compute_dtype: str = "float32"):
+    """The ``k x k`` convolution (odd ``k``, stride 1, zero padding ``k // 2``) with
+    ``kernel`` ``(k, k, C, F)`` and ``bias`` ``(F,)`` of the bilinear resize
+    (:func:`resize_bilinear`) of NHWC ``x`` ``(B, h, w, C)`` to ``(height, width)``
+    -> ``(B, height, width, F)``.
+
+    Computed in the other order: both the resize and each kernel tap's channel
+    product are linear and act on different axes, so they commute; the ``k^2`` tap
+    products ``x @ kernel[i, j]`` run as one ``(C, k^2 F)`` product at ``x``'s
+    resolution (:func:`channel_product`), are resized, and summed at their shifts.
+    The values are those of ``conv(resize(x))`` to float32 rounding; the products
+    cost ``h w / (height width)`` as much (a quarter for the decoder's x2 stages:
+    3.2 of the 4.2 GFLOP of PSPNet's 1,024 -> 256 stage at 30 x 30 are saved).
+    """
+    b, h, w, c = x.shape
+    if kernel.ndim != 4 or kernel.shape[0] != kernel.shape[1] or kernel.shape[0] % 2 == 0 or kernel.shape[2] != c:
+        raise ValueError(f"kernel must be (k, k, {c}, F) with odd k for x {x.shape}, got {kernel.shape}")
+    k, f = kernel.shape[0], kernel.shape[3]
+    if bias.shape != (f,):
+        raise ValueError(f"bias must be ({f},), got {bias.shape}")
+    taps = channel_product(x, kernel.transpose(2, 0, 1, 3).reshape(c, k * k * f), compute_dtype)
+    taps = resize_bilinear(taps, height, width, align_corners)
+    pad = k // 2
+    taps = jnp.pad(taps, ((0, 0), (pad, pad), (pad, pad), (0, 0))).reshape(
+        b, height + 2 * pad, width + 2 * pad, k * k, f
+    )
+    y = functools.reduce(
+        jnp.add, [taps[:, i : i + height, j : j + width, i * k + j] for i in range(k) for j in range(k)]
+    )
+    return y + bias
