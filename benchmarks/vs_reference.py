@@ -32,9 +32,10 @@ import with :func:`ctxpose_jax.models.densefusion_import.from_densefusion`):
    B = 1, and the reference's 8 samples accumulated before one update against our
    batch of 8.
 
-Our bfloat16 contestants run by default only where the CPU has BF16 units
-(:func:`ctxpose_jax.models.layers.bfloat16_is_fast`; elsewhere bfloat16 is
-emulated and the library's ``"auto"`` picks float32); ``--dtypes`` chooses.
+Our bfloat16 contestants run by default only where the CPU has AMX-BF16 units
+(:func:`ctxpose_jax.models.layers.bfloat16_is_fast`; elsewhere bfloat16 products
+are slower than float32 and the library's ``"auto"`` picks float32); ``--dtypes``
+chooses.
 
 Rounds alternate the contestants (their order rotating every round); each round
 times ``--calls`` calls of each (the frame: half the rounds and calls; the training
