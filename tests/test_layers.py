@@ -334,9 +334,9 @@ class _ConcatenateThenConv(nn.Module):
 )
 def test_decoder_blocks_are_the_reference_order_of_operations(ours, reference, shape):
     x = jnp.asarray(np.random.default_rng(8).standard_normal(shape), jnp.float32)
-    params = ours.init(jax.random.key(1), x)
-    assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, reference.init(jax.random.key(1), x))
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference.init(jax.random.key(1), x))):
+    params, reference_params = ours.init(jax.random.key(1), x), reference.init(jax.random.key(1), x)
+    assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, reference_params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference_params)):
         np.testing.assert_array_equal(a, b)
     params = jax.tree.map(lambda p: p + 0.1 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), params)  # non-zero bias
     np.testing.assert_allclose(jax.jit(ours.apply)(params, x), reference.apply(params, x), rtol=1e-5, atol=1e-5)

@@ -199,7 +199,7 @@ def test_light_encoder_is_far_cheaper():
         variables = jax.eval_shape(module.init, jax.random.key(0), image)
         cost = jax.jit(module.apply).lower(variables, image).compile().cost_analysis()
         flops[name] = (cost[0] if isinstance(cost, list) else cost)["flops"]
-    # XLA counted 12.0 GFLOP for the PSPNet with the reference's order of operations,
+    # XLA counted 11.8 GFLOP for the PSPNet with the reference's order of operations,
     # 6.4 with the decoder's products before its upsamplings (colour_encoder).
     assert 5e9 < flops["pspnet"] < 8e9, flops
     assert flops["light"] < 0.06 * flops["pspnet"], flops

@@ -8,7 +8,7 @@ or ``(B, N, 32)`` at ``N`` chosen pixels.
   weights load unchanged.
   Its decoder runs each convolution's channel products before the bilinear
   upsampling that precedes it (they commute): the same values to float32 rounding,
-  with 6.4 instead of 12.0 GFLOP for a 120x120 crop, as XLA counts them.
+  with 6.4 instead of 11.8 GFLOP for a 120x120 crop, as XLA counts them.
 * :class:`LightEncoder` - the same interface with about 5 % of the FLOPs (0.30
   GFLOP), for fast training on CPUs.
 
@@ -117,8 +117,8 @@ class PyramidPooling(nn.Module):
 
     The 1x1 conv of the concatenation runs as the sum of its blocks' products, each
     prior's at its pooled size before the upsampling (which commutes with it): the
-    same values to float32 rounding, with a fifth of the bottleneck's 1.2 GFLOP
-    (120 x 120 crop). Parameters as ``nn.Conv``'s ``bottleneck`` (rows in the order
+    same values to float32 rounding; the module costs 0.32 instead of 1.21 GFLOP
+    for a 120 x 120 crop, as XLA counts them. Parameters as ``nn.Conv``'s ``bottleneck`` (rows in the order
     priors, features).
     """
 
@@ -174,13 +174,13 @@ class UpsampleBlock(nn.Module):
 
 
 class PSPNetEncoder(nn.Module):
-    """DenseFusion's colour embedding network (6.4 GFLOP for a 120x120 crop, 12.0
+    """DenseFusion's colour embedding network (6.4 GFLOP for a 120x120 crop, 11.8
     in the reference's order of operations).
 
     With ``pixels`` ``(B, N)`` (flat row-major indices into the crop), returns the
     embedding at those pixels, ``(B, N, 32)``, and evaluates the last decoder stage
     (the full-resolution 3 x 3 convolution) and the output layer there only (6.0
-    GFLOP at 500 pixels).
+    GFLOP at 500 pixels, 10.7 in the reference's order).
     """
 
     compute_dtype: str = "float32"

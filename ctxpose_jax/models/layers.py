@@ -462,7 +462,7 @@ def channel_product(x, kernel, compute_dtype: str = "float32", in_channels: int 
     :func:`bfloat16_matmul` for ``"bfloat16"`` from :data:`BFLOAT16_CONV_MIN_CHANNELS`
     input channels on, else in float32."""
     check_compute_dtype(compute_dtype)
-    if x.shape[-1] != kernel.shape[0] or kernel.ndim != 2:
+    if kernel.ndim != 2 or x.shape[-1] != kernel.shape[0]:
         raise ValueError(f"x (..., K) and kernel (K, F) do not match: {x.shape} and {kernel.shape}")
     in_channels = kernel.shape[0] if in_channels is None else in_channels
     if compute_dtype == "bfloat16" and in_channels >= BFLOAT16_CONV_MIN_CHANNELS:
@@ -482,7 +482,8 @@ def conv_of_resize(x, kernel, bias, height: int, width: int, align_corners: bool
     resolution (:func:`channel_product`), are resized, and summed at their shifts.
     The values are those of ``conv(resize(x))`` to float32 rounding; the products
     cost ``h w / (height width)`` as much (a quarter for the decoder's x2 stages:
-    3.2 of the 4.2 GFLOP of PSPNet's 1,024 -> 256 stage at 30 x 30 are saved).
+    PSPNet's 1,024 -> 256 stage at 30 x 30 costs 1.07 instead of 4.07 GFLOP, as XLA
+    counts them).
     """
     b, h, w, c = x.shape
     if kernel.ndim != 4 or kernel.shape[0] != kernel.shape[1] or kernel.shape[0] % 2 == 0 or kernel.shape[2] != c:
