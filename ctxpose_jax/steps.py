@@ -210,10 +210,10 @@ def _objective(
         target = jnp.where(fit[:, None, None], losses.to_pose_frame(R_fit, t_fit, batch.target), target)
     refined = jnp.zeros_like(valid)
     if train_refiner:
-        colour = jax.lax.stop_gradient(out.colour)
+        context = model.refiner_context(params, jax.lax.stop_gradient(out.colour), batch.symmetric)
         ref_weight = valid * phases.refiner[kind]
         for _ in range(refine_iterations):
-            dq, dt = model.refine(params, points, colour, batch.obj, batch.symmetric)
+            dq, dt = model.refine_from_context(params, points, context, batch.obj, batch.symmetric)
             ref = _per_sample(
                 lambda q, t_, p, m, tg, s: losses.refiner_loss(q, t_, p, m, tg, s),
                 dq,

@@ -1,10 +1,11 @@
+import flax.linen
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from ctxpose_jax import geometry
-from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, layers, pose_model
+from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, fusion, layers, pose_model
 
 
 def random_batch(b=3, h=40, w=48, n=64, num_objects=5, seed=0):
@@ -145,6 +146,46 @@ def test_refinement_composes_on_the_right(light_model):
     R1, t1 = geometry.compose_poses(R0, t0, geometry.quaternion_to_matrix(dq), dt)
     np.testing.assert_allclose(poses.rotations[1], R1, atol=1e-5)
     np.testing.assert_allclose(poses.translations[1], t1, atol=1e-5)
+
+
+def test_refiner_colour_context_computed_once_gives_the_same_residual(light_model):
+    model, params = light_model
+    params = jax.tree.map(lambda x: x, params)  # a copy: the fixture is shared
+    for name in params["refiners"]:
+        head = params["refiners"][name]["params"]["head"]
+        head["t_out"] = dict(head["t_out"], kernel=head["t_out"]["kernel"] + 0.01)
+    batch = random_batch()  # mixed: samples 0 and 2 non-symmetric, 1 symmetric
+    colour = model.estimate(params, batch).colour
+    context = jax.jit(model.refiner_context)(params, colour, batch.symmetric)
+    assert context.shape == batch.points.shape[:2] + (512,)
+    whole = jax.jit(model.refine)(params, batch.points, colour, batch.obj, batch.symmetric)
+    split = jax.jit(model.refine_from_context)(params, batch.points, context, batch.obj, batch.symmetric)
+    np.testing.assert_allclose(split[1], whole[1], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(split[0], whole[0], rtol=1e-5, atol=1e-7)
+    assert float(jnp.std(whole[1])) > 1e-4  # the perturbed refiners do move the pose
+    # Each sample's context comes from its own type's refiner.
+    one = model.refiner_context(params, colour[1:2], batch.symmetric[1:2])
+    np.testing.assert_allclose(one[0], context[1], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="colour context"):
+        model.refine_from_context(params, batch.points[:, :10], context, batch.obj, batch.symmetric)
+
+
+def test_row_block_dense_is_a_dense_layer():
+    x = jax.random.normal(jax.random.key(0), (2, 7, 10))
+    blocks = fusion.RowBlockDense(6, 10)
+    dense_layer = flax.linen.Dense(6)
+    variables = blocks.init(jax.random.key(1), x)
+    reference = dense_layer.init(jax.random.key(1), x)
+    np.testing.assert_array_equal(variables["params"]["kernel"], reference["params"]["kernel"])
+    np.testing.assert_allclose(blocks.apply(variables, x), dense_layer.apply(variables, x), rtol=1e-6, atol=1e-6)
+
+    def by_rows(v):
+        rows = lambda block, start: blocks.apply(v, block, start, method=fusion.RowBlockDense.rows)
+        return rows(x[..., :4], 0) + rows(x[..., 4:], 4) + v["params"]["bias"]
+
+    np.testing.assert_allclose(jax.jit(by_rows)(variables), dense_layer.apply(variables, x), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="exceed"):
+        blocks.apply(variables, x[..., 4:], 5, method=fusion.RowBlockDense.rows)
 
 
 def test_vmap_and_grad(light_model):

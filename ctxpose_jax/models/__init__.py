@@ -5,7 +5,8 @@
 * :mod:`.fusion` - dense fusion of colour and geometry, global features
 * :mod:`.heads` - estimator and refiner heads (symmetric / non-symmetric depths)
 * :mod:`.estimator`, :mod:`.refiner` - the two networks, both modes
-* :mod:`.pose_model` - pure functions ``init``, ``estimate``, ``refine``, ``estimate_pose``
+* :mod:`.pose_model` - pure functions ``init``, ``estimate``, ``refine`` (or ``refiner_context`` once and
+  ``refine_from_context``), ``estimate_pose``
   (= ``initial_pose`` then ``refine_pose``)
 * :mod:`.segmenter` - the encoder-decoder segmentation network
 * :mod:`.densefusion_import` - parameters from reference DenseFusion weights

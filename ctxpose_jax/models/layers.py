@@ -223,6 +223,13 @@ def _bfloat16_matmul_bwd(residuals, g):
 bfloat16_matmul.defvjp(_bfloat16_matmul_fwd, _bfloat16_matmul_bwd)
 
 
+def dense_product(x, kernel, compute_dtype: str = "float32"):
+    """``x @ kernel`` (``(..., K) @ (K, F)``) as the per-point dense layers compute it:
+    :func:`bfloat16_matmul` for ``"bfloat16"``, float32 otherwise."""
+    check_compute_dtype(compute_dtype)
+    return bfloat16_matmul(x, kernel) if compute_dtype == "bfloat16" else jnp.matmul(x, kernel)
+
+
 def _bfloat16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
     """``nn.Dense``'s ``dot_general`` in mixed precision (see :func:`bfloat16_matmul`)."""
     if dimension_numbers != (((lhs.ndim - 1,), (0,)), ((), ())) or rhs.ndim != 2:

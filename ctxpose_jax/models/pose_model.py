@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from ctxpose_jax import geometry
 from ctxpose_jax.models.estimator import EstimatorTrunk, apply_heads, check_mode, estimator_heads
 from ctxpose_jax.models.layers import check_compute_dtype
-from ctxpose_jax.models.refiner import apply_refiners, refiners
+from ctxpose_jax.models.refiner import apply_refiners, apply_refiners_to_context, refiner_contexts, refiners
 
 
 class PoseBatch(NamedTuple):
@@ -80,12 +80,17 @@ class PoseModel(NamedTuple):
     estimate_pose: Callable[..., PoseEstimate]
     initial_pose: Callable[..., InitialPose]
     refine_pose: Callable[..., tuple]
+    refiner_context: Callable[..., jax.Array]
+    refine_from_context: Callable[..., tuple]
 
 
 def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
     """Applies the refiner ``iterations`` times with ``lax.scan``, composing each
-    residual on the right (``T <- T @ dT``, as DenseFusion). Returns every pose,
-    the initial one first: ``(R (iterations + 1, B, 3, 3), t (iterations + 1, B, 3))``."""
+    residual on the right (``T <- T @ dT``, as DenseFusion). ``refine_fn(local, colour)``
+    gets the cloud in the current estimate's frame and ``colour`` unchanged (the colour
+    embedding, or whatever of it the caller computed once, such as
+    ``PoseModel.refiner_context``). Returns every pose, the initial one first:
+    ``(R (iterations + 1, B, 3, 3), t (iterations + 1, B, 3))``."""
 
     def step(pose, _):
         R, t = pose
@@ -157,8 +162,20 @@ def pose_model(config: ModelConfig) -> PoseModel:
         return EstimatorOutput(out["r"], out["t"], out["c"], colour, out.get("x"))
 
     def refine(params, points, colour, obj, symmetric):
-        """One refiner call: residual ``(quaternion (B, 4), translation (B, 3))``."""
+        """One refiner call: residual ``(quaternion (B, 4), translation (B, 3))``;
+        :func:`refine_from_context` of :func:`refiner_context`."""
         return apply_refiners(config.mode, refiner_modules, params["refiners"], points, colour, obj, symmetric)
+
+    def refiner_context(params, colour, symmetric):
+        """The part of every refiner call that the points do not change, ``(B, N, 512)``
+        from the colour embedding ``(B, N, 32)``: compute it once for several calls."""
+        return refiner_contexts(config.mode, refiner_modules, params["refiners"], colour, symmetric)
+
+    def refine_from_context(params, points, context, obj, symmetric):
+        """:func:`refine` with the colour's part given by :func:`refiner_context`."""
+        return apply_refiners_to_context(
+            config.mode, refiner_modules, params["refiners"], points, context, obj, symmetric
+        )
 
     def initial_pose(params, batch: PoseBatch) -> InitialPose:
         """The estimator's most confident hypothesis per sample.
@@ -185,10 +202,9 @@ def pose_model(config: ModelConfig) -> PoseModel:
     def refine_pose(params, batch: PoseBatch, initial: InitialPose, iterations: int = 2):
         """``iterations`` refinement steps from ``initial``: every pose, the initial
         one first, ``(R (iterations + 1, B, 3, 3), t (iterations + 1, B, 3))``."""
-        refine_fn = lambda local, colour: refine(params, local, colour, batch.obj, batch.symmetric)
-        return refinement_loop(
-            refine_fn, initial.rotation, initial.translation, batch.points, initial.colour, iterations
-        )
+        context = refiner_context(params, initial.colour, batch.symmetric)
+        refine_fn = lambda local, context: refine_from_context(params, local, context, batch.obj, batch.symmetric)
+        return refinement_loop(refine_fn, initial.rotation, initial.translation, batch.points, context, iterations)
 
     def estimate_pose(params, batch: PoseBatch, iterations: int = 2) -> PoseEstimate:
         """:func:`initial_pose` then :func:`refine_pose`."""
@@ -196,4 +212,6 @@ def pose_model(config: ModelConfig) -> PoseModel:
         Rs, ts = refine_pose(params, batch, initial, iterations)
         return PoseEstimate(Rs, ts, initial.confidence)
 
-    return PoseModel(init, estimate, refine, estimate_pose, initial_pose, refine_pose)
+    return PoseModel(
+        init, estimate, refine, estimate_pose, initial_pose, refine_pose, refiner_context, refine_from_context
+    )

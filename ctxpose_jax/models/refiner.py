@@ -21,16 +21,29 @@ class Refiner(nn.Module):
 
     Returns the residual pose ``(quaternion (B, 4), translation (B, 3))``, which
     composes on the right of the current estimate: ``T <- T @ dT``.
+
+    ``__call__`` is :meth:`from_context` of :meth:`colour_context`: the colour's part
+    does not change between iterations, so a refinement computes it once.
     """
 
     num_objects: int
     hidden: tuple[int, ...] = heads.REFINER_HIDDEN
     compute_dtype: str = "float32"
 
-    @nn.compact
+    def setup(self):
+        self.fusion = fusion.GlobalFusion(self.compute_dtype)
+        self.head = heads.RefinerHead(self.num_objects, self.hidden, self.compute_dtype)
+
+    def colour_context(self, colour):
+        """``(B, N, 32)`` colour -> ``(B, N, 512)`` (:meth:`~ctxpose_jax.models.fusion.GlobalFusion.colour_context`)."""
+        return self.fusion.colour_context(colour)
+
+    def from_context(self, points, context, obj):
+        """The residual pose from the points and a :meth:`colour_context`."""
+        return self.head(self.fusion.from_context(points, context), obj)
+
     def __call__(self, points, colour, obj):
-        features = fusion.GlobalFusion(self.compute_dtype, name="fusion")(points, colour)
-        return heads.RefinerHead(self.num_objects, self.hidden, self.compute_dtype, name="head")(features, obj)
+        return self.from_context(points, self.colour_context(colour), obj)
 
 
 def refiners(num_objects: int, mode: str, compute_dtype: str = "float32") -> dict[str, Refiner]:
@@ -44,9 +57,23 @@ def refiners(num_objects: int, mode: str, compute_dtype: str = "float32") -> dic
     return {name: Refiner(num_objects, hidden[name], compute_dtype) for name in TYPES[mode]}
 
 
+def _by_type(mode, modules, params, method, symmetric, *args):
+    call = {name: (lambda *a, name=name: modules[name].apply(params[name], *a, method=method)) for name in modules}
+    if mode == "densefusion":
+        return call["shared"](*args)
+    return route_by_type(symmetric, call["symmetric"], call["nonsymmetric"], *args)
+
+
 def apply_refiners(mode, modules, params, points, colour, obj, symmetric):
     """Each sample's residual pose from its type's refiner."""
-    call = {name: (lambda p, c, o, name=name: modules[name].apply(params[name], p, c, o)) for name in modules}
-    if mode == "densefusion":
-        return call["shared"](points, colour, obj)
-    return route_by_type(symmetric, call["symmetric"], call["nonsymmetric"], points, colour, obj)
+    return _by_type(mode, modules, params, Refiner.__call__, symmetric, points, colour, obj)
+
+
+def refiner_contexts(mode, modules, params, colour, symmetric):
+    """Each sample's :meth:`Refiner.colour_context` from its type's refiner, ``(B, N, 512)``."""
+    return _by_type(mode, modules, params, Refiner.colour_context, symmetric, colour)
+
+
+def apply_refiners_to_context(mode, modules, params, points, context, obj, symmetric):
+    """:func:`apply_refiners` with the colour's part given (:func:`refiner_contexts`)."""
+    return _by_type(mode, modules, params, Refiner.from_context, symmetric, points, context, obj)
