@@ -36,6 +36,7 @@ class DataConfig(NamedTuple):
     synth_val_scenes: int = 3  # synthetic only: validation scenes
     synth_test_scenes: int = 8  # synthetic only: held-out test scenes
     synth_frames_per_scene: int = 12  # synthetic only: views per scene
+    synth_objects: tuple = (3, 6)  # synthetic only: annotated objects per scene, at least and at most
     #: synthetic only: "plain" or "randomised" (textures, light and camera randomised for sim-to-real)
     synth_appearance: str = "plain"
     #: synthetic, randomised only: probability that a distractor wears the objects' colours (docs/sim_to_real.md)

@@ -108,6 +108,14 @@ VARIANTS = {
         "data.synth_shadows=True",
         "segmenter.norm=group",
     ],
+    # group normalisation, 6 to 8 of the 8 objects in every scene instead of 3 to 6: the real frames' crowding
+    # (LM-O shows all 8 in every frame; the median real instance is 89 % visible, the synthetic 100 %)
+    "randomised_groupnorm_crowded": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_crowded",
+        "data.synth_objects=(6, 8)",
+        "segmenter.norm=group",
+    ],
 }
 
 

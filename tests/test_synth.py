@@ -456,3 +456,20 @@ def test_photographs_are_a_randomised_setting_of_their_own(builtin, tmp_path):
     assert rgb.shape == (config.height, config.width, 3)
     with pytest.raises(ValueError, match="photographs"):
         writer.generate(tmp_path / "a", config._replace(photographs=0.0), workers=1, progress=False)
+
+
+def test_objects_per_scene_reach_the_generator_and_are_checked(builtin, monkeypatch):
+    rng = lambda: np.random.default_rng([0, 5])
+    every = len(builtin)
+    crowded = scenes.sample_scene(builtin, rng(), min_objects=every, max_objects=every)
+    assert sorted(p.obj_id for p in crowded.objects) == sorted(o.obj_id for o in builtin)
+    for low, high in [(0, 2), (4, 3)]:
+        with pytest.raises(ValueError, match="min_objects <= max_objects"):
+            scenes.sample_scene(builtin, rng(), min_objects=low, max_objects=high)
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax import data
+
+    seen = []
+    monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
+    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_objects=(6, 8)").data)
+    assert [(g.min_objects, g.max_objects) for g in seen] == [(6, 8)] * 3

@@ -25,6 +25,8 @@ def main(argv=None):
     parser.add_argument("--split", default="train", help="split directory name (train, test, ...)")
     parser.add_argument("--first-scene", type=int, default=0, help="id of the first scene")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--min-objects", type=int, default=3, help="annotated objects per scene, at least")
+    parser.add_argument("--max-objects", type=int, default=6, help="annotated objects per scene, at most")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument(
@@ -55,6 +57,8 @@ def main(argv=None):
         first_scene=args.first_scene,
         width=args.width,
         height=args.height,
+        min_objects=args.min_objects,
+        max_objects=args.max_objects,
         appearance=args.appearance,
         object_coloured_distractors=args.object_coloured_distractors,
         shadows=args.shadows,

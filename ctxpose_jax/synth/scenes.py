@@ -133,6 +133,8 @@ def sample_scene(
     background, a sheet on the table, a distractor's paint) is a real photograph
     (:mod:`~ctxpose_jax.synth.photographs`); 0 draws exactly the scenes of before.
     """
+    if not 1 <= min_objects <= max_objects:
+        raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
     if appearance not in APPEARANCES:
         raise ValueError(f"appearance must be one of {APPEARANCES}, got {appearance!r}")
     randomised = appearance == "randomised"
