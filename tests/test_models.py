@@ -148,6 +148,39 @@ def test_refinement_composes_on_the_right(light_model):
     np.testing.assert_allclose(poses.translations[1], t1, atol=1e-5)
 
 
+class _ConcatenatingGlobalFusion(flax.linen.Module):
+    """The refiner's fusion in the reference's order: conv5 of the concatenated levels at every call."""
+
+    @flax.linen.compact
+    def __call__(self, points, colour):
+        dense = lambda f, name: flax.linen.Dense(f, name=name)
+        relu = flax.linen.relu
+        g1 = relu(dense(64, "conv1")(points))
+        g2 = relu(dense(128, "conv2")(g1))
+        c1 = relu(dense(64, "e_conv1")(colour))
+        c2 = relu(dense(128, "e_conv2")(c1))
+        x = relu(dense(512, "conv5")(jnp.concatenate([g1, c1, g2, c2], -1)))
+        return jnp.mean(relu(dense(1024, "conv6")(x)), axis=1)
+
+
+def test_refiner_fusion_from_a_colour_context_is_the_concatenating_fusion():
+    points = jax.random.normal(jax.random.key(0), (2, 30, 3))
+    colour = jax.random.normal(jax.random.key(1), (2, 30, 32))
+    ours = fusion.GlobalFusion()
+    variables = ours.init(jax.random.key(2), points, colour)
+    variables = jax.tree.map(lambda p: p + 0.05 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), variables)  # biases
+    p = variables["params"]
+    flat = dict(p["levels"]["geometry"], e_conv1=p["levels"]["e_conv1"], e_conv2=p["levels"]["e_conv2"])
+    flat.update(conv5=p["conv5"], conv6=p["conv6"])
+    expected = _ConcatenatingGlobalFusion().apply({"params": flat}, points, colour)
+    context = jax.jit(lambda v, c: ours.apply(v, c, method=fusion.GlobalFusion.colour_context))(variables, colour)
+    from_context = jax.jit(lambda v, p, c: ours.apply(v, p, c, method=fusion.GlobalFusion.from_context))
+    np.testing.assert_allclose(from_context(variables, points, context), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ours.apply(variables, points, colour), expected, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="colour features"):
+        ours.apply(variables, points, colour[:, :10])
+
+
 def test_refiner_colour_context_computed_once_gives_the_same_residual(light_model):
     model, params = light_model
     params = jax.tree.map(lambda x: x, params)  # a copy: the fixture is shared

@@ -77,6 +77,11 @@ class FusedDense(nn.Module):
         return local + layers.dense_product(x.pooled, kernel[split:], dtype)[:, None, :] + bias
 
 
+def _check_per_point(what: str, features: jax.Array, points: jax.Array) -> None:
+    if features.shape[:2] != points.shape[:2]:
+        raise ValueError(f"{what} {features.shape} and points {points.shape} disagree on (B, N)")
+
+
 class _TwoLevelFeatures(nn.Module):
     compute_dtype: str = "float32"
 
@@ -91,8 +96,7 @@ class _TwoLevelFeatures(nn.Module):
         return c1, nn.relu(self.e_conv2(c1))
 
     def __call__(self, points, colour):
-        if colour.shape[:2] != points.shape[:2]:
-            raise ValueError(f"colour features {colour.shape} and points {points.shape} disagree on (B, N)")
+        _check_per_point("colour features", colour, points)
         g1, g2 = self.geometry(points)
         c1, c2 = self.colour_levels(colour)
         return jnp.concatenate([g1, c1], -1), jnp.concatenate([g2, c2], -1)
@@ -162,14 +166,12 @@ class GlobalFusion(nn.Module):
 
     def from_context(self, points, context):
         """``(B, N, 3)`` points and the :meth:`colour_context` ``(B, N, 512)`` -> ``(B, 1024)``."""
-        if context.shape[:2] != points.shape[:2]:
-            raise ValueError(f"colour context {context.shape} and points {points.shape} disagree on (B, N)")
+        _check_per_point("colour context", context, points)
         g1, g2 = self.levels.geometry(points)
         x = nn.relu(self.conv5.rows(g1, 0) + self.conv5.rows(g2, 128) + context)
         x = nn.relu(self.conv6(x))
         return jnp.mean(x, axis=1)
 
     def __call__(self, points, colour):
-        if colour.shape[:2] != points.shape[:2]:
-            raise ValueError(f"colour features {colour.shape} and points {points.shape} disagree on (B, N)")
+        _check_per_point("colour features", colour, points)
         return self.from_context(points, self.colour_context(colour))
