@@ -53,6 +53,7 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             object_coloured_distractors=data.synth_object_coloured_distractors,
             shadows=data.synth_shadows,
             photographs=data.synth_photographs,
+            clutter_saturation=data.synth_clutter_saturation,
         )
         writer.generate(data.root, gen, progress=progress)
 

@@ -116,6 +116,22 @@ VARIANTS = {
         "data.synth_objects=(6, 8)",
         "segmenter.norm=group",
     ],
+    # group normalisation, the clutter's colours (table, distractors, background) no more saturated than 0.45:
+    # their median HSV saturation near the real frames' 0.22 (57/255) instead of the base renders' 0.45-0.52
+    "randomised_groupnorm_greyclutter": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_greyclutter",
+        "data.synth_clutter_saturation=0.45",
+        "segmenter.norm=group",
+    ],
+    # the same with seed 1: the lever's second seed
+    "randomised_groupnorm_greyclutter_seed1": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_greyclutter",
+        "data.synth_clutter_saturation=0.45",
+        "segmenter.norm=group",
+        "seed=1",
+    ],
 }
 
 

@@ -473,3 +473,48 @@ def test_objects_per_scene_reach_the_generator_and_are_checked(builtin, monkeypa
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
     data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_objects=(6, 8)").data)
     assert [(g.min_objects, g.max_objects) for g in seen] == [(6, 8)] * 3
+
+
+def _median_saturation(image: np.ndarray) -> float:
+    hsv = cv2.cvtColor(np.round(np.clip(image, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2HSV)
+    return float(np.median(hsv[..., 1]))
+
+
+def test_clutter_saturation_bounds_the_clutter_colours_and_leaves_the_rest(builtin, monkeypatch, tmp_path):
+    for draw in [
+        lambda rng, s: appearance.table_texture(rng, saturation=s).image,
+        lambda rng, s: appearance.distractor_texture(rng, saturation=s).image,
+        lambda rng, s: appearance.background_picture(rng, 128, saturation=s),
+    ]:
+        for seed in range(3):
+            np.testing.assert_array_equal(draw(np.random.default_rng(seed), 1.0), draw(np.random.default_rng(seed), 1))
+        full = np.median([_median_saturation(draw(np.random.default_rng(s), 1.0)) for s in range(12)])
+        grey = np.median([_median_saturation(draw(np.random.default_rng(s), 0.3)) for s in range(12)])
+        assert grey < 0.6 * full and grey <= 0.3 * 255 + 8  # grain and blending may add a little
+        assert _median_saturation(draw(np.random.default_rng(0), 0.0)) <= 8
+    rng = lambda: np.random.default_rng([0, 3])
+    before = scenes.sample_scene(builtin, rng(), appearance="randomised")
+    same = scenes.sample_scene(builtin, rng(), appearance="randomised", saturation=1.0)
+    np.testing.assert_array_equal(before.table.image, same.table.image)
+    grey = scenes.sample_scene(builtin, rng(), appearance="randomised", saturation=0.2)
+    assert grey.saturation == 0.2 and len(grey.distractor_textures) == len(before.distractor_textures)
+    assert [(p.obj_id, p.t.tolist()) for p in grey.objects] == [(p.obj_id, p.t.tolist()) for p in before.objects]
+    paint = lambda scene: np.mean([_median_saturation(t.image) for t in scene.distractor_textures])
+    assert paint(grey) < 0.6 * paint(before)
+    with pytest.raises(ValueError, match="needs the randomised appearance"):
+        scenes.sample_scene(builtin, rng(), saturation=0.5)
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match="saturation must be in"):
+            scenes.sample_scene(builtin, rng(), appearance="randomised", saturation=bad)
+    config = small_config(frames_per_scene=1, appearance="randomised", clutter_saturation=0.3)
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    with pytest.raises(ValueError, match="clutter_saturation"):
+        writer.generate(tmp_path / "a", config._replace(clutter_saturation=1.0), workers=1, progress=False)
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax import data
+
+    seen = []
+    monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
+    override = "data.synth_clutter_saturation=0.45"
+    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), override).data)
+    assert [g.clutter_saturation for g in seen] == [0.45] * 3

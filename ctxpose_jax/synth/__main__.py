@@ -47,6 +47,13 @@ def main(argv=None):
         metavar="P",
         help="randomised only: probability that a picture is a real photograph (needs the photos extra)",
     )
+    parser.add_argument(
+        "--clutter-saturation",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="randomised only: the largest HSV saturation (0-1) of the table's, distractors' and background's colours",
+    )
     args = parser.parse_args(argv)
     config = GenerationConfig(
         objects=args.objects,
@@ -63,6 +70,7 @@ def main(argv=None):
         object_coloured_distractors=args.object_coloured_distractors,
         shadows=args.shadows,
         photographs=args.photographs,
+        clutter_saturation=args.clutter_saturation,
     )
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")

@@ -64,21 +64,31 @@ def _colour(rng: np.random.Generator, saturation=(0.0, 1.0), value=(0.05, 1.0)) 
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(np.float32) / 255.0
 
 
-def _colour8(rng: np.random.Generator) -> tuple[int, int, int]:
-    return tuple(int(round(255 * c)) for c in _colour(rng))
+def _colour8(rng: np.random.Generator, saturation: float = 1.0) -> tuple[int, int, int]:
+    return tuple(int(round(255 * c)) for c in _colour(rng, (0.0, saturation)))
+
+
+def _check_saturation(saturation: float) -> None:
+    if not 0.0 <= saturation <= 1.0:
+        raise ValueError(f"saturation must be in [0, 1], got {saturation}")
 
 
 def dead_leaves(
-    rng: np.random.Generator, size: int = TEXTURE_SIZE, shapes: int = 400, palette: np.ndarray | None = None
+    rng: np.random.Generator,
+    size: int = TEXTURE_SIZE,
+    shapes: int = 400,
+    palette: np.ndarray | None = None,
+    saturation: float = 1.0,
 ) -> np.ndarray:
     """A ``(size, size, 3)`` float32 dead-leaves picture: ``shapes`` discs and rotated
     rectangles of random colours, radii drawn from ``p(r) ~ r^-3`` between 1/100 and
     1/4 of the side, painted one over the other.
 
     ``palette``: ``(N, 3)`` RGB colours in [0, 1] to draw each shape's colour from
-    (default: any colour)."""
+    (default: any colour, its HSV saturation uniform in ``[0, saturation]``)."""
+    _check_saturation(saturation)
     if palette is None:
-        draw_colour = _colour8
+        draw_colour = lambda rng: _colour8(rng, saturation)
     else:
         palette = np.asarray(palette, np.float32)
         if palette.ndim != 2 or palette.shape[1] != 3 or len(palette) == 0:
@@ -101,9 +111,11 @@ def dead_leaves(
     return canvas.astype(np.float32) / 255.0
 
 
-def stripes(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """Stripes or checks of two to four random colours at a random scale and angle."""
-    colours = np.stack([_colour(rng) for _ in range(int(rng.integers(2, 5)))])
+def stripes(rng: np.random.Generator, size: int = TEXTURE_SIZE, saturation: float = 1.0) -> np.ndarray:
+    """Stripes or checks of two to four random colours (HSV saturation uniform in
+    ``[0, saturation]``) at a random scale and angle."""
+    _check_saturation(saturation)
+    colours = np.stack([_colour(rng, (0.0, saturation)) for _ in range(int(rng.integers(2, 5)))])
     y, x = np.mgrid[0:size, 0:size].astype(np.float32)
     angle = rng.uniform(0, np.pi)
     period = rng.uniform(size / 40, size / 4)
@@ -115,15 +127,20 @@ def stripes(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
     return colours[index % len(colours)]
 
 
-def random_picture(rng: np.random.Generator, size: int = TEXTURE_SIZE, photographs: float = 0.0) -> np.ndarray:
+def random_picture(
+    rng: np.random.Generator, size: int = TEXTURE_SIZE, photographs: float = 0.0, saturation: float = 1.0
+) -> np.ndarray:
     """A dead-leaves picture (two times in three) or stripes, with some grain; with
     probability ``photographs`` a crop of a real photograph instead
     (:func:`~ctxpose_jax.synth.photographs.photograph`; 0 draws exactly the pictures
-    of before the option)."""
+    of before the option). ``saturation``: the largest HSV saturation of the drawn
+    colours (photographs keep theirs; 1 draws exactly the pictures of before)."""
     if photographs > 0 and rng.uniform() < photographs:
         picture = photographs_lib.photograph(rng, size)
+    elif rng.uniform() < 2 / 3:
+        picture = dead_leaves(rng, size, saturation=saturation)
     else:
-        picture = dead_leaves(rng, size) if rng.uniform() < 2 / 3 else stripes(rng, size)
+        picture = stripes(rng, size, saturation)
     grain = rng.uniform(0, 0.08) * rng.standard_normal((size // 8, size // 8, 1)).astype(np.float32)
     picture = picture + cv2.resize(grain, (size, size), interpolation=cv2.INTER_LINEAR)[..., None]
     return np.clip(picture, 0, 1)
@@ -155,26 +172,31 @@ def _fiducial_ring(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return canvas.astype(np.float32) / 255.0
 
 
-def table_texture(rng: np.random.Generator, photographs: float = 0.0) -> SurfaceTexture:
+def table_texture(rng: np.random.Generator, photographs: float = 0.0, saturation: float = 1.0) -> SurfaceTexture:
     """The table of one scene: a plain, wooden or tiled board (about 1 m across,
     repeating), with up to five printed sheets and, one time in two, a fiducial ring.
-    ``photographs``: the probability that a sheet is a photograph (:func:`random_picture`)."""
+    ``photographs``: the probability that a sheet is a photograph (:func:`random_picture`);
+    ``saturation``: the colours' saturation scale (1: as before the option; the wood's
+    range 0.3-0.8 and every other colour's 0-1 are multiplied by it)."""
+    _check_saturation(saturation)
     size = TEXTURE_SIZE
     kind = rng.integers(0, 3)
     if kind == 0:
         image = np.empty((size, size, 3), np.float32)
-        image[:] = _colour(rng, value=(0.2, 1.0))
+        image[:] = _colour(rng, (0.0, saturation), value=(0.2, 1.0))
     elif kind == 1:  # wood grain
         y, x = np.mgrid[0:size, 0:size].astype(np.float32) / size
         grain = 0.5 + 0.5 * np.sin(rng.uniform(40, 160) * y + rng.uniform(1, 6) * np.sin(rng.uniform(3, 12) * x))
-        a, b = _colour(rng, (0.3, 0.8), (0.3, 0.9)), _colour(rng, (0.3, 0.8), (0.1, 0.6))
+        wood = (0.3 * saturation, 0.8 * saturation)
+        a, b = _colour(rng, wood, (0.3, 0.9)), _colour(rng, wood, (0.1, 0.6))
         image = grain[..., None] * a + (1 - grain[..., None]) * b
     else:
-        image = stripes(rng, size)
+        image = stripes(rng, size, saturation)
     image = np.ascontiguousarray(image, np.float32)
     for _ in range(int(rng.integers(0, 6))):
         w, h = (int(v) for v in rng.uniform(size / 6, size / 2.5, 2))
-        sheet = cv2.resize(random_picture(rng, 256, photographs), (w, h), interpolation=cv2.INTER_AREA)
+        sheet = random_picture(rng, 256, photographs, saturation)
+        sheet = cv2.resize(sheet, (w, h), interpolation=cv2.INTER_AREA)
         x, y = int(rng.integers(0, size - w)), int(rng.integers(0, size - h))
         image[y : y + h, x : x + w] = sheet
     if rng.uniform() < 0.5:
@@ -182,24 +204,28 @@ def table_texture(rng: np.random.Generator, photographs: float = 0.0) -> Surface
     return SurfaceTexture(image, float(rng.uniform(0.6, 1.4)))
 
 
-def distractor_texture(rng: np.random.Generator, photographs: float = 0.0) -> SurfaceTexture:
+def distractor_texture(rng: np.random.Generator, photographs: float = 0.0, saturation: float = 1.0) -> SurfaceTexture:
     """A distractor's paint: a plain colour (one time in four) or a picture, wrapped
     around it (:func:`look_up_wrapped`) at a random scale; ``photographs``: the
-    probability that the picture is a photograph (:func:`random_picture`)."""
+    probability that the picture is a photograph, ``saturation`` the drawn colours'
+    largest HSV saturation (:func:`random_picture`)."""
+    _check_saturation(saturation)
     if rng.uniform() < 0.25:
         image = np.empty((8, 8, 3), np.float32)
-        image[:] = _colour(rng)
+        image[:] = _colour(rng, (0.0, saturation))
         return SurfaceTexture(image, 1.0)
-    return SurfaceTexture(random_picture(rng, 256, photographs), float(rng.uniform(0.05, 0.4)))
+    return SurfaceTexture(random_picture(rng, 256, photographs, saturation), float(rng.uniform(0.05, 0.4)))
 
 
-def background_picture(rng: np.random.Generator, size: int, photographs: float = 0.0) -> np.ndarray:
-    """The ``(size, size, 3)`` picture behind the scene: dead leaves, or with
-    probability ``photographs`` a photograph (0 draws exactly the pictures of before
-    the option)."""
+def background_picture(
+    rng: np.random.Generator, size: int, photographs: float = 0.0, saturation: float = 1.0
+) -> np.ndarray:
+    """The ``(size, size, 3)`` picture behind the scene: dead leaves (colours' HSV
+    saturation up to ``saturation``), or with probability ``photographs`` a photograph
+    (0 and 1 draw exactly the pictures of before the options)."""
     if photographs > 0 and rng.uniform() < photographs:
         return photographs_lib.photograph(rng, size)
-    return dead_leaves(rng, size)
+    return dead_leaves(rng, size, saturation=saturation)
 
 
 def object_palette(vertex_colours: np.ndarray, rng: np.random.Generator, size: int = 256) -> np.ndarray:

@@ -59,6 +59,7 @@ class Scene(NamedTuple):
     table: appearance_lib.SurfaceTexture | None = None
     distractor_textures: tuple = ()
     photographs: float = 0.0  #: randomised only: probability that the background is a photograph
+    saturation: float = 1.0  #: randomised only: the largest HSV saturation of the background's colours
 
 
 class Frame(NamedTuple):
@@ -120,6 +121,7 @@ def sample_scene(
     appearance: str = "plain",
     object_coloured: float = 0.0,
     photographs: float = 0.0,
+    saturation: float = 1.0,
 ) -> Scene:
     """Chooses objects and distractors and places them on the table.
 
@@ -132,6 +134,9 @@ def sample_scene(
     ``photographs``: randomised appearance only, the probability that a picture (the
     background, a sheet on the table, a distractor's paint) is a real photograph
     (:mod:`~ctxpose_jax.synth.photographs`); 0 draws exactly the scenes of before.
+    ``saturation``: randomised appearance only, the largest HSV saturation of the
+    clutter's drawn colours (table, distractors, background; the objects and
+    photographs keep theirs), in [0, 1]; 1 draws exactly the scenes of before.
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -146,6 +151,10 @@ def sample_scene(
         raise ValueError(f"photographs must be a probability in [0, 1], got {photographs}")
     if photographs > 0 and not randomised:
         raise ValueError("photograph textures need the randomised appearance (plain scenes have no textures)")
+    if not 0.0 <= saturation <= 1.0:
+        raise ValueError(f"saturation must be in [0, 1], got {saturation}")
+    if saturation != 1.0 and not randomised:
+        raise ValueError("clutter saturation needs the randomised appearance (plain scenes have no textures)")
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
@@ -183,20 +192,27 @@ def sample_scene(
     scene = Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
     if randomised:
         textures = tuple(
-            _distractor_texture(catalogue, rng, object_coloured, photographs) for p in clutter if p.obj_id == 0
+            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation)
+            for p in clutter
+            if p.obj_id == 0
         )
         scene = scene._replace(
-            table=appearance_lib.table_texture(rng, photographs), distractor_textures=textures, photographs=photographs
+            table=appearance_lib.table_texture(rng, photographs, saturation),
+            distractor_textures=textures,
+            photographs=photographs,
+            saturation=saturation,
         )
     return scene
 
 
-def _distractor_texture(catalogue, rng: np.random.Generator, object_coloured: float, photographs: float):
+def _distractor_texture(
+    catalogue, rng: np.random.Generator, object_coloured: float, photographs: float, saturation: float
+):
     if object_coloured > 0 and rng.uniform() < object_coloured:
         source = catalogue[int(rng.integers(0, len(catalogue)))]
         palette = appearance_lib.object_palette(source.mesh.visual.vertex_colors, rng)
         return appearance_lib.object_coloured_texture(rng, palette)
-    return appearance_lib.distractor_texture(rng, photographs)
+    return appearance_lib.distractor_texture(rng, photographs, saturation)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
@@ -301,7 +317,7 @@ def render_frame(
             lit=lit,
         )
         background = appearance_lib.background_picture(
-            np.random.default_rng(scene.background_seed), max(width, height), scene.photographs
+            np.random.default_rng(scene.background_seed), max(width, height), scene.photographs, scene.saturation
         )
         background = background[:height, :width]
     rgb = np.where(hit[..., None], shaded, background)

@@ -58,6 +58,8 @@ class GenerationConfig(NamedTuple):
     shadows: bool = False  #: the light casts shadows (one shadow ray per pixel)
     #: randomised only: probability that a picture is a real photograph (needs the ``photos`` extra)
     photographs: float = 0.0
+    #: randomised only: the largest HSV saturation of the clutter's drawn colours (1: any colour)
+    clutter_saturation: float = 1.0
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -86,6 +88,7 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
             appearance=config.appearance,
             object_coloured=config.object_coloured_distractors,
             photographs=config.photographs,
+            saturation=config.clutter_saturation,
         )
     return cache[scene_id]
 
@@ -155,7 +158,13 @@ def assemble_scene(d: pathlib.Path, frames: int) -> None:
 
 
 #: settings added after directories were written, with the value those had
-_ADDED_SETTINGS = {"appearance": "plain", "object_coloured_distractors": 0.0, "shadows": False, "photographs": 0.0}
+_ADDED_SETTINGS = {
+    "appearance": "plain",
+    "object_coloured_distractors": 0.0,
+    "shadows": False,
+    "photographs": 0.0,
+    "clutter_saturation": 1.0,
+}
 
 
 def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
@@ -173,6 +182,7 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "object_coloured_distractors": config.object_coloured_distractors,
         "shadows": config.shadows,
         "photographs": config.photographs,
+        "clutter_saturation": config.clutter_saturation,
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
