@@ -92,6 +92,9 @@ class SegmenterTrainConfig(NamedTuple):
     #: (h, w), multiples of 16: train on random crops of this size of the network-size frame, so that a
     #: larger scale costs no more per step (the test frames are seen whole); (): whole frames
     crop: tuple = ()
+    #: training frames' photometric jitter (with pipeline.augment): brightness, contrast and saturation
+    #: factors drawn in [1 - x, 1 + x] (x < 1) and a hue shift in [-x, x] turns; the pose crops' default
+    colour_jitter: tuple = (0.2, 0.2, 0.2, 0.05)
 
 
 class EvalConfig(NamedTuple):

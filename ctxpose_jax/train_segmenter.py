@@ -34,12 +34,10 @@ from tqdm import tqdm
 
 from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import TrainConfig, to_dict
-from ctxpose_jax.input_pipeline import PipelineConfig, _colour_jitter
+from ctxpose_jax.input_pipeline import _colour_jitter
 from ctxpose_jax.models.segmenter import STEMS, Segmenter
 
 __all__ = ["train_and_evaluate_segmenter", "segmenter_train_step", "random_zoom", "random_crop"]
-
-_JITTER = PipelineConfig().colour_jitter  # the pose pipeline's colour augmentation
 
 
 def _datasets(config: TrainConfig):
@@ -101,13 +99,22 @@ def _check_crop(crop, multiple: int, size: tuple[int, int] | None = None) -> Non
         raise ValueError(f"segmenter.crop {tuple(crop)} is larger than the network's image {size} at this scale")
 
 
+def _check_colour_jitter(jitter) -> None:
+    values = tuple(jitter)
+    if len(values) != 4 or not all(0 <= v < 1 for v in values[:3]) or not 0 <= values[3] <= 0.5:
+        raise ValueError(
+            "segmenter.colour_jitter must be (brightness, contrast, saturation, hue) with the first three in "
+            f"[0, 1) and the hue in [0, 0.5], got {jitter}"
+        )
+
+
 def _batch(dataset, groups, config: TrainConfig, size, step: int):
     rng = np.random.default_rng([config.seed, step])
     images, labels = [], []
     for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
         frame, _, full = dataset.frame_labels(groups[g])
         rgb, full = random_zoom(frame.rgb, full, rng, config.segmenter.zoom)
-        rgb = _colour_jitter(rgb, rng, _JITTER) if config.pipeline.augment else rgb
+        rgb = _colour_jitter(rgb, rng, config.segmenter.colour_jitter) if config.pipeline.augment else rgb
         image, label = segmentation.prepare_image(rgb, size), segmentation.resize_labels(full, size)
         if config.segmenter.crop:
             image, label = random_crop(image, label, rng, tuple(config.segmenter.crop))
@@ -155,6 +162,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
     multiple = Segmenter(1, stem=config.segmenter.stem).size_multiple
     _check_crop(config.segmenter.crop, multiple)
+    _check_colour_jitter(config.segmenter.colour_jitter)
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()

@@ -132,6 +132,20 @@ VARIANTS = {
         "segmenter.norm=group",
         "seed=1",
     ],
+    # group normalisation, training frames' brightness and contrast factors in [0.5, 1.5] and saturation in
+    # [0.4, 1.6] instead of 0.8-1.2 (hue as before): real clutter is 0.42 times the renders' median saturation
+    "randomised_groupnorm_jitter": [
+        *RANDOMISED,
+        "segmenter.norm=group",
+        "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
+    ],
+    # the same with seed 1: the lever's second seed
+    "randomised_groupnorm_jitter_seed1": [
+        *RANDOMISED,
+        "segmenter.norm=group",
+        "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
+        "seed=1",
+    ],
 }
 
 

@@ -289,3 +289,36 @@ def test_random_crop_cuts_colours_and_labels_together(tmp_path):
     with pytest.raises(ValueError, match=r"segmenter.crop must be \(\) or \(h, w\)"):
         train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
     assert not (tmp_path / "segmenter_config.json").exists()
+
+
+def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_path):
+    import types
+
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (48, 64, 3)).astype(np.uint8)
+    labels = (rng.uniform(size=(48, 64)) < 0.3).astype(np.int32)
+
+    class OneFrame:
+        def frame_labels(self, group):
+            return types.SimpleNamespace(rgb=rgb), [], labels
+
+    def images(jitter):
+        config = config_lib.TrainConfig()
+        config = config._replace(segmenter=config.segmenter._replace(batch_size=2, colour_jitter=jitter))
+        return _batch(OneFrame(), [[0]], config, (48, 64), step=3)
+
+    still, still_labels = images((0.0, 0.0, 0.0, 0.0))
+    np.testing.assert_allclose(still[0], segmentation.prepare_image(rgb, (48, 64)), atol=0.05)
+    mild, mild_labels = images((0.2, 0.2, 0.2, 0.05))
+    strong, _ = images((0.6, 0.6, 0.9, 0.05))
+    np.testing.assert_array_equal(mild_labels, still_labels)  # the labels never move
+    assert 0 < np.abs(mild - still).mean() < np.abs(strong - still).mean()
+    config = config_lib.TrainConfig()
+    for jitter in [(0.2, 0.2, 0.2), (0.2, 1.0, 0.2, 0.05), (0.2, 0.2, 0.2, 0.6), (-0.1, 0.2, 0.2, 0.05)]:
+        bad = config._replace(segmenter=config.segmenter._replace(colour_jitter=jitter))
+        with pytest.raises(ValueError, match=r"segmenter.colour_jitter must be"):
+            train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
+    assert not (tmp_path / "segmenter_config.json").exists()
