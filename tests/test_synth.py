@@ -481,13 +481,16 @@ def _median_saturation(image: np.ndarray) -> float:
 
 
 def test_clutter_saturation_bounds_the_clutter_colours_and_leaves_the_rest(builtin, monkeypatch, tmp_path):
+    with_saturation = lambda s: {} if s is None else {"saturation": s}
     for draw in [
-        lambda rng, s: appearance.table_texture(rng, saturation=s).image,
-        lambda rng, s: appearance.distractor_texture(rng, saturation=s).image,
-        lambda rng, s: appearance.background_picture(rng, 128, saturation=s),
+        lambda rng, s: appearance.table_texture(rng, **with_saturation(s)).image,
+        lambda rng, s: appearance.distractor_texture(rng, **with_saturation(s)).image,
+        lambda rng, s: appearance.background_picture(rng, 128, **with_saturation(s)),
     ]:
-        for seed in range(3):
-            np.testing.assert_array_equal(draw(np.random.default_rng(seed), 1.0), draw(np.random.default_rng(seed), 1))
+        for seed in range(3):  # 1 draws exactly the pictures of the default (before the option)
+            np.testing.assert_array_equal(
+                draw(np.random.default_rng(seed), 1.0), draw(np.random.default_rng(seed), None)
+            )
         full = np.median([_median_saturation(draw(np.random.default_rng(s), 1.0)) for s in range(12)])
         grey = np.median([_median_saturation(draw(np.random.default_rng(s), 0.3)) for s in range(12)])
         assert grey < 0.6 * full and grey <= 0.3 * 255 + 8  # grain and blending may add a little

@@ -38,6 +38,7 @@ __all__ = [
     "SurfaceTexture",
     "dead_leaves",
     "stripes",
+    "check_saturation",
     "random_picture",
     "table_texture",
     "distractor_texture",
@@ -68,7 +69,8 @@ def _colour8(rng: np.random.Generator, saturation: float = 1.0) -> tuple[int, in
     return tuple(int(round(255 * c)) for c in _colour(rng, (0.0, saturation)))
 
 
-def _check_saturation(saturation: float) -> None:
+def check_saturation(saturation: float) -> None:
+    """Refuses a largest HSV saturation outside [0, 1]."""
     if not 0.0 <= saturation <= 1.0:
         raise ValueError(f"saturation must be in [0, 1], got {saturation}")
 
@@ -86,7 +88,7 @@ def dead_leaves(
 
     ``palette``: ``(N, 3)`` RGB colours in [0, 1] to draw each shape's colour from
     (default: any colour, its HSV saturation uniform in ``[0, saturation]``)."""
-    _check_saturation(saturation)
+    check_saturation(saturation)
     if palette is None:
         draw_colour = lambda rng: _colour8(rng, saturation)
     else:
@@ -114,7 +116,7 @@ def dead_leaves(
 def stripes(rng: np.random.Generator, size: int = TEXTURE_SIZE, saturation: float = 1.0) -> np.ndarray:
     """Stripes or checks of two to four random colours (HSV saturation uniform in
     ``[0, saturation]``) at a random scale and angle."""
-    _check_saturation(saturation)
+    check_saturation(saturation)
     colours = np.stack([_colour(rng, (0.0, saturation)) for _ in range(int(rng.integers(2, 5)))])
     y, x = np.mgrid[0:size, 0:size].astype(np.float32)
     angle = rng.uniform(0, np.pi)
@@ -178,7 +180,7 @@ def table_texture(rng: np.random.Generator, photographs: float = 0.0, saturation
     ``photographs``: the probability that a sheet is a photograph (:func:`random_picture`);
     ``saturation``: the colours' saturation scale (1: as before the option; the wood's
     range 0.3-0.8 and every other colour's 0-1 are multiplied by it)."""
-    _check_saturation(saturation)
+    check_saturation(saturation)
     size = TEXTURE_SIZE
     kind = rng.integers(0, 3)
     if kind == 0:
@@ -209,7 +211,7 @@ def distractor_texture(rng: np.random.Generator, photographs: float = 0.0, satur
     around it (:func:`look_up_wrapped`) at a random scale; ``photographs``: the
     probability that the picture is a photograph, ``saturation`` the drawn colours'
     largest HSV saturation (:func:`random_picture`)."""
-    _check_saturation(saturation)
+    check_saturation(saturation)
     if rng.uniform() < 0.25:
         image = np.empty((8, 8, 3), np.float32)
         image[:] = _colour(rng, (0.0, saturation))

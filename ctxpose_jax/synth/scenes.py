@@ -151,8 +151,7 @@ def sample_scene(
         raise ValueError(f"photographs must be a probability in [0, 1], got {photographs}")
     if photographs > 0 and not randomised:
         raise ValueError("photograph textures need the randomised appearance (plain scenes have no textures)")
-    if not 0.0 <= saturation <= 1.0:
-        raise ValueError(f"saturation must be in [0, 1], got {saturation}")
+    appearance_lib.check_saturation(saturation)
     if saturation != 1.0 and not randomised:
         raise ValueError("clutter saturation needs the randomised appearance (plain scenes have no textures)")
     if distractors is None:
