@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_cost import flops
 
 from ctxpose_jax.models import colour_encoder, layers
 
@@ -345,11 +346,6 @@ def test_decoder_blocks_are_the_reference_order_of_operations(ours, reference, s
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
 
 
-def _flops(function, *args):
-    cost = jax.jit(function).lower(*args).compile().cost_analysis()
-    return (cost[0] if isinstance(cost, list) else cost)["flops"]
-
-
 def test_decoder_blocks_cost_less_than_the_reference_order_at_pspnet_widths():
     for ours, reference, shape, ratio in [
         (colour_encoder.UpsampleBlock(256), _ResizeThenConv(256), (1, 15, 15, 1024), 0.3),
@@ -357,4 +353,4 @@ def test_decoder_blocks_cost_less_than_the_reference_order_at_pspnet_widths():
     ]:
         x = jax.ShapeDtypeStruct(shape, jnp.float32)
         params = jax.eval_shape(ours.init, jax.random.key(0), x)
-        assert _flops(ours.apply, params, x) < ratio * _flops(reference.apply, params, x)
+        assert flops(ours.apply, params, x) < ratio * flops(reference.apply, params, x)

@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_cost import flops
 
 from ctxpose_jax import geometry
 from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, fusion, layers, pose_model
@@ -267,16 +268,15 @@ def test_wrong_shapes_are_rejected(light_model):
 
 def test_light_encoder_is_far_cheaper():
     image = jnp.zeros((1, 120, 120, 3))
-    flops = {}
+    counted = {}
     for name, cls in colour_encoder.ENCODERS.items():
         module = cls()
         variables = jax.eval_shape(module.init, jax.random.key(0), image)
-        cost = jax.jit(module.apply).lower(variables, image).compile().cost_analysis()
-        flops[name] = (cost[0] if isinstance(cost, list) else cost)["flops"]
+        counted[name] = flops(module.apply, variables, image)
     # XLA counted 11.8 GFLOP for the PSPNet with the reference's order of operations,
     # 6.4 with the decoder's products before its upsamplings (colour_encoder).
-    assert 5e9 < flops["pspnet"] < 8e9, flops
-    assert flops["light"] < 0.06 * flops["pspnet"], flops
+    assert 5e9 < counted["pspnet"] < 8e9, counted
+    assert counted["light"] < 0.06 * counted["pspnet"], counted
 
 
 def test_import_rejects_bad_state_dicts(reference_weights):
