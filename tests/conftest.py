@@ -16,6 +16,11 @@ passes; XLA's own graph passes, fusion included, still run). On the project's
 step (19 s -> 11 s) for 0.4 -> 0.6 s of running it. A caller whose ``XLA_FLAGS``
 already sets ``--xla_backend_optimization_level`` keeps it (``=2`` tests the
 code as users' default build compiles it).
+
+The suite runs on up to 4 pytest-xdist workers (``addopts`` in ``pyproject.toml``;
+``-n 0`` runs it in one process). Each test file stays on one worker, so module
+fixtures are built once, and the files that use the tiny training run share one, so
+it is trained once.
 """
 
 import os
@@ -46,6 +51,12 @@ def pytest_configure(config):
     jax.config.update(
         "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
     )
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        uses_tiny_run = "tiny_data_dir" in getattr(item, "fixturenames", ())
+        item.add_marker(pytest.mark.xdist_group("tiny_training" if uses_tiny_run else item.path.name))
 
 
 def pytest_unconfigure(config):
