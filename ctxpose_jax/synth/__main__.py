@@ -14,28 +14,36 @@ from ctxpose_jax.synth.writer import GenerationConfig, generate
 
 
 def main(argv=None):
+    defaults = GenerationConfig()
     parser = argparse.ArgumentParser(
         prog="python -m ctxpose_jax.synth", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--objects", default="builtin", help="'builtin' or a BOP models directory")
-    parser.add_argument("--scenes", type=int, default=50, help="number of scenes")
-    parser.add_argument("--frames-per-scene", type=int, default=20, help="views per scene")
+    parser.add_argument("--objects", default=defaults.objects, help="'builtin' or a BOP models directory")
+    parser.add_argument("--scenes", type=int, default=defaults.scenes, help="number of scenes")
+    parser.add_argument("--frames-per-scene", type=int, default=defaults.frames_per_scene, help="views per scene")
     parser.add_argument("--out", required=True, help="output dataset directory")
-    parser.add_argument("--seed", type=int, default=0, help="base random seed")
-    parser.add_argument("--split", default="train", help="split directory name (train, test, ...)")
-    parser.add_argument("--first-scene", type=int, default=0, help="id of the first scene")
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="base random seed")
+    parser.add_argument("--split", default=defaults.split, help="split directory name (train, test, ...)")
+    parser.add_argument("--first-scene", type=int, default=defaults.first_scene, help="id of the first scene")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    parser.add_argument("--min-objects", type=int, default=3, help="annotated objects per scene, at least")
-    parser.add_argument("--max-objects", type=int, default=6, help="annotated objects per scene, at most")
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
     parser.add_argument(
-        "--appearance", default="plain", choices=["plain", "randomised"], help="randomised: domain randomisation"
+        "--min-objects", type=int, default=defaults.min_objects, help="annotated objects per scene, at least"
+    )
+    parser.add_argument(
+        "--max-objects", type=int, default=defaults.max_objects, help="annotated objects per scene, at most"
+    )
+    parser.add_argument("--width", type=int, default=defaults.width)
+    parser.add_argument("--height", type=int, default=defaults.height)
+    parser.add_argument(
+        "--appearance",
+        default=defaults.appearance,
+        choices=["plain", "randomised"],
+        help="randomised: domain randomisation",
     )
     parser.add_argument(
         "--object-coloured-distractors",
         type=float,
-        default=0.0,
+        default=defaults.object_coloured_distractors,
         metavar="P",
         help="randomised only: probability that a distractor is painted in the objects' colours",
     )
@@ -43,35 +51,19 @@ def main(argv=None):
     parser.add_argument(
         "--photographs",
         type=float,
-        default=0.0,
+        default=defaults.photographs,
         metavar="P",
         help="randomised only: probability that a picture is a real photograph (needs the photos extra)",
     )
     parser.add_argument(
         "--clutter-saturation",
         type=float,
-        default=1.0,
+        default=defaults.clutter_saturation,
         metavar="S",
         help="randomised only: the largest HSV saturation (0-1) of the table's, distractors' and background's colours",
     )
     args = parser.parse_args(argv)
-    config = GenerationConfig(
-        objects=args.objects,
-        scenes=args.scenes,
-        frames_per_scene=args.frames_per_scene,
-        seed=args.seed,
-        split=args.split,
-        first_scene=args.first_scene,
-        width=args.width,
-        height=args.height,
-        min_objects=args.min_objects,
-        max_objects=args.max_objects,
-        appearance=args.appearance,
-        object_coloured_distractors=args.object_coloured_distractors,
-        shadows=args.shadows,
-        photographs=args.photographs,
-        clutter_saturation=args.clutter_saturation,
-    )
+    config = GenerationConfig(**{field: getattr(args, field) for field in GenerationConfig._fields})
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")
 
