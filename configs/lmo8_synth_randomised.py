@@ -6,10 +6,11 @@
 The data of the sim-to-real recipes (randomised appearance, data/lmo8_synth_randomised:
 the same scenes, poses and views as ``lmo8_synth``, other colours, lights and camera
 effects), the segmenter of the base recipe (group normalisation), and the pose
-networks of ``lmo8_synth`` trained for 5,400 steps, so that the schedule (refiner from 80 %
-of the steps) fits ``lmo8_synth``'s hour on a 2-core CPU without AMX-BF16 units (its 9,000
-steps took 42 minutes with them; at its own 9,000 steps the hour would stop before the
-refiner starts).
+networks of ``lmo8_synth`` trained for 5,400 steps, so that the whole schedule (cosine
+decay, refiner from 80 % of the steps) fits ``lmo8_synth``'s hour on a 2-core CPU without
+AMX-BF16 units (its 9,000 steps took 42 minutes with them; at this run's 2.2 estimator steps
+per second, 9,000 steps would reach the refiner's start after about 55 minutes and the hour
+would cut the schedule near 7,900 steps: an estimate, not run).
 
 Result on the 2-core development machine (AMD EPYC, no AMX-BF16; 2026-12-20; each stage
 alone on the machine): pose networks 5,400 steps in 44.4 min, **57.8 % mean ADD(-S) <
