@@ -251,7 +251,7 @@ def test_training_states_of_another_format_are_refused_clearly(tmp_path):
         checkpoints.restore_state(manager, state)
 
 
-def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recipe():
+def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recipe(monkeypatch):
     import train as train_script
 
     names = sorted(p.stem for p in (ROOT / "configs").glob("*.py") if p.stem != "__init__")
@@ -259,7 +259,7 @@ def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recip
     configs = {name: train_script.load_config(name) for name in names}
     assert all(isinstance(c, config_lib.TrainConfig) for c in configs.values())
     # The docs' claim that the config's segmenter stage reproduces the base recipe's row.
-    sys.path.insert(0, str(ROOT / "scripts"))
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))
     import sim_to_real
 
     base = sim_to_real.variant_config("randomised_groupnorm")
