@@ -46,6 +46,8 @@ class DataConfig(NamedTuple):
     synth_photographs: float = 0.0
     #: synthetic, randomised only: the largest HSV saturation of the clutter's colours, 0-1 (docs/sim_to_real.md)
     synth_clutter_saturation: float = 1.0
+    #: synthetic only: probability that an object stands upright (model z up, as LineMOD's) (docs/sim_to_real.md)
+    synth_upright: float = 0.0
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

@@ -54,6 +54,7 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             shadows=data.synth_shadows,
             photographs=data.synth_photographs,
             clutter_saturation=data.synth_clutter_saturation,
+            upright=data.synth_upright,
         )
         writer.generate(data.root, gen, progress=progress)
 

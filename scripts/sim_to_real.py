@@ -146,6 +146,22 @@ VARIANTS = {
         "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
         "seed=1",
     ],
+    # group normalisation, half the objects standing upright (model z up: LineMOD's recording pose) instead of
+    # in a stable pose of the convex hull, which gives the glue's and the driller's upright pose rarely or never
+    "randomised_groupnorm_upright": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_upright",
+        "data.synth_upright=0.5",
+        "segmenter.norm=group",
+    ],
+    # the same with seed 1: the lever's second seed
+    "randomised_groupnorm_upright_seed1": [
+        "data.synth_appearance=randomised",
+        "data.root=data/lmo8_synth_randomised_upright",
+        "data.synth_upright=0.5",
+        "segmenter.norm=group",
+        "seed=1",
+    ],
 }
 
 

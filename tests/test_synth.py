@@ -521,3 +521,49 @@ def test_clutter_saturation_bounds_the_clutter_colours_and_leaves_the_rest(built
     override = "data.synth_clutter_saturation=0.45"
     data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), override).data)
     assert [g.clutter_saturation for g in seen] == [0.45] * 3
+
+
+def test_upright_stands_objects_on_their_models_z_axis_and_zero_draws_the_scenes_of_before(
+    builtin, monkeypatch, tmp_path
+):
+    rng = lambda seed=3: np.random.default_rng([0, seed])
+    poses = lambda scene: [(p.obj_id, p.R.tolist(), p.t.tolist()) for p in scene.objects]
+    assert poses(scenes.sample_scene(builtin, rng(), upright=0.0)) == poses(scenes.sample_scene(builtin, rng()))
+    for appearance_name in scenes.APPEARANCES:
+        standing = scenes.sample_scene(builtin, rng(), appearance=appearance_name, upright=1.0)
+        for p in standing.objects:
+            np.testing.assert_allclose(p.R[:, 2], [0.0, 0.0, 1.0], atol=1e-12)  # model z is world up
+            assert abs((p.mesh.vertices @ p.R.T + p.t)[:, 2].min()) < 1e-9  # resting on the table
+
+    def upright_share(probability):
+        objects = [p for s in range(30) for p in scenes.sample_scene(builtin, rng(s), upright=probability).objects]
+        return np.mean([np.allclose(p.R[:, 2], [0.0, 0.0, 1.0], atol=1e-6) for p in objects])
+
+    assert upright_share(0.0) + 0.2 < upright_share(0.5) < upright_share(1.0) == 1.0
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match="upright must be a probability"):
+            scenes.sample_scene(builtin, rng(), upright=bad)
+    config = small_config(frames_per_scene=1, upright=0.5)
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    with pytest.raises(ValueError, match="upright"):
+        writer.generate(tmp_path / "a", config._replace(upright=0.0), workers=1, progress=False)
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax import data
+
+    seen = []
+    monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
+    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_upright=0.5").data)
+    assert [g.upright for g in seen] == [0.5] * 3
+
+
+def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_config(monkeypatch, tmp_path):
+    from ctxpose_jax.synth import __main__ as cli
+
+    seen = []
+    monkeypatch.setattr(
+        cli, "generate", lambda out, config, workers=None: seen.append(config) or {"rendered": 0, "kept": 0}
+    )
+    cli.main(["--out", str(tmp_path)])
+    assert seen[-1] == writer.GenerationConfig()
+    cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--upright", "0.5", "--clutter-saturation", "0.4"])
+    assert seen[-1] == writer.GenerationConfig(appearance="randomised", upright=0.5, clutter_saturation=0.4)

@@ -62,6 +62,13 @@ def main(argv=None):
         metavar="S",
         help="randomised only: the largest HSV saturation (0-1) of the table's, distractors' and background's colours",
     )
+    parser.add_argument(
+        "--upright",
+        type=float,
+        default=defaults.upright,
+        metavar="P",
+        help="probability that an object stands in its model's upright pose (z axis up) instead of a stable pose",
+    )
     args = parser.parse_args(argv)
     config = GenerationConfig(**{field: getattr(args, field) for field in GenerationConfig._fields})
     result = generate(args.out, config, workers=args.workers)

@@ -122,6 +122,7 @@ def sample_scene(
     object_coloured: float = 0.0,
     photographs: float = 0.0,
     saturation: float = 1.0,
+    upright: float = 0.0,
 ) -> Scene:
     """Chooses objects and distractors and places them on the table.
 
@@ -137,6 +138,11 @@ def sample_scene(
     ``saturation``: randomised appearance only, the largest HSV saturation of the
     clutter's drawn colours (table, distractors, background; the objects and
     photographs keep theirs), in [0, 1]; 1 draws exactly the scenes of before.
+    ``upright``: the probability that an object stands in its model frame's upright
+    pose (the model's z axis up, turned about it at random) instead of one of its
+    stable rest poses: LineMOD's models are aligned so and its objects were recorded
+    standing so, a pose the convex hull's stable poses give some objects rarely or never
+    (the glue, the driller); 0 draws exactly the scenes of before.
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -152,6 +158,8 @@ def sample_scene(
     if photographs > 0 and not randomised:
         raise ValueError("photograph textures need the randomised appearance (plain scenes have no textures)")
     appearance_lib.check_saturation(saturation)
+    if not 0.0 <= upright <= 1.0:
+        raise ValueError(f"upright must be a probability in [0, 1], got {upright}")
     if saturation != 1.0 and not randomised:
         raise ValueError("clutter saturation needs the randomised appearance (plain scenes have no textures)")
     if distractors is None:
@@ -161,7 +169,10 @@ def sample_scene(
     chosen = [catalogue[i] for i in rng.choice(len(catalogue), n, replace=False)]
     items = []
     for o in chosen:
-        rest = o.rest_poses[rng.choice(len(o.rest_poses), p=o.rest_probabilities)]
+        if upright > 0 and rng.uniform() < upright:
+            rest = np.eye(4)
+        else:
+            rest = o.rest_poses[rng.choice(len(o.rest_poses), p=o.rest_probabilities)]
         items.append((o.mesh, rest, o.obj_id))
     for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
         items.append((_distractor(rng, sizes), np.eye(4), 0))

@@ -60,6 +60,8 @@ class GenerationConfig(NamedTuple):
     photographs: float = 0.0
     #: randomised only: the largest HSV saturation of the clutter's drawn colours (1: any colour)
     clutter_saturation: float = 1.0
+    #: probability that an object stands upright (its model's z axis up) instead of in a stable pose
+    upright: float = 0.0
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -89,6 +91,7 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
             object_coloured=config.object_coloured_distractors,
             photographs=config.photographs,
             saturation=config.clutter_saturation,
+            upright=config.upright,
         )
     return cache[scene_id]
 
@@ -164,6 +167,7 @@ _ADDED_SETTINGS = {
     "shadows": False,
     "photographs": 0.0,
     "clutter_saturation": 1.0,
+    "upright": 0.0,
 }
 
 
@@ -183,6 +187,7 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "shadows": config.shadows,
         "photographs": config.photographs,
         "clutter_saturation": config.clutter_saturation,
+        "upright": config.upright,
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
