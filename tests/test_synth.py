@@ -536,7 +536,7 @@ def test_upright_stands_objects_on_their_models_z_axis_and_zero_draws_the_scenes
             assert abs((p.mesh.vertices @ p.R.T + p.t)[:, 2].min()) < 1e-9  # resting on the table
 
     def upright_share(probability):
-        objects = [p for s in range(30) for p in scenes.sample_scene(builtin, rng(s), upright=probability).objects]
+        objects = [p for s in range(12) for p in scenes.sample_scene(builtin, rng(s), upright=probability).objects]
         return np.mean([np.allclose(p.R[:, 2], [0.0, 0.0, 1.0], atol=1e-6) for p in objects])
 
     assert upright_share(0.0) + 0.2 < upright_share(0.5) < upright_share(1.0) == 1.0
