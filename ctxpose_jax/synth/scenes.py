@@ -140,9 +140,10 @@ def sample_scene(
     photographs keep theirs), in [0, 1]; 1 draws exactly the scenes of before.
     ``upright``: the probability that an object stands in its model frame's upright
     pose (the model's z axis up, turned about it at random) instead of one of its
-    stable rest poses: LineMOD's models are aligned so and its objects were recorded
-    standing so, a pose the convex hull's stable poses give some objects rarely or never
-    (the glue, the driller); 0 draws exactly the scenes of before.
+    stable rest poses: the pose LineMOD's objects stand in (in the real LM-O RGB-D
+    frame of ``../shared`` every object's z axis is within 2-19 degrees of the table's
+    normal), which the convex hull's stable poses give some objects rarely or never
+    (the driller, the glue); 0 draws exactly the scenes of before.
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -158,10 +159,10 @@ def sample_scene(
     if photographs > 0 and not randomised:
         raise ValueError("photograph textures need the randomised appearance (plain scenes have no textures)")
     appearance_lib.check_saturation(saturation)
-    if not 0.0 <= upright <= 1.0:
-        raise ValueError(f"upright must be a probability in [0, 1], got {upright}")
     if saturation != 1.0 and not randomised:
         raise ValueError("clutter saturation needs the randomised appearance (plain scenes have no textures)")
+    if not 0.0 <= upright <= 1.0:
+        raise ValueError(f"upright must be a probability in [0, 1], got {upright}")
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
