@@ -18,6 +18,11 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         prog="python -m ctxpose_jax.synth", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+
+    def probability(flag: str, text: str) -> None:
+        field = flag[2:].replace("-", "_")
+        parser.add_argument(flag, type=float, default=getattr(defaults, field), metavar="P", help=text)
+
     parser.add_argument("--objects", default=defaults.objects, help="'builtin' or a BOP models directory")
     parser.add_argument("--scenes", type=int, default=defaults.scenes, help="number of scenes")
     parser.add_argument("--frames-per-scene", type=int, default=defaults.frames_per_scene, help="views per scene")
@@ -40,20 +45,13 @@ def main(argv=None):
         choices=["plain", "randomised"],
         help="randomised: domain randomisation",
     )
-    parser.add_argument(
+    probability(
         "--object-coloured-distractors",
-        type=float,
-        default=defaults.object_coloured_distractors,
-        metavar="P",
-        help="randomised only: probability that a distractor is painted in the objects' colours",
+        "randomised only: probability that a distractor is painted in the objects' colours",
     )
     parser.add_argument("--shadows", action="store_true", help="the light casts shadows")
-    parser.add_argument(
-        "--photographs",
-        type=float,
-        default=defaults.photographs,
-        metavar="P",
-        help="randomised only: probability that a picture is a real photograph (needs the photos extra)",
+    probability(
+        "--photographs", "randomised only: probability that a picture is a real photograph (needs the photos extra)"
     )
     parser.add_argument(
         "--clutter-saturation",
@@ -62,12 +60,9 @@ def main(argv=None):
         metavar="S",
         help="randomised only: the largest HSV saturation (0-1) of the table's, distractors' and background's colours",
     )
-    parser.add_argument(
+    probability(
         "--upright",
-        type=float,
-        default=defaults.upright,
-        metavar="P",
-        help="probability that an object stands in its model's upright pose (z axis up) instead of a stable pose",
+        "probability that an object stands in its model's upright pose (z axis up) instead of a stable pose",
     )
     args = parser.parse_args(argv)
     config = GenerationConfig(**{field: getattr(args, field) for field in GenerationConfig._fields})
