@@ -34,6 +34,13 @@ from ctxpose_jax import config as config_lib  # noqa: E402
 import common  # noqa: E402  (benchmarks/common.py: machine description)
 
 RANDOMISED = ["data.synth_appearance=randomised", "data.root=data/lmo8_synth_randomised"]
+
+
+def _two_seeds(name: str, overrides: list[str]) -> dict[str, list[str]]:
+    """The variant ``name`` and ``name_seed1``, the same with seed 1: a lever's second seed."""
+    return {name: overrides, f"{name}_seed1": [*overrides, "seed=1"]}
+
+
 VARIANTS = {
     "plain": [],  # the generator's original look, the default segmenter
     "randomised": RANDOMISED,  # domain randomisation (ctxpose_jax.synth.appearance)
@@ -118,50 +125,36 @@ VARIANTS = {
     ],
     # group normalisation, the clutter's colours (table, distractors, background) no more saturated than 0.45:
     # their median HSV saturation near the real frames' 0.22 (57/255) instead of the base renders' 0.45-0.52
-    "randomised_groupnorm_greyclutter": [
-        "data.synth_appearance=randomised",
-        "data.root=data/lmo8_synth_randomised_greyclutter",
-        "data.synth_clutter_saturation=0.45",
-        "segmenter.norm=group",
-    ],
-    # the same with seed 1: the lever's second seed
-    "randomised_groupnorm_greyclutter_seed1": [
-        "data.synth_appearance=randomised",
-        "data.root=data/lmo8_synth_randomised_greyclutter",
-        "data.synth_clutter_saturation=0.45",
-        "segmenter.norm=group",
-        "seed=1",
-    ],
+    **_two_seeds(
+        "randomised_groupnorm_greyclutter",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_greyclutter",
+            "data.synth_clutter_saturation=0.45",
+            "segmenter.norm=group",
+        ],
+    ),
     # group normalisation, training frames' brightness and contrast factors in [0.5, 1.5] and saturation in
     # [0.4, 1.6] instead of 0.8-1.2 (hue as before): real clutter is 0.42 times the renders' median saturation
-    "randomised_groupnorm_jitter": [
-        *RANDOMISED,
-        "segmenter.norm=group",
-        "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
-    ],
-    # the same with seed 1: the lever's second seed
-    "randomised_groupnorm_jitter_seed1": [
-        *RANDOMISED,
-        "segmenter.norm=group",
-        "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
-        "seed=1",
-    ],
+    **_two_seeds(
+        "randomised_groupnorm_jitter",
+        [
+            *RANDOMISED,
+            "segmenter.norm=group",
+            "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
+        ],
+    ),
     # group normalisation, half the objects standing upright (model z up: LineMOD's recording pose) instead of
     # in a stable pose of the convex hull, which gives the glue's and the driller's upright pose rarely or never
-    "randomised_groupnorm_upright": [
-        "data.synth_appearance=randomised",
-        "data.root=data/lmo8_synth_randomised_upright",
-        "data.synth_upright=0.5",
-        "segmenter.norm=group",
-    ],
-    # the same with seed 1: the lever's second seed
-    "randomised_groupnorm_upright_seed1": [
-        "data.synth_appearance=randomised",
-        "data.root=data/lmo8_synth_randomised_upright",
-        "data.synth_upright=0.5",
-        "segmenter.norm=group",
-        "seed=1",
-    ],
+    **_two_seeds(
+        "randomised_groupnorm_upright",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_upright",
+            "data.synth_upright=0.5",
+            "segmenter.norm=group",
+        ],
+    ),
 }
 
 

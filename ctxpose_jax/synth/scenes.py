@@ -140,9 +140,9 @@ def sample_scene(
     photographs keep theirs), in [0, 1]; 1 draws exactly the scenes of before.
     ``upright``: the probability that an object stands in its model frame's upright
     pose (the model's z axis up, turned about it at random) instead of one of its
-    stable rest poses: the pose LineMOD's objects stand in (in the real LM-O RGB-D
-    frame of ``../shared`` every object's z axis is within 2-19 degrees of the table's
-    normal), which the convex hull's stable poses give some objects rarely or never
+    stable rest poses: the pose LineMOD's objects stand in (in LM-O's RGB-D frame
+    000002/000003 every object's z axis is within 2-19 degrees of the table's normal),
+    which the convex hull's stable poses give some objects rarely or never
     (the driller, the glue); 0 draws exactly the scenes of before.
     """
     if not 1 <= min_objects <= max_objects:
