@@ -144,7 +144,7 @@ VARIANTS = {
             "segmenter.colour_jitter=(0.5, 0.5, 0.6, 0.05)",
         ],
     ),
-    # group normalisation, half the objects standing upright (model z up: LineMOD's recording pose) instead of
+    # group normalisation, half the objects standing upright (model z up, as in LM-O's real RGB-D frame) instead of
     # in a stable pose of the convex hull, which gives the glue's and the driller's upright pose rarely or never
     **_two_seeds(
         "randomised_groupnorm_upright",
