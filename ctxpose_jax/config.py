@@ -48,6 +48,10 @@ class DataConfig(NamedTuple):
     synth_clutter_saturation: float = 1.0
     #: synthetic only: probability that an object stands upright (model z up, as LineMOD's) (docs/sim_to_real.md)
     synth_upright: float = 0.0
+    #: synthetic only: probability that a distractor is a shape of several parts (docs/sim_to_real.md)
+    synth_compound_distractors: float = 0.0
+    #: synthetic, randomised only: probability of a finite table on a floor inside walls (docs/sim_to_real.md)
+    synth_room: float = 0.0
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

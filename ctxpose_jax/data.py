@@ -55,6 +55,8 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             photographs=data.synth_photographs,
             clutter_saturation=data.synth_clutter_saturation,
             upright=data.synth_upright,
+            compound_distractors=data.synth_compound_distractors,
+            room=data.synth_room,
         )
         writer.generate(data.root, gen, progress=progress)
 

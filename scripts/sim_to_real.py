@@ -155,6 +155,20 @@ VARIANTS = {
             "segmenter.norm=group",
         ],
     ),
+    # group normalisation, the clutter and the room of a real desk: half the distractors shapes of several parts
+    # (mugs, bottles, toy cars, figurines, lamps, tools) and, in half the scenes, a finite table with edges and legs
+    # on a floor inside walls instead of a 3 m board before a picture (the real frames' table edge and carpet are
+    # labelled can and holepuncher; their clutter is household things, not primitives)
+    **_two_seeds(
+        "randomised_groupnorm_desk",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_desk",
+            "data.synth_compound_distractors=0.5",
+            "data.synth_room=0.5",
+            "segmenter.norm=group",
+        ],
+    ),
 }
 
 

@@ -64,6 +64,11 @@ def main(argv=None):
         "--upright",
         "probability that an object stands in its model's upright pose (z axis up) instead of a stable pose",
     )
+    probability(
+        "--compound-distractors",
+        "probability that a distractor is a shape of several parts (a mug, a toy car, ...) instead of one primitive",
+    )
+    probability("--room", "randomised only: probability that the table is a finite board on a floor inside walls")
     args = parser.parse_args(argv)
     config = GenerationConfig(**{field: getattr(args, field) for field in GenerationConfig._fields})
     result = generate(args.out, config, workers=args.workers)

@@ -42,6 +42,8 @@ __all__ = [
     "random_picture",
     "table_texture",
     "distractor_texture",
+    "plain_texture",
+    "room_texture",
     "background_picture",
     "object_palette",
     "object_coloured_texture",
@@ -213,10 +215,38 @@ def distractor_texture(rng: np.random.Generator, photographs: float = 0.0, satur
     largest HSV saturation (:func:`random_picture`)."""
     check_saturation(saturation)
     if rng.uniform() < 0.25:
-        image = np.empty((8, 8, 3), np.float32)
-        image[:] = _colour(rng, (0.0, saturation))
-        return SurfaceTexture(image, 1.0)
+        return plain_texture(rng, saturation)
     return SurfaceTexture(random_picture(rng, 256, photographs, saturation), float(rng.uniform(0.05, 0.4)))
+
+
+def plain_texture(rng: np.random.Generator, saturation: float = 1.0) -> SurfaceTexture:
+    """One colour (HSV saturation up to ``saturation``, any value)."""
+    image = np.empty((8, 8, 3), np.float32)
+    image[:] = _colour(rng, (0.0, saturation))
+    return SurfaceTexture(image, 1.0)
+
+
+def room_texture(rng: np.random.Generator, photographs: float = 0.0, saturation: float = 1.0) -> SurfaceTexture:
+    """A floor's or a wall's surface: a plain colour, stripes or dead leaves (one
+    in three each), 1-3 m an image side, with up to three pictures hung on it (posters,
+    a monitor's screen; ``photographs``: the probability that one is a photograph)."""
+    check_saturation(saturation)
+    size = TEXTURE_SIZE
+    kind = rng.integers(0, 3)
+    if kind == 0:
+        image = np.empty((size, size, 3), np.float32)
+        image[:] = _colour(rng, (0.0, saturation))
+    elif kind == 1:
+        image = stripes(rng, size, saturation)
+    else:
+        image = dead_leaves(rng, size, saturation=saturation)
+    image = np.ascontiguousarray(image, np.float32)
+    for _ in range(int(rng.integers(0, 4))):
+        w, h = (int(v) for v in rng.uniform(size / 8, size / 3, 2))
+        picture = cv2.resize(random_picture(rng, 256, photographs, saturation), (w, h), interpolation=cv2.INTER_AREA)
+        x, y = int(rng.integers(0, size - w)), int(rng.integers(0, size - h))
+        image[y : y + h, x : x + w] = picture
+    return SurfaceTexture(image, float(rng.uniform(1.0, 3.0)))
 
 
 def background_picture(

@@ -28,6 +28,7 @@ __all__ = [
     "APPEARANCES",
     "LINEMOD_K",
     "Placement",
+    "RoomSurface",
     "Scene",
     "Frame",
     "sample_scene",
@@ -48,6 +49,11 @@ class Placement(NamedTuple):
     obj_id: int  #: catalogue id; 0 for distractors and the table
 
 
+class RoomSurface(NamedTuple):
+    texture: appearance_lib.SurfaceTexture
+    axes: np.ndarray  #: (2, 3) world directions of the texture's u and v on the surface
+
+
 class Scene(NamedTuple):
     objects: list[Placement]  #: annotated catalogue objects
     clutter: list[Placement]  #: distractors and the table (not annotated)
@@ -60,6 +66,10 @@ class Scene(NamedTuple):
     distractor_textures: tuple = ()
     photographs: float = 0.0  #: randomised only: probability that the background is a photograph
     saturation: float = 1.0  #: randomised only: the largest HSV saturation of the background's colours
+    #: randomised only: the floor and the walls around a finite table (clutter after the table)
+    room: tuple[RoomSurface, ...] = ()
+    #: randomised, with a room only: the paint of the table's edges and legs
+    table_edge: appearance_lib.SurfaceTexture | None = None
 
 
 class Frame(NamedTuple):
@@ -80,6 +90,13 @@ def _rotation_z(angle):
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _plain_colour(rng) -> np.ndarray:
+    """(3,) uint8 RGB of a random hue, saturation and value 80-255 of 255."""
+    hue = rng.uniform()
+    hsv = np.uint8([[[hue * 179, rng.uniform(80, 255), rng.uniform(80, 255)]]])
+    return np.array(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
+
+
 def _distractor(rng, sizes=(0.03, 0.09)) -> trimesh.Trimesh:
     kind = rng.integers(0, 4)
     size = rng.uniform(*sizes)
@@ -91,11 +108,64 @@ def _distractor(rng, sizes=(0.03, 0.09)) -> trimesh.Trimesh:
         mesh = trimesh.creation.icosphere(2, size * 0.5)
     else:
         mesh = trimesh.creation.cone(size * 0.5, size * 1.2, sections=20)
-    hue = rng.uniform()
-    rgb = np.array(
-        cv2.cvtColor(np.uint8([[[hue * 179, rng.uniform(80, 255), rng.uniform(80, 255)]]]), cv2.COLOR_HSV2RGB)[0, 0]
-    )
-    mesh.visual.vertex_colors = np.tile(np.append(rgb, 255), (len(mesh.vertices), 1)).astype(np.uint8)
+    mesh.visual.vertex_colors = np.tile(np.append(_plain_colour(rng), 255), (len(mesh.vertices), 1)).astype(np.uint8)
+    return mesh
+
+
+def _compound_distractor(rng, sizes=(0.03, 0.16)) -> trimesh.Trimesh:
+    """A distractor of several parts, shaped like the household clutter of LineMOD's
+    scenes rather than one primitive: a mug (cylinder and handle), a bottle (body,
+    shoulder, neck), a toy car (body, cabin, wheels), a figurine (stacked spheres with
+    ears), a lamp (base, thin rod, head) or a tool (block and slanted grip); one plain
+    colour, ``size`` (drawn from ``sizes``, metres) its largest extent, about."""
+    kind, s = int(rng.integers(0, 6)), rng.uniform(*sizes)
+    creation = trimesh.creation
+    up = lambda mesh, z: mesh.apply_translation((0.0, 0.0, z))
+    if kind == 0:  # mug
+        r, h = s * rng.uniform(0.25, 0.4), s * rng.uniform(0.6, 1.0)
+        handle = creation.torus(h * 0.25, r * 0.12, major_sections=24, minor_sections=8)
+        handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
+        parts = [up(creation.cylinder(r, h, sections=24), h / 2), handle.apply_translation((r, 0.0, h / 2))]
+    elif kind == 1:  # bottle
+        r, h = s * rng.uniform(0.12, 0.25), s * rng.uniform(0.6, 0.8)
+        neck = s - h - r
+        parts = [
+            up(creation.cylinder(r, h, sections=20), h / 2),
+            up(creation.cone(r, r, sections=20), h),
+            up(creation.cylinder(r * 0.35, max(neck, r), sections=12), h + r * 0.5 + max(neck, r) / 2),
+        ]
+    elif kind == 2:  # toy car
+        length, width, height = s, s * rng.uniform(0.35, 0.5), s * rng.uniform(0.15, 0.25)
+        wheel = height * rng.uniform(0.6, 0.9)
+        parts = [up(creation.box((length, width, height)), wheel + height / 2)]
+        parts.append(up(creation.box((length * 0.5, width * 0.9, height)), wheel + 1.5 * height))
+        for x in (-0.32 * length, 0.32 * length):
+            for y in (-width / 2, width / 2):
+                tyre = creation.cylinder(wheel, width * 0.15, sections=16)
+                tyre.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
+                parts.append(tyre.apply_translation((x, y, wheel)))
+    elif kind == 3:  # figurine
+        body, head = s * rng.uniform(0.25, 0.35), s * rng.uniform(0.15, 0.25)
+        parts = [up(creation.icosphere(2, body), body), up(creation.icosphere(2, head), 2 * body + 0.8 * head)]
+        for side in (-1, 1):
+            ear = creation.icosphere(1, head * 0.35)
+            parts.append(ear.apply_translation((0.0, side * head * 0.7, 2 * body + 1.5 * head)))
+    elif kind == 4:  # lamp
+        base, rod = s * rng.uniform(0.2, 0.3), s * rng.uniform(0.6, 0.9)
+        parts = [
+            up(creation.cylinder(base, s * 0.05, sections=20), s * 0.025),
+            up(creation.cylinder(s * 0.02, rod, sections=8), rod / 2),
+            up(creation.cone(s * 0.2, s * 0.2, sections=16), rod),
+        ]
+    else:  # tool: a block with a slanted grip
+        block = creation.box((s, s * rng.uniform(0.25, 0.4), s * rng.uniform(0.25, 0.4)))
+        grip_length = s * rng.uniform(0.4, 0.7)
+        grip = creation.cylinder(s * 0.1, grip_length, sections=12)
+        grip.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(-0.4, 0.4), (0, 1, 0)))
+        top = grip_length + block.extents[2] / 2
+        parts = [up(grip, grip_length / 2), block.apply_translation((s * 0.3, 0.0, top))]
+    mesh = trimesh.util.concatenate(parts)
+    mesh.visual.vertex_colors = np.tile(np.append(_plain_colour(rng), 255), (len(mesh.vertices), 1)).astype(np.uint8)
     return mesh
 
 
@@ -123,6 +193,8 @@ def sample_scene(
     photographs: float = 0.0,
     saturation: float = 1.0,
     upright: float = 0.0,
+    compound: float = 0.0,
+    room: float = 0.0,
 ) -> Scene:
     """Chooses objects and distractors and places them on the table.
 
@@ -144,6 +216,17 @@ def sample_scene(
     000002/000003 every object's z axis is within 2-19 degrees of the table's normal),
     which the convex hull's stable poses give some objects rarely or never
     (the driller, the glue); 0 draws exactly the scenes of before.
+    ``compound``: the probability that a distractor is a shape of several parts
+    (:func:`_compound_distractor`: a mug, a bottle, a toy car, ...) instead of one
+    primitive; 0 draws exactly the scenes of before.
+    ``room``: randomised appearance only, the probability that the table is a finite
+    board on legs (0.6-1.6 m a side, 2-5 cm thick, its edges painted apart) standing on
+    a floor 0.65-0.8 m below it, inside four walls 1.7-3 m from the scene's centre
+    (beyond the cameras' reach), floor and walls textured with pictures hung on them
+    (:func:`~ctxpose_jax.synth.appearance.room_texture`); else the table is a 3 m
+    board before a background picture. The room is drawn after everything else, so
+    a scene with a room has the objects, distractors and textures of the same scene
+    without; 0 draws exactly the scenes of before.
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -163,6 +246,12 @@ def sample_scene(
         raise ValueError("clutter saturation needs the randomised appearance (plain scenes have no textures)")
     if not 0.0 <= upright <= 1.0:
         raise ValueError(f"upright must be a probability in [0, 1], got {upright}")
+    if not 0.0 <= compound <= 1.0:
+        raise ValueError(f"compound must be a probability in [0, 1], got {compound}")
+    if not 0.0 <= room <= 1.0:
+        raise ValueError(f"room must be a probability in [0, 1], got {room}")
+    if room > 0 and not randomised:
+        raise ValueError("a room around the table needs the randomised appearance (plain scenes have no textures)")
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
@@ -176,7 +265,8 @@ def sample_scene(
             rest = o.rest_poses[rng.choice(len(o.rest_poses), p=o.rest_probabilities)]
         items.append((o.mesh, rest, o.obj_id))
     for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
-        items.append((_distractor(rng, sizes), np.eye(4), 0))
+        shape = _compound_distractor if compound > 0 and rng.uniform() < compound else _distractor
+        items.append((shape(rng, sizes), np.eye(4), 0))
     placed, circles, radius = [], [], 0.06
     for mesh, rest, obj_id in items:
         yaw = rng.uniform(0, 2 * np.pi)
@@ -192,20 +282,13 @@ def sample_scene(
         placed.append(Placement(mesh, R, t, obj_id))
     table = trimesh.creation.box((3.0, 3.0, 0.02))
     table.apply_translation((0, 0, -0.01))
-    table.visual.vertex_colors = np.tile([255, 255, 255, 255], (len(table.vertices), 1)).astype(np.uint8)
-    clutter = [p for p in placed if p.obj_id == 0] + [Placement(table, np.eye(3), np.zeros(3), -1)]
+    distractors = [p for p in placed if p.obj_id == 0]
     objects = [p for p in placed if p.obj_id > 0]
     centre = np.append(np.mean([c for c, _ in circles], axis=0), 0.04)
-    everything = objects + clutter
-    world = render.SceneMesh(
-        [p.mesh for p in everything], [(p.R, p.t) for p in everything], flat=[p.obj_id == -1 for p in everything]
-    )
-    scene = Scene(objects, clutter, centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), world)
+    scene = Scene(objects, [], centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), None)
     if randomised:
         textures = tuple(
-            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation)
-            for p in clutter
-            if p.obj_id == 0
+            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation) for _ in distractors
         )
         scene = scene._replace(
             table=appearance_lib.table_texture(rng, photographs, saturation),
@@ -213,7 +296,57 @@ def sample_scene(
             photographs=photographs,
             saturation=saturation,
         )
-    return scene
+    surfaces = []
+    if room > 0 and rng.uniform() < room:
+        table, surfaces = _room(rng, circles, centre, photographs, saturation)
+        scene = scene._replace(
+            room=tuple(surface for surface, _ in surfaces),
+            table_edge=appearance_lib.plain_texture(rng, saturation),
+        )
+    table.visual.vertex_colors = np.tile([255, 255, 255, 255], (len(table.vertices), 1)).astype(np.uint8)
+    clutter = distractors + [Placement(table, np.eye(3), np.zeros(3), -1)]
+    clutter += [Placement(mesh, np.eye(3), np.zeros(3), -1) for _, mesh in surfaces]
+    everything = objects + clutter
+    world = render.SceneMesh(
+        [p.mesh for p in everything], [(p.R, p.t) for p in everything], flat=[p.obj_id == -1 for p in everything]
+    )
+    return scene._replace(clutter=clutter, world=world)
+
+
+def _room(rng, circles, centre, photographs: float, saturation: float):
+    """A finite table on legs covering the footprints ``circles`` with 3 cm to spare,
+    and the floor and four walls around it: the table's mesh and ``(RoomSurface,
+    mesh)`` of the floor and each wall (see :func:`sample_scene`)."""
+    low = np.min([c - r for c, r in circles], axis=0) - 0.03
+    high = np.max([c + r for c, r in circles], axis=0) + 0.03
+    size = np.maximum(rng.uniform(0.6, 1.6, 2), high - low)
+    middle = rng.uniform(high - size / 2, low + size / 2)
+    thickness, floor = rng.uniform(0.02, 0.05), -rng.uniform(0.65, 0.8)
+    parts = [trimesh.creation.box((*size, thickness)).apply_translation((*middle, -thickness / 2))]
+    leg = rng.uniform(0.03, 0.06)
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            corner = middle + np.array([sx, sy]) * (size / 2 - leg)
+            height = -thickness - floor
+            parts.append(trimesh.creation.box((leg, leg, height)).apply_translation((*corner, floor + height / 2)))
+    table = trimesh.util.concatenate(parts)
+    reach = rng.uniform(1.7, 3.0, 2)
+    floor_mesh = trimesh.creation.box((2 * reach[0] + 1, 2 * reach[1] + 1, 0.02))
+    floor_mesh.apply_translation((*centre[:2], floor - 0.01))
+    surfaces = [(np.array([[1.0, 0, 0], [0, 1.0, 0]]), floor_mesh)]
+    height = 3.0
+    for axis in (0, 1):
+        for side in (-1, 1):
+            extent = [0.02, 0.02, height]
+            extent[1 - axis] = 2 * reach[1 - axis] + 1
+            wall = trimesh.creation.box(extent)
+            position = np.append(centre[:2], floor + height / 2)
+            position[axis] += side * reach[axis]
+            along = np.zeros(3)
+            along[1 - axis] = 1.0
+            surfaces.append((np.stack([along, [0.0, 0, -1.0]]), wall.apply_translation(position)))
+    textures = [appearance_lib.room_texture(rng, photographs, saturation) for _ in surfaces]
+    return table, [(RoomSurface(texture, axes), mesh) for texture, (axes, mesh) in zip(textures, surfaces)]
 
 
 def _distractor_texture(
@@ -294,7 +427,8 @@ def render_frame(
     placements = scene.objects + scene.clutter
     poses = [(R_wc @ p.R, R_wc @ p.t + t_wc) for p in placements]
     rendered = scene.world.render(R_wc, t_wc, K, width, height)
-    on_table = rendered.instance == len(placements) - 1
+    table_index = len(placements) - 1 - len(scene.room)
+    on_table = rendered.instance == table_index
     hit = rendered.instance >= 0
     albedo = rendered.colour.copy()
     world = (rendered.point - t_wc) @ R_wc
@@ -307,6 +441,12 @@ def render_frame(
         background = _background(scene.background_seed, height, width)
     else:
         albedo[on_table] = appearance_lib.look_up(scene.table, world[on_table][:, :2])
+        if scene.room:
+            edge = on_table & (np.abs((rendered.normal @ R_wc)[..., 2]) < 0.5)
+            albedo[edge] = appearance_lib.look_up(scene.table_edge, world[edge][:, 1:])
+            for k, surface in enumerate(scene.room):
+                on = rendered.instance == table_index + 1 + k
+                albedo[on] = appearance_lib.look_up(surface.texture, world[on] @ surface.axes.T)
         first_distractor = len(scene.objects)
         for k, texture in enumerate(scene.distractor_textures):
             p = placements[first_distractor + k]

@@ -62,6 +62,10 @@ class GenerationConfig(NamedTuple):
     clutter_saturation: float = 1.0
     #: probability that an object stands upright (its model's z axis up) instead of in a stable pose
     upright: float = 0.0
+    #: probability that a distractor is a shape of several parts (a mug, a toy car, ...) instead of one primitive
+    compound_distractors: float = 0.0
+    #: randomised only: probability that the table is a finite board on a floor inside four walls
+    room: float = 0.0
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -92,6 +96,8 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
             photographs=config.photographs,
             saturation=config.clutter_saturation,
             upright=config.upright,
+            compound=config.compound_distractors,
+            room=config.room,
         )
     return cache[scene_id]
 
@@ -168,6 +174,8 @@ _ADDED_SETTINGS = {
     "photographs": 0.0,
     "clutter_saturation": 1.0,
     "upright": 0.0,
+    "compound_distractors": 0.0,
+    "room": 0.0,
 }
 
 
@@ -188,6 +196,8 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "photographs": config.photographs,
         "clutter_saturation": config.clutter_saturation,
         "upright": config.upright,
+        "compound_distractors": config.compound_distractors,
+        "room": config.room,
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
