@@ -556,6 +556,99 @@ def test_upright_stands_objects_on_their_models_z_axis_and_zero_draws_the_scenes
     assert [g.upright for g in seen] == [0.5] * 3
 
 
+def _layout(scene):
+    """Everything ``sample_scene`` drew of a scene but the room: poses, meshes, textures."""
+    placed = [(p.obj_id, p.R.tolist(), p.t.tolist(), p.mesh.vertices.tolist()) for p in scene.objects + scene.clutter]
+    textures = [t.image.tobytes() for t in scene.distractor_textures] + [scene.table and scene.table.image.tobytes()]
+    return placed, textures, scene.table_hues.tolist(), scene.background_seed
+
+
+def _generator_setting_reaches_the_generator_and_is_not_mixed(setting, field, monkeypatch, tmp_path):
+    config = small_config(frames_per_scene=1, appearance="randomised", **{setting: 0.5})
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    with pytest.raises(ValueError, match=setting):
+        writer.generate(tmp_path / "a", config._replace(**{setting: 0.0}), workers=1, progress=False)
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax import data
+
+    seen = []
+    monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
+    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), f"data.{field}=0.5").data)
+    assert [getattr(g, setting) for g in seen] == [0.5] * 3
+
+
+def test_compound_distractors_are_shapes_of_several_parts_and_zero_draws_the_scenes_of_before(
+    builtin, monkeypatch, tmp_path
+):
+    rng = lambda seed=3: np.random.default_rng([0, seed])
+    for appearance_name in scenes.APPEARANCES:
+        default = scenes.sample_scene(builtin, rng(), appearance=appearance_name)
+        assert _layout(scenes.sample_scene(builtin, rng(), appearance=appearance_name, compound=0.0)) == _layout(
+            default
+        )
+        parts = lambda scene: [p.mesh.body_count for p in scene.clutter if p.obj_id == 0]
+        assert set(parts(default)) == {1}  # one primitive each
+        compound = scenes.sample_scene(builtin, rng(), appearance=appearance_name, compound=1.0)
+        assert min(parts(compound)) >= 2
+        for p in compound.clutter[:-1]:
+            low = (p.mesh.vertices @ p.R.T + p.t)[:, 2].min()
+            assert abs(low) < 1e-9  # resting on the table
+            assert 0.02 < np.max(p.mesh.extents) < 0.25  # LineMOD's object sizes, about
+    kinds = {len(scenes._compound_distractor(np.random.default_rng(s)).vertices) for s in range(40)}
+    assert len(kinds) >= 6  # the six shapes (their part counts and sections differ)
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match="compound must be a probability"):
+            scenes.sample_scene(builtin, rng(), compound=bad)
+    _generator_setting_reaches_the_generator_and_is_not_mixed(
+        "compound_distractors", "synth_compound_distractors", monkeypatch, tmp_path
+    )
+
+
+def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(builtin, monkeypatch, tmp_path):
+    rng = lambda seed=3: np.random.default_rng([0, seed])
+    default = scenes.sample_scene(builtin, rng(), appearance="randomised")
+    assert _layout(scenes.sample_scene(builtin, rng(), appearance="randomised", room=0.0)) == _layout(default)
+    for seed in range(3):
+        without = scenes.sample_scene(builtin, rng(seed), appearance="randomised", compound=0.5)
+        scene = scenes.sample_scene(builtin, rng(seed), appearance="randomised", compound=0.5, room=1.0)
+        assert len(scene.room) == 5 and scene.table_edge is not None  # a floor and four walls
+        assert len(scene.clutter) == len(without.clutter) + 5
+        placed, textures, hues, background = _layout(without)
+        # the same objects, distractors and textures; only the table and what is added differ
+        with_room = _layout(scene)
+        assert with_room[0][: len(placed) - 1] == placed[:-1] and with_room[1:] == (textures, hues, background)
+        table = scene.clutter[-6].mesh
+        top = table.vertices[:, 2].max()
+        assert abs(top) < 1e-9 and table.extents[0] < 3.0 and table.extents[1] < 3.0
+        for p in scene.objects + scene.clutter[:-6]:
+            xy = (p.mesh.vertices @ p.R.T + p.t)[:, :2]
+            assert np.all(xy >= table.bounds[0, :2]) and np.all(xy <= table.bounds[1, :2])  # all on the table
+        floor = scene.clutter[-5].mesh
+        assert -0.8 - 1e-9 <= floor.bounds[1, 2] <= -0.65 + 1e-9 and np.isclose(floor.bounds[1, 2], table.bounds[0, 2])
+        walls = np.array([w.mesh.bounds for w in scene.clutter[-4:]])
+        inner_x, inner_y = walls[0, 1, 0], walls[2, 1, 1]  # the -x and -y walls' inner faces
+        camera_rng = np.random.default_rng(seed)
+        for _ in range(6):
+            R_wc, t_wc = scenes.sample_camera(scene, camera_rng)
+            eye = -R_wc.T @ t_wc
+            assert inner_x < eye[0] < walls[1, 0, 0] and inner_y < eye[1] < walls[3, 0, 1]  # inside the room
+            rendered = scene.world.render(R_wc, t_wc, K, 160, 120)
+            assert np.all(rendered.instance >= 0)  # the room closes every view: no background picture
+        frame = scenes.render_frame(scene, scenes.sample_camera(scene, camera_rng), camera_rng)
+        assert frame.rgb.shape == (480, 640, 3) and len(frame.masks_visib) == len(scene.objects)
+    # objects spread wider than any table drawn: the table is their extent, exactly
+    spread = [(np.array([-1.0, 0.0]), 0.1), (np.array([1.0, 1.7]), 0.1)]
+    for seed in range(5):
+        table, _ = scenes._room(np.random.default_rng(seed), spread, np.zeros(3), 0.0, 1.0)
+        np.testing.assert_allclose(table.bounds[:, :2], [[-1.13, -0.13], [1.13, 1.83]], atol=1e-9)
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match="room must be a probability"):
+            scenes.sample_scene(builtin, rng(), appearance="randomised", room=bad)
+    with pytest.raises(ValueError, match="randomised appearance"):
+        scenes.sample_scene(builtin, rng(), room=0.5)
+    _generator_setting_reaches_the_generator_and_is_not_mixed("room", "synth_room", monkeypatch, tmp_path)
+
+
 def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_config(monkeypatch, tmp_path):
     from ctxpose_jax.synth import __main__ as cli
 
@@ -567,3 +660,5 @@ def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_confi
     assert seen[-1] == writer.GenerationConfig()
     cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--upright", "0.5", "--clutter-saturation", "0.4"])
     assert seen[-1] == writer.GenerationConfig(appearance="randomised", upright=0.5, clutter_saturation=0.4)
+    cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--compound-distractors", "0.3", "--room", "0.6"])
+    assert seen[-1] == writer.GenerationConfig(appearance="randomised", compound_distractors=0.3, room=0.6)

@@ -320,7 +320,7 @@ def _room(rng, circles, centre, photographs: float, saturation: float):
     low = np.min([c - r for c, r in circles], axis=0) - 0.03
     high = np.max([c + r for c, r in circles], axis=0) + 0.03
     size = np.maximum(rng.uniform(0.6, 1.6, 2), high - low)
-    middle = rng.uniform(high - size / 2, low + size / 2)
+    middle = low - rng.uniform(0, 1, 2) * (size - (high - low)) + size / 2
     thickness, floor = rng.uniform(0.02, 0.05), -rng.uniform(0.65, 0.8)
     parts = [trimesh.creation.box((*size, thickness)).apply_translation((*middle, -thickness / 2))]
     leg = rng.uniform(0.03, 0.06)
