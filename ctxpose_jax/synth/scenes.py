@@ -7,7 +7,9 @@ random viewpoint on the upper hemisphere, 0.4 to 1.5 m away (LineMOD's range),
 under random lighting, with a depth-sensor model and colour noise. The
 ``"randomised"`` appearance (:mod:`ctxpose_jax.synth.appearance`) adds more and
 larger distractors, pictures on the table, the distractors and the background,
-coloured light and a camera model; ``"plain"`` is the original look.
+coloured light and a camera model; ``"plain"`` is the original look. Options of
+:func:`sample_scene` make distractors of several parts (household shapes) and put
+the table, finite, in a room (floor and walls).
 
 Everything is deterministic given the rng passed in.
 """
