@@ -48,7 +48,7 @@ class Placement(NamedTuple):
     mesh: trimesh.Trimesh
     R: np.ndarray  #: model to world
     t: np.ndarray
-    obj_id: int  #: catalogue id; 0 for distractors and the table
+    obj_id: int  #: catalogue id; 0 for distractors, -1 for the table and the room's floor and walls
 
 
 class RoomSurface(NamedTuple):
@@ -58,7 +58,7 @@ class RoomSurface(NamedTuple):
 
 class Scene(NamedTuple):
     objects: list[Placement]  #: annotated catalogue objects
-    clutter: list[Placement]  #: distractors and the table (not annotated)
+    clutter: list[Placement]  #: distractors, the table, the room's floor and walls if any (not annotated)
     centre: np.ndarray  #: (3,) world point the cameras look at
     table_hues: np.ndarray  #: (2,) hues of the table's texture
     background_seed: int
@@ -284,13 +284,13 @@ def sample_scene(
         placed.append(Placement(mesh, R, t, obj_id))
     table = trimesh.creation.box((3.0, 3.0, 0.02))
     table.apply_translation((0, 0, -0.01))
-    distractors = [p for p in placed if p.obj_id == 0]
+    distractor_placements = [p for p in placed if p.obj_id == 0]
     objects = [p for p in placed if p.obj_id > 0]
     centre = np.append(np.mean([c for c, _ in circles], axis=0), 0.04)
     scene = Scene(objects, [], centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), None)
     if randomised:
         textures = tuple(
-            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation) for _ in distractors
+            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation) for _ in distractor_placements
         )
         scene = scene._replace(
             table=appearance_lib.table_texture(rng, photographs, saturation),
@@ -306,7 +306,7 @@ def sample_scene(
             table_edge=appearance_lib.plain_texture(rng, saturation),
         )
     table.visual.vertex_colors = np.tile([255, 255, 255, 255], (len(table.vertices), 1)).astype(np.uint8)
-    clutter = distractors + [Placement(table, np.eye(3), np.zeros(3), -1)]
+    clutter = distractor_placements + [Placement(table, np.eye(3), np.zeros(3), -1)]
     clutter += [Placement(mesh, np.eye(3), np.zeros(3), -1) for _, mesh in surfaces]
     everything = objects + clutter
     world = render.SceneMesh(
