@@ -543,17 +543,7 @@ def test_upright_stands_objects_on_their_models_z_axis_and_zero_draws_the_scenes
     for bad in [-0.1, 1.5]:
         with pytest.raises(ValueError, match="upright must be a probability"):
             scenes.sample_scene(builtin, rng(), upright=bad)
-    config = small_config(frames_per_scene=1, upright=0.5)
-    writer.generate(tmp_path / "a", config, workers=1, progress=False)
-    with pytest.raises(ValueError, match="upright"):
-        writer.generate(tmp_path / "a", config._replace(upright=0.0), workers=1, progress=False)
-    from ctxpose_jax import config as config_lib
-    from ctxpose_jax import data
-
-    seen = []
-    monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_upright=0.5").data)
-    assert [g.upright for g in seen] == [0.5] * 3
+    _generator_setting_reaches_the_generator_and_is_not_mixed("upright", "synth_upright", monkeypatch, tmp_path)
 
 
 def _layout(scene):

@@ -282,28 +282,27 @@ def sample_scene(
         circles.append((xy, r))
         R, t = _rest_on_table(mesh, rest, yaw, xy)
         placed.append(Placement(mesh, R, t, obj_id))
-    table = trimesh.creation.box((3.0, 3.0, 0.02))
-    table.apply_translation((0, 0, -0.01))
     distractor_placements = [p for p in placed if p.obj_id == 0]
     objects = [p for p in placed if p.obj_id > 0]
     centre = np.append(np.mean([c for c, _ in circles], axis=0), 0.04)
-    scene = Scene(objects, [], centre, rng.uniform(0, 1, 2), int(rng.integers(1 << 31)), None)
+    table_hues, background_seed = rng.uniform(0, 1, 2), int(rng.integers(1 << 31))
+    look = {}
     if randomised:
         textures = tuple(
             _distractor_texture(catalogue, rng, object_coloured, photographs, saturation) for _ in distractor_placements
         )
-        scene = scene._replace(
+        look = dict(
             table=appearance_lib.table_texture(rng, photographs, saturation),
             distractor_textures=textures,
             photographs=photographs,
             saturation=saturation,
         )
+    table = trimesh.creation.box((3.0, 3.0, 0.02)).apply_translation((0, 0, -0.01))
     surfaces = []
     if room > 0 and rng.uniform() < room:
         table, surfaces = _room(rng, circles, centre, photographs, saturation)
-        scene = scene._replace(
-            room=tuple(surface for surface, _ in surfaces),
-            table_edge=appearance_lib.plain_texture(rng, saturation),
+        look.update(
+            room=tuple(surface for surface, _ in surfaces), table_edge=appearance_lib.plain_texture(rng, saturation)
         )
     table.visual.vertex_colors = np.tile([255, 255, 255, 255], (len(table.vertices), 1)).astype(np.uint8)
     clutter = distractor_placements + [Placement(table, np.eye(3), np.zeros(3), -1)]
@@ -312,7 +311,7 @@ def sample_scene(
     world = render.SceneMesh(
         [p.mesh for p in everything], [(p.R, p.t) for p in everything], flat=[p.obj_id == -1 for p in everything]
     )
-    return scene._replace(clutter=clutter, world=world)
+    return Scene(objects, clutter, centre, table_hues, background_seed, world, **look)
 
 
 def _room(rng, circles, centre, photographs: float, saturation: float):
@@ -325,24 +324,24 @@ def _room(rng, circles, centre, photographs: float, saturation: float):
     middle = low - rng.uniform(0, 1, 2) * (size - (high - low)) + size / 2
     thickness, floor = rng.uniform(0.02, 0.05), -rng.uniform(0.65, 0.8)
     parts = [trimesh.creation.box((*size, thickness)).apply_translation((*middle, -thickness / 2))]
-    leg = rng.uniform(0.03, 0.06)
+    leg, leg_height = rng.uniform(0.03, 0.06), -thickness - floor
     for sx in (-1, 1):
         for sy in (-1, 1):
             corner = middle + np.array([sx, sy]) * (size / 2 - leg)
-            height = -thickness - floor
-            parts.append(trimesh.creation.box((leg, leg, height)).apply_translation((*corner, floor + height / 2)))
+            leg_mesh = trimesh.creation.box((leg, leg, leg_height))
+            parts.append(leg_mesh.apply_translation((*corner, floor + leg_height / 2)))
     table = trimesh.util.concatenate(parts)
     reach = rng.uniform(1.7, 3.0, 2)
     floor_mesh = trimesh.creation.box((2 * reach[0] + 1, 2 * reach[1] + 1, 0.02))
     floor_mesh.apply_translation((*centre[:2], floor - 0.01))
     surfaces = [(np.array([[1.0, 0, 0], [0, 1.0, 0]]), floor_mesh)]
-    height = 3.0
+    wall_height = 3.0
     for axis in (0, 1):
         for side in (-1, 1):
-            extent = [0.02, 0.02, height]
+            extent = [0.02, 0.02, wall_height]
             extent[1 - axis] = 2 * reach[1 - axis] + 1
             wall = trimesh.creation.box(extent)
-            position = np.append(centre[:2], floor + height / 2)
+            position = np.append(centre[:2], floor + wall_height / 2)
             position[axis] += side * reach[axis]
             along = np.zeros(3)
             along[1 - axis] = 1.0
@@ -444,7 +443,8 @@ def render_frame(
     else:
         albedo[on_table] = appearance_lib.look_up(scene.table, world[on_table][:, :2])
         if scene.room:
-            edge = on_table & (np.abs((rendered.normal @ R_wc)[..., 2]) < 0.5)
+            edge = on_table.copy()  # the table's sides and legs: world normals away from up
+            edge[on_table] = np.abs(rendered.normal[on_table] @ R_wc[:, 2]) < 0.5
             albedo[edge] = appearance_lib.look_up(scene.table_edge, world[edge][:, 1:])
             for k, surface in enumerate(scene.room):
                 on = rendered.instance == table_index + 1 + k
