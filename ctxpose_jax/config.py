@@ -82,6 +82,9 @@ class SegmenterTrainConfig(NamedTuple):
     steps: int = 1500  # training steps of the segmenter (train.py --stage segmenter)
     batch_size: int = 4  # frames per segmenter step
     learning_rate: float = 2e-3  # Adam's step size, cosine-decayed to 0 over the steps
+    #: Adam's step size rises linearly from 0 to learning_rate over these first steps, then the cosine decay
+    #: runs over the rest (0: no warm-up, the decay from the first step)
+    warmup_steps: int = 0
     scale: float = 0.4  # the segmenter sees the image downscaled by this factor
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
     #: True: the objects' weight shared so that every object class weighs the same in total (rare objects'

@@ -4,7 +4,7 @@ Trains :class:`~ctxpose_jax.models.segmenter.Segmenter` on the frames of the
 config's training split (every annotated object's visible mask; the synthetic
 data are generated first if missing), with per-pixel cross-entropy (object
 pixels weighted up), Adam and a
-cosine learning-rate decay, then measures the IoU of every class on the
+cosine learning-rate decay (after an optional linear warm-up), then measures the IoU of every class on the
 held-out split at full image resolution
 (:func:`~ctxpose_jax.evaluation.evaluate_segmentation`: IoU, precision, recall,
 detection rate). Writes into ``WORKDIR``:
@@ -33,11 +33,17 @@ import optax
 from tqdm import tqdm
 
 from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
-from ctxpose_jax.config import TrainConfig, to_dict
+from ctxpose_jax.config import SegmenterTrainConfig, TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import _colour_jitter
 from ctxpose_jax.models.segmenter import STEMS, Segmenter
 
-__all__ = ["train_and_evaluate_segmenter", "segmenter_train_step", "random_zoom", "random_crop"]
+__all__ = [
+    "train_and_evaluate_segmenter",
+    "segmenter_train_step",
+    "learning_rate_schedule",
+    "random_zoom",
+    "random_crop",
+]
 
 
 def _datasets(config: TrainConfig):
@@ -136,6 +142,18 @@ def _class_weights(dataset, groups, config: TrainConfig, size, num_classes: int)
     return segmentation.balanced_class_weights(counts, config.segmenter.object_weight)
 
 
+def learning_rate_schedule(segmenter: SegmenterTrainConfig) -> optax.Schedule:
+    """The segmenter's step size at each step: a linear warm-up from 0 over
+    ``segmenter.warmup_steps``, then a cosine decay from ``segmenter.learning_rate``
+    to 0 at ``segmenter.steps`` (without warm-up the decay starts at step 0)."""
+    steps, warmup = max(segmenter.steps, 1), segmenter.warmup_steps
+    if not 0 <= warmup < steps:
+        raise ValueError(f"segmenter.warmup_steps must be in [0, segmenter.steps={steps}), got {warmup}")
+    if warmup == 0:
+        return optax.cosine_decay_schedule(segmenter.learning_rate, steps)
+    return optax.warmup_cosine_decay_schedule(0.0, segmenter.learning_rate, warmup, steps)
+
+
 def segmenter_train_step(state: dict, images, labels, *, net, tx, class_weights):
     """One optimiser step of the segmenter: ``(state, loss)``, ``state`` a dict of
     ``step``, ``params`` and ``opt_state``; ``images`` ``(B, h, w, 3)`` network-size,
@@ -163,6 +181,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     multiple = Segmenter(1, stem=config.segmenter.stem).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     _check_colour_jitter(config.segmenter.colour_jitter)
+    schedule = learning_rate_schedule(config.segmenter)
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()
@@ -178,7 +197,6 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     )
     net = segmentation.network(seg_config)
     params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
-    schedule = optax.cosine_decay_schedule(config.segmenter.learning_rate, max(config.segmenter.steps, 1))
     tx = optax.adam(schedule)
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
     manager = checkpoints.training_manager(workdir / "segmenter_checkpoints")

@@ -169,6 +169,9 @@ VARIANTS = {
             "segmenter.norm=group",
         ],
     ),
+    # group normalisation, Adam's step size warmed up linearly over the first 100 steps before the cosine decay
+    # (seeds of one recipe differ 2-4x in held-out IoU, with loss curves that part early: the first steps' size)
+    **_two_seeds("randomised_groupnorm_warmup", [*RANDOMISED, "segmenter.norm=group", "segmenter.warmup_steps=100"]),
 }
 
 

@@ -322,3 +322,25 @@ def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_
         with pytest.raises(ValueError, match=r"segmenter.colour_jitter must be"):
             train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
     assert not (tmp_path / "segmenter_config.json").exists()
+
+
+def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_path):
+    import optax
+
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import learning_rate_schedule, train_and_evaluate_segmenter
+
+    segmenter = config_lib.SegmenterTrainConfig(steps=1000, learning_rate=2e-3)
+    without = learning_rate_schedule(segmenter)
+    cosine = optax.cosine_decay_schedule(2e-3, 1000)
+    for step in (0, 1, 100, 500, 999, 1000):
+        np.testing.assert_allclose(float(without(step)), float(cosine(step)), rtol=1e-6)  # the schedule of before
+    warm = jax.jit(learning_rate_schedule(segmenter._replace(warmup_steps=100)))
+    rates = np.array([float(warm(step)) for step in (0, 25, 50, 100, 550, 1000)])
+    np.testing.assert_allclose(rates, [0.0, 5e-4, 1e-3, 2e-3, 1e-3, 0.0], rtol=1e-5, atol=1e-9)
+    config = config_lib.TrainConfig()
+    for warmup in (-1, config.segmenter.steps):
+        bad = config._replace(segmenter=config.segmenter._replace(warmup_steps=warmup))
+        with pytest.raises(ValueError, match=r"segmenter.warmup_steps must be in \[0, segmenter.steps="):
+            train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
+    assert not (tmp_path / "segmenter_config.json").exists()
