@@ -90,7 +90,9 @@ class SegmenterTrainConfig(NamedTuple):
     #: True: the objects' weight shared so that every object class weighs the same in total (rare objects'
     #: pixels more), from the training labels' pixel counts (segmentation.balanced_class_weights)
     balance: bool = False
-    widths: tuple = (12, 24, 48, 96)  # channels of the four encoder stages (the network's capacity)
+    #: channels of the encoder stages, one stage per entry (the network's capacity; each further stage
+    #: doubles the receptive field and the multiple the image's sides must have)
+    widths: tuple = (12, 24, 48, 96)
     norm: str = "none"  # "group": group normalisation after each 3x3 convolution (docs/sim_to_real.md)
     #: 2: the image's 2 x 2 pixel blocks folded into channels, every stage at half resolution and the
     #: logits upsampled (the full-resolution stages are the step's slowest); 1: the original network

@@ -178,7 +178,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     if config.segmenter.stem not in STEMS:
         raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
-    multiple = Segmenter(1, stem=config.segmenter.stem).size_multiple
+    multiple = Segmenter(1, tuple(config.segmenter.widths), stem=config.segmenter.stem).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     _check_colour_jitter(config.segmenter.colour_jitter)
     schedule = learning_rate_schedule(config.segmenter)

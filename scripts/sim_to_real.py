@@ -172,6 +172,9 @@ VARIANTS = {
     # group normalisation, Adam's step size warmed up linearly over the first 100 steps before the cosine decay
     # (seeds of one recipe differ 2-4x in held-out IoU, with loss curves that part early: the first steps' size)
     **_two_seeds("randomised_groupnorm_warmup", [*RANDOMISED, "segmenter.norm=group", "segmenter.warmup_steps=100"]),
+    **_two_seeds(
+        "randomised_groupnorm_deep", [*RANDOMISED, "segmenter.norm=group", "segmenter.widths=(12, 24, 48, 96, 192)"]
+    ),
 }
 
 

@@ -87,6 +87,23 @@ def test_one_region_per_object_keeps_the_most_confident_region():
         segmentation.one_region_per_object(labels, 3, confidence[:5])
 
 
+def test_fifth_stage_halves_the_deepest_resolution_and_needs_multiples_of_32():
+    net = Segmenter(num_classes=3, widths=(4, 4, 8, 8, 8), norm="group")
+    assert net.size_multiple == 32 and Segmenter(3, (4, 4, 4), stem=2).size_multiple == 16
+    images = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 64, 3))
+    params = net.init(jax.random.PRNGKey(0), images[:1])
+    stages = {k for k in params["params"] if k.startswith("_DoubleConv_")}
+    assert len(stages) == 2 * 5 + 1  # encoder, decoder and the bottleneck between them
+    assert params["params"]["_DoubleConv_5"]["Conv_0"]["kernel"].shape == (3, 3, 8, 8)  # the 1/32 bottleneck
+    logits = jax.jit(net.apply)(params, images)
+    assert logits.shape == (2, 32, 64, 3) and np.all(np.isfinite(logits))
+    with pytest.raises(ValueError, match="multiples of 32"):
+        net.apply(params, jnp.zeros((1, 48, 64, 3)))
+    with pytest.raises(ValueError, match="at least one encoder stage"):
+        Segmenter(num_classes=3, widths=()).init(jax.random.PRNGKey(0), images[:1])
+    assert segmentation.network_size(480, 640, 0.4, net.size_multiple) == (192, 256)
+
+
 def test_group_normalised_segmenter_is_per_image_and_checks_its_widths():
     net = Segmenter(num_classes=3, widths=(4, 8, 8, 8), norm="group")
     images = jax.random.normal(jax.random.PRNGKey(1), (3, 32, 32, 3))

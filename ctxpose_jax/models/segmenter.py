@@ -2,11 +2,14 @@
 
 The first stage of the paper's pipeline: a vanilla encoder-decoder (no
 pretrained backbone) whose classes are the background (class 0) and the ``N``
-objects (class ``k + 1`` for object index ``k``). Four encoder stages of two
-3x3 convolutions (ReLU) and a 2x2 max pool, then four decoder stages that
-upsample by 2 (bilinear) and concatenate the encoder feature of the same scale
-(U-Net skips, which keep object boundaries sharp at this small width), then a
-1x1 classifier. ``H`` and ``W`` must be multiples of ``16 * stem``.
+objects (class ``k + 1`` for object index ``k``). One encoder stage per entry of
+``widths`` (four by default), each two 3x3 convolutions (ReLU) and a 2x2 max
+pool, then as many decoder stages that upsample by 2 (bilinear) and concatenate
+the encoder feature of the same scale (U-Net skips, which keep object boundaries
+sharp at this small width), then a 1x1 classifier. ``H`` and ``W`` must be
+multiples of ``2 ** len(widths) * stem`` (16 with four stages and ``stem=1``); each
+further stage doubles the receptive field at a quarter of the previous stage's
+pixels.
 
 ``stem=2`` folds each 2 x 2 block of pixels into one of 12 channels
 (space-to-depth) before the first stage, so every stage runs at half the
@@ -73,13 +76,15 @@ class Segmenter(nn.Module):
 
     @property
     def size_multiple(self) -> int:
-        """What the image's height and width must be multiples of."""
-        return 16 * self.stem
+        """What the image's height and width must be multiples of: ``2 ** len(widths) * stem``."""
+        return 2 ** len(self.widths) * self.stem
 
     @nn.compact
     def __call__(self, image):
         if self.stem not in STEMS:
             raise ValueError(f"stem must be one of {STEMS}, got {self.stem!r}")
+        if not self.widths:
+            raise ValueError("widths must name at least one encoder stage, got ()")
         m = self.size_multiple
         if image.ndim != 4 or image.shape[-1] != 3 or image.shape[1] % m or image.shape[2] % m:
             raise ValueError(f"image must be (B, H, W, 3) with H and W multiples of {m}, got {image.shape}")
