@@ -11,10 +11,13 @@ its ``segmenter/`` exists with the same settings), then scored on the real frame
 the frames are never trained or tuned on) twice: with one region per object (the
 default masks) into ``WORKDIR/<variant>/real_<split>/`` (``segmentation.json``,
 ``segmentation.md``, ``segmentation/`` pictures) and with every pixel of each class
-into ``real_<split>_all_regions/``. The comparison goes to ``WORKDIR/table.md`` and
-``table.json``, with the machine, the training minutes and the held-out synthetic
-scores (as the training scored them: one region per object since session 14, every
-region before; marked) beside the real ones.
+into ``real_<split>_all_regions/``; and on its own training frames (one region per
+object) into ``WORKDIR/<variant>/train_split/``: how well it fits what it saw, which
+tells underfitting from a gap between the held-out and the seen frames. The
+comparison goes to ``WORKDIR/table.md`` and ``table.json``, with the machine, the
+training minutes, the training frames' and the held-out synthetic scores (as the
+training scored them: one region per object since session 14, every region before;
+marked) beside the real ones.
 """
 
 from __future__ import annotations
@@ -172,9 +175,14 @@ VARIANTS = {
     # group normalisation, Adam's step size warmed up linearly over the first 100 steps before the cosine decay
     # (seeds of one recipe differ 2-4x in held-out IoU, with loss curves that part early: the first steps' size)
     **_two_seeds("randomised_groupnorm_warmup", [*RANDOMISED, "segmenter.norm=group", "segmenter.warmup_steps=100"]),
+    # group normalisation, a fifth encoder stage of 192 channels: twice the receptive field, for the shapes that
+    # tell the near-white can, eggbox and glue apart (the segmenter underfits even its training frames)
     **_two_seeds(
         "randomised_groupnorm_deep", [*RANDOMISED, "segmenter.norm=group", "segmenter.widths=(12, 24, 48, 96, 192)"]
     ),
+    # group normalisation, object pixels weighted 2 instead of 5 in the cross-entropy: the real frames' errors are
+    # mostly background taken for objects (precision 20-30 %), which the weight 5 makes cheap
+    **_two_seeds("randomised_groupnorm_weight2", [*RANDOMISED, "segmenter.norm=group", "segmenter.object_weight=2.0"]),
 }
 
 
@@ -211,19 +219,31 @@ def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int, o
     return evaluate.evaluate_segmentation(workdir, real, split, out, 0.1, pictures, False, one_region)
 
 
+def score_on_training_frames(workdir: pathlib.Path, config, pictures: int) -> dict:
+    import evaluate
+
+    data = config.data
+    return evaluate.evaluate_segmentation(
+        workdir, data.root, data.train_split, workdir / "train_split", 0.1, pictures, False
+    )
+
+
 def write_table(rows: dict, machine: dict) -> str:
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
     names = list(next(iter(rows.values()))["real"]["objects"])
     lines = [
-        "| variant | training (min) | synthetic IoU | real IoU | real precision | real recall | real detection | "
-        "real IoU, all regions | real detection, all regions | " + " | ".join(f"IoU {n}" for n in names) + " |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(names),
+        "| variant | training (min) | training frames' IoU | synthetic IoU | real IoU | real precision | real recall | "
+        "real detection | real IoU, all regions | real detection, all regions | "
+        + " | ".join(f"IoU {n}" for n in names)
+        + " |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(names),
     ]
     for name, r in rows.items():
         real, every, synthetic = r["real"], r["real_all_regions"], r["synthetic"]
         marker = "" if synthetic.get("one_region") else "*"
         lines.append(
-            f"| {name} | {synthetic['train_seconds'] / 60:.1f} | {pct(synthetic['mean']['iou'])}{marker} | "
+            f"| {name} | {synthetic['train_seconds'] / 60:.1f} | {pct(r['training_frames']['mean']['iou'])} | "
+            f"{pct(synthetic['mean']['iou'])}{marker} | "
             f"{pct(real['mean']['iou'])} | {pct(real['mean']['precision'])} | {pct(real['mean']['recall'])} | "
             f"{pct(real['mean']['detection_rate'])} | {pct(every['mean']['iou'])} | "
             f"{pct(every['mean']['detection_rate'])} | "
@@ -262,6 +282,7 @@ def main(argv=None):
             "synthetic": synthetic,
             "real": score_on_real(workdir, args.real, args.split, args.pictures),
             "real_all_regions": score_on_real(workdir, args.real, args.split, args.pictures, one_region=False),
+            "training_frames": score_on_training_frames(workdir, config, args.pictures),
         }
         print(f"{name}: real mean IoU {rows[name]['real']['mean']['iou']:.3f}", flush=True)
     machine = common.machine()
