@@ -173,15 +173,15 @@ VARIANTS = {
         ],
     ),
     # group normalisation, Adam's step size warmed up linearly over the first 100 steps before the cosine decay
-    # (seeds of one recipe differ 2-4x in held-out IoU, with loss curves that part early: the first steps' size)
+    # (seeds of one recipe end far apart in held-out IoU; Adam's first full-size steps are the usual suspect)
     **_two_seeds("randomised_groupnorm_warmup", [*RANDOMISED, "segmenter.norm=group", "segmenter.warmup_steps=100"]),
-    # group normalisation, a fifth encoder stage of 192 channels: twice the receptive field, for the shapes that
+    # group normalisation, a fifth encoder stage of 192 channels: about twice the receptive field, for the shapes that
     # tell the near-white can, eggbox and glue apart (the segmenter underfits even its training frames)
     **_two_seeds(
         "randomised_groupnorm_deep", [*RANDOMISED, "segmenter.norm=group", "segmenter.widths=(12, 24, 48, 96, 192)"]
     ),
     # group normalisation, object pixels weighted 2 instead of 5 in the cross-entropy: the real frames' errors are
-    # mostly background taken for objects (precision 20-30 %), which the weight 5 makes cheap
+    # mostly clutter taken for objects (the base recipe's real precision 27-30 %), which the weight 5 makes cheap
     **_two_seeds("randomised_groupnorm_weight2", [*RANDOMISED, "segmenter.norm=group", "segmenter.object_weight=2.0"]),
 }
 
