@@ -11,8 +11,9 @@ detection rate). Writes into ``WORKDIR``:
 ``segmenter/`` (for :class:`~ctxpose_jax.predict.Predictor`),
 ``segmenter_checkpoints/`` (orbax, atomic; rerunning resumes exactly: the batch
 of step ``k`` depends only on the seed and ``k``), ``segmenter_report.md``,
-``segmenter_results.json`` and ``segmenter_pictures/`` (four held-out frames and
-the confusion matrix).
+``segmenter_results.json``, ``segmenter_pictures/`` (four held-out frames and
+the confusion matrix) and, with ``segmenter.snapshot_every``,
+``segmenter_snapshots/step_NNNNNN/`` (the segmenter at those steps).
 
 Needs frames in which every visible object is annotated (BOP datasets and the
 synthetic data); LineMOD's preprocessed frames annotate one object each.
@@ -181,6 +182,8 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     multiple = Segmenter(1, tuple(config.segmenter.widths), stem=config.segmenter.stem).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     _check_colour_jitter(config.segmenter.colour_jitter)
+    if config.segmenter.snapshot_every < 0:
+        raise ValueError(f"segmenter.snapshot_every must be >= 0 (0: none), got {config.segmenter.snapshot_every}")
     schedule = learning_rate_schedule(config.segmenter)
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
@@ -215,6 +218,14 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     def save(step):
         checkpoints.save_state(manager, step, state, meta)
 
+    def export(directory):
+        checkpoints.export_segmenter(
+            directory,
+            seg_config,
+            jax.device_get(state["params"]),
+            {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape), "step": step},
+        )
+
     step = int(state["step"])
     bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
@@ -229,6 +240,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             bar.set_postfix(loss=f"{loss:.4f}")
             bar.update()
             log.write(json.dumps({"step": step, "loss": loss}) + "\n")
+            # Before the checkpoint: a run resumed after a crash between the two exports the snapshot again.
+            if config.segmenter.snapshot_every and step % config.segmenter.snapshot_every == 0:
+                export(workdir / "segmenter_snapshots" / f"step_{step:06d}")
             if step % config.checkpoint_every == 0 or step == config.segmenter.steps:
                 meta["train_seconds"] += time.perf_counter() - started
                 started = time.perf_counter()
@@ -256,12 +270,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     text = reports.segmenter_report(results, config)
     (workdir / "segmenter_report.md").write_text(text)
     files.write_json_atomically(workdir / "segmenter_results.json", results)
-    checkpoints.export_segmenter(
-        workdir / "segmenter",
-        seg_config,
-        jax.device_get(state["params"]),
-        {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape)},
-    )
+    export(workdir / "segmenter")
     if config.progress:
         print(text)
     return results
