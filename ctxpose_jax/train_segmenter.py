@@ -241,7 +241,8 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             bar.update()
             log.write(json.dumps({"step": step, "loss": loss}) + "\n")
             # Before the checkpoint: a run resumed after a crash between the two exports the snapshot again.
-            if config.segmenter.snapshot_every and step % config.segmenter.snapshot_every == 0:
+            every = config.segmenter.snapshot_every
+            if every and step % every == 0 and step < config.segmenter.steps:  # the last step's is segmenter/
                 export(workdir / "segmenter_snapshots" / f"step_{step:06d}")
             if step % config.checkpoint_every == 0 or step == config.segmenter.steps:
                 meta["train_seconds"] += time.perf_counter() - started

@@ -13,7 +13,10 @@ default masks) into ``WORKDIR/<variant>/real_<split>/`` (``segmentation.json``,
 ``segmentation.md``, ``segmentation/`` pictures) and with every pixel of each class
 into ``real_<split>_all_regions/``; and on its own training frames (one region per
 object) into ``WORKDIR/<variant>/train_split/``: how well it fits what it saw, which
-tells underfitting from a gap between the held-out and the seen frames. The
+tells underfitting from a gap between the held-out and the seen frames. A variant
+with ``segmenter.snapshot_every`` has its snapshots scored the same way (training
+frames, held-out synthetic, real; into each snapshot's folder) and tabulated against
+the steps in ``WORKDIR/<variant>/snapshots.md``. The
 comparison goes to ``WORKDIR/table.md`` and ``table.json``, with the machine, the
 training minutes, the training frames' and the held-out synthetic scores (as the
 training scored them: one region per object since session 14, every region before;
@@ -183,6 +186,12 @@ VARIANTS = {
     # group normalisation, object pixels weighted 2 instead of 5 in the cross-entropy: the real frames' errors are
     # mostly clutter taken for objects (the base recipe's real precision 27-30 %), which the weight 5 makes cheap
     **_two_seeds("randomised_groupnorm_weight2", [*RANDOMISED, "segmenter.norm=group", "segmenter.object_weight=2.0"]),
+    # group normalisation, four times the steps (the cosine decay over all 6,000), the segmenter exported every 1,500:
+    # whether the underfit training frames (25-31 % IoU at 1,500 steps) fit with the budget, and the real ones follow
+    **_two_seeds(
+        "randomised_groupnorm_steps6000",
+        [*RANDOMISED, "segmenter.norm=group", "segmenter.steps=6000", "segmenter.snapshot_every=1500"],
+    ),
 }
 
 
@@ -226,6 +235,47 @@ def score_on_training_frames(workdir: pathlib.Path, config, pictures: int) -> di
     return evaluate.evaluate_segmentation(
         workdir, data.root, data.train_split, workdir / "train_split", 0.1, pictures, False
     )
+
+
+def score_snapshots(workdir: pathlib.Path, config, real: str, split: str) -> list[dict]:
+    """Scores every ``WORKDIR/segmenter_snapshots/step_*`` (``segmenter.snapshot_every``) on
+    the training frames, the held-out synthetic split and the real split (one region per
+    object, no pictures), each into its own folder of the snapshot: the fit against the steps."""
+    import evaluate
+
+    rows = []
+    for snapshot in sorted((workdir / "segmenter_snapshots").glob("step_*")):
+        if int(snapshot.name.removeprefix("step_")) >= config.segmenter.steps:
+            continue  # the final segmenter, scored as such
+        scores = {
+            part: evaluate.evaluate_segmentation(snapshot, root, part_split, snapshot / folder, 0.1, 0, False)
+            for part, root, part_split, folder in [
+                ("training_frames", config.data.root, config.data.train_split, "train_split"),
+                ("synthetic", config.data.root, config.data.test_split, "test_split"),
+                ("real", real, split, f"real_{split}"),
+            ]
+        }
+        rows.append({"step": int(snapshot.name.removeprefix("step_")), **scores})
+    return rows
+
+
+def snapshot_table(name: str, snapshots: list[dict], final: dict) -> str:
+    """The fit against the steps: the snapshots' rows, then the final segmenter's."""
+    pct = lambda v: f"{100 * v:.1f}"
+    lines = [
+        f"{name}: the segmenter at its snapshots' steps and at the end (one region per object)",
+        "",
+        "| step | training frames' IoU | held-out synthetic IoU | real IoU | real precision | real recall | "
+        "real detection |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in [*snapshots, final]:
+        real, seen, held_out = (row[part]["mean"] for part in ("real", "training_frames", "synthetic"))
+        lines.append(
+            f"| {row['step']} | {pct(seen['iou'])} | {pct(held_out['iou'])} | "
+            f"{pct(real['iou'])} | {pct(real['precision'])} | {pct(real['recall'])} | {pct(real['detection_rate'])} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def write_table(rows: dict, machine: dict) -> str:
@@ -284,6 +334,11 @@ def main(argv=None):
             "real_all_regions": score_on_real(workdir, args.real, args.split, args.pictures, one_region=False),
             "training_frames": score_on_training_frames(workdir, config, args.pictures),
         }
+        if config.segmenter.snapshot_every:
+            rows[name]["snapshots"] = score_snapshots(workdir, config, args.real, args.split)
+            final = {"step": config.segmenter.steps, **rows[name]}
+            (workdir / "snapshots.md").write_text(snapshot_table(name, rows[name]["snapshots"], final))
+            print((workdir / "snapshots.md").read_text(), flush=True)
         print(f"{name}: real mean IoU {rows[name]['real']['mean']['iou']:.3f}", flush=True)
     machine = common.machine()
     table = write_table(rows, machine)

@@ -30,7 +30,7 @@ def trained(tmp_path_factory, tiny_pose_run, tiny_data_dir):
     """The tiny pose run's workdir with a tiny segmenter trained into it, and their data."""
     workdir = tmp_path_factory.mktemp("predict_work") / "workdir"
     shutil.copytree(tiny_pose_run, workdir)
-    train(workdir, tiny_data_dir, "--stage", "segmenter", "segmenter.steps=12", "segmenter.snapshot_every=5")
+    train(workdir, tiny_data_dir, "--stage", "segmenter", "segmenter.steps=12", "segmenter.snapshot_every=4")
     return workdir, tiny_data_dir
 
 
@@ -67,11 +67,11 @@ def test_segmenter_snapshots_are_the_segmenter_at_their_steps(trained):
 
     workdir, _ = trained
     snapshots = sorted(p.name for p in (workdir / "segmenter_snapshots").iterdir())
-    assert snapshots == ["step_000005", "step_000010"]  # every 5 of the first run's 12 steps
-    _, early, early_meta = checkpoints.load_segmenter(workdir / "segmenter_snapshots" / "step_000005")
-    _, late, late_meta = checkpoints.load_segmenter(workdir / "segmenter_snapshots" / "step_000010")
+    assert snapshots == ["step_000004", "step_000008"]  # every 4 of the first run's 12 (the 12th: segmenter/)
+    _, early, early_meta = checkpoints.load_segmenter(workdir / "segmenter_snapshots" / "step_000004")
+    _, late, late_meta = checkpoints.load_segmenter(workdir / "segmenter_snapshots" / "step_000008")
     _, final, final_meta = checkpoints.load_segmenter(workdir / "segmenter")
-    assert (early_meta["step"], late_meta["step"]) == (5, 10) and final_meta["step"] >= 12
+    assert (early_meta["step"], late_meta["step"]) == (4, 8) and final_meta["step"] >= 12
     changes = [
         max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(*map(jax.tree_util.tree_leaves, pair)))
         for pair in [(early, late), (late, final)]
