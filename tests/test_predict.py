@@ -79,6 +79,17 @@ def test_segmenter_snapshots_are_the_segmenter_at_their_steps(trained):
     assert min(changes) > 0  # trained on between the snapshots
 
 
+def test_a_negative_snapshot_interval_is_refused_before_any_data_is_rendered(tmp_path):
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import train_and_evaluate_segmenter
+
+    config = config_lib.TrainConfig()
+    bad = config._replace(segmenter=config.segmenter._replace(snapshot_every=-1))
+    with pytest.raises(ValueError, match="segmenter.snapshot_every must be >= 0"):
+        train_and_evaluate_segmenter(bad, tmp_path)
+    assert not (tmp_path / "segmenter_config.json").exists()
+
+
 def test_balanced_class_weights_come_from_the_training_labels(trained):
     from ctxpose_jax import config as config_lib
     from ctxpose_jax import segmentation
