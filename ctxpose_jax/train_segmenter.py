@@ -227,6 +227,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         )
 
     step = int(state["step"])
+    every = config.segmenter.snapshot_every
     bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
     with open(workdir / "segmenter_metrics.jsonl", "a") as log:
@@ -241,7 +242,6 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             bar.update()
             log.write(json.dumps({"step": step, "loss": loss}) + "\n")
             # Before the checkpoint: a run resumed after a crash between the two exports the snapshot again.
-            every = config.segmenter.snapshot_every
             if every and step % every == 0 and step < config.segmenter.steps:  # the last step's is segmenter/
                 export(workdir / "segmenter_snapshots" / f"step_{step:06d}")
             if step % config.checkpoint_every == 0 or step == config.segmenter.steps:

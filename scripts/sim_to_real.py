@@ -245,7 +245,8 @@ def score_snapshots(workdir: pathlib.Path, config, real: str, split: str) -> lis
 
     rows = []
     for snapshot in sorted((workdir / "segmenter_snapshots").glob("step_*")):
-        if int(snapshot.name.removeprefix("step_")) >= config.segmenter.steps:
+        step = int(snapshot.name.removeprefix("step_"))
+        if step >= config.segmenter.steps:
             continue  # the final segmenter, scored as such
         scores = {
             part: evaluate.evaluate_segmentation(snapshot, root, part_split, snapshot / folder, 0.1, 0, False)
@@ -255,7 +256,7 @@ def score_snapshots(workdir: pathlib.Path, config, real: str, split: str) -> lis
                 ("real", real, split, f"real_{split}"),
             ]
         }
-        rows.append({"step": int(snapshot.name.removeprefix("step_")), **scores})
+        rows.append({"step": step, **scores})
     return rows
 
 
