@@ -192,6 +192,19 @@ VARIANTS = {
         "randomised_groupnorm_steps6000",
         [*RANDOMISED, "segmenter.norm=group", "segmenter.steps=6000", "segmenter.snapshot_every=1500"],
     ),
+    # four times the steps on four times the frames (1,920; each seen 12 times, as the 480 at 1,500 steps): whether
+    # the held-out and the real scores follow the training frames' once the 480 frames are no longer overfitted
+    **_two_seeds(
+        "randomised_groupnorm_frames4x_steps6000",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_160",
+            "data.synth_train_scenes=160",
+            "segmenter.norm=group",
+            "segmenter.steps=6000",
+            "segmenter.snapshot_every=1500",
+        ],
+    ),
 }
 
 
