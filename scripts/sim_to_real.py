@@ -40,6 +40,14 @@ from ctxpose_jax import config as config_lib  # noqa: E402
 import common  # noqa: E402  (benchmarks/common.py: machine description)
 
 RANDOMISED = ["data.synth_appearance=randomised", "data.root=data/lmo8_synth_randomised"]
+# the randomised data with four times the training scenes (160; the 40 of RANDOMISED are its first)
+RANDOMISED_160 = [
+    "data.synth_appearance=randomised",
+    "data.root=data/lmo8_synth_randomised_160",
+    "data.synth_train_scenes=160",
+]
+# four times the base recipe's steps (the cosine decay over all 6,000), the segmenter exported every 1,500
+STEPS_6000 = ["segmenter.steps=6000", "segmenter.snapshot_every=1500"]
 
 
 def _two_seeds(name: str, overrides: list[str]) -> dict[str, list[str]]:
@@ -57,13 +65,8 @@ VARIANTS = {
     # group normalisation and twice the learning rate
     "randomised_groupnorm_lr4e-3": [*RANDOMISED, "segmenter.norm=group", "segmenter.learning_rate=0.004"],
     "randomised_groupnorm_long": [*RANDOMISED, "segmenter.norm=group", "segmenter.steps=3000"],  # and twice the steps
-    # group normalisation and four times the training frames (160 scenes; the 40 of RANDOMISED are its first)
-    "randomised_groupnorm_frames4x": [
-        "data.synth_appearance=randomised",
-        "data.root=data/lmo8_synth_randomised_160",
-        "data.synth_train_scenes=160",
-        "segmenter.norm=group",
-    ],
+    # group normalisation and four times the training frames
+    "randomised_groupnorm_frames4x": [*RANDOMISED_160, "segmenter.norm=group"],
     # the group-normalised row with another seed (initialisation and batch order): the rows' spread
     "randomised_groupnorm_seed1": [*RANDOMISED, "segmenter.norm=group", "seed=1"],
     # group normalisation, 1.5 times the resolution (scale 0.6) trained on crops of the old size: same step cost
@@ -186,25 +189,12 @@ VARIANTS = {
     # group normalisation, object pixels weighted 2 instead of 5 in the cross-entropy: the real frames' errors are
     # mostly clutter taken for objects (the base recipe's real precision 27-30 %), which the weight 5 makes cheap
     **_two_seeds("randomised_groupnorm_weight2", [*RANDOMISED, "segmenter.norm=group", "segmenter.object_weight=2.0"]),
-    # group normalisation, four times the steps (the cosine decay over all 6,000), the segmenter exported every 1,500:
-    # whether the underfit training frames (25-31 % IoU at 1,500 steps) fit with the budget, and the real ones follow
-    **_two_seeds(
-        "randomised_groupnorm_steps6000",
-        [*RANDOMISED, "segmenter.norm=group", "segmenter.steps=6000", "segmenter.snapshot_every=1500"],
-    ),
+    # group normalisation, four times the steps: whether the underfit training frames (25-31 % IoU at 1,500 steps)
+    # fit with the budget, and the real ones follow
+    **_two_seeds("randomised_groupnorm_steps6000", [*RANDOMISED, "segmenter.norm=group", *STEPS_6000]),
     # four times the steps on four times the frames (1,920; each seen 12 times, as the 480 at 1,500 steps): whether
     # the held-out and the real scores follow the training frames' once the 480 frames are no longer overfitted
-    **_two_seeds(
-        "randomised_groupnorm_frames4x_steps6000",
-        [
-            "data.synth_appearance=randomised",
-            "data.root=data/lmo8_synth_randomised_160",
-            "data.synth_train_scenes=160",
-            "segmenter.norm=group",
-            "segmenter.steps=6000",
-            "segmenter.snapshot_every=1500",
-        ],
-    ),
+    **_two_seeds("randomised_groupnorm_frames4x_steps6000", [*RANDOMISED_160, "segmenter.norm=group", *STEPS_6000]),
 }
 
 
