@@ -52,6 +52,10 @@ class DataConfig(NamedTuple):
     synth_compound_distractors: float = 0.0
     #: synthetic, randomised only: probability of a finite table on a floor inside walls (docs/sim_to_real.md)
     synth_room: float = 0.0
+    #: synthetic only: cameras' distance from the scene's centre, metres, (min, max) (docs/sim_to_real.md)
+    synth_camera_distance: tuple = (0.4, 1.5)
+    #: synthetic only: cameras' elevation above the table, degrees, (min, max), below 90 (docs/sim_to_real.md)
+    synth_camera_elevation: tuple = (10.0, 70.0)
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

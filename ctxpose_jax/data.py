@@ -57,6 +57,8 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             upright=data.synth_upright,
             compound_distractors=data.synth_compound_distractors,
             room=data.synth_room,
+            camera_distance=data.synth_camera_distance,
+            camera_elevation=data.synth_camera_elevation,
         )
         writer.generate(data.root, gen, progress=progress)
 

@@ -652,3 +652,60 @@ def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_confi
     assert seen[-1] == writer.GenerationConfig(appearance="randomised", upright=0.5, clutter_saturation=0.4)
     cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--compound-distractors", "0.3", "--room", "0.6"])
     assert seen[-1] == writer.GenerationConfig(appearance="randomised", compound_distractors=0.3, room=0.6)
+
+
+def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches_the_generator(
+    builtin, monkeypatch, tmp_path
+):
+    scene = scenes.sample_scene(builtin, np.random.default_rng(2))
+    for distance, elevation in [(scenes.CAMERA_DISTANCE, scenes.CAMERA_ELEVATION), ((0.7, 1.4), (40.0, 85.0))]:
+        rng = np.random.default_rng(3)
+        for _ in range(50):
+            R_wc, t_wc = scenes.sample_camera(scene, rng, distance, elevation)
+            offset = -R_wc.T @ t_wc - scene.centre
+            d = np.linalg.norm(offset)
+            assert distance[0] - 1e-9 <= d <= distance[1] + 1e-9
+            assert elevation[0] - 1e-6 <= np.degrees(np.arcsin(offset[2] / d)) <= elevation[1] + 1e-6
+            np.testing.assert_allclose(R_wc @ R_wc.T, np.eye(3), atol=1e-9)
+    default, explicit = np.random.default_rng(4), np.random.default_rng(4)
+    for _ in range(3):  # the defaults are the ranges of before
+        a = scenes.sample_camera(scene, default)
+        b = scenes.sample_camera(scene, explicit, (0.4, 1.5), (10.0, 70.0))
+        np.testing.assert_array_equal(a[0], b[0])
+    for distance, elevation, message in [
+        ((0.0, 1.0), (10.0, 70.0), "camera distance"),
+        ((1.2, 0.8), (10.0, 70.0), "camera distance"),
+        ((0.4, 1.5), (10.0, 90.0), "camera elevation"),
+        ((0.4, 1.5), (50.0, 40.0), "camera elevation"),
+        ((0.4, 1.5, 2.0), (10.0, 70.0), "camera distance must be \\(min, max\\)"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            scenes.sample_camera(scene, np.random.default_rng(0), distance, elevation)
+        with pytest.raises(ValueError, match=message):
+            writer.generate(
+                tmp_path / "bad", small_config(camera_distance=distance, camera_elevation=elevation), workers=1
+            )
+    config = small_config(frames_per_scene=1, camera_distance=(0.7, 1.4), camera_elevation=(40.0, 85.0))
+    writer.generate(tmp_path / "a", config, workers=1, progress=False)
+    with pytest.raises(ValueError, match="camera_elevation"):
+        writer.generate(tmp_path / "a", config._replace(camera_elevation=(10.0, 70.0)), workers=1, progress=False)
+    assert writer.generate(tmp_path / "a", config, workers=1, progress=False)["rendered"] == 0
+    camera = json.loads((tmp_path / "a" / "train" / "000000" / "scene_camera.json").read_text())["0"]
+    writer._init_worker(config.objects)  # the frame's camera is the range's draw of its own random stream
+    R_wc, t_wc = scenes.sample_camera(
+        writer._scene(config, 0), np.random.default_rng([3, 0, 0]), (0.7, 1.4), (40.0, 85.0)
+    )
+    np.testing.assert_allclose(np.reshape(camera["cam_R_w2c"], (3, 3)), R_wc, atol=1e-9)
+    np.testing.assert_allclose(camera["cam_t_w2c"], t_wc * 1000.0, atol=1e-6)
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax import data
+    from ctxpose_jax.synth import __main__ as cli
+
+    seen = []
+    monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
+    train_config = config_lib.parse_override(config_lib.TrainConfig(), "data.synth_camera_elevation=(40.0, 85.0)")
+    data.generate_synthetic(config_lib.parse_override(train_config, "data.synth_camera_distance=(0.7, 1.4)").data)
+    assert [(g.camera_distance, g.camera_elevation) for g in seen] == [((0.7, 1.4), (40.0, 85.0))] * 3
+    monkeypatch.setattr(cli, "generate", lambda out, gen, workers=None: seen.append(gen) or {"rendered": 0, "kept": 0})
+    cli.main(["--out", str(tmp_path), "--camera-distance", "0.7", "1.4", "--camera-elevation", "40", "85"])
+    assert seen[-1] == writer.GenerationConfig(camera_distance=(0.7, 1.4), camera_elevation=(40.0, 85.0))

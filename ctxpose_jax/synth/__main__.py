@@ -69,8 +69,27 @@ def main(argv=None):
         "probability that a distractor is a shape of several parts (a mug, a toy car, ...) instead of one primitive",
     )
     probability("--room", "randomised only: probability that the table is a finite board on a floor inside walls")
+    parser.add_argument(
+        "--camera-distance",
+        type=float,
+        nargs=2,
+        default=defaults.camera_distance,
+        metavar=("MIN", "MAX"),
+        help="the cameras' distance from the scene's centre, metres",
+    )
+    parser.add_argument(
+        "--camera-elevation",
+        type=float,
+        nargs=2,
+        default=defaults.camera_elevation,
+        metavar=("MIN", "MAX"),
+        help="the cameras' elevation above the table, degrees (below 90)",
+    )
     args = parser.parse_args(argv)
     config = GenerationConfig(**{field: getattr(args, field) for field in GenerationConfig._fields})
+    config = config._replace(
+        camera_distance=tuple(config.camera_distance), camera_elevation=tuple(config.camera_elevation)
+    )
     result = generate(args.out, config, workers=args.workers)
     print(f"{result['rendered']} frames rendered, {result['kept']} kept, in {args.out}")
 

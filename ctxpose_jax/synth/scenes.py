@@ -35,6 +35,9 @@ __all__ = [
     "Frame",
     "sample_scene",
     "sample_camera",
+    "check_camera_range",
+    "CAMERA_DISTANCE",
+    "CAMERA_ELEVATION",
     "look_at",
     "render_frame",
     "gt_info",
@@ -374,8 +377,32 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
     return R, -R @ eye
 
 
-def sample_camera(scene: Scene, rng: np.random.Generator, distance=(0.4, 1.5), elevation_deg=(10.0, 70.0)):
-    """A random viewpoint on the upper hemisphere around the scene."""
+#: the cameras' distance from the scene's centre (metres) and elevation above the table (degrees), at least and at most
+CAMERA_DISTANCE = (0.4, 1.5)
+CAMERA_ELEVATION = (10.0, 70.0)
+
+
+def check_camera_range(distance, elevation_deg) -> None:
+    """Raises ``ValueError`` unless ``distance`` (metres, ``0 < min <= max``) and
+    ``elevation_deg`` (degrees above the table, ``0 <= min <= max < 90``: straight
+    down has no defined image up) are ``(min, max)`` pairs."""
+    for name, pair in (("camera distance", distance), ("camera elevation", elevation_deg)):
+        if len(tuple(pair)) != 2:
+            raise ValueError(f"{name} must be (min, max), got {pair!r}")
+    if not 0 < distance[0] <= distance[1]:
+        raise ValueError(f"camera distance must be metres with 0 < min <= max, got {tuple(distance)}")
+    if not 0 <= elevation_deg[0] <= elevation_deg[1] < 90:
+        raise ValueError(f"camera elevation must be degrees with 0 <= min <= max < 90, got {tuple(elevation_deg)}")
+
+
+def sample_camera(
+    scene: Scene, rng: np.random.Generator, distance=CAMERA_DISTANCE, elevation_deg=CAMERA_ELEVATION
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random viewpoint on the upper hemisphere around the scene: world-to-camera
+    ``(R, t)`` of a camera ``distance`` metres from the scene's centre at
+    ``elevation_deg`` degrees above the table (each uniform in its ``(min, max)``),
+    any azimuth, looking at the centre (jittered by 3 cm) with a small roll."""
+    check_camera_range(distance, elevation_deg)
     d = rng.uniform(*distance)
     elev = np.radians(rng.uniform(*elevation_deg))
     azim = rng.uniform(0, 2 * np.pi)

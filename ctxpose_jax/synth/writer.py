@@ -31,6 +31,7 @@ from tqdm import tqdm
 from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import scenes
+from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION
 
 #: Version of the annotations written (scene_gt_info.json), checked against a
 #: directory's settings: 2 follows BOP's calc_gt_info.py for objects cut by the
@@ -66,6 +67,10 @@ class GenerationConfig(NamedTuple):
     compound_distractors: float = 0.0
     #: randomised only: probability that the table is a finite board on a floor inside four walls
     room: float = 0.0
+    #: the cameras' distance from the scene's centre in metres, at least and at most
+    camera_distance: tuple = CAMERA_DISTANCE
+    #: the cameras' elevation above the table in degrees, at least and at most (below 90)
+    camera_elevation: tuple = CAMERA_ELEVATION
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -114,7 +119,7 @@ def _render_task(task) -> tuple[int, int]:
     out, config, scene_id, im_id = task
     scene = _scene(config, scene_id)
     rng = np.random.default_rng([config.seed, scene_id, im_id])
-    camera = scenes.sample_camera(scene, rng)
+    camera = scenes.sample_camera(scene, rng, config.camera_distance, config.camera_elevation)
     frame = scenes.render_frame(
         scene,
         camera,
@@ -176,6 +181,8 @@ _ADDED_SETTINGS = {
     "upright": 0.0,
     "compound_distractors": 0.0,
     "room": 0.0,
+    "camera_distance": list(scenes.CAMERA_DISTANCE),
+    "camera_elevation": list(scenes.CAMERA_ELEVATION),
 }
 
 
@@ -198,6 +205,8 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "upright": config.upright,
         "compound_distractors": config.compound_distractors,
         "room": config.room,
+        "camera_distance": [float(x) for x in config.camera_distance],
+        "camera_elevation": [float(x) for x in config.camera_elevation],
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
@@ -225,6 +234,7 @@ def generate(
     """
     if config.appearance not in scenes.APPEARANCES:
         raise ValueError(f"appearance must be one of {scenes.APPEARANCES}, got {config.appearance!r}")
+    scenes.check_camera_range(config.camera_distance, config.camera_elevation)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_same_generator(out, config)
