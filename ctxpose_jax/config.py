@@ -110,6 +110,10 @@ class SegmenterTrainConfig(NamedTuple):
     #: training frames' photometric jitter (with pipeline.augment): brightness, contrast and saturation
     #: factors drawn in [1 - x, 1 + x] (x < 1) and a hue shift in [-x, x] turns; the pose crops' default
     colour_jitter: tuple = (0.2, 0.2, 0.2, 0.05)
+    #: probability that a training frame (with pipeline.augment) is made grey, after the jitter: its luma
+    #: in all three channels, so that the objects must be told from clutter of their colours by shape
+    #: (0: every frame in colour, the random draws of before)
+    greyscale: float = 0.0
     #: also export the segmenter every this many steps before the last into segmenter_snapshots/step_NNNNNN
     #: (segmenter directories, each scored like the final one by evaluate.py --segmentation): the fit
     #: against the steps within one run's schedule (0: the final segmenter only)

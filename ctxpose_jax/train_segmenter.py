@@ -121,7 +121,10 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
         frame, _, full = dataset.frame_labels(groups[g])
         rgb, full = random_zoom(frame.rgb, full, rng, config.segmenter.zoom)
-        rgb = _colour_jitter(rgb, rng, config.segmenter.colour_jitter) if config.pipeline.augment else rgb
+        if config.pipeline.augment:
+            rgb = _colour_jitter(rgb, rng, config.segmenter.colour_jitter)
+            if config.segmenter.greyscale > 0 and rng.uniform() < config.segmenter.greyscale:
+                rgb = np.repeat(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=-1)
         image, label = segmentation.prepare_image(rgb, size), segmentation.resize_labels(full, size)
         if config.segmenter.crop:
             image, label = random_crop(image, label, rng, tuple(config.segmenter.crop))
@@ -182,6 +185,8 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     multiple = Segmenter(1, tuple(config.segmenter.widths), stem=config.segmenter.stem).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     _check_colour_jitter(config.segmenter.colour_jitter)
+    if not 0.0 <= config.segmenter.greyscale <= 1.0:
+        raise ValueError(f"segmenter.greyscale must be a probability in [0, 1], got {config.segmenter.greyscale}")
     if config.segmenter.snapshot_every < 0:
         raise ValueError(f"segmenter.snapshot_every must be >= 0 (0: none), got {config.segmenter.snapshot_every}")
     schedule = learning_rate_schedule(config.segmenter)

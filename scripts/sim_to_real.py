@@ -208,6 +208,9 @@ VARIANTS = {
             "segmenter.norm=group",
         ],
     ),
+    # group normalisation, half the training frames grey: the real frames' errors are clutter of an object's colour
+    # taken for it (a yellow box for the duck, a dark pot for the driller), which colour cannot tell apart, shape can
+    **_two_seeds("randomised_groupnorm_greyscale", [*RANDOMISED, "segmenter.norm=group", "segmenter.greyscale=0.5"]),
 }
 
 

@@ -341,6 +341,45 @@ def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_
     assert not (tmp_path / "segmenter_config.json").exists()
 
 
+def test_segmenter_greyscale_frames_keep_their_labels_and_are_checked(tmp_path):
+    import types
+
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
+    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (48, 64, 3)).astype(np.uint8)
+    labels = (rng.uniform(size=(48, 64)) < 0.3).astype(np.int32)
+
+    class OneFrame:
+        def frame_labels(self, group):
+            return types.SimpleNamespace(rgb=rgb), [], labels
+
+    def images(greyscale, step=3, augment=True):
+        config = config_lib.TrainConfig()
+        config = config._replace(
+            segmenter=config.segmenter._replace(batch_size=6, greyscale=greyscale),
+            pipeline=config.pipeline._replace(augment=augment),
+        )
+        return _batch(OneFrame(), [[0]], config, (48, 64), step=step)
+
+    is_grey = lambda image: np.ptp(image * IMAGENET_STD + IMAGENET_MEAN, axis=-1).max() < 1e-5
+    colour, colour_labels = images(0.0)
+    assert not any(is_grey(image) for image in colour)
+    grey, grey_labels = images(1.0)
+    assert all(is_grey(image) for image in grey)
+    np.testing.assert_array_equal(grey_labels, colour_labels)  # the labels never move
+    half = [is_grey(image) for step in range(8) for image in images(0.5, step)[0]]
+    assert 0 < sum(half) < len(half)
+    assert not any(is_grey(image) for image in images(1.0, augment=False)[0])  # augmentation off: as rendered
+    config = config_lib.TrainConfig()
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match=r"segmenter.greyscale must be a probability"):
+            train_and_evaluate_segmenter(config._replace(segmenter=config.segmenter._replace(greyscale=bad)), tmp_path)
+    assert not (tmp_path / "segmenter_config.json").exists()
+
+
 def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_path):
     import optax
 
