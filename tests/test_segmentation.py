@@ -308,13 +308,12 @@ def test_random_crop_cuts_colours_and_labels_together(tmp_path):
     assert not (tmp_path / "segmenter_config.json").exists()
 
 
-def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_path):
+def _one_frame_dataset(seed: int):
+    """A training split of one random 48 x 64 frame, as ``train_segmenter._batch`` reads
+    one: ``(dataset, rgb, labels)``."""
     import types
 
-    from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
-
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     rgb = rng.integers(0, 256, (48, 64, 3)).astype(np.uint8)
     labels = (rng.uniform(size=(48, 64)) < 0.3).astype(np.int32)
 
@@ -322,10 +321,19 @@ def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_
         def frame_labels(self, group):
             return types.SimpleNamespace(rgb=rgb), [], labels
 
+    return OneFrame(), rgb, labels
+
+
+def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_path):
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+
+    one_frame, rgb, labels = _one_frame_dataset(0)
+
     def images(jitter):
         config = config_lib.TrainConfig()
         config = config._replace(segmenter=config.segmenter._replace(batch_size=2, colour_jitter=jitter))
-        return _batch(OneFrame(), [[0]], config, (48, 64), step=3)
+        return _batch(one_frame, [[0]], config, (48, 64), step=3)
 
     still, still_labels = images((0.0, 0.0, 0.0, 0.0))
     np.testing.assert_allclose(still[0], segmentation.prepare_image(rgb, (48, 64)), atol=0.05)
@@ -342,19 +350,11 @@ def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_
 
 
 def test_segmenter_greyscale_frames_keep_their_labels_and_are_checked(tmp_path):
-    import types
-
     from ctxpose_jax import config as config_lib
     from ctxpose_jax.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
     from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
 
-    rng = np.random.default_rng(1)
-    rgb = rng.integers(0, 256, (48, 64, 3)).astype(np.uint8)
-    labels = (rng.uniform(size=(48, 64)) < 0.3).astype(np.int32)
-
-    class OneFrame:
-        def frame_labels(self, group):
-            return types.SimpleNamespace(rgb=rgb), [], labels
+    one_frame, _, _ = _one_frame_dataset(1)
 
     def images(greyscale, step=3, augment=True):
         config = config_lib.TrainConfig()
@@ -362,7 +362,7 @@ def test_segmenter_greyscale_frames_keep_their_labels_and_are_checked(tmp_path):
             segmenter=config.segmenter._replace(batch_size=6, greyscale=greyscale),
             pipeline=config.pipeline._replace(augment=augment),
         )
-        return _batch(OneFrame(), [[0]], config, (48, 64), step=step)
+        return _batch(one_frame, [[0]], config, (48, 64), step=step)
 
     is_grey = lambda image: np.ptp(image * IMAGENET_STD + IMAGENET_MEAN, axis=-1).max() < 1e-5
     colour, colour_labels = images(0.0)

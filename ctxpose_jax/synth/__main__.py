@@ -69,22 +69,15 @@ def main(argv=None):
         "probability that a distractor is a shape of several parts (a mug, a toy car, ...) instead of one primitive",
     )
     probability("--room", "randomised only: probability that the table is a finite board on a floor inside walls")
-    parser.add_argument(
-        "--camera-distance",
-        type=float,
-        nargs=2,
-        default=defaults.camera_distance,
-        metavar=("MIN", "MAX"),
-        help="the cameras' distance from the scene's centre, metres",
-    )
-    parser.add_argument(
-        "--camera-elevation",
-        type=float,
-        nargs=2,
-        default=defaults.camera_elevation,
-        metavar=("MIN", "MAX"),
-        help="the cameras' elevation above the table, degrees (below 90)",
-    )
+
+    def camera_range(flag: str, text: str) -> None:
+        field = flag[2:].replace("-", "_")
+        parser.add_argument(
+            flag, type=float, nargs=2, default=getattr(defaults, field), metavar=("MIN", "MAX"), help=text
+        )
+
+    camera_range("--camera-distance", "the cameras' distance from the scene's centre, metres")
+    camera_range("--camera-elevation", "the cameras' elevation above the table, degrees (below 90)")
     args = parser.parse_args(argv)
     config = GenerationConfig(**{field: getattr(args, field) for field in GenerationConfig._fields})
     config = config._replace(
