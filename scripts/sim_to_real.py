@@ -195,9 +195,9 @@ VARIANTS = {
     # four times the steps on four times the frames (1,920; each seen 12 times, as the 480 at 1,500 steps): whether
     # the held-out and the real scores follow the training frames' once the 480 frames are no longer overfitted
     **_two_seeds("randomised_groupnorm_frames4x_steps6000", [*RANDOMISED_160, "segmenter.norm=group", *STEPS_6000]),
-    # group normalisation, the cameras of the real scene: 0.7-1.4 m from the objects, 40-85 degrees above the table
-    # (LM-O's RGB-D frame 000002/000003: 0.98-1.26 m, 51-71 degrees) instead of 0.4-1.5 m at 10-70 degrees, whose
-    # low views show the background picture over half the frame, which no real frame does
+    # group normalisation, the cameras of the real scene: 0.7-1.4 m from the scene's centre, 40-85 degrees above the
+    # table (LM-O's RGB-D frame 000002/000003: objects 0.98-1.26 m away, the camera 51-71 degrees up) instead of
+    # 0.4-1.5 m at 10-70 degrees, whose low views show the horizon and the background picture, which no real frame does
     **_two_seeds(
         "randomised_groupnorm_views",
         [

@@ -181,8 +181,8 @@ _ADDED_SETTINGS = {
     "upright": 0.0,
     "compound_distractors": 0.0,
     "room": 0.0,
-    "camera_distance": list(scenes.CAMERA_DISTANCE),
-    "camera_elevation": list(scenes.CAMERA_ELEVATION),
+    "camera_distance": list(CAMERA_DISTANCE),
+    "camera_elevation": list(CAMERA_ELEVATION),
 }
 
 
