@@ -178,6 +178,18 @@ VARIANTS = {
             "segmenter.norm=group",
         ],
     ),
+    # the desk's room alone (half the scenes a finite table on a floor inside walls, the distractors primitives as in
+    # the base recipe): the desk row changed both at once, and the real frames' table edge and carpet are what the
+    # room is for
+    **_two_seeds(
+        "randomised_groupnorm_room",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_room",
+            "data.synth_room=0.5",
+            "segmenter.norm=group",
+        ],
+    ),
     # group normalisation, Adam's step size warmed up linearly over the first 100 steps before the cosine decay
     # (seeds of one recipe end far apart in held-out IoU; Adam's first full-size steps are the usual suspect)
     **_two_seeds("randomised_groupnorm_warmup", [*RANDOMISED, "segmenter.norm=group", "segmenter.warmup_steps=100"]),
