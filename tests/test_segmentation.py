@@ -400,3 +400,39 @@ def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_pat
         with pytest.raises(ValueError, match=r"segmenter.warmup_steps must be in \[0, segmenter.steps="):
             train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
     assert not (tmp_path / "segmenter_config.json").exists()
+
+
+def test_appearance_swap_replaces_only_the_objects_or_only_their_surroundings(synthetic_dataset, tmp_path, monkeypatch):
+    import pathlib
+
+    import cv2
+
+    from ctxpose_jax.datasets import bop
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "scripts"))
+    import appearance_swap
+
+    roots = appearance_swap.write_versions(synthetic_dataset, "train", tmp_path, seed=0)
+    assert sorted(roots) == sorted(appearance_swap.VERSIONS)
+    real = synthetic_dataset / "train" / "000000" / "rgb" / "000001.png"
+    read = lambda version: cv2.imread(str(roots[version] / "train" / "000000" / "rgb" / "000001.png"))
+    images = {version: read(version) for version in roots}
+    np.testing.assert_array_equal(images["real_objects_real_surroundings"], cv2.imread(str(real)))
+    # The silhouettes the swap used are the masks the evaluation renders for the swapped frames (no depth).
+    dataset = bop.BopDataset(
+        roots["real_objects_grey_surroundings"], "train", render_missing_masks=True, depth_optional=True
+    )
+    scene = roots["real_objects_grey_surroundings"] / "train" / "000000"
+    frame, masks = dataset._read_frame(scene, 1)
+    on = np.any(masks, axis=0)
+    assert 0 < on.sum() < on.size
+    original = images["real_objects_real_surroundings"]
+    np.testing.assert_array_equal(images["real_objects_grey_surroundings"][on], original[on])
+    np.testing.assert_array_equal(images["real_objects_grey_surroundings"][~on], appearance_swap.GREY)
+    np.testing.assert_array_equal(images["rendered_objects_grey_surroundings"][~on], appearance_swap.GREY)
+    np.testing.assert_array_equal(images["rendered_objects_real_surroundings"][~on], original[~on])
+    changed = np.any(images["rendered_objects_real_surroundings"] != original, axis=-1)
+    assert changed[on].mean() > 0.5 and not changed[~on].any()
+    assert (scene / "scene_gt.json").read_text() == (
+        synthetic_dataset / "train" / "000000" / "scene_gt.json"
+    ).read_text()
