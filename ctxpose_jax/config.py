@@ -56,6 +56,8 @@ class DataConfig(NamedTuple):
     synth_camera_distance: tuple = (0.4, 1.5)
     #: synthetic only: cameras' elevation above the table, degrees, (min, max), below 90 (docs/sim_to_real.md)
     synth_camera_elevation: tuple = (10.0, 70.0)
+    #: synthetic, randomised only: probability that a distractor wears one plain colour (docs/sim_to_real.md)
+    synth_plain_distractors: float = 0.25
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

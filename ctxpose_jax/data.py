@@ -59,6 +59,7 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             room=data.synth_room,
             camera_distance=data.synth_camera_distance,
             camera_elevation=data.synth_camera_elevation,
+            plain_distractors=data.synth_plain_distractors,
         )
         writer.generate(data.root, gen, progress=progress)
 

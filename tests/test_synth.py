@@ -594,6 +594,37 @@ def test_compound_distractors_are_shapes_of_several_parts_and_zero_draws_the_sce
     )
 
 
+def test_plain_distractors_set_the_share_of_plain_paint_and_the_default_draws_the_scenes_of_before(
+    builtin, monkeypatch, tmp_path
+):
+    rng = lambda seed=3: np.random.default_rng([0, seed])
+    is_plain = lambda texture: bool(np.all(texture.image == texture.image[0, 0]))
+    for seed in range(3):
+        default = scenes.sample_scene(builtin, rng(seed), appearance="randomised")
+        same = scenes.sample_scene(builtin, rng(seed), appearance="randomised", plain_distractors=0.25)
+        assert _layout(same) == _layout(default)
+        every = scenes.sample_scene(builtin, rng(seed), appearance="randomised", plain_distractors=1.0)
+        none = scenes.sample_scene(builtin, rng(seed), appearance="randomised", plain_distractors=0.0)
+        assert all(map(is_plain, every.distractor_textures)) and not any(map(is_plain, none.distractor_textures))
+        assert [(p.obj_id, p.t.tolist()) for p in every.objects] == [(p.obj_id, p.t.tolist()) for p in default.objects]
+    share = lambda plain: np.mean(
+        [is_plain(t) for s in range(8) for t in scenes.sample_scene(
+            builtin, rng(s), appearance="randomised", plain_distractors=plain
+        ).distractor_textures]
+    )  # fmt: skip
+    assert share(0.25) + 0.2 < share(0.75) < 1.0
+    with pytest.raises(ValueError, match="plain_distractors needs the randomised appearance"):
+        scenes.sample_scene(builtin, rng(), plain_distractors=0.5)
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match="plain_distractors must be a probability"):
+            scenes.sample_scene(builtin, rng(), appearance="randomised", plain_distractors=bad)
+        with pytest.raises(ValueError, match="plain must be a probability"):
+            appearance.distractor_texture(rng(), plain=bad)
+    _generator_setting_reaches_the_generator_and_is_not_mixed(
+        "plain_distractors", "synth_plain_distractors", monkeypatch, tmp_path
+    )
+
+
 def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(builtin, monkeypatch, tmp_path):
     rng = lambda seed=3: np.random.default_rng([0, seed])
     default = scenes.sample_scene(builtin, rng(), appearance="randomised")
@@ -652,6 +683,8 @@ def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_confi
     assert seen[-1] == writer.GenerationConfig(appearance="randomised", upright=0.5, clutter_saturation=0.4)
     cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--compound-distractors", "0.3", "--room", "0.6"])
     assert seen[-1] == writer.GenerationConfig(appearance="randomised", compound_distractors=0.3, room=0.6)
+    cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--plain-distractors", "0.75"])
+    assert seen[-1] == writer.GenerationConfig(appearance="randomised", plain_distractors=0.75)
 
 
 def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches_the_generator(

@@ -69,6 +69,10 @@ def main(argv=None):
         "probability that a distractor is a shape of several parts (a mug, a toy car, ...) instead of one primitive",
     )
     probability("--room", "randomised only: probability that the table is a finite board on a floor inside walls")
+    probability(
+        "--plain-distractors",
+        "randomised only: probability that a distractor wears one plain colour instead of a picture (default 0.25)",
+    )
 
     def camera_range(flag: str, text: str) -> None:
         field = flag[2:].replace("-", "_")

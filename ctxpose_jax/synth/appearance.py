@@ -42,6 +42,7 @@ __all__ = [
     "random_picture",
     "table_texture",
     "distractor_texture",
+    "PLAIN_DISTRACTORS",
     "plain_texture",
     "room_texture",
     "background_picture",
@@ -55,6 +56,8 @@ __all__ = [
 ]
 
 TEXTURE_SIZE = 512  #: pixels of a texture's side
+#: the probability that a distractor wears one plain colour rather than a picture (the generator's default)
+PLAIN_DISTRACTORS = 0.25
 
 
 class SurfaceTexture(NamedTuple):
@@ -208,13 +211,17 @@ def table_texture(rng: np.random.Generator, photographs: float = 0.0, saturation
     return SurfaceTexture(image, float(rng.uniform(0.6, 1.4)))
 
 
-def distractor_texture(rng: np.random.Generator, photographs: float = 0.0, saturation: float = 1.0) -> SurfaceTexture:
-    """A distractor's paint: a plain colour (one time in four) or a picture, wrapped
-    around it (:func:`look_up_wrapped`) at a random scale; ``photographs``: the
-    probability that the picture is a photograph, ``saturation`` the drawn colours'
-    largest HSV saturation (:func:`random_picture`)."""
+def distractor_texture(
+    rng: np.random.Generator, photographs: float = 0.0, saturation: float = 1.0, plain: float = PLAIN_DISTRACTORS
+) -> SurfaceTexture:
+    """A distractor's paint: a plain colour (with probability ``plain``, by default one
+    time in four) or a picture, wrapped around it (:func:`look_up_wrapped`) at a random
+    scale; ``photographs``: the probability that the picture is a photograph,
+    ``saturation`` the drawn colours' largest HSV saturation (:func:`random_picture`)."""
     check_saturation(saturation)
-    if rng.uniform() < 0.25:
+    if not 0.0 <= plain <= 1.0:
+        raise ValueError(f"plain must be a probability in [0, 1], got {plain}")
+    if rng.uniform() < plain:
         return plain_texture(rng, saturation)
     return SurfaceTexture(random_picture(rng, 256, photographs, saturation), float(rng.uniform(0.05, 0.4)))
 

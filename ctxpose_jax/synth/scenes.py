@@ -200,6 +200,7 @@ def sample_scene(
     upright: float = 0.0,
     compound: float = 0.0,
     room: float = 0.0,
+    plain_distractors: float = appearance_lib.PLAIN_DISTRACTORS,
 ) -> Scene:
     """Chooses objects and distractors and places them on the table.
 
@@ -232,6 +233,11 @@ def sample_scene(
     board before a background picture. The room is drawn after everything else, so
     a scene with a room has the objects, distractors and textures of the same scene
     without; 0 draws exactly the scenes of before.
+    ``plain_distractors``: randomised appearance only, the probability that a
+    distractor not painted in the objects' colours wears one plain colour instead of
+    a picture (:func:`~ctxpose_jax.synth.appearance.distractor_texture`); the default,
+    :data:`~ctxpose_jax.synth.appearance.PLAIN_DISTRACTORS`, draws exactly the scenes
+    of before the option.
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -257,6 +263,10 @@ def sample_scene(
         raise ValueError(f"room must be a probability in [0, 1], got {room}")
     if room > 0 and not randomised:
         raise ValueError("a room around the table needs the randomised appearance (plain scenes have no textures)")
+    if not 0.0 <= plain_distractors <= 1.0:
+        raise ValueError(f"plain_distractors must be a probability in [0, 1], got {plain_distractors}")
+    if plain_distractors != appearance_lib.PLAIN_DISTRACTORS and not randomised:
+        raise ValueError("plain_distractors needs the randomised appearance (plain scenes' distractors are all plain)")
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
@@ -292,7 +302,8 @@ def sample_scene(
     look = {}
     if randomised:
         textures = tuple(
-            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation) for _ in distractor_placements
+            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation, plain_distractors)
+            for _ in distractor_placements
         )
         look = dict(
             table=appearance_lib.table_texture(rng, photographs, saturation),
@@ -354,13 +365,13 @@ def _room(rng, circles, centre, photographs: float, saturation: float):
 
 
 def _distractor_texture(
-    catalogue, rng: np.random.Generator, object_coloured: float, photographs: float, saturation: float
+    catalogue, rng: np.random.Generator, object_coloured: float, photographs: float, saturation: float, plain: float
 ):
     if object_coloured > 0 and rng.uniform() < object_coloured:
         source = catalogue[int(rng.integers(0, len(catalogue)))]
         palette = appearance_lib.object_palette(source.mesh.visual.vertex_colors, rng)
         return appearance_lib.object_coloured_texture(rng, palette)
-    return appearance_lib.distractor_texture(rng, photographs, saturation)
+    return appearance_lib.distractor_texture(rng, photographs, saturation, plain)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):

@@ -31,6 +31,7 @@ from tqdm import tqdm
 from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import scenes
+from ctxpose_jax.synth.appearance import PLAIN_DISTRACTORS
 from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION
 
 #: Version of the annotations written (scene_gt_info.json), checked against a
@@ -67,6 +68,8 @@ class GenerationConfig(NamedTuple):
     compound_distractors: float = 0.0
     #: randomised only: probability that the table is a finite board on a floor inside four walls
     room: float = 0.0
+    #: randomised only: probability that a distractor wears one plain colour instead of a picture
+    plain_distractors: float = PLAIN_DISTRACTORS
     #: the cameras' distance from the scene's centre in metres, at least and at most
     camera_distance: tuple = CAMERA_DISTANCE
     #: the cameras' elevation above the table in degrees, at least and at most (below 90)
@@ -103,6 +106,7 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
             upright=config.upright,
             compound=config.compound_distractors,
             room=config.room,
+            plain_distractors=config.plain_distractors,
         )
     return cache[scene_id]
 
@@ -183,6 +187,7 @@ _ADDED_SETTINGS = {
     "room": 0.0,
     "camera_distance": list(CAMERA_DISTANCE),
     "camera_elevation": list(CAMERA_ELEVATION),
+    "plain_distractors": PLAIN_DISTRACTORS,
 }
 
 
@@ -207,6 +212,7 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         "room": config.room,
         "camera_distance": [float(x) for x in config.camera_distance],
         "camera_elevation": [float(x) for x in config.camera_elevation],
+        "plain_distractors": config.plain_distractors,
     }
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
