@@ -190,6 +190,18 @@ VARIANTS = {
             "segmenter.norm=group",
         ],
     ),
+    # group normalisation, three in four distractors in one plain colour instead of one in four: with pictures on the
+    # other three, the objects are the renders' plain-coloured things, and the real frames' errors are plain-coloured
+    # clutter (a yellow box, a dark pot, a pink box) taken for objects (scripts/appearance_swap.py: the surroundings)
+    **_two_seeds(
+        "randomised_groupnorm_plain",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_plain",
+            "data.synth_plain_distractors=0.75",
+            "segmenter.norm=group",
+        ],
+    ),
     # group normalisation, Adam's step size warmed up linearly over the first 100 steps before the cosine decay
     # (seeds of one recipe end far apart in held-out IoU; Adam's first full-size steps are the usual suspect)
     **_two_seeds("randomised_groupnorm_warmup", [*RANDOMISED, "segmenter.norm=group", "segmenter.warmup_steps=100"]),
