@@ -61,18 +61,7 @@ def rendered_objects(rendered: render.SceneRender, rgb: np.ndarray, rng: np.rand
     """``rgb`` (uint8) with the pixels of ``rendered``'s meshes replaced by their vertex
     colours under a randomised recipe's light and camera (the camera's blur and JPEG
     mix the frame's own pixels into the objects' edges, as in a render)."""
-    style = appearance.sample_light(rng)
-    shaded = render.shade(
-        rendered,
-        rendered.colour,
-        style.direction,
-        intensity=np.float32(style.intensity),
-        ambient=np.float32(style.ambient),
-        specular=style.specular,
-        shininess=style.shininess,
-        light_colour=style.colour,
-        ambient_colour=style.ambient_colour,
-    )
+    shaded = appearance.shade(rendered, rendered.colour, appearance.sample_light(rng))
     on = rendered.instance >= 0
     linear = np.where(on[..., None], shaded, rgb.astype(np.float32) / 255.0)
     photographed = appearance.camera_effects(linear, rng)

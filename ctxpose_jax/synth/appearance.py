@@ -31,6 +31,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from ctxpose_jax import render
 from ctxpose_jax.synth import photographs as photographs_lib
 
 __all__ = [
@@ -52,6 +53,7 @@ __all__ = [
     "look_up_wrapped",
     "LightStyle",
     "sample_light",
+    "shade",
     "camera_effects",
 ]
 
@@ -344,6 +346,25 @@ def sample_light(rng: np.random.Generator) -> LightStyle:
         float(rng.uniform(0.1, 0.5)),
         float(rng.uniform(0.0, 0.6)),
         float(rng.uniform(5, 60)),
+    )
+
+
+def shade(
+    rendered: render.SceneRender, albedo: np.ndarray, style: LightStyle, lit: np.ndarray | None = None
+) -> np.ndarray:
+    """:func:`ctxpose_jax.render.shade` of ``albedo`` (H, W, 3) under the light ``style``
+    (:func:`sample_light`); ``lit``: the cast shadows' light fraction, as there."""
+    return render.shade(
+        rendered,
+        albedo,
+        style.direction,
+        intensity=np.float32(style.intensity),
+        ambient=np.float32(style.ambient),
+        specular=style.specular,
+        shininess=style.shininess,
+        light_colour=style.colour,
+        ambient_colour=style.ambient_colour,
+        lit=lit,
     )
 
 

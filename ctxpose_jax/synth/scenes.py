@@ -495,18 +495,7 @@ def render_frame(
                 albedo[on] = appearance_lib.look_up_wrapped(texture, (world[on] - p.t) @ p.R)
         style = appearance_lib.sample_light(rng)
         lit = _cast_shadows(scene, rendered, camera, style.direction, rng) if shadows else None
-        shaded = render.shade(
-            rendered,
-            albedo,
-            style.direction,
-            intensity=np.float32(style.intensity),
-            ambient=np.float32(style.ambient),
-            specular=style.specular,
-            shininess=style.shininess,
-            light_colour=style.colour,
-            ambient_colour=style.ambient_colour,
-            lit=lit,
-        )
+        shaded = appearance_lib.shade(rendered, albedo, style, lit)
         background = appearance_lib.background_picture(
             np.random.default_rng(scene.background_seed), max(width, height), scene.photographs, scene.saturation
         )
