@@ -623,6 +623,11 @@ def test_plain_distractors_set_the_share_of_plain_paint_and_the_default_draws_th
     _generator_setting_reaches_the_generator_and_is_not_mixed(
         "plain_distractors", "synth_plain_distractors", monkeypatch, tmp_path
     )
+    from ctxpose_jax import config as config_lib
+
+    # The training config's default is the generator's, so a config that does not set it draws the old scenes.
+    assert config_lib.DataConfig().synth_plain_distractors == writer.GenerationConfig().plain_distractors
+    assert writer.GenerationConfig().plain_distractors == appearance.PLAIN_DISTRACTORS
 
 
 def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(builtin, monkeypatch, tmp_path):
