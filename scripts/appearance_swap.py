@@ -2,8 +2,9 @@
 
     python scripts/appearance_swap.py --checkpoints DIR [DIR ...] [--workdir workdir/appearance_swap]
                                       [--real ../shared/data/lmo] [--split test_rgb] [--seed 0]
+                                      [--versions VERSION ...]
 
-Builds four versions of every frame of a real BOP split without depth (LM-O's 40 RGB
+Builds versions of every frame of a real BOP split without depth (LM-O's 40 RGB
 frames by default) and scores each segmenter on each, as ``evaluate.py --segmentation``
 does (one region per object, masks rendered from the GT poses). The frames cross two
 factors:
@@ -16,10 +17,13 @@ factors:
   objects' pixels are kept);
 - their surroundings: the real frame, or uniform grey (128).
 
-``real_objects_real_surroundings`` is the real frame itself. The silhouettes are the
+``real_objects_real_surroundings`` is the real frame itself; a fifth version,
+``real_objects_near_surroundings``, keeps the real frame within :data:`NEAR` pixels of
+the silhouettes and is grey beyond (the objects' neighbours and occluders without the
+far table, walls and furniture). The silhouettes are the
 evaluation's masks, so a swapped object covers exactly the pixels it is scored on (the
 bench vise that the annotations lack still hides a few of the real objects' pixels).
-Each segmenter's four results go to ``WORKDIR/<checkpoint name>/<version>/``
+Each segmenter's results go to ``WORKDIR/<checkpoint name>/<version>/``
 (``segmentation.json``, ``.md``, pictures); the frames to ``WORKDIR/frames/<version>/``
 (a BOP root whose ``models`` links to the real one); the comparison, with the machine, to
 ``WORKDIR/table.md`` and ``table.json``. The real frames are only evaluated on, as
@@ -53,8 +57,10 @@ VERSIONS = (
     "rendered_objects_real_surroundings",
     "real_objects_grey_surroundings",
     "rendered_objects_grey_surroundings",
+    "real_objects_near_surroundings",
 )
 GREY = 128
+NEAR = 32  #: pixels of real surroundings kept around the silhouettes in ``real_objects_near_surroundings``
 
 
 def rendered_objects(rendered: render.SceneRender, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -69,7 +75,7 @@ def rendered_objects(rendered: render.SceneRender, rgb: np.ndarray, rng: np.rand
 
 
 def write_versions(real: pathlib.Path, split: str, out: pathlib.Path, seed: int) -> dict[str, pathlib.Path]:
-    """Writes the four versions of ``real/split`` under ``out``; returns each version's BOP root."""
+    """Writes the versions of ``real/split`` under ``out``; returns each version's BOP root."""
     objects = {o.obj_id: o for o in catalogue.load_bop_catalogue(real / "models")}
     roots = {}
     for version in VERSIONS:
@@ -106,13 +112,17 @@ def write_versions(real: pathlib.Path, split: str, out: pathlib.Path, seed: int)
                 width,
                 height,
             )
-            on = (rendered.instance >= 0)[..., None]
+            silhouettes = (rendered.instance >= 0).astype(np.uint8)
+            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * NEAR + 1, 2 * NEAR + 1))
+            near = cv2.dilate(silhouettes, disc)[..., None] > 0
+            on = silhouettes[..., None] > 0
             grey = np.full_like(rgb, GREY)
             images = {
                 "real_objects_real_surroundings": rgb,
                 "rendered_objects_real_surroundings": rendered_objects(rendered, rgb, rng),
                 "real_objects_grey_surroundings": np.where(on, rgb, grey),
                 "rendered_objects_grey_surroundings": rendered_objects(rendered, grey, rng),
+                "real_objects_near_surroundings": np.where(near, rgb, grey),
             }
             for version, image in images.items():
                 name = roots[version] / split / scene_dir.name / "rgb" / f"{im_id:06d}.png"
@@ -142,6 +152,7 @@ def main():
     parser.add_argument("--real", default=str(ROOT.parent / "shared" / "data" / "lmo"))
     parser.add_argument("--split", default="test_rgb")
     parser.add_argument("--seed", type=int, default=0, help="seed of the rendered objects' lights and cameras")
+    parser.add_argument("--versions", nargs="+", choices=VERSIONS, default=VERSIONS, help="versions to score")
     args = parser.parse_args()
     workdir = pathlib.Path(args.workdir)
     real = pathlib.Path(args.real)
@@ -151,7 +162,8 @@ def main():
     rows = []
     for checkpoint in args.checkpoints:
         name = pathlib.Path(checkpoint).name
-        for version, root in roots.items():
+        for version in args.versions:
+            root = roots[version]
             print(f"== {name}: {version}", flush=True)
             results = evaluate.evaluate_segmentation(
                 checkpoint, root, args.split, workdir / name / version, 0.1, 4, False

@@ -431,6 +431,12 @@ def test_appearance_swap_replaces_only_the_objects_or_only_their_surroundings(sy
     np.testing.assert_array_equal(images["real_objects_grey_surroundings"][~on], appearance_swap.GREY)
     np.testing.assert_array_equal(images["rendered_objects_grey_surroundings"][~on], appearance_swap.GREY)
     np.testing.assert_array_equal(images["rendered_objects_real_surroundings"][~on], original[~on])
+    near = images["real_objects_near_surroundings"]
+    kept = np.all(near == original, axis=-1)
+    assert kept[on].all() and kept.sum() > on.sum() and np.all(near[~kept] == appearance_swap.GREY)
+    reach = 2 * appearance_swap.NEAR + 3
+    far = cv2.dilate(on.astype(np.uint8), np.ones((reach, reach), np.uint8)) == 0
+    assert far.any() and np.all(near[far] == appearance_swap.GREY)
     changed = np.any(images["rendered_objects_real_surroundings"] != original, axis=-1)
     assert changed[on].mean() > 0.5 and not changed[~on].any()
     assert (scene / "scene_gt.json").read_text() == (
