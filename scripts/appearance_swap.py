@@ -17,15 +17,15 @@ factors:
   objects' pixels are kept);
 - their surroundings: the real frame, or uniform grey (128).
 
-``real_objects_real_surroundings`` is the real frame itself; a fifth version,
+``real_objects_real_surroundings`` is the real frame itself (scored from the real split); a fifth version,
 ``real_objects_near_surroundings``, keeps the real frame within :data:`NEAR` pixels of
 the silhouettes and is grey beyond (the objects' neighbours and occluders without the
 far table, walls and furniture). The silhouettes are the
 evaluation's masks, so a swapped object covers exactly the pixels it is scored on (the
 bench vise that the annotations lack still hides a few of the real objects' pixels).
 Each segmenter's results go to ``WORKDIR/<checkpoint name>/<version>/``
-(``segmentation.json``, ``.md``, pictures); the frames to ``WORKDIR/frames/<version>/``
-(a BOP root whose ``models`` links to the real one); the comparison, with the machine, to
+(``segmentation.json``, ``.md``, pictures); the other versions' frames to
+``WORKDIR/frames/<version>/`` (a BOP root whose ``models`` links to the real one); the comparison, with the machine, to
 ``WORKDIR/table.md`` and ``table.json``. The real frames are only evaluated on, as
 everywhere in ``docs/sim_to_real.md``.
 """
@@ -61,6 +61,7 @@ VERSIONS = (
 )
 GREY = 128
 NEAR = 32  #: pixels of real surroundings kept around the silhouettes in ``real_objects_near_surroundings``
+_NEAR_DISC = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * NEAR + 1, 2 * NEAR + 1))
 
 
 def rendered_objects(rendered: render.SceneRender, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -75,10 +76,12 @@ def rendered_objects(rendered: render.SceneRender, rgb: np.ndarray, rng: np.rand
 
 
 def write_versions(real: pathlib.Path, split: str, out: pathlib.Path, seed: int) -> dict[str, pathlib.Path]:
-    """Writes the versions of ``real/split`` under ``out``; returns each version's BOP root."""
+    """Writes the swapped versions of ``real/split`` under ``out``; returns each
+    version's BOP root (``real`` itself for ``real_objects_real_surroundings``)."""
     objects = {o.obj_id: o for o in catalogue.load_bop_catalogue(real / "models")}
-    roots = {}
-    for version in VERSIONS:
+    roots = {"real_objects_real_surroundings": real}
+    written = [version for version in VERSIONS if version not in roots]
+    for version in written:
         roots[version] = out / version
         roots[version].mkdir(parents=True, exist_ok=True)
         link = roots[version] / "models"
@@ -87,7 +90,7 @@ def write_versions(real: pathlib.Path, split: str, out: pathlib.Path, seed: int)
     rng = np.random.default_rng(seed)
     for scene_dir in sorted(p for p in (real / split).iterdir() if p.is_dir() and p.name.isdigit()):
         gt, cameras = bop.load_scene_gt(scene_dir), bop.load_scene_camera(scene_dir)
-        for version in VERSIONS:
+        for version in written:
             target = roots[version] / split / scene_dir.name
             (target / "rgb").mkdir(parents=True, exist_ok=True)
             for name in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"):
@@ -113,12 +116,10 @@ def write_versions(real: pathlib.Path, split: str, out: pathlib.Path, seed: int)
                 height,
             )
             silhouettes = (rendered.instance >= 0).astype(np.uint8)
-            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * NEAR + 1, 2 * NEAR + 1))
-            near = cv2.dilate(silhouettes, disc)[..., None] > 0
+            near = cv2.dilate(silhouettes, _NEAR_DISC)[..., None] > 0
             on = silhouettes[..., None] > 0
             grey = np.full_like(rgb, GREY)
             images = {
-                "real_objects_real_surroundings": rgb,
                 "rendered_objects_real_surroundings": rendered_objects(rendered, rgb, rng),
                 "real_objects_grey_surroundings": np.where(on, rgb, grey),
                 "rendered_objects_grey_surroundings": rendered_objects(rendered, grey, rng),

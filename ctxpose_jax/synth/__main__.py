@@ -71,7 +71,7 @@ def main(argv=None):
     probability("--room", "randomised only: probability that the table is a finite board on a floor inside walls")
     probability(
         "--plain-distractors",
-        "randomised only: probability that a distractor wears one plain colour instead of a picture (default 0.25)",
+        "randomised only: probability that a distractor wears one plain colour, not a picture (default %(default)s)",
     )
 
     def camera_range(flag: str, text: str) -> None:
