@@ -4,7 +4,7 @@ Classes: 0 is the background, ``k + 1`` the object of index ``k`` (its position
 in the model's object list). The network (:class:`~ctxpose_jax.models.segmenter.Segmenter`)
 sees the colour image downscaled by ``scale`` to a size divisible by 16 (32 with
 ``stem=2``); its
-labels are resized back (nearest) to the full image. The scenes of LineMOD,
+class probabilities are resized back (bilinear) to the full image. The scenes of LineMOD,
 LM-O and YCB-V hold each known object at most once, and the pose pipeline
 estimates one pose per object: by default (:func:`one_region_per_object`) each
 object's class keeps only its most confident connected region, the rest of its
@@ -39,9 +39,13 @@ __all__ = [
     "resize_labels",
     "segmentation_loss",
     "balanced_class_weights",
+    "probabilities",
     "segment",
     "one_region_per_object",
+    "final_labels",
     "labeller",
+    "ensemble_labeller",
+    "ensemble_outputs",
     "masks_from_labels",
     "confusion_matrix",
     "intersection_over_union",
@@ -136,17 +140,21 @@ class ObjectRegion(NamedTuple):
     pixels: int  #: pixels of the class
 
 
+def probabilities(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
+    """``(B, H, W, N + 1)`` float32 class probabilities at ``out_size``: the softmax of the
+    segmenter's logits on the network-size ``images``, resized bilinearly to ``out_size``."""
+    logits = network(config).apply(params, images)
+    logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
+    return jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+
+
 def segment(
     params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]
 ) -> tuple[jax.Array, jax.Array]:
-    """``(labels, confidence)``, both ``(B, H, W)`` at ``out_size``: the segmenter's
-    logits on the network-size ``images``, resized bilinearly to ``out_size``; the
-    int32 labels are their argmax, the float32 confidence the softmax probability
-    of that label."""
-    logits = network(config).apply(params, images)
-    logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
-    probabilities = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-    return jnp.argmax(logits, axis=-1).astype(jnp.int32), jnp.max(probabilities, axis=-1)
+    """``(labels, confidence)``, both ``(B, H, W)`` at ``out_size``: the int32 argmax of
+    :func:`probabilities` and the float32 probability of that label."""
+    p = probabilities(params, images, config, out_size)
+    return jnp.argmax(p, axis=-1).astype(jnp.int32), jnp.max(p, axis=-1)
 
 
 def one_region_per_object(labels: np.ndarray, num_objects: int, confidence: np.ndarray | None = None) -> np.ndarray:
@@ -178,30 +186,85 @@ def one_region_per_object(labels: np.ndarray, num_objects: int, confidence: np.n
     return out
 
 
-def labeller(params, config: SegmenterConfig, one_region: bool = True):
+def final_labels(
+    labels: np.ndarray, confidence: np.ndarray, num_objects: int, one_region: bool = True, min_confidence: float = 0.0
+) -> np.ndarray:
+    """The ``(H, W)`` labels :func:`labeller` returns from :func:`segment`'s ``labels``
+    and ``confidence`` of one image: pixels less confident than ``min_confidence``
+    made background, then (``one_region``) :func:`one_region_per_object`."""
+    labels, confidence = np.asarray(labels), np.asarray(confidence)
+    if labels.ndim != 2 or confidence.shape != labels.shape:
+        raise ValueError(f"labels {labels.shape} and confidence {confidence.shape} must be one (H, W)")
+    if not 0.0 <= min_confidence < 1.0:
+        raise ValueError(f"min_confidence must be in [0, 1), got {min_confidence}")
+    if min_confidence:
+        labels = np.where(confidence < min_confidence, 0, labels)
+    return one_region_per_object(labels, num_objects, confidence) if one_region else labels
+
+
+def labeller(params, config: SegmenterConfig, one_region: bool = True, min_confidence: float = 0.0):
     """A host-side ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int32 labels function of a
     trained segmenter: :func:`prepare_image`, then :func:`segment` compiled once
-    per image size (the last four kept), then (``one_region``)
-    :func:`one_region_per_object` by the labels' confidence."""
-    import functools
+    per image size (the last four kept), then :func:`final_labels` (pixels less
+    sure than ``min_confidence`` made background; ``one_region``)."""
+    return ensemble_labeller([(params, config)], one_region, min_confidence)
 
-    multiple = network(config).size_multiple
-    compiled = functools.lru_cache(maxsize=4)(
-        lambda shape: jax.jit(functools.partial(segment, config=config, out_size=shape))
-    )
+
+def ensemble_labeller(members: Sequence[tuple], one_region: bool = True, min_confidence: float = 0.0):
+    """:func:`labeller` of several segmenters of the same classes: :func:`ensemble_outputs`,
+    then :func:`final_labels`.
+
+    Args:
+      members: ``(params, config)`` of each segmenter (one member: :func:`labeller`).
+    """
+    if not 0.0 <= min_confidence < 1.0:
+        raise ValueError(f"min_confidence must be in [0, 1), got {min_confidence}")
+    outputs = ensemble_outputs(members)
+    num_objects = members[0][1].num_objects
 
     def label(rgb: np.ndarray) -> np.ndarray:
+        return final_labels(*outputs(rgb), num_objects, one_region, min_confidence)
+
+    return label
+
+
+def ensemble_outputs(members: Sequence[tuple]):
+    """A host-side ``(H, W, 3)`` uint8 RGB -> ``(labels, confidence)`` function, both
+    ``(H, W)``: the argmax (int32) and the maximum (float32) of the mean of the members'
+    :func:`probabilities`, each member on :func:`prepare_image` at its own ``scale``
+    and compiled once per image size (the last four kept).
+
+    Args:
+      members: ``(params, config)`` of each segmenter; their ``num_objects`` agree.
+    """
+    import functools
+
+    if not members:
+        raise ValueError("an ensemble needs at least one (params, config) member")
+    classes = {config.num_objects for _, config in members}
+    if len(classes) != 1:
+        raise ValueError(f"ensemble members label different numbers of objects: {sorted(classes)}")
+
+    def compiled_for(config):
+        return functools.lru_cache(maxsize=4)(
+            lambda shape: jax.jit(functools.partial(probabilities, config=config, out_size=shape))
+        )
+
+    compiled = [compiled_for(config) for _, config in members]
+    multiples = [network(config).size_multiple for _, config in members]
+
+    def outputs(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        size = network_size(*rgb.shape[:2], config.scale, multiple)
-        labels, confidence = compiled(rgb.shape[:2])(params, prepare_image(rgb, size)[None])
-        labels = np.asarray(labels)[0]
-        if one_region:
-            labels = one_region_per_object(labels, config.num_objects, np.asarray(confidence)[0])
-        return labels
+        mean = 0.0
+        for (params, config), run, multiple in zip(members, compiled, multiples):
+            size = network_size(*rgb.shape[:2], config.scale, multiple)
+            mean = mean + np.asarray(run(rgb.shape[:2])(params, prepare_image(rgb, size)[None]))[0]
+        mean = mean / len(members)
+        return np.argmax(mean, axis=-1).astype(np.int32), np.max(mean, axis=-1)
 
-    return label
+    return outputs
 
 
 def masks_from_labels(labels: np.ndarray, num_objects: int, min_pixels: int = 1) -> dict[int, ObjectRegion]:

@@ -239,6 +239,56 @@ def test_labeller_labels_full_size_images_and_rejects_wrong_ones():
             label(bad)
 
 
+def test_labeller_min_confidence_makes_unsure_pixels_background():
+    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
+    params = Segmenter(3, config.widths).init(jax.random.PRNGKey(1), jnp.zeros((1, 32, 48, 3)))
+    rgb = np.random.default_rng(1).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    size = segmentation.network_size(64, 96, 0.5)
+    direct, confidence = segmentation.segment(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))
+    direct, confidence = np.asarray(direct[0]), np.asarray(confidence[0])
+    threshold = float(np.median(confidence))  # half the pixels fall below it
+    kept = segmentation.labeller(params, config, one_region=False, min_confidence=threshold)(rgb)
+    np.testing.assert_array_equal(kept, np.where(confidence < threshold, 0, direct))
+    assert np.any((kept == 0) & (direct != 0))
+    one = segmentation.labeller(params, config, min_confidence=threshold)(rgb)
+    np.testing.assert_array_equal(one, segmentation.one_region_per_object(kept, 2, confidence))
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="min_confidence"):
+            segmentation.labeller(params, config, min_confidence=bad)
+
+
+def test_ensemble_labeller_averages_its_members_probabilities():
+    small = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
+    large = segmentation.SegmenterConfig(num_objects=2, scale=0.25, widths=(4, 8, 8, 8), norm="group")
+    rgb = np.random.default_rng(2).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    members, mean = [], 0.0
+    for seed, config in enumerate((small, large)):
+        size = segmentation.network_size(64, 96, config.scale)
+        params = segmentation.network(config).init(jax.random.PRNGKey(seed), jnp.zeros((1, *size, 3)))
+        members.append((params, config))
+        mean = (
+            mean
+            + np.asarray(
+                segmentation.probabilities(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))
+            )[0]
+        )
+    mean = mean / 2
+    np.testing.assert_allclose(mean.sum(-1), 1.0, rtol=1e-5)
+    labels = segmentation.ensemble_labeller(members, one_region=False)(rgb)
+    np.testing.assert_array_equal(labels, np.argmax(mean, -1))
+    one = segmentation.ensemble_labeller(members)(rgb)
+    np.testing.assert_array_equal(one, segmentation.one_region_per_object(np.argmax(mean, -1), 2, mean.max(-1)))
+    np.testing.assert_array_equal(
+        segmentation.ensemble_labeller(members[:1])(rgb), segmentation.labeller(*members[0])(rgb)
+    )
+    with pytest.raises(ValueError, match="at least one"):
+        segmentation.ensemble_labeller([])
+    with pytest.raises(ValueError, match="different numbers of objects"):
+        segmentation.ensemble_labeller([members[0], (members[1][0], large._replace(num_objects=3))])
+    with pytest.raises(ValueError, match="rgb must be"):
+        segmentation.ensemble_labeller(members)(rgb[..., 0])
+
+
 def test_segmentation_pictures_and_their_shape_checks():
     from ctxpose_jax import visualization
 
@@ -442,3 +492,46 @@ def test_appearance_swap_replaces_only_the_objects_or_only_their_surroundings(sy
     assert (scene / "scene_gt.json").read_text() == (
         synthetic_dataset / "train" / "000000" / "scene_gt.json"
     ).read_text()
+
+
+def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(synthetic_dataset, tmp_path, monkeypatch):
+    import json
+    import pathlib
+
+    from ctxpose_jax import checkpoints, evaluation
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "scripts"))
+    import segmenter_inference
+
+    import evaluate
+
+    object_ids = evaluate.open_dataset(synthetic_dataset, "train", None, 0.0, True).object_ids
+    config = segmentation.SegmenterConfig(num_objects=len(object_ids), scale=0.25, widths=(4, 4, 4, 4))
+    members = []
+    for seed in (0, 1):
+        params = segmentation.network(config).init(jax.random.PRNGKey(seed), jnp.zeros((1, 32, 48, 3)))
+        checkpoints.export_segmenter(tmp_path / f"seg{seed}", config, params, {"object_ids": list(object_ids)})
+        members.append((params, config))
+    data = ["--synthetic", str(synthetic_dataset), "--synthetic-split", "train", "--real", str(synthetic_dataset)]
+    out = tmp_path / "out"
+    both = f"pair={tmp_path / 'seg0'}+{tmp_path / 'seg1'}"
+    segmenter_inference.main(
+        ["--segmenters", str(tmp_path / "seg0"), both, "--thresholds", "0", "0.5", "--workdir", str(out), *data]
+        + ["--split", "train"]
+    )
+    results = json.loads((out / "table.json").read_text())["results"]
+    assert list(results) == ["seg0", "pair"] and len(results["pair"]["members"]) == 2
+    dataset = evaluate.open_dataset(synthetic_dataset, "train", list(object_ids), 0.0, True)
+    for name, labeller_members in (("seg0", members[:1]), ("pair", members)):
+        for row, t in zip(results[name]["rows"], (0.0, 0.5)):
+            label = segmentation.ensemble_labeller(labeller_members, min_confidence=t)
+            expected = evaluation.evaluate_segmentation(label, dataset, progress=False)["mean"]
+            for part in ("synthetic", "real"):
+                assert row["threshold"] == t
+                np.testing.assert_allclose(row[part]["iou"], expected["iou"])
+                np.testing.assert_allclose(row[part]["detection_rate"], expected["detection_rate"])
+    assert "| pair | 2 | 0.50" in (out / "table.md").read_text()
+    with pytest.raises(SystemExit):
+        segmenter_inference.main(["--segmenters", str(tmp_path / "seg0"), str(tmp_path / "seg0"), *data])
+    with pytest.raises(SystemExit):
+        segmenter_inference.main(["--segmenters", str(tmp_path / "seg0"), "--thresholds", "1.0", *data])
