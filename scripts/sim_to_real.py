@@ -77,12 +77,15 @@ VARIANTS = {
         "segmenter.crop=(192, 256)",
     ],
     # group normalisation, half the distractors painted in the objects' colours (own data directory)
-    "randomised_groupnorm_objcolour": [
-        "data.synth_appearance=randomised",
-        "data.root=data/lmo8_synth_randomised_objcolour",
-        "data.synth_object_coloured_distractors=0.5",
-        "segmenter.norm=group",
-    ],
+    **_two_seeds(
+        "randomised_groupnorm_objcolour",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_objcolour",
+            "data.synth_object_coloured_distractors=0.5",
+            "segmenter.norm=group",
+        ],
+    ),
     # group normalisation, half the pictures (background, table sheets, distractors) real photographs
     # (the photos extra; own data directory)
     "randomised_groupnorm_photos": [
@@ -175,6 +178,18 @@ VARIANTS = {
             "data.root=data/lmo8_synth_randomised_desk",
             "data.synth_compound_distractors=0.5",
             "data.synth_room=0.5",
+            "segmenter.norm=group",
+        ],
+    ),
+    # the desk's clutter alone (half the distractors shapes of several parts: mugs, bottles, toy cars, figurines, lamps,
+    # tools; the 3 m board before a picture as in the base recipe): the desk row changed clutter and room at once, the
+    # room alone did not help, and the real frames' false objects are household things on the table
+    **_two_seeds(
+        "randomised_groupnorm_compound",
+        [
+            "data.synth_appearance=randomised",
+            "data.root=data/lmo8_synth_randomised_compound",
+            "data.synth_compound_distractors=0.5",
             "segmenter.norm=group",
         ],
     ),
