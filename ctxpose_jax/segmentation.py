@@ -231,8 +231,9 @@ def ensemble_labeller(members: Sequence[tuple], one_region: bool = True, min_con
 def ensemble_outputs(members: Sequence[tuple]):
     """A host-side ``(H, W, 3)`` uint8 RGB -> ``(labels, confidence)`` function, both
     ``(H, W)``: the argmax (int32) and the maximum (float32) of the mean of the members'
-    :func:`probabilities`, each member on :func:`prepare_image` at its own ``scale``
-    and compiled once per image size (the last four kept).
+    :func:`probabilities` (one member: :func:`segment`), each member on
+    :func:`prepare_image` at its own ``scale``, all of them compiled together once
+    per image size (the last four kept).
 
     Args:
       members: ``(params, config)`` of each segmenter; their ``num_objects`` agree.
@@ -244,25 +245,27 @@ def ensemble_outputs(members: Sequence[tuple]):
     classes = {config.num_objects for _, config in members}
     if len(classes) != 1:
         raise ValueError(f"ensemble members label different numbers of objects: {sorted(classes)}")
+    params = tuple(p for p, _ in members)
+    configs = tuple(c for _, c in members)
+    multiples = [network(config).size_multiple for config in configs]
 
-    def compiled_for(config):
-        return functools.lru_cache(maxsize=4)(
-            lambda shape: jax.jit(functools.partial(probabilities, config=config, out_size=shape))
-        )
+    @functools.lru_cache(maxsize=4)
+    def compiled(shape):
+        def run(params, images):
+            mean = sum(probabilities(p, x, c, shape) for p, x, c in zip(params, images, configs)) / len(configs)
+            return jnp.argmax(mean, axis=-1).astype(jnp.int32), jnp.max(mean, axis=-1)
 
-    compiled = [compiled_for(config) for _, config in members]
-    multiples = [network(config).size_multiple for _, config in members]
+        return jax.jit(run)
 
     def outputs(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        mean = 0.0
-        for (params, config), run, multiple in zip(members, compiled, multiples):
-            size = network_size(*rgb.shape[:2], config.scale, multiple)
-            mean = mean + np.asarray(run(rgb.shape[:2])(params, prepare_image(rgb, size)[None]))[0]
-        mean = mean / len(members)
-        return np.argmax(mean, axis=-1).astype(np.int32), np.max(mean, axis=-1)
+        images = tuple(
+            prepare_image(rgb, network_size(*rgb.shape[:2], c.scale, m))[None] for c, m in zip(configs, multiples)
+        )
+        labels, confidence = compiled(rgb.shape[:2])(params, images)
+        return np.asarray(labels)[0], np.asarray(confidence)[0]
 
     return outputs
 
