@@ -171,7 +171,6 @@ def main(argv=None):
                 )
             }
         results[name] = {"members": [str(p) for p in paths], "rows": sweep(name, members, opened[key], args.thresholds)}
-        del members
     text = table(results)
     print(text)
     (workdir / "table.md").write_text(text)
