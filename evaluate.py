@@ -169,6 +169,15 @@ def _write(out: pathlib.Path, name: str, results: dict, table: str, pictures: st
     print(f"wrote {out / f'{name}.json'}, {out / f'{name}.md'} and {pictures}")
 
 
+def segmenter_directory(checkpoint) -> pathlib.Path:
+    """The segmenter directory of ``checkpoint``: itself, or a workdir's ``segmenter/``."""
+    root = pathlib.Path(checkpoint)
+    seg_dir = root if (root / "segmenter.json").is_file() else root / "segmenter"
+    if not (seg_dir / "segmenter.json").is_file():
+        raise SystemExit(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
+    return seg_dir
+
+
 def evaluate_segmentation(
     checkpoint, dataset_path, split: str, out: pathlib.Path, min_visib: float = 0.1, pictures: int = 4,
     progress: bool = True, one_region: bool = True,
@@ -179,11 +188,7 @@ def evaluate_segmentation(
     (``one_region``: as :func:`ctxpose_jax.segmentation.labeller`; recorded in them)."""
     from ctxpose_jax import checkpoints, segmentation
 
-    root = pathlib.Path(checkpoint)
-    seg_dir = root if (root / "segmenter.json").is_file() else root / "segmenter"
-    if not (seg_dir / "segmenter.json").is_file():
-        raise SystemExit(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
-    seg_config, params, metadata = checkpoints.load_segmenter(seg_dir)
+    seg_config, params, metadata = checkpoints.load_segmenter(segmenter_directory(checkpoint))
     object_ids = [int(o) for o in metadata["object_ids"]]
     dataset = open_dataset(dataset_path, split, object_ids, 0.0, depth_optional=True)
     if isinstance(dataset, linemod.LinemodDataset):

@@ -186,6 +186,11 @@ def one_region_per_object(labels: np.ndarray, num_objects: int, confidence: np.n
     return out
 
 
+def _check_min_confidence(min_confidence: float) -> None:
+    if not 0.0 <= min_confidence < 1.0:
+        raise ValueError(f"min_confidence must be in [0, 1), got {min_confidence}")
+
+
 def final_labels(
     labels: np.ndarray, confidence: np.ndarray, num_objects: int, one_region: bool = True, min_confidence: float = 0.0
 ) -> np.ndarray:
@@ -195,8 +200,7 @@ def final_labels(
     labels, confidence = np.asarray(labels), np.asarray(confidence)
     if labels.ndim != 2 or confidence.shape != labels.shape:
         raise ValueError(f"labels {labels.shape} and confidence {confidence.shape} must be one (H, W)")
-    if not 0.0 <= min_confidence < 1.0:
-        raise ValueError(f"min_confidence must be in [0, 1), got {min_confidence}")
+    _check_min_confidence(min_confidence)
     if min_confidence:
         labels = np.where(confidence < min_confidence, 0, labels)
     return one_region_per_object(labels, num_objects, confidence) if one_region else labels
@@ -204,8 +208,8 @@ def final_labels(
 
 def labeller(params, config: SegmenterConfig, one_region: bool = True, min_confidence: float = 0.0):
     """A host-side ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int32 labels function of a
-    trained segmenter: :func:`prepare_image`, then :func:`segment` compiled once
-    per image size (the last four kept), then :func:`final_labels` (pixels less
+    trained segmenter: :func:`prepare_image`, then :func:`segment` (as
+    :func:`ensemble_outputs` of one member), then :func:`final_labels` (pixels less
     sure than ``min_confidence`` made background; ``one_region``)."""
     return ensemble_labeller([(params, config)], one_region, min_confidence)
 
@@ -217,8 +221,7 @@ def ensemble_labeller(members: Sequence[tuple], one_region: bool = True, min_con
     Args:
       members: ``(params, config)`` of each segmenter (one member: :func:`labeller`).
     """
-    if not 0.0 <= min_confidence < 1.0:
-        raise ValueError(f"min_confidence must be in [0, 1), got {min_confidence}")
+    _check_min_confidence(min_confidence)
     outputs = ensemble_outputs(members)
     num_objects = members[0][1].num_objects
 

@@ -76,10 +76,7 @@ def load_members(paths) -> tuple[list[tuple], list[int]]:
     """The ``(params, config)`` of each member and their object ids (which must agree)."""
     members, ids = [], None
     for path in paths:
-        seg_dir = path if (path / "segmenter.json").is_file() else path / "segmenter"
-        if not (seg_dir / "segmenter.json").is_file():
-            raise SystemExit(f"{path}: no segmenter.json in it or in its segmenter/")
-        config, params, metadata = checkpoints.load_segmenter(seg_dir)
+        config, params, metadata = checkpoints.load_segmenter(evaluate.segmenter_directory(path))
         object_ids = [int(o) for o in metadata["object_ids"]]
         if ids is not None and object_ids != ids:
             raise SystemExit(f"{path}: objects {object_ids} differ from the first member's {ids}")

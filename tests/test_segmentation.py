@@ -278,9 +278,11 @@ def test_ensemble_labeller_averages_its_members_probabilities():
     np.testing.assert_array_equal(labels, np.argmax(mean, -1))
     one = segmentation.ensemble_labeller(members)(rgb)
     np.testing.assert_array_equal(one, segmentation.one_region_per_object(np.argmax(mean, -1), 2, mean.max(-1)))
-    np.testing.assert_array_equal(
-        segmentation.ensemble_labeller(members[:1])(rgb), segmentation.labeller(*members[0])(rgb)
-    )
+    size = segmentation.network_size(64, 96, small.scale)
+    direct = segmentation.segment(members[0][0], segmentation.prepare_image(rgb, size)[None], small, (64, 96))
+    alone = segmentation.ensemble_outputs(members[:1])(rgb)
+    np.testing.assert_array_equal(alone[0], np.asarray(direct[0][0]))
+    np.testing.assert_allclose(alone[1], np.asarray(direct[1][0]), rtol=1e-6)
     with pytest.raises(ValueError, match="at least one"):
         segmentation.ensemble_labeller([])
     with pytest.raises(ValueError, match="different numbers of objects"):
@@ -535,3 +537,5 @@ def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(sy
         segmenter_inference.main(["--segmenters", str(tmp_path / "seg0"), str(tmp_path / "seg0"), *data])
     with pytest.raises(SystemExit):
         segmenter_inference.main(["--segmenters", str(tmp_path / "seg0"), "--thresholds", "1.0", *data])
+    with pytest.raises(SystemExit, match="no segmenter"):
+        segmenter_inference.main(["--segmenters", str(tmp_path / "out"), *data])
