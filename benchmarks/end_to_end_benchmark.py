@@ -43,7 +43,7 @@ def synthetic_frame(objects: int = 6, seed: int = 3):
     while True:
         scene = scenes.sample_scene(objs, rng, min_objects=objects, max_objects=objects)
         rendered = scenes.render_frame(scene, scenes.sample_camera(scene, rng), rng)
-        masks = {g["obj_id"]: m for g, m in zip(rendered.gt, rendered.masks_visib) if m.sum() > 200}
+        masks = {g["obj_id"]: m for g, m in zip(rendered.gt, rendered.masks_visib, strict=True) if m.sum() > 200}
         if len(masks) >= objects - 1:
             frame = Frame(rendered.rgb, rendered.depth.astype(np.float32) * 1e-3, scenes.LINEMOD_K, "benchmark")
             return frame, masks, [o.obj_id for o in objs]

@@ -56,7 +56,7 @@ def breakdown(n_frames: int = 10) -> dict:
                 cv2.imwrite(f"{tmp}/m{k}.png", (out.instance == k).astype(np.uint8) * 255)
                 cv2.imwrite(f"{tmp}/v{k}.png", (out.instance == k).astype(np.uint8) * 255)
             t5 = time.perf_counter()
-            for key, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            for key, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
                 stages[key].append(1e3 * dt)
     medians = {k: statistics.median(v) for k, v in stages.items()}
     medians["total"] = sum(medians.values())

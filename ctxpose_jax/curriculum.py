@@ -100,7 +100,7 @@ def learning_rates(curriculum: Curriculum, optim: OptimConfig, step: int) -> dic
         return lr
 
     rates = {"trunk": rate(all(p.decayed for p in curriculum.progress), 0)}
-    for t, p in zip(curriculum.types, curriculum.progress):
+    for t, p in zip(curriculum.types, curriculum.progress, strict=True):
         rates[f"heads/{t}"] = rate(p.decayed, 0)
         rates[f"refiners/{t}"] = rate(True, p.refine_step)
     return rates

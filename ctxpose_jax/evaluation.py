@@ -464,7 +464,7 @@ def evaluate_segmentation(
         if predicted.shape != truth.shape:
             raise ValueError(f"{frame.source}: segment gave labels {predicted.shape} for an image {truth.shape}")
         confusion += segmentation.confusion_matrix(predicted, truth, num_classes)
-        for i, inst in zip(group, annotated):
+        for i, inst in zip(group, annotated, strict=True):
             visib = dataset.visib_fract(i)
             if visib is not None and visib < min_visib_fract:
                 continue

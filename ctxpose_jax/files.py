@@ -8,7 +8,7 @@ import os
 import pathlib
 import tempfile
 
-__all__ = ["write_json_atomically"]
+__all__ = ["write_json_atomically", "open_step_log"]
 
 
 def write_json_atomically(path, payload) -> None:
@@ -24,3 +24,36 @@ def write_json_atomically(path, payload) -> None:
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def open_step_log(path, last_step: int):
+    """Opens a JSON-lines log of training steps for appending, resumed at ``last_step``.
+
+    Records of steps after ``last_step`` (written after the checkpoint a run resumes
+    from, before it stopped) are dropped first, atomically, so that every step appears
+    exactly once however often the run was killed; ``last_step = 0`` starts an empty log.
+    Each line is a JSON object with an integer ``step``.
+    """
+    path = pathlib.Path(path)
+    kept = []
+    if path.exists() and last_step > 0:
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                step = int(json.loads(line)["step"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"{path}: line {number} is not a step record ({e})") from e
+            if step <= last_step:
+                kept.append(line + "\n")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.writelines(kept)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+    return path.open("a")

@@ -179,7 +179,7 @@ def crop_window(bbox, height: int = 480, width: int = 640) -> tuple[int, int, in
     rmin, rmax, cmin, cmax = max(y, 0), min(y + h, height - 1), max(x, 0), min(x + w, width - 1)
 
     def rounded(size):
-        for lo, hi in zip(BORDER_LIST[:-1], BORDER_LIST[1:]):
+        for lo, hi in zip(BORDER_LIST[:-1], BORDER_LIST[1:], strict=True):
             if lo < size < hi:
                 return hi
         return size

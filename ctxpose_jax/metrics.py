@@ -234,7 +234,7 @@ def symmetry_transformations(
         sym_R, sym_t = np.stack(disc_R), np.stack(disc_t)
     else:
         sym_R = np.stack([Rc @ Rd for Rd in disc_R for Rc in cont_R])
-        sym_t = np.stack([Rc @ td + tc for td in disc_t for Rc, tc in zip(cont_R, cont_t)])
+        sym_t = np.stack([Rc @ td + tc for td in disc_t for Rc, tc in zip(cont_R, cont_t, strict=True)])
     return sym_R, sym_t * unit_scale
 
 

@@ -191,7 +191,7 @@ class SceneMesh:
         flat = [False] * len(meshes) if flat is None else list(flat)
         vertices, normals, colours, faces, owner = [], [], [], [], []
         offset = 0
-        for k, (m, (R, t)) in enumerate(zip(meshes, poses)):
+        for k, (m, (R, t)) in enumerate(zip(meshes, poses, strict=True)):
             vertices.append(m.vertices @ R.T + t)
             normals.append(m.vertex_normals @ R.T)
             if m.visual.kind == "vertex":

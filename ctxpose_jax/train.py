@@ -31,7 +31,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, curriculum, data, evaluation, reports, steps, visualization
+from ctxpose_jax import checkpoints, curriculum, data, evaluation, files, reports, steps, visualization
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel, layers, pose_model
 from ctxpose_jax.models.estimator import TYPES
@@ -76,7 +76,7 @@ def _validation_distances(model, params, dataset, config: TrainConfig, progress:
                                     config.seed + 7)  # fmt: skip
     symmetric = np.array([o in dataset.symmetric_ids for o in res["obj_id"]], bool)
     out = {}
-    for t, p in zip(progress.types, progress.progress):
+    for t, p in zip(progress.types, progress.progress, strict=True):
         sel = ~res["lost"] if t == "shared" else ~res["lost"] & (symmetric if t == "symmetric" else ~symmetric)
         if sel.any():
             out[t] = float(np.mean(res["train_distance"][iterations if p.refining else 0][sel]))
@@ -170,8 +170,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
 
     loader = train_ds.loader(config.pipeline, optim.batch_size, seed=config.seed, position=meta["loader_position"],
                              workers=config.loader_workers, by_type=optim.batches_by_type)  # fmt: skip
-    metrics_file = (workdir / "metrics.jsonl").open("a")
     start_step = step = int(state.step)
+    metrics_file = files.open_step_log(workdir / "metrics.jsonl", start_step)
     bar = tqdm(total=optim.steps, initial=start_step, desc="training", unit="step", disable=not config.progress)
     started, batches = time.perf_counter(), iter(loader)
     elapsed = lambda: meta["train_seconds"] + time.perf_counter() - started
@@ -212,7 +212,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
             record.update(
                 val_distance=val,
                 val_by_type=distances,
-                phases={t: p.refining for t, p in zip(progress.types, progress.progress)},
+                phases={t: p.refining for t, p in zip(progress.types, progress.progress, strict=True)},
             )
             if val < progress.best_overall:
                 progress = progress._replace(best_overall=val)

@@ -26,7 +26,7 @@ def depth_preview(depth_mm: np.ndarray) -> np.ndarray:
 def mask_preview(rgb: np.ndarray, masks_visib, masks_full) -> np.ndarray:
     out = (0.35 * rgb[..., ::-1]).astype(np.uint8)
     rng = np.random.default_rng(1)
-    for visib, full in zip(masks_visib, masks_full):
+    for visib, full in zip(masks_visib, masks_full, strict=True):
         colour = rng.integers(80, 256, 3)
         out[visib] = colour
         edge = cv2.morphologyEx(full.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0

@@ -1,5 +1,7 @@
-"""Shared fixtures: the read-only ``../shared`` material (skipped when absent),
-a small synthetic dataset and the tiny pose training run of ``tiny_training.py``.
+"""Shared fixtures: the golden values of other implementations (``tests/data/golden``),
+the real LineMOD-Occlusion frames of the read-only ``../shared`` folder (skipped when
+absent, a failure when ``CTXPOSE_REQUIRE_SHARED=1``, as CI sets it), a small synthetic
+dataset and the tiny pose training run of ``tiny_training.py``.
 
 The suite compiles the same programs many times (each training run in a
 subprocess, every ``jax.jit`` of a new partial), so it shares one persistent
@@ -23,6 +25,7 @@ fixtures are built once, and the files that use the tiny training run share one,
 it is trained once.
 """
 
+import json
 import os
 import pathlib
 import shutil
@@ -33,6 +36,7 @@ import pytest
 import tiny_training
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
+GOLDEN = pathlib.Path(__file__).resolve().parent / "data" / "golden"
 _OWN_CACHE = None
 
 
@@ -57,6 +61,8 @@ def pytest_collection_modifyitems(items):
     for item in items:
         uses_tiny_run = "tiny_data_dir" in getattr(item, "fixturenames", ())
         item.add_marker(pytest.mark.xdist_group("tiny_training" if uses_tiny_run else item.path.name))
+        if uses_tiny_run:  # its fixture trains in a subprocess
+            item.add_marker(pytest.mark.slow)
 
 
 def pytest_unconfigure(config):
@@ -67,20 +73,47 @@ def pytest_unconfigure(config):
 def _shared_path(*parts):
     path = SHARED.joinpath(*parts)
     if not path.exists():
-        pytest.skip(f"{path} is absent (only the project's own checkout has ../shared)")
+        reason = f"{path} is absent (only the project's own checkout has ../shared)"
+        if os.environ.get("CTXPOSE_REQUIRE_SHARED") == "1":
+            pytest.fail(f"{reason}; CTXPOSE_REQUIRE_SHARED=1 makes it a failure")
+        pytest.skip(reason)
     return path
 
 
 @pytest.fixture(scope="session")
 def bop_vectors():
-    """Pose errors computed by the BOP toolkit (mm, pixels)."""
-    return dict(np.load(_shared_path("vectors", "bop_pose_errors.npz")))
+    """Pose errors computed by the BOP toolkit (mm, pixels; ``tests/data/golden/README.md``)."""
+    return dict(np.load(GOLDEN / "bop_pose_errors.npz"))
+
+
+@pytest.fixture(scope="session")
+def lmo_models_info():
+    """The BOP ``models_info.json`` of the eight LineMOD-Occlusion evaluation models (mm)."""
+    return json.loads((GOLDEN / "lmo_models_eval_info.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def lmo_gt_dataset(tmp_path_factory, lmo_models_info):
+    """A BOP dataset with the ground truth of the real LineMOD-Occlusion frame (scene 2, image 3,
+    eight objects; ``tests/data/golden/lmo_test``) and the real ``models_info.json``, each model a
+    box of its object's extents (mm, centred): enough to score estimates against the real poses."""
+    import trimesh
+
+    root = tmp_path_factory.mktemp("lmo_gt")
+    shutil.copytree(GOLDEN / "lmo_test", root / "test")
+    models = root / "models_eval"
+    models.mkdir()
+    (models / "models_info.json").write_text(json.dumps(lmo_models_info))
+    for key, info in lmo_models_info.items():
+        box = trimesh.creation.box(extents=[info["size_x"], info["size_y"], info["size_z"]])
+        box.export(models / f"obj_{int(key):06d}.ply")
+    return root
 
 
 @pytest.fixture(scope="session")
 def parity_vectors():
-    """Outputs of the reference DenseFusion networks and losses."""
-    return dict(np.load(_shared_path("vectors", "densefusion_parity.npz")))
+    """Outputs of the reference DenseFusion networks and losses (``tests/data/golden/README.md``)."""
+    return dict(np.load(GOLDEN / "densefusion_parity.npz"))
 
 
 @pytest.fixture(scope="session")
@@ -89,7 +122,9 @@ def lmo_path():
 
 
 def seeded_state_dict(entries):
-    """Reference weights made by the seeded rule of ``shared/vectors/README.md``."""
+    """Reference weights by the seeded rule the golden DenseFusion outputs were computed with:
+    PReLU slopes 0.25, biases ``N(0, 0.05^2)``, other tensors ``N(0, 1 / fan_in)``, each from
+    ``numpy.random.default_rng(crc32(name))``, float32."""
     import zlib
 
     state = {}
@@ -109,9 +144,7 @@ def seeded_state_dict(entries):
 @pytest.fixture(scope="session")
 def reference_weights():
     """``(PoseNet state dict, PoseRefineNet state dict)`` by the seeded rule."""
-    import json
-
-    keys = json.loads(_shared_path("vectors", "densefusion_keys.json").read_text())
+    keys = json.loads((GOLDEN / "densefusion_keys.json").read_text())
     return seeded_state_dict(keys["PoseNet"]), seeded_state_dict(keys["PoseRefineNet"])
 
 

@@ -24,8 +24,9 @@ def write_results(path, gt_entries, skip=(), shift_mm=None):
     path.write_text("\n".join(lines) + "\n")
 
 
-def test_reader_converts_to_metres(lmo_path):
-    infos = bop.load_models_info(lmo_path / "models")
+def test_reader_converts_to_metres(lmo_gt_dataset):
+    lmo_path = lmo_gt_dataset
+    infos = bop.load_models_info(lmo_path / "models_eval")
     assert set(infos) == {1, 5, 6, 8, 9, 10, 11, 12}
     assert infos[1].diameter == pytest.approx(0.102099)
     assert infos[10].symmetric and infos[11].symmetric and not infos[1].symmetric
@@ -34,11 +35,12 @@ def test_reader_converts_to_metres(lmo_path):
     assert gt[3][0]["t"][2] == pytest.approx(1.11283112737)
     cam = bop.load_scene_camera(lmo_path / "test" / "000002")
     assert cam[3]["K"][0, 0] == pytest.approx(572.4114)
-    pts = bop.load_model_points(lmo_path / "models", 1)
-    assert np.abs(pts).max() < 0.06
+    pts = bop.load_model_points(lmo_path / "models_eval", 1)
+    np.testing.assert_allclose(pts.max(axis=0) - pts.min(axis=0), [0.0758686, 0.0775992, 0.091769], rtol=1e-6)
 
 
-def test_scores_count_lost_and_wrong_estimates(lmo_path, tmp_path):
+def test_scores_count_lost_and_wrong_estimates(lmo_gt_dataset, tmp_path):
+    lmo_path = lmo_gt_dataset
     gt = json.loads((lmo_path / "test" / "000002" / "scene_gt.json").read_text())["3"]
     csv = tmp_path / "est.csv"
     # Object 1 lost, object 5 off by 5 cm (> 0.1 x 201 mm? no: 50 mm > 20.1 mm -> wrong).
@@ -53,7 +55,9 @@ def test_scores_count_lost_and_wrong_estimates(lmo_path, tmp_path):
     assert scores["mean"]["add_accuracy"] == pytest.approx(6 / 8)
 
 
-def test_evaluate_cli(lmo_path, tmp_path):
+@pytest.mark.slow
+def test_evaluate_cli(lmo_gt_dataset, tmp_path):
+    lmo_path = lmo_gt_dataset
     gt = json.loads((lmo_path / "test" / "000002" / "scene_gt.json").read_text())["3"]
     csv = tmp_path / "est.csv"
     write_results(csv, gt)
@@ -71,13 +75,14 @@ def test_evaluate_cli(lmo_path, tmp_path):
         ],
         check=True,
         capture_output=True,
+        timeout=600,
     )
     scores = json.loads((out / "results.json").read_text())
     assert scores["mean"]["add_accuracy"] == 1.0
     assert "| mean |" in (out / "results.md").read_text()
 
 
-def test_bad_files_name_the_problem(lmo_path, tmp_path):
+def test_bad_files_name_the_problem(tmp_path):
     with pytest.raises(bop.BopFormatError, match="models_info.json: file not found"):
         bop.load_models_info(tmp_path)
     (tmp_path / "models_info.json").write_text('{"1": {"min_x": 0}}')

@@ -40,6 +40,7 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
             mode,
         ],
         capture_output=True,
+        timeout=600,
         text=True,
     )
     assert run.returncode == 0, run.stderr

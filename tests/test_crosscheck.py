@@ -81,7 +81,7 @@ def test_cross_frame_masks_depth_and_poses_agree(cross_frame):
     by_id = {o.obj_id: o for o in objects}
     assert frame.rgb.shape == (480, 640, 3) and frame.rgb.dtype == np.uint8
     assert 3 <= len(frame.gt) <= 6
-    for g, visib, full in zip(frame.gt, frame.masks_visib, frame.masks_full):
+    for g, visib, full in zip(frame.gt, frame.masks_visib, frame.masks_full, strict=True):
         assert not np.any(visib & ~full)
         rows, cols = np.nonzero(visib)
         if len(rows) < 50:

@@ -1,3 +1,4 @@
+import itertools
 import json
 import shutil
 
@@ -186,15 +187,15 @@ def test_loader_is_deterministic_resumable_and_counts_lost(synthetic_dataset):
     ds = bop.BopDataset(synthetic_dataset, "train")
     cfg = ip.PipelineConfig(augment=True)
     first = ds.loader(cfg, batch_size=4, seed=3, workers=1)
-    batches = [b for _, b in zip(range(3), first)]
+    batches = list(itertools.islice(first, 3))
     assert batches[0].image.shape == (4, 80, 80, 3) and batches[0].obj.dtype == np.int32
     assert all(b.valid.all() for b in batches)
     other = ds.loader(cfg, batch_size=4, seed=3, workers=3)
-    for a, b in zip(batches, other):
+    for a, b in zip(batches, itertools.islice(other, len(batches)), strict=True):
         np.testing.assert_array_equal(a.points, b.points)
     resumed = ds.loader(cfg, batch_size=4, seed=3, position=first.position, workers=2)
     fresh = ds.loader(cfg, batch_size=4, seed=3, workers=2)
-    after = [b for _, b in zip(range(4), fresh)][3]
+    after = list(itertools.islice(fresh, 4))[3]
     np.testing.assert_array_equal(next(iter(resumed)).points, after.points)
     # Lost samples are skipped and counted.
     strict = ds.loader(cfg._replace(min_points=10**6), batch_size=2, seed=0, workers=1)
@@ -226,7 +227,7 @@ def test_grouped_loader_gives_one_type_per_batch_and_resumes():
         )
 
     loader = ip.Loader(load, 23, 4, cfg, seed=1, workers=2, groups=groups)
-    batches = [b for _, b in zip(range(12), loader)]
+    batches = list(itertools.islice(loader, 12))
     seen = set()
     for b in batches:
         ids = b.points[b.valid, 0, 0].astype(int)

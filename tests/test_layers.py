@@ -84,9 +84,11 @@ def test_bfloat16_convolution_matches_float32(cin, kernel, stride, dilation, pad
     assert rel(b, a) < 1e-2
     loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))
     for ga, gb in zip(
-        jax.grad(loss(f32), argnums=(0, 1))(params, x), jax.jit(jax.grad(loss(bf16), argnums=(0, 1)))(params, x)
+        jax.grad(loss(f32), argnums=(0, 1))(params, x),
+        jax.jit(jax.grad(loss(bf16), argnums=(0, 1)))(params, x),
+        strict=True,
     ):
-        for la, lb in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        for la, lb in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
             assert lb.dtype == jnp.float32 and rel(lb, la) < 2e-2
 
 
@@ -123,13 +125,13 @@ def test_float32_convolution_with_tap_kernel_gradient_matches_xla(cin, kernel, s
     np.testing.assert_array_equal(jax.jit(ours.apply)(params, x), xla.apply(params, x))  # XLA's forward
     loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))
     grad = lambda m: jax.jit(jax.grad(loss(m), argnums=(0, 1)))
-    for a, b in zip(jax.tree.leaves(grad(xla)(params, x)), jax.tree.leaves(grad(ours)(params, x))):
+    for a, b in zip(jax.tree.leaves(grad(xla)(params, x)), jax.tree.leaves(grad(ours)(params, x)), strict=True):
         assert b.dtype == jnp.float32 and rel(b, a) < 1e-5
     # Batched over an outer axis of images (vmap through the custom gradient).
     many = jnp.stack([x, 2 * x])
     per = jax.vmap(lambda x: grad(ours)(params, x)[0])(many)
     for i in range(2):
-        for a, b in zip(jax.tree.leaves(grad(xla)(params, many[i])[0]), jax.tree.leaves(per)):
+        for a, b in zip(jax.tree.leaves(grad(xla)(params, many[i])[0]), jax.tree.leaves(per), strict=True):
             assert rel(b[i], a) < 1e-5
     # The kernel gradient is products, not a third convolution (forward and input gradient).
     hlo = lambda m: jax.jit(jax.grad(loss(m), argnums=(0, 1))).lower(params, x).as_text()
@@ -177,7 +179,7 @@ def test_upsample_block_at_pixels_has_the_full_maps_gradients():
     at = lambda p, x: block.apply(p, x, pixels)
     np.testing.assert_allclose(at(params, x), full(params, x), atol=1e-5)
     grad = lambda f: jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(f(p, x))), argnums=(0, 1)))(params, x)
-    for a, b in zip(jax.tree.leaves(grad(full)), jax.tree.leaves(grad(at))):
+    for a, b in zip(jax.tree.leaves(grad(full)), jax.tree.leaves(grad(at)), strict=True):
         np.testing.assert_allclose(b, a, atol=1e-5)
 
 
@@ -214,7 +216,7 @@ def test_fused_dense_is_a_dense_layer_on_the_concatenated_features(compute_dtype
     # The same parameter tree and initial values as the dense layer it replaces.
     reference = plain.init(jax.random.key(0), features.concatenated())
     assert jax.tree.structure(params) == jax.tree.structure(reference)
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference)):
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference), strict=True):
         np.testing.assert_array_equal(a, b)
     tol = 1e-6 if compute_dtype == "float32" else 2e-2
     out = jax.jit(fused.apply)(params, features)
@@ -222,7 +224,7 @@ def test_fused_dense_is_a_dense_layer_on_the_concatenated_features(compute_dtype
     loss = lambda p, f, module, concat: jnp.sum(jnp.sin(module.apply(p, f.concatenated() if concat else f)))
     ours = jax.grad(loss, argnums=(0, 1))(params, features, fused, False)
     theirs = jax.grad(loss, argnums=(0, 1))(params, features, plain, True)
-    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):
         assert rel(a, b) < tol * 10
     index = jnp.array([4, 1])
     picked = features.at_points(index)
@@ -255,7 +257,7 @@ def test_conv_of_resize_is_the_conv_of_the_resized_map_with_its_gradients(k, siz
     reference = lambda x, kernel, bias: _conv_after_resize(x, kernel, bias, *size, align_corners)
     np.testing.assert_allclose(ours(x, kernel, bias), reference(x, kernel, bias), rtol=1e-5, atol=1e-5)
     loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2)))(x, kernel, bias)
-    for a, b in zip(loss(reference), loss(ours)):
+    for a, b in zip(loss(reference), loss(ours), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
     batched = jax.vmap(lambda x: ours(x[None], kernel, bias)[0])(x)
     np.testing.assert_allclose(batched, ours(x, kernel, bias), rtol=1e-6, atol=1e-6)
@@ -292,7 +294,7 @@ def test_conv_weights_are_nn_conv_parameters():
     conv = nn.Conv(7, (3, 3)).init(jax.random.key(4), x)
     weights = layers.ConvWeights(7, (3, 3)).init(jax.random.key(4), 5)
     assert jax.tree.map(jnp.shape, conv) == jax.tree.map(jnp.shape, weights)
-    for a, b in zip(jax.tree.leaves(conv), jax.tree.leaves(weights)):
+    for a, b in zip(jax.tree.leaves(conv), jax.tree.leaves(weights), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
@@ -337,12 +339,12 @@ def test_decoder_blocks_are_the_reference_order_of_operations(ours, reference, s
     x = jnp.asarray(np.random.default_rng(8).standard_normal(shape), jnp.float32)
     params, reference_params = ours.init(jax.random.key(1), x), reference.init(jax.random.key(1), x)
     assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, reference_params)
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference_params)):
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(reference_params), strict=True):
         np.testing.assert_array_equal(a, b)
     params = jax.tree.map(lambda p: p + 0.1 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), params)  # non-zero bias
     np.testing.assert_allclose(jax.jit(ours.apply)(params, x), reference.apply(params, x), rtol=1e-5, atol=1e-5)
     loss = lambda m: jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1)))(params, x)
-    for a, b in zip(jax.tree.leaves(loss(reference)), jax.tree.leaves(loss(ours))):
+    for a, b in zip(jax.tree.leaves(loss(reference)), jax.tree.leaves(loss(ours)), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
 
 

@@ -191,3 +191,118 @@ def test_coordinate_loss_is_zero_at_the_truth_and_symmetry_aware():
     assert np.all(np.isfinite(grad))
     with pytest.raises(ValueError, match="pred_x"):
         losses.coordinate_loss(truth[:10], s["points"], s["R_gt"], s["t_gt"])
+
+
+def numpy_rotation(q):
+    """Rotation matrix of the quaternion ``(w, x, y, z)``, normalised first (NumPy, float64)."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def numpy_distance(R, t, model_points, target, symmetric):
+    """ADD, or for a symmetric object each posed model point's distance to its nearest target point, averaged."""
+    pred = model_points @ R.T + t
+    if symmetric:
+        return np.mean([np.min(np.linalg.norm(target - p, axis=1)) for p in pred])
+    return np.mean(np.linalg.norm(pred - target, axis=1))
+
+
+def numpy_estimator_loss(pred_r, pred_t, pred_c, points, model_points, target, w, symmetric):
+    """DenseFusion's ``Loss`` written out hypothesis by hypothesis: ``(loss, distance, new_points, new_target)``."""
+    args = [np.asarray(a, np.float64) for a in (pred_r, pred_t, pred_c, points, model_points, target)]
+    pred_r, pred_t, pred_c, points, model_points, target = args
+    poses = [(numpy_rotation(q), p + dt) for q, p, dt in zip(pred_r, points, pred_t, strict=True)]
+    distances = np.array([numpy_distance(R, t, model_points, target, symmetric) for R, t in poses])
+    loss = np.mean(distances * pred_c - w * np.log(pred_c))
+    best = int(np.argmax(pred_c))
+    R, t = poses[best]
+    return loss, distances[best], (points - t) @ R, (target - t) @ R
+
+
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_estimator_loss_matches_numpy(symmetric):
+    s = random_sample(np.random.default_rng(7 + symmetric))
+    out = jax.jit(losses.estimator_loss, static_argnums=7)(
+        s["pred_r"], s["pred_t"], s["pred_c"], s["points"], s["model_points"], s["target"], 0.015, symmetric
+    )
+    loss, distance, new_points, new_target = numpy_estimator_loss(
+        s["pred_r"], s["pred_t"], s["pred_c"], s["points"], s["model_points"], s["target"], 0.015, symmetric
+    )
+    np.testing.assert_allclose(out.loss, loss, rtol=2e-5)
+    np.testing.assert_allclose(out.distance, distance, rtol=2e-5)
+    np.testing.assert_allclose(out.new_points, new_points, atol=2e-6)
+    np.testing.assert_allclose(out.new_target, new_target, atol=2e-6)
+
+
+@pytest.mark.parametrize("case,symmetric", CASES)
+def test_numpy_losses_match_reference(parity_vectors, case, symmetric):
+    """The written-out losses agree with the reference too, so the two checks test the same thing."""
+    g = lambda key: parity_vectors[f"{case}_{key}"]
+    w = float(g("loss_w"))
+    loss, distance, _, _ = numpy_estimator_loss(
+        g("pred_r"), g("pred_t"), g("pred_c")[:, 0], g("points"), g("model_points"), g("target"), w, symmetric
+    )
+    np.testing.assert_allclose([loss, distance], [g("loss"), g("loss_dis")], atol=1e-5)
+    R = numpy_rotation(g("refiner_raw_r"))
+    np.testing.assert_allclose(
+        numpy_distance(R, g("refiner_raw_t"), g("model_points"), g("loss_new_target"), symmetric),
+        g("loss_refine_dis"),
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_refiner_loss_matches_numpy(symmetric):
+    s = random_sample(np.random.default_rng(9 + symmetric))
+    q, t = s["pred_r"][0], s["pred_t"][0]
+    out = jax.jit(losses.refiner_loss, static_argnums=5)(q, t, s["points"], s["model_points"], s["target"], symmetric)
+    R = numpy_rotation(q)
+    points, target, model = (np.asarray(s[k], np.float64) for k in ("points", "target", "model_points"))
+    np.testing.assert_allclose(out.distance, numpy_distance(R, np.asarray(t), model, target, symmetric), rtol=2e-5)
+    np.testing.assert_allclose(out.new_points, (points - np.asarray(t)) @ R, atol=2e-6)
+    np.testing.assert_allclose(out.new_target, (target - np.asarray(t)) @ R, atol=2e-6)
+    # Traced symmetry flag: the same values.
+    traced = jax.jit(losses.refiner_loss)(q, t, s["points"], s["model_points"], s["target"], jnp.array(symmetric))
+    np.testing.assert_allclose(traced.distance, out.distance, rtol=1e-6)
+
+
+def test_symmetry_aware_add_and_coordinate_loss_match_numpy():
+    s = random_sample(np.random.default_rng(11))
+    angles = np.linspace(0, 2 * np.pi, 5, endpoint=False)
+    sym_R = np.stack([[[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]] for a in angles])
+    sym_t = np.tile([0.0, 0.0, 0.004], (5, 1)) * (np.arange(5)[:, None] > 0)
+    R_gt, t_gt, model = (np.asarray(s[k], np.float64) for k in ("R_gt", "t_gt", "model_points"))
+    targets = losses.symmetric_targets(s["R_gt"], s["t_gt"], s["model_points"], jnp.asarray(sym_R, jnp.float32),
+                                       jnp.asarray(sym_t, jnp.float32))  # fmt: skip
+    R, t = losses.hypothesis_poses(s["pred_r"], s["pred_t"], s["points"])
+    got = losses.symmetry_aware_add_distance(R, t, s["model_points"][None], targets[None])
+    want = []
+    for q, p, dt in zip(np.asarray(s["pred_r"]), np.asarray(s["points"]), np.asarray(s["pred_t"]), strict=True):
+        Ri, ti = numpy_rotation(q), p + dt
+        per_symmetry = [numpy_distance(Ri, ti, model, model @ (R_gt @ S).T + R_gt @ st + t_gt, False)
+                        for S, st in zip(sym_R, sym_t, strict=True)]  # fmt: skip
+        want.append(min(per_symmetry))
+    np.testing.assert_allclose(got, want, rtol=2e-5)
+    pred_x = np.asarray(s["points"]) * 0.5
+    points = np.asarray(s["points"], np.float64)
+    # Coordinates under the equivalent pose (R_gt S, R_gt s + t_gt).
+    per_symmetry = [np.mean(np.linalg.norm(pred_x - (points - (R_gt @ st + t_gt)) @ (R_gt @ S), axis=1))
+                    for S, st in zip(sym_R, sym_t, strict=True)]  # fmt: skip
+    np.testing.assert_allclose(
+        losses.coordinate_loss(
+            jnp.asarray(pred_x),
+            s["points"],
+            s["R_gt"],
+            s["t_gt"],
+            jnp.asarray(sym_R, jnp.float32),
+            jnp.asarray(sym_t, jnp.float32),
+        ),  # fmt: skip
+        min(per_symmetry),
+        rtol=2e-5,
+    )

@@ -25,26 +25,77 @@ def evaluate_metric(name, v, oid, sel):
     return np.asarray(calls[name]())
 
 
-def max_relative_error(v, name, cast):
-    worst = 0.0
+def assert_matches_bop(v, name, cast, rtol):
+    """Every case of metric ``name`` within ``rtol`` of the BOP toolkit's value (a NaN fails)."""
     for oid in np.unique(v["obj_id"]):
         sel = v["obj_id"] == oid
         got = evaluate_metric(name, {k: cast(x) for k, x in v.items()}, oid, sel)
-        ref = v[name][sel]
-        worst = max(worst, float(np.max(np.abs(got - ref) / np.abs(ref))))
-    return worst
+        assert np.all(np.isfinite(got)), f"{name} of object {oid} is not finite"
+        np.testing.assert_allclose(got, v[name][sel], rtol=rtol, atol=0, err_msg=f"{name}, object {oid}")
 
 
 @pytest.mark.parametrize("name", METRIC_KEYS)
 def test_bop_toolkit_values_float64(bop_vectors, name):
     with jax.enable_x64(True):
-        assert max_relative_error(bop_vectors, name, lambda x: x) < 1e-6
+        assert_matches_bop(bop_vectors, name, lambda x: x, 1e-6)
 
 
 @pytest.mark.parametrize("name", METRIC_KEYS)
 def test_bop_toolkit_values_float32(bop_vectors, name):
     cast = lambda x: x.astype(np.float32) if x.dtype == np.float64 else x
-    assert max_relative_error(bop_vectors, name, cast) < 1e-4
+    assert_matches_bop(bop_vectors, name, cast, 1e-4)
+
+
+def brute_force(name, R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t):
+    """One case of metric ``name`` by explicit loops over points and symmetries (NumPy, float64)."""
+    est = pts @ R_est.T + t_est
+    gt = pts @ R_gt.T + t_gt
+
+    def project(x):
+        uvw = x @ K.T
+        return uvw[:, :2] / uvw[:, 2:]
+
+    if name == "add":
+        return np.mean([np.linalg.norm(e - g) for e, g in zip(est, gt, strict=True)])
+    if name == "adi":
+        return np.mean([min(np.linalg.norm(e - g) for e in est) for g in gt])
+    if name in ("mssd", "mspd"):
+        worst = []
+        for S_R, S_t in zip(sym_R, sym_t, strict=True):
+            gt_sym = pts @ (R_gt @ S_R).T + (R_gt @ S_t + t_gt)
+            if name == "mssd":
+                worst.append(max(np.linalg.norm(e - g) for e, g in zip(est, gt_sym, strict=True)))
+            else:
+                pe, pg = project(est), project(gt_sym)
+                worst.append(max(np.linalg.norm(a - b) for a, b in zip(pe, pg, strict=True)))
+        return min(worst)
+    if name == "re":
+        cos = (np.trace(R_est @ R_gt.T) - 1) / 2
+        return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    if name == "te":
+        return np.sqrt(np.sum((t_est - t_gt) ** 2))
+    if name == "proj":
+        return np.mean([np.linalg.norm(a - b) for a, b in zip(project(est), project(gt), strict=True)])
+    raise KeyError(name)
+
+
+@pytest.mark.parametrize("name", METRIC_KEYS)
+def test_metrics_match_brute_force(bop_vectors, name):
+    """Independent of the golden values: loops over points and symmetries, on 3 cases per object
+    (a symmetric twin, a perturbation and a random rotation) and 150 model points."""
+    v = bop_vectors
+    with jax.enable_x64(True):
+        for oid in np.unique(v["obj_id"]):
+            cases = np.flatnonzero(v["obj_id"] == oid)[[0, 10, 22]]
+            pts = v[f"pts_{oid}"][:: max(1, len(v[f"pts_{oid}"]) // 150)]
+            sym = (v[f"sym_R_{oid}"][::8], v[f"sym_t_{oid}"][::8])
+            sel = np.zeros(len(v["obj_id"]), bool)
+            sel[cases] = True
+            got = evaluate_metric(name, dict(v, **{f"pts_{oid}": pts, f"sym_R_{oid}": sym[0], f"sym_t_{oid}": sym[1]}),
+                                  oid, sel)  # fmt: skip
+            want = [brute_force(name, v["R_est"][i], v["t_est"][i], v["R_gt"][i], v["t_gt"][i], v["K"], pts, *sym)
+                    for i in cases]  # fmt: skip
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9, err_msg=f"{name}, object {oid}")
 
 
 def test_symmetric_twins_score_as_bop_says(bop_vectors):
@@ -57,10 +108,8 @@ def test_symmetric_twins_score_as_bop_says(bop_vectors):
     assert np.all(evaluate_metric("adi", v, 10, mask) < 0.1 * v["diameter_10"])
 
 
-def test_symmetry_transformations_match_bop(bop_vectors, lmo_path):
-    import json
-
-    info = json.loads((lmo_path / "models_eval" / "models_info.json").read_text())
+def test_symmetry_transformations_match_bop(bop_vectors, lmo_models_info):
+    info = lmo_models_info
     for oid in (1, 10, 11):
         R, t = metrics.symmetry_transformations(info[str(oid)], max_sym_disc_step=0.01)
         np.testing.assert_allclose(R, bop_vectors[f"sym_R_{oid}"], atol=1e-12)
@@ -83,6 +132,12 @@ def test_symmetry_transformations_combine_and_scale():
     # Every transformation maps the object's symmetry axis point (0, 0, 5) mm onto
     # the axis: rotations about z through the offset keep it fixed.
     np.testing.assert_allclose(t[:7], 0.0, atol=1e-12)
+    # The discrete symmetry (a half turn about x with a 10 mm shift along z, then each
+    # rotation about z): the shift survives, in metres, and the rotation is R_z @ diag(1, -1, -1).
+    np.testing.assert_allclose(t[7:], np.broadcast_to([0, 0, 0.01], (7, 3)), atol=1e-12)
+    np.testing.assert_allclose(R[7:], R[:7] @ np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    angles = np.degrees(np.arctan2(R[:7, 1, 0], R[:7, 0, 0])) % 360
+    np.testing.assert_allclose(angles, np.arange(7) * 360 / 7, atol=1e-9)
     with pytest.raises(ValueError, match="symmetries_discrete\\[0\\]"):
         metrics.symmetry_transformations({"symmetries_discrete": [[1, 0, 0]]})
 

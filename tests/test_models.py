@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from xla_cost import flops
 
-from ctxpose_jax import geometry
+from ctxpose_jax import geometry, metrics
 from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, fusion, layers, pose_model
 
 
@@ -57,7 +57,7 @@ def test_reference_parity(parity_vectors, reference_weights, mode):
             jnp.asarray([case == "sym"]),
         )
         cnn = encoder({"params": params["trunk"]["params"]["encoder"]}, batch.image)
-        np.testing.assert_allclose(np.asarray(cnn[0]).transpose(2, 0, 1), g("cnn_out"), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(cnn[0, ::4, ::4]).transpose(2, 0, 1), g("cnn_out_grid"), atol=1e-4)
         out = estimate(params, batch)
         np.testing.assert_allclose(out.colour[0].T, g("emb"), atol=1e-4)
         np.testing.assert_allclose(out.pred_r[0], g("pred_r"), atol=1e-4)
@@ -334,7 +334,7 @@ def test_bfloat16_products_match_float32_closely():
     np.testing.assert_allclose(jax.jit(layers.bfloat16_matmul)(x, k), x @ k, rtol=3e-2, atol=5e-2)
     f32 = jax.grad(lambda a, b: jnp.sum(jnp.sin(a @ b)), argnums=(0, 1))(x, k)
     bf16 = jax.grad(lambda a, b: jnp.sum(jnp.sin(layers.bfloat16_matmul(a, b))), argnums=(0, 1))(x, k)
-    for a, b in zip(f32, bf16):
+    for a, b in zip(f32, bf16, strict=True):
         assert a.dtype == b.dtype == jnp.float32
         assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a)) < 2e-2
     # Same parameters, poses within bfloat16's precision of the float32 model's.
@@ -345,5 +345,15 @@ def test_bfloat16_products_match_float32_closely():
     b = jax.jit(pose_model(config._replace(compute_dtype="bfloat16")).estimate_pose, static_argnums=2)(params, batch, 2)
     np.testing.assert_allclose(b.translations, a.translations, atol=1e-2)
     assert b.rotations.dtype == jnp.float32
+    # Rotations of these random networks' poses agree to a few degrees (5.4 at most when
+    # measured; two unrelated rotations differ by 126 degrees on average).
+    angles = np.asarray(metrics.rotation_error(b.rotations, a.rotations))
+    assert angles.max() < 10.0, angles
+    per_point_a, per_point_b = (
+        pose_model(config).estimate(params, batch),
+        pose_model(config._replace(compute_dtype="bfloat16")).estimate(params, batch),
+    )
+    for x, y in ((per_point_a.pred_r, per_point_b.pred_r), (per_point_a.pred_c, per_point_b.pred_c)):
+        assert float(jnp.max(jnp.abs(x - y)) / jnp.max(jnp.abs(x))) < 2e-2
     with pytest.raises(ValueError, match="compute_dtype must be"):
         pose_model(config._replace(compute_dtype="float16"))

@@ -12,6 +12,7 @@ import jax
 import numpy as np
 import pytest
 import tiny_training
+from trees import assert_trees_close
 
 from ctxpose_jax import evaluation, reports
 from ctxpose_jax.datasets import bop
@@ -73,7 +74,10 @@ def test_segmenter_snapshots_are_the_segmenter_at_their_steps(trained):
     _, final, final_meta = checkpoints.load_segmenter(workdir / "segmenter")
     assert (early_meta["step"], late_meta["step"]) == (4, 8) and final_meta["step"] >= 12
     changes = [
-        max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(*map(jax.tree_util.tree_leaves, pair)))
+        max(
+            float(np.abs(np.asarray(a) - np.asarray(b)).max())
+            for a, b in zip(*map(jax.tree_util.tree_leaves, pair), strict=True)
+        )
         for pair in [(early, late), (late, final)]
     ]
     assert min(changes) > 0  # trained on between the snapshots
@@ -133,7 +137,7 @@ def test_predict_with_masks_returns_one_pose_per_object(predictor, test_frame):
 def test_batches_pad_to_few_sizes_and_waste_at_most_a_third():
     sizes = [_bucket(n) for n in range(1, 50)]
     assert sorted(set(sizes)) == [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64]
-    assert all(n <= b and b - n <= b / 3 for n, b in zip(range(1, 50), sizes))
+    assert all(n <= b and b - n <= b / 3 for n, b in zip(range(1, 50), sizes, strict=True))
 
 
 def test_predict_with_the_segmenter(trained, predictor, test_frame):
@@ -195,7 +199,7 @@ def test_unknown_objects_and_bad_masks_are_rejected(predictor, test_frame):
         predictor.predict(frame.rgb, frame.depth, frame.K, masks={instances[0].obj_id: np.ones((4, 4), bool)})
 
 
-def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
+def test_predict_cli_writes_json_and_overlay(trained, predictor, test_frame, tmp_path):
     workdir, data_dir = trained
     frame, instances = test_frame
     cv2.imwrite(str(tmp_path / "rgb.png"), frame.rgb[..., ::-1])
@@ -223,6 +227,7 @@ def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
             *[str(i.obj_id) for i in instances],
         ],
         capture_output=True,
+        timeout=600,
         text=True,
         cwd=ROOT,
     )
@@ -232,9 +237,90 @@ def test_predict_cli_writes_json_and_overlay(trained, test_frame, tmp_path):
     for o in out["objects"]:
         assert ("R" in o) == (o["lost"] is None)
     assert cv2.imread(str(tmp_path / "out" / "overlay.png")).shape == frame.rgb.shape
-    (tmp_path / "bad.json").write_text(json.dumps({"focal": 500}))
-    with pytest.raises(ValueError, match="cam_K"):
-        read_camera(tmp_path / "bad.json")
+    # The command's poses are the in-process Predictor's on the same (0.1 mm) depth.
+    depth = np.round(frame.depth * 10000).astype(np.uint16).astype(np.float32) * np.float32(0.1 * 1e-3)
+    expected = predictor.predict(frame.rgb, depth, K, [i.obj_id for i in instances])
+    found = [d for d in expected if d.lost is None]
+    assert found, "every object lost: the comparison would check nothing"
+    for o, d in zip(out["objects"], expected, strict=True):
+        assert o["lost"] == d.lost
+        if d.lost is None:
+            np.testing.assert_allclose(o["R"], d.R, atol=1e-5)
+            np.testing.assert_allclose(o["t"], d.t, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "payload,K,scale",
+    [
+        (
+            {"cam_K": [500, 0, 320, 0, 510, 240, 0, 0, 1], "depth_scale": 0.1},
+            [[500, 0, 320], [0, 510, 240], [0, 0, 1]],
+            0.1,
+        ),
+        ({"K": [[500, 0, 320], [0, 510, 240], [0, 0, 1]]}, [[500, 0, 320], [0, 510, 240], [0, 0, 1]], 1.0),
+        (
+            {"fx": 500, "fy": 510, "cx": 320, "cy": 240, "depth_scale": 2},
+            [[500, 0, 320], [0, 510, 240], [0, 0, 1]],
+            2.0,
+        ),
+        (
+            {"3": {"cam_K": [500, 0, 320, 0, 510, 240, 0, 0, 1], "depth_scale": 1.0}},
+            [[500, 0, 320], [0, 510, 240], [0, 0, 1]],
+            1.0,
+        ),
+    ],
+    ids=["cam_K", "K", "fx_fy_cx_cy", "one_image_scene_camera"],
+)
+def test_read_camera_formats(tmp_path, payload, K, scale):
+    (tmp_path / "camera.json").write_text(json.dumps(payload))
+    got_K, got_scale = read_camera(tmp_path / "camera.json")
+    np.testing.assert_array_equal(got_K, K)
+    assert got_scale == scale
+
+
+def test_read_camera_names_the_problem(tmp_path):
+    bad = tmp_path / "bad.json"
+    for payload, message in (({"focal": 500}, "needs 'cam_K'"), ({"cam_K": [1, 2, 3]}, "must have 9 entries")):
+        bad.write_text(json.dumps(payload))
+        with pytest.raises(ValueError, match=f"{bad}: .*{message}"):
+            read_camera(bad)
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read camera JSON"):
+        read_camera(bad)
+
+
+def test_predict_cli_with_icp_against_the_models(trained, test_frame, tmp_path):
+    workdir, data_dir = trained
+    frame, instances = test_frame
+    cv2.imwrite(str(tmp_path / "rgb.png"), frame.rgb[..., ::-1])
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(frame.depth * 1000).astype(np.uint16))
+    (tmp_path / "cam.json").write_text(json.dumps({"cam_K": np.asarray(frame.K).ravel().tolist()}))
+    command = [sys.executable, "-m", "ctxpose_jax.predict", "--checkpoint", str(workdir),
+               "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
+               "--camera", str(tmp_path / "cam.json"), "--objects", *[str(i.obj_id) for i in instances]]  # fmt: skip
+    refused = subprocess.run([*command, "--out", str(tmp_path / "x"), "--icp", "5"], capture_output=True, text=True,
+                             timeout=600, cwd=ROOT)  # fmt: skip
+    assert refused.returncode == 2 and "--icp needs --models" in refused.stderr
+    run = subprocess.run([*command, "--out", str(tmp_path / "icp"), "--icp", "5", "--models", str(data_dir / "models")],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 0, run.stdout + run.stderr
+    with_icp = json.loads((tmp_path / "icp" / "predictions.json").read_text())["objects"]
+    # The command's ICP is the in-process Predictor's with the models' points drawn the same way.
+    from ctxpose_jax.predict import sample_model_points
+
+    info = bop.load_models_info(data_dir / "models")
+    points = sample_model_points({o: bop.load_model_points(data_dir / "models", o) for o in info})
+    icp = Predictor.load(workdir, icp_iterations=5, model_points=points)
+    depth = np.round(frame.depth * 1000).astype(np.uint16).astype(np.float32) * np.float32(1e-3)
+    expected = icp.predict(frame.rgb, depth, frame.K, [i.obj_id for i in instances])
+    plain = Predictor.load(workdir).predict(frame.rgb, depth, frame.K, [i.obj_id for i in instances])
+    assert any(d.lost is None for d in expected)
+    for o, d in zip(with_icp, expected, strict=True):
+        assert o["lost"] == d.lost
+        if d.lost is None:
+            np.testing.assert_allclose(o["R"], d.R, atol=1e-4)
+            np.testing.assert_allclose(o["t"], d.t, atol=1e-5)
+    assert any(d.lost is None and np.linalg.norm(d.t - p.t) > 1e-4 for d, p in zip(expected, plain, strict=True))
 
 
 class _GroundTruthPredictor:
@@ -311,6 +397,7 @@ def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
                 "--no-progress",
             ],
             capture_output=True,
+            timeout=600,
             text=True,
         )
         assert run.returncode == 0, run.stdout + run.stderr
@@ -344,7 +431,7 @@ def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test
     masks = {i.obj_id: i.mask for i in instances}
     plain = predictor.predict(frame.rgb, frame.depth, frame.K, masks=masks, iterations=2)
     fitted = with_icp.predict(frame.rgb, frame.depth, frame.K, masks=masks, iterations=2)
-    for a, b in zip(plain, fitted):
+    for a, b in zip(plain, fitted, strict=True):
         if a.lost:
             continue
         assert a.rotations.shape == (3, 3, 3) and b.rotations.shape == (4, 3, 3)
@@ -375,6 +462,7 @@ def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test
             "--no-progress",
         ],
         capture_output=True,
+        timeout=600,
         text=True,
     )
     assert run.returncode == 0, run.stdout + run.stderr
@@ -468,7 +556,7 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     out = tmp_path / "eval"
     command = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(workdir), "--dataset", str(rgb_only)]
     command += ["--split", "test_rgb", "--overlays", "1", "--out", str(out), "--no-progress"]
-    run = subprocess.run([*command, "--segmentation"], capture_output=True, text=True)
+    run = subprocess.run([*command, "--segmentation"], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     results = json.loads((out / "segmentation.json").read_text())
     assert results["split"] == "test_rgb" and results["frames"] == 2 and results["instances"] > 0
@@ -478,7 +566,7 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     assert sorted(p.name for p in (out / "segmentation").glob("*.png"))[-1] == "confusion.png"
     # A segmenter directory alone (no pose model) scores the same.
     alone = [*command[:3], str(workdir / "segmenter"), *command[4:-3], "--out", str(tmp_path / "alone")]
-    run = subprocess.run([*alone, "--segmentation"], capture_output=True, text=True)
+    run = subprocess.run([*alone, "--segmentation"], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     again = json.loads((tmp_path / "alone" / "segmentation.json").read_text())
     assert again["objects"] == results["objects"] and again["confusion"] == results["confusion"]
@@ -491,12 +579,11 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     assert every["one_region"] is False
     assert json.loads((tmp_path / "every" / "segmentation.json").read_text())["one_region"] is False
     assert np.all(np.sum(every["confusion"], axis=0)[1:] >= np.sum(results["confusion"], axis=0)[1:])
-    run = subprocess.run(command, capture_output=True, text=True)
+    run = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert run.returncode != 0 and "depth" in run.stderr and "missing image" in run.stderr
 
 
 def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor, test_frame, tmp_path, capsys):
-    import jax
 
     from ctxpose_jax import checkpoints, release
     from ctxpose_jax.models import PoseBatch, pose_model
@@ -521,9 +608,7 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     assert report["sizes"]["model_bytes"] < 0.7 * source_bytes
     # Loaded back as float32, equal to the source parameters rounded to float16.
     config, params, _ = checkpoints.load_model(out / "model")
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(predictor.params)):
-        assert a.dtype == b.dtype
-        np.testing.assert_array_equal(a, np.asarray(b).astype(np.float16).astype(b.dtype))
+    assert_trees_close(params, predictor.params, transform=lambda b: b.astype(np.float16).astype(b.dtype))
     # The networks compute nearly the same per-point hypotheses and labels.
     rng = np.random.default_rng(0)
     n, size = 64, 32
@@ -536,7 +621,7 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     )
     model = pose_model(config)
     ours, theirs = model.estimate(params, batch), model.estimate(predictor.params, batch)
-    for a, b in zip(ours[:3], theirs[:3]):
+    for a, b in zip(ours[:3], theirs[:3], strict=True):
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-2 * max(1.0, float(np.max(np.abs(b))))
     released = Predictor.load(out)
     frame, _ = test_frame
@@ -554,3 +639,28 @@ def test_parameters_float16_cannot_hold_are_refused_by_name(tmp_path):
         checkpoints.save_segmenter(tmp_path / "b", SegmenterConfig(1), params, storage_dtype="bfloat16")
     checkpoints.save_segmenter(tmp_path / "c", SegmenterConfig(1), params)  # float32 holds it
     assert checkpoints.load_segmenter(tmp_path / "c")[1]["params"]["conv"]["kernel"][0, 0] == 1e6
+
+
+def test_release_options_storage_segmenter_and_real_scores(trained, predictor, tmp_path, capsys):
+    from ctxpose_jax import checkpoints, release
+
+    workdir, _ = trained
+    segmenter = tmp_path / "other_segmenter"
+    shutil.copytree(workdir / "segmenter_snapshots" / "step_000004", segmenter)
+    real = tmp_path / "real.json"
+    real.write_text(json.dumps({"split": "test_rgb", "mean": {"iou": 0.25, "detection_rate": 0.5}}))
+    out = tmp_path / "released32"
+    release.main([str(workdir), str(out), "--storage", "float32", "--segmenter", str(segmenter),
+                  "--real-segmentation", str(real)])  # fmt: skip
+    report = json.loads(capsys.readouterr().out)
+    assert report["rounding"]["max_abs"] == 0.0
+    card = (out / "MODEL_CARD.md").read_text()
+    assert card.startswith("# released32") and "stored in float32" in card
+    assert "Segmenter, real frames (`test_rgb`): mean IoU 25.0 %, detection rate 50.0 %." in card
+    # float32 storage keeps the parameters exactly; the segmenter is the one given, not the workdir's.
+    _, params, _ = checkpoints.load_model(out / "model")
+    assert_trees_close(params, predictor.params)
+    _, seg_params, seg_meta = checkpoints.load_segmenter(out / "segmenter")
+    _, snapshot_params, _ = checkpoints.load_segmenter(segmenter)
+    assert seg_meta["step"] == 4
+    assert_trees_close(seg_params, snapshot_params)

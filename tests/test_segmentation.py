@@ -525,7 +525,7 @@ def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(sy
     assert list(results) == ["seg0", "pair"] and len(results["pair"]["members"]) == 2
     dataset = evaluate.open_dataset(synthetic_dataset, "train", list(object_ids), 0.0, True)
     for name, labeller_members in (("seg0", members[:1]), ("pair", members)):
-        for row, t in zip(results[name]["rows"], (0.0, 0.5)):
+        for row, t in zip(results[name]["rows"], (0.0, 0.5), strict=True):
             label = segmentation.ensemble_labeller(labeller_members, min_confidence=t)
             expected = evaluation.evaluate_segmentation(label, dataset, progress=False)["mean"]
             for part in ("synthetic", "real"):

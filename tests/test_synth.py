@@ -42,7 +42,7 @@ def test_symmetric_objects_look_the_same_under_their_symmetry(builtin):
         pick = rng.choice(len(o.mesh.vertices), 500, replace=False)
         v, colours = o.mesh.vertices[pick], o.mesh.visual.vertex_colors[pick, :3].astype(float)
         surface, _ = trimesh.sample.sample_surface(o.mesh, 40000, seed=0)
-        for R, t in zip(sym_R[1:4], sym_t[1:4]):
+        for R, t in zip(sym_R[1:4], sym_t[1:4], strict=True):
             moved = v @ R.T + t
             dist = np.asarray(geometry.nearest_neighbor_distances(moved, surface))
             assert np.percentile(dist, 95) < 0.003, o.name  # the shape maps onto itself
@@ -133,7 +133,7 @@ def test_frames_with_shadows_differ_only_in_their_shading(builtin):
     )
     plain, shadowed = draw(False), draw(True)
     np.testing.assert_array_equal(plain.depth, shadowed.depth)
-    for a, b in zip(plain.masks_visib, shadowed.masks_visib):
+    for a, b in zip(plain.masks_visib, shadowed.masks_visib, strict=True):
         np.testing.assert_array_equal(a, b)
     assert np.all(shadowed.rgb <= plain.rgb)  # less light, never more
     assert np.mean(shadowed.rgb < plain.rgb) > 0.01
@@ -298,6 +298,7 @@ def test_cli_with_two_workers(tmp_path):
             "2",
         ],
         capture_output=True,
+        timeout=600,
         text=True,
     )
     assert run.returncode == 0, run.stderr
@@ -376,7 +377,7 @@ def test_object_coloured_distractors_are_a_randomised_setting_of_their_own(built
     rng = lambda: np.random.default_rng([0, 3])
     before = scenes.sample_scene(builtin, rng(), appearance="randomised")
     zero = scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=0.0)
-    for a, b in zip(before.distractor_textures, zero.distractor_textures):  # 0 draws the scenes of before
+    for a, b in zip(before.distractor_textures, zero.distractor_textures, strict=True):  # 0 draws the scenes of before
         np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(before.table.image, zero.table.image)
     coloured = scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=1.0)
@@ -437,14 +438,14 @@ def test_photographs_are_a_randomised_setting_of_their_own(builtin, tmp_path):
     rng = lambda: np.random.default_rng([0, 3])
     before = scenes.sample_scene(builtin, rng(), appearance="randomised")
     zero = scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=0.0)
-    for a, b in zip(before.distractor_textures, zero.distractor_textures):
+    for a, b in zip(before.distractor_textures, zero.distractor_textures, strict=True):
         np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(before.table.image, zero.table.image)
     photo = scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=1.0)
     assert photo.photographs == 1.0 and len(photo.distractor_textures) == len(before.distractor_textures)
     assert any(
         a.image.shape == b.image.shape and not np.array_equal(a.image, b.image)
-        for a, b in zip(before.distractor_textures, photo.distractor_textures)
+        for a, b in zip(before.distractor_textures, photo.distractor_textures, strict=True)
     )
     with pytest.raises(ValueError, match="need the randomised appearance"):
         scenes.sample_scene(builtin, rng(), photographs=0.5)

@@ -14,9 +14,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 import tiny_training
 from tiny_training import train_command
+from trees import assert_trees_close, trees_equal
 
 from ctxpose_jax import config as config_lib
 from ctxpose_jax import input_pipeline as ip
@@ -67,13 +69,21 @@ def test_exact_resume_after_sigkill(tiny_pose_run, tiny_data_dir, tmp_path):
             pytest.fail("training ended before it could be killed: " + proc.stdout.read().decode()[-2000:])
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    proc.wait(timeout=60)
     assert not (tmp_path / "model").exists()
+    # The steps a crash logged after its last checkpoint (written here, so that the case
+    # does not depend on when the kill lands) are trained again: the log keeps them once.
+    checkpointed = max(int(p.name) for p in latest.glob("*") if p.name.isdigit())
+    with (tmp_path / "metrics.jsonl").open("a") as log:
+        for step in range(checkpointed + 1, checkpointed + 4):
+            log.write(json.dumps({"step": step, "loss": -1.0}) + "\n")
     run = tiny_training.train(tmp_path, tiny_data_dir, *tiny_training.POSE_RUN)
-    assert "resumed from step" in run.stdout
+    assert f"resumed from step {checkpointed}" in run.stdout
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == list(range(1, 13))
+    assert all(r["loss"] >= 0 for r in records)
     a, b = final_params(tiny_pose_run), final_params(tmp_path)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        np.testing.assert_allclose(x, y, atol=1e-6, rtol=1e-6)
+    assert_trees_close(a, b, atol=1e-6, rtol=1e-6)
 
 
 def tiny_setup(batch_size=4, **model_options):
@@ -118,10 +128,8 @@ def test_nonfinite_batch_changes_nothing():
     bad_batch = batch._replace(points=points)
     new_state, bad = step(good_state, bad_batch, phases, sym)
     assert not bool(bad.finite)
-    for x, y in zip(jax.tree.leaves(new_state.params), jax.tree.leaves(good_state.params)):
-        np.testing.assert_array_equal(x, y)
-    for x, y in zip(jax.tree.leaves(new_state.opt_state), jax.tree.leaves(good_state.opt_state)):
-        np.testing.assert_array_equal(x, y)
+    assert_trees_close(new_state.params, good_state.params)
+    assert_trees_close(new_state.opt_state, good_state.opt_state)
 
 
 def test_frozen_groups_keep_parameters_and_optimiser_state():
@@ -131,7 +139,7 @@ def test_frozen_groups_keep_parameters_and_optimiser_state():
     phases = steps.Phases(jnp.full(2, 0.015), jnp.array([False, True]), jnp.array([True, False]))
     step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
     new_state, m = step(state, batch, phases, sym)
-    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    same = trees_equal
     assert same(new_state.params["heads"]["symmetric"], params["heads"]["symmetric"])
     assert same(new_state.params["refiners"]["nonsymmetric"], params["refiners"]["nonsymmetric"])
     assert not same(new_state.params["heads"]["nonsymmetric"], params["heads"]["nonsymmetric"])
@@ -177,38 +185,62 @@ def test_eval_step_appends_icp_from_the_chosen_refinement_stage():
 
 
 DATA_PARALLEL = textwrap.dedent("""
-    import functools, json, sys
-    import jax, jax.numpy as jnp
+    import sys
+    import jax
+    import numpy as np
     from jax.sharding import NamedSharding, PartitionSpec as P
     sys.path.insert(0, {tests!r})
-    from test_train import tiny_setup, loss_and_kernel_sum
-    from ctxpose_jax import steps
+    from test_train import sgd_steps, tiny_setup
     mc, model, params, batch, sym, phases = tiny_setup()
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
     mesh = jax.make_mesh((2,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:2])
-    state = jax.device_put(steps.init_state(params, mc.mode, 0), NamedSharding(mesh, P()))
     b = jax.device_put(batch, NamedSharding(mesh, P("data")))
-    out = {{"devices": len(b.points.sharding.device_set), "values": loss_and_kernel_sum(*step(state, b, phases, sym))}}
-    print(json.dumps(out))
+    assert len(b.points.sharding.device_set) == 2
+    new_params, losses = sgd_steps(mc, model, params, b, sym, phases, NamedSharding(mesh, P()))
+    leaves = {{jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(new_params)}}
+    np.savez({out!r}, losses=np.asarray(losses), **leaves)
 """)
 
 
-def loss_and_kernel_sum(new_state, metrics):
-    return [float(metrics.loss), float(jnp.sum(new_state.params["trunk"]["params"]["fusion"]["conv5"]["kernel"]))]
+def sgd_steps(mc, model, params, batch, sym, phases, placement=None, steps_count=3, lr=0.05):
+    """``steps_count`` training steps with plain SGD (unlike Adam's, its update scales with the
+    gradient, so a gradient summed over devices instead of averaged shows): ``(params, losses)``."""
+
+    def sgd_update(updates, state, params=None, **_):
+        return jax.tree.map(lambda g: -lr * g, updates), state
+
+    tx = optax.GradientTransformationExtraArgs(lambda p: optax.EmptyState(), sgd_update)
+    state = steps.init_state(params, mc.mode, 0).replace(tx=tx, opt_state=optax.EmptyState())
+    if placement is not None:
+        state = jax.device_put(state, placement)
+    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    losses = []
+    for _ in range(steps_count):
+        state, metrics = step(state, batch, phases, sym)
+        losses.append(float(metrics.loss))
+    return state.params, losses
 
 
 def test_data_parallel_matches_one_device(tmp_path):
     mc, model, params, batch, sym, phases = tiny_setup()
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
-    one_device = loss_and_kernel_sum(*step(steps.init_state(params, mc.mode, 0), batch, phases, sym))
-    script = tmp_path / "dp.py"
-    script.write_text(DATA_PARALLEL.format(tests=str(ROOT / "tests")))
+    one_params, one_losses = sgd_steps(mc, model, params, batch, sym, phases)
+    script, out = tmp_path / "dp.py", tmp_path / "dp.npz"
+    script.write_text(DATA_PARALLEL.format(tests=str(ROOT / "tests"), out=str(out)))
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2")
-    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
     assert run.returncode == 0, run.stderr
-    out = json.loads(run.stdout.strip().splitlines()[-1])
-    assert out["devices"] == 2
-    np.testing.assert_allclose(out["values"], one_device, rtol=1e-4)
+    two = dict(np.load(out))
+    np.testing.assert_allclose(two.pop("losses"), one_losses, rtol=1e-4)
+    ones = {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(one_params)}
+    assert sorted(two) == sorted(ones)
+    # Every parameter's change over the three steps, compared to its own size.
+    initial = {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(params)}
+    changed = 0
+    for name in ones:
+        delta_one, delta_two = ones[name] - initial[name], two[name] - initial[name]
+        scale = float(np.abs(delta_one).max())
+        np.testing.assert_allclose(delta_two, delta_one, atol=1e-3 * scale + 1e-7, err_msg=name)
+        changed += scale > 0
+    assert changed > 0.5 * len(ones)
 
 
 def test_config_overrides():
@@ -265,3 +297,87 @@ def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recip
     base = sim_to_real.variant_config("randomised_groupnorm")
     randomised = configs["lmo8_synth_randomised"]
     assert (randomised.data, randomised.segmenter, randomised.seed) == (base.data, base.segmenter, base.seed)
+
+
+def steps_logged(workdir):
+    return [json.loads(line)["step"] for line in (pathlib.Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_time_limit_stops_saves_evaluates_and_a_rerun_continues(tiny_pose_run, tiny_data_dir, tmp_path):
+    limited = tiny_training.train(tmp_path, tiny_data_dir, *tiny_training.POSE_RUN, "max_train_minutes=1e-6")
+    assert "stopping at step 1: max_train_minutes" in limited.stdout
+    assert [p.name for p in (tmp_path / "checkpoints" / "latest").iterdir() if p.name.isdigit()] == ["1"]
+    assert (tmp_path / "model").is_dir() and (tmp_path / "results.json").is_file() and steps_logged(tmp_path) == [1]
+    resumed = tiny_training.train(tmp_path, tiny_data_dir, *tiny_training.POSE_RUN)
+    assert "resumed from step 1" in resumed.stdout
+    assert steps_logged(tmp_path) == list(range(1, 13))
+    # Stopping and continuing trains the same parameters as one uninterrupted run.
+    assert_trees_close(final_params(tmp_path), final_params(tiny_pose_run), atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_rerunning_a_finished_workdir_trains_nothing_and_keeps_the_model(tiny_pose_run, tiny_data_dir, tmp_path):
+    import shutil
+
+    workdir = tmp_path / "finished"
+    shutil.copytree(tiny_pose_run, workdir)
+    before = json.loads((workdir / "results.json").read_text())
+    run = tiny_training.train(workdir, tiny_data_dir, *tiny_training.POSE_RUN)
+    assert "resumed from step 12" in run.stdout
+    assert steps_logged(workdir) == list(range(1, 13))
+    assert_trees_close(final_params(workdir), final_params(tiny_pose_run))
+    after = json.loads((workdir / "results.json").read_text())
+    assert after["mean"] == before["mean"]
+
+
+def test_the_exported_model_is_the_best_checkpoint(tiny_pose_run):
+    from ctxpose_jax import checkpoints
+
+    records = [json.loads(line) for line in (tiny_pose_run / "metrics.jsonl").read_text().splitlines()]
+    validated = {r["step"]: r["val_distance"] for r in records if "val_distance" in r}
+    best = checkpoints.training_manager(tiny_pose_run / "checkpoints" / "best")
+    assert best.latest_step() == min(validated, key=validated.get)
+    args = checkpoints.ocp.args
+    stored = best.restore(best.latest_step(), args=args.Composite(state=args.StandardRestore()))["state"]
+    assert_trees_close(final_params(tiny_pose_run), stored["params"])
+
+
+def poisoned_train_step(bad_step):
+    """``steps.train_step`` whose step ``bad_step`` (1-based) reports a non-finite loss and, as the real
+    step does then, leaves the parameters and the optimiser state unchanged."""
+    real = steps.train_step
+
+    def step(state, batch, phases, sym_arrays, **kwargs):
+        new_state, metrics = real(state, batch, phases, sym_arrays, **kwargs)
+        bad = state.step + 1 == bad_step
+        keep = lambda old, new: jax.tree.map(lambda a, b: jnp.where(bad, a, b), old, new)
+        new_state = new_state.replace(params=keep(state.params, new_state.params),
+                                      opt_state=keep(state.opt_state, new_state.opt_state))  # fmt: skip
+        return new_state, metrics._replace(finite=metrics.finite & ~bad)
+
+    return step
+
+
+def tiny_config(data_dir, *settings):
+    import train as train_script
+
+    config = train_script.load_config("demo")
+    for assignment in [*tiny_training.TINY, f"data.root={data_dir}", *settings]:
+        config = config_lib.parse_override(config, assignment)
+    return config
+
+
+@pytest.mark.slow
+def test_a_non_finite_step_stops_the_run_or_is_skipped_and_counted(tiny_pose_run, tiny_data_dir, tmp_path,
+                                                                    monkeypatch):  # fmt: skip
+    from ctxpose_jax import train
+
+    monkeypatch.setattr(steps, "train_step", poisoned_train_step(3))
+    with pytest.raises(FloatingPointError, match="non-finite loss or gradients at step 3"):
+        train.train_and_evaluate(tiny_config(tiny_data_dir, "optim.steps=4"), tmp_path / "stop")
+    assert steps_logged(tmp_path / "stop") == [1, 2]
+    results = train.train_and_evaluate(
+        tiny_config(tiny_data_dir, "optim.steps=4", "optim.on_nonfinite=skip"), tmp_path / "skip"
+    )
+    assert results["nonfinite_skipped"] == 1 and steps_logged(tmp_path / "skip") == [1, 2, 3, 4]

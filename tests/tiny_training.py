@@ -47,6 +47,6 @@ def train_command(workdir, data_dir, *settings) -> list[str]:
 
 def train(workdir, data_dir, *settings) -> subprocess.CompletedProcess:
     """Runs :func:`train_command` and checks that it succeeded."""
-    run = subprocess.run(train_command(workdir, data_dir, *settings), capture_output=True, text=True)
+    run = subprocess.run(train_command(workdir, data_dir, *settings), capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout + run.stderr
     return run

@@ -294,7 +294,7 @@ BFLOAT16_CONV_MIN_CHANNELS = 128
 
 def _spatial_pads(padding, kernel_shape, strides, dilation, spatial_shape):
     if isinstance(padding, str):
-        dilated = [(k - 1) * d + 1 for k, d in zip(kernel_shape, dilation)]
+        dilated = [(k - 1) * d + 1 for k, d in zip(kernel_shape, dilation, strict=True)]
         return jax.lax.padtype_to_pads(spatial_shape, dilated, strides, padding)
     return [tuple(int(v) for v in p) for p in padding]
 
@@ -323,7 +323,7 @@ def _tap_conv(x, kernel, strides, pads, dilation):
     kh, kw, cin, cout = kernel.shape
     products = [
         bfloat16_matmul(tap, k)
-        for tap, k in zip(_taps(x, (kh, kw), strides, pads, dilation), kernel.reshape(kh * kw, cin, cout))
+        for tap, k in zip(_taps(x, (kh, kw), strides, pads, dilation), kernel.reshape(kh * kw, cin, cout), strict=True)
     ]
     return functools.reduce(jnp.add, products)
 

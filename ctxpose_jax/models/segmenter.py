@@ -99,7 +99,7 @@ class Segmenter(nn.Module):
             skips.append(x)
             x = nn.max_pool(x, (2, 2), (2, 2))
         x = _DoubleConv(self.widths[-1], self.norm)(x)
-        for w, skip in zip(reversed(self.widths), reversed(skips)):
+        for w, skip in zip(reversed(self.widths), reversed(skips), strict=True):
             b, h, wd, c = skip.shape
             x = jax.image.resize(x, (b, h, wd, x.shape[-1]), "bilinear")
             x = _DoubleConv(w, self.norm)(jnp.concatenate([x, skip], axis=-1))

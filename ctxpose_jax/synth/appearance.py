@@ -175,7 +175,7 @@ def _fiducial_ring(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
                 continue
             ax, ay = x0 + i * cell + margin, y0 + j * cell + margin
             cv2.rectangle(canvas, (ax, ay), (ax + cell - 2 * margin, ay + cell - 2 * margin), (8, 8, 8), -1)
-            for p, q in zip(*np.nonzero(rng.uniform(size=(3, 3)) < 0.35)):
+            for p, q in zip(*np.nonzero(rng.uniform(size=(3, 3)) < 0.35), strict=True):
                 cx, cy = int(ax + (1 + p) * step), int(ay + (1 + q) * step)
                 cv2.rectangle(canvas, (cx, cy), (int(cx + step), int(cy + step)), white, -1)
     return canvas.astype(np.float32) / 255.0

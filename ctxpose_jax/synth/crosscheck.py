@@ -362,7 +362,7 @@ def render_cross_frame(
     K_canvas[1, 2] += height
     gt, visib, full, px_all, bbox_obj = [], [], [], [], []
     annotated = [k for k, p in enumerate(scene.parts) if p[0] > 0]
-    for k, mesh in zip(annotated, scene.meshes):
+    for k, mesh in zip(annotated, scene.meshes, strict=True):
         obj_id, R_m, t_m = scene.parts[k]
         R_mc, t_mc = R @ R_m, R @ t_m + t
         gt.append({"obj_id": int(obj_id), "R": R_mc, "t": t_mc})

@@ -361,7 +361,7 @@ def _room(rng, circles, centre, photographs: float, saturation: float):
             along[1 - axis] = 1.0
             surfaces.append((np.stack([along, [0.0, 0, -1.0]]), wall.apply_translation(position)))
     textures = [appearance_lib.room_texture(rng, photographs, saturation) for _ in surfaces]
-    return table, [(RoomSurface(texture, axes), mesh) for texture, (axes, mesh) in zip(textures, surfaces)]
+    return table, [(RoomSurface(texture, axes), mesh) for texture, (axes, mesh) in zip(textures, surfaces, strict=True)]
 
 
 def _distractor_texture(
@@ -523,7 +523,7 @@ def render_frame(
     K_canvas[0, 2] += width
     K_canvas[1, 2] += height
     inside = (slice(height, 2 * height), slice(width, 2 * width))
-    for k, (p, (R, t)) in enumerate(zip(scene.objects, poses)):
+    for k, (p, (R, t)) in enumerate(zip(scene.objects, poses[: len(scene.objects)], strict=True)):
         if p.obj_id not in intersectors:
             intersectors[p.obj_id] = render.RayTracer(p.mesh)
         gt.append({"obj_id": p.obj_id, "R": R, "t": t})
@@ -562,7 +562,9 @@ def gt_info(frame: Frame) -> list[dict]:
     ``calc_gt_info.py`` computes them (boxes only for objects with visible pixels)."""
     valid = frame.depth > 0
     info = []
-    for visib, full, all_px, bbox_obj in zip(frame.masks_visib, frame.masks_full, frame.px_count_all, frame.bbox_obj):
+    for visib, full, all_px, bbox_obj in zip(
+        frame.masks_visib, frame.masks_full, frame.px_count_all, frame.bbox_obj, strict=True
+    ):
         visib_px = int(visib.sum())
         info.append(
             {

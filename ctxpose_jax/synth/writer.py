@@ -146,7 +146,7 @@ def write_frame(d: pathlib.Path, im_id: int, frame: scenes.Frame, camera, K: np.
         (d / sub).mkdir(parents=True, exist_ok=True)
     _write_png(d / "rgb" / f"{im_id:06d}.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     _write_png(d / "depth" / f"{im_id:06d}.png", frame.depth)
-    for k, (full, visib) in enumerate(zip(frame.masks_full, frame.masks_visib)):
+    for k, (full, visib) in enumerate(zip(frame.masks_full, frame.masks_visib, strict=True)):
         _write_png(d / "mask" / f"{im_id:06d}_{k:06d}.png", full.astype(np.uint8) * 255)
         _write_png(d / "mask_visib" / f"{im_id:06d}_{k:06d}.png", visib.astype(np.uint8) * 255)
     R_wc, t_wc = camera
