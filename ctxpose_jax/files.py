@@ -11,19 +11,23 @@ import tempfile
 __all__ = ["write_json_atomically", "open_step_log"]
 
 
-def write_json_atomically(path, payload) -> None:
-    """Writes JSON to a temporary file beside ``path``, then renames it over ``path``."""
-    path = pathlib.Path(path)
+def _replace_atomically(path: pathlib.Path, write) -> None:
+    """``write(f)`` into a temporary file beside ``path``, flushed to disk, then renamed over ``path``."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_json_atomically(path, payload) -> None:
+    """Writes JSON to a temporary file beside ``path``, then renames it over ``path``."""
+    _replace_atomically(pathlib.Path(path), lambda f: json.dump(payload, f, indent=2))
 
 
 def open_step_log(path, last_step: int):
@@ -46,14 +50,5 @@ def open_step_log(path, last_step: int):
                 raise ValueError(f"{path}: line {number} is not a step record ({e})") from e
             if step <= last_step:
                 kept.append(line + "\n")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.writelines(kept)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    _replace_atomically(path, lambda f: f.writelines(kept))
     return path.open("a")

@@ -381,3 +381,19 @@ def test_a_non_finite_step_stops_the_run_or_is_skipped_and_counted(tiny_pose_run
         tiny_config(tiny_data_dir, "optim.steps=4", "optim.on_nonfinite=skip"), tmp_path / "skip"
     )
     assert results["nonfinite_skipped"] == 1 and steps_logged(tmp_path / "skip") == [1, 2, 3, 4]
+
+
+def test_step_log_resumes_at_the_checkpoint_and_names_a_bad_line(tmp_path):
+    from ctxpose_jax import files
+
+    log = tmp_path / "metrics.jsonl"
+    log.write_text("".join(json.dumps({"step": s, "loss": 0.1}) + "\n" for s in (1, 2, 3, 4, 5)))
+    with files.open_step_log(log, 3) as f:
+        f.write(json.dumps({"step": 4, "loss": 0.2}) + "\n")
+    assert steps_logged(tmp_path) == [1, 2, 3, 4] and json.loads(log.read_text().splitlines()[-1])["loss"] == 0.2
+    with files.open_step_log(log, 0):
+        pass
+    assert log.read_text() == ""
+    log.write_text('{"step": 1}\nnot json\n')
+    with pytest.raises(ValueError, match="metrics.jsonl: line 2 is not a step record"):
+        files.open_step_log(log, 1)
