@@ -194,7 +194,7 @@ def evaluate_segmentation(
     if isinstance(dataset, linemod.LinemodDataset):
         raise SystemExit(f"{dataset_path}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
     results = evaluation.evaluate_segmentation(
-        segmentation.labeller(params, seg_config, one_region),
+        segmentation.labeller(params, seg_config, one_region, with_confidence=True),
         dataset,
         min_visib_fract=min_visib,
         picture_dir=out / "segmentation",

@@ -186,8 +186,11 @@ def save_segmenter(
     directory, config, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """Writes a segmenter (:class:`~ctxpose_jax.segmentation.SegmenterConfig`) to
-    ``directory``, the parameters stored in ``storage_dtype``."""
-    return _save(directory, "segmenter.json", config, params, metadata, storage_dtype)
+    ``directory``, the parameters stored in ``storage_dtype``; a pretrained backbone's
+    parameters only where training changed them (the rest come from its package)."""
+    from ctxpose_jax.segmentation import stored_params
+
+    return _save(directory, "segmenter.json", config, stored_params(config, params), metadata, storage_dtype)
 
 
 def export_segmenter(
@@ -199,7 +202,8 @@ def export_segmenter(
 
 def load_segmenter(directory):
     """Reads a segmenter directory: ``(SegmenterConfig, params, metadata)``."""
-    from ctxpose_jax.segmentation import SegmenterConfig
+    from ctxpose_jax.segmentation import SegmenterConfig, loaded_params
 
     config, params, metadata = _load(directory, "segmenter.json", SegmenterConfig)
-    return config._replace(widths=tuple(config.widths)), params, metadata
+    config = config._replace(widths=tuple(config.widths))
+    return config, loaded_params(config, params), metadata

@@ -116,6 +116,15 @@ class SegmenterTrainConfig(NamedTuple):
     #: in all three channels, so that the objects must be told from clutter of their colours by shape
     #: (0: every frame in colour, the random draws of before)
     greyscale: float = 0.0
+    #: "none": the encoder-decoder above, trained from scratch; "efficientnet-lite0" (or -lite1, -lite2): an
+    #: ImageNet-pretrained backbone (weights from its PyPI package) under a trained decoder; widths, norm and
+    #: stem then do not apply
+    backbone: str = "none"
+    decoder_width: int = 96  # channels of the pretrained backbone's decoder (a multiple of 16)
+    #: the pretrained backbone's last this many blocks learn too (0: frozen; the stem and all 16 blocks of
+    #: lite0: 17), at backbone_learning_rate times the decoder's step size
+    finetune_blocks: int = 0
+    backbone_learning_rate: float = 0.1  # the fine-tuned backbone blocks' step size relative to the decoder's
     #: also export the segmenter every this many steps before the last into segmenter_snapshots/step_NNNNNN
     #: (segmenter directories, each scored like the final one by evaluate.py --segmentation): the fit
     #: against the steps within one run's schedule (0: the final segmenter only)

@@ -407,6 +407,61 @@ def evaluate_predictor(
     return result
 
 
+class _CocoMasks:
+    """Ground-truth and predicted instance masks of a split, scored as COCO's mask AP (pycocotools)."""
+
+    def __init__(self, object_ids):
+        self.object_ids = list(object_ids)
+        self.images, self.truth, self.detections = [], [], []
+
+    def add_frame(self, image_id: int, labels: np.ndarray, confidence: np.ndarray | None) -> None:
+        from pycocotools import mask as coco_mask
+
+        self.images.append({"id": image_id, "height": labels.shape[0], "width": labels.shape[1]})
+        for k, obj_id in enumerate(self.object_ids):
+            region = labels == k + 1
+            if not region.any():
+                continue
+            score = float(np.asarray(confidence)[region].mean()) if confidence is not None else 1.0
+            rle = coco_mask.encode(np.asfortranarray(region.astype(np.uint8)))
+            self.detections.append({"image_id": image_id, "category_id": obj_id, "segmentation": rle, "score": score})
+
+    def add_truth(self, image_id: int, obj_id: int, mask: np.ndarray, ignore: bool) -> None:
+        from pycocotools import mask as coco_mask
+
+        rle = coco_mask.encode(np.asfortranarray(mask.astype(np.uint8)))
+        self.truth.append({
+            "id": len(self.truth) + 1, "image_id": image_id, "category_id": obj_id, "segmentation": rle,
+            "area": float(coco_mask.area(rle)), "bbox": coco_mask.toBbox(rle).tolist(), "iscrowd": int(ignore),
+        })  # fmt: skip
+
+    def average_precision(self) -> dict:
+        """``{"ap", "ap50", "ap75"}``: COCO's mask AP over IoU 0.5:0.95, at 0.5 and at 0.75 (None
+        without ground truth). Instances below the visibility bound are crowd regions: a
+        detection on one is neither a hit nor a false positive."""
+        import contextlib
+        import io
+
+        from pycocotools.coco import COCO
+        from pycocotools.cocoeval import COCOeval
+
+        if not self.truth:
+            return {"ap": None, "ap50": None, "ap75": None}
+        if not self.detections:
+            return {"ap": 0.0, "ap50": 0.0, "ap75": 0.0}
+        with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints its progress
+            truth = COCO()
+            truth.dataset = {"images": self.images, "annotations": self.truth,
+                             "categories": [{"id": o, "name": str(o)} for o in self.object_ids]}  # fmt: skip
+            truth.createIndex()
+            scores = COCOeval(truth, truth.loadRes(self.detections), "segm")
+            scores.evaluate()
+            scores.accumulate()
+            scores.summarize()
+        ap, ap50, ap75 = (max(float(x), 0.0) for x in scores.stats[:3])
+        return {"ap": ap, "ap50": ap50, "ap75": ap75}
+
+
 def evaluate_segmentation(
     segment,
     dataset,
@@ -431,7 +486,9 @@ def evaluate_segmentation(
     Args:
       segment: ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int labels, 0 background and
         ``k + 1`` the object ``dataset.object_ids[k]`` (e.g.
-        :meth:`~ctxpose_jax.predict.Predictor.segment`).
+        :meth:`~ctxpose_jax.predict.Predictor.segment`), or ``(labels, confidence)``
+        (:func:`~ctxpose_jax.segmentation.labeller` with ``with_confidence``): each
+        object's mask then scores its mean confidence in the mask AP (1 without).
       dataset: a :class:`~ctxpose_jax.datasets.base.PoseDataset`.
       picture_dir, pictures: write that many frames (spread over the dataset) as
         :func:`~ctxpose_jax.visualization.segmentation_panel` pictures and the
@@ -442,7 +499,9 @@ def evaluate_segmentation(
       "detection_rate"}}, "mean": {"iou", "precision", "recall", "detection_rate"},
       "background_iou", "mean_iou_with_background", "confusion" (rows true, columns
       predicted, class order background then ``object_ids``), "frames",
-      "instances", "min_visib_fract", "iou_threshold", "pictures": [paths]}``.
+      "instances", "min_visib_fract", "iou_threshold", "mask_ap": {"ap", "ap50", "ap75"}
+      (COCO's mask AP, pycocotools: one detection per object and frame; instances below
+      ``min_visib_fract`` are crowd regions, as ignored), "pictures": [paths]}``.
     """
     import cv2
     from tqdm import tqdm
@@ -458,14 +517,19 @@ def evaluate_segmentation(
     )
     confusion = np.zeros((num_classes, num_classes), np.int64)
     instances, detected, written = defaultdict(int), defaultdict(int), []
+    coco = _CocoMasks(dataset.object_ids)
     for g, group in enumerate(tqdm(groups, desc="segmentation", unit="frame", disable=not progress)):
         frame, annotated, truth = dataset.frame_labels(group)
-        predicted = np.asarray(segment(frame.rgb))
+        output = segment(frame.rgb)
+        predicted, confidence = output if isinstance(output, tuple) else (output, None)
+        predicted = np.asarray(predicted)
         if predicted.shape != truth.shape:
             raise ValueError(f"{frame.source}: segment gave labels {predicted.shape} for an image {truth.shape}")
         confusion += segmentation.confusion_matrix(predicted, truth, num_classes)
+        coco.add_frame(g, predicted, confidence)
         for i, inst in zip(group, annotated, strict=True):
             visib = dataset.visib_fract(i)
+            coco.add_truth(g, inst.obj_id, inst.mask, ignore=visib is not None and visib < min_visib_fract)
             if visib is not None and visib < min_visib_fract:
                 continue
             instances[inst.obj_id] += 1
@@ -517,5 +581,6 @@ def evaluate_segmentation(
         "instances": int(sum(instances.values())),
         "min_visib_fract": min_visib_fract,
         "iou_threshold": iou_threshold,
+        "mask_ap": coco.average_precision(),
         "pictures": written,
     }

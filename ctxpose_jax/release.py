@@ -76,9 +76,15 @@ def _card(
         f"{sizes['model_params']:,} parameters ({sizes['model_bytes'] / 1e6:.1f} MB on disk).",
     ]
     if seg_config is not None:
+        if seg_config.backbone == "none":
+            network = f"widths {tuple(seg_config.widths)}, normalisation {seg_config.norm}, stem {seg_config.stem}"
+        else:
+            network = (
+                f"ImageNet-pretrained {seg_config.backbone} backbone (read from its package when loaded; only the "
+                f"layers training changed are stored), decoder width {seg_config.decoder_width}"
+            )
         lines.append(
-            f"- Segmenter: widths {tuple(seg_config.widths)}, normalisation {seg_config.norm}, stem {seg_config.stem}, "
-            f"image scale {seg_config.scale}, "
+            f"- Segmenter: {network}, image scale {seg_config.scale}, "
             f"{sizes['segmenter_params']:,} parameters ({sizes['segmenter_bytes'] / 1e6:.1f} MB on disk)."
         )
     lines += [

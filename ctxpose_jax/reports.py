@@ -182,6 +182,12 @@ def segmentation_table(results: dict) -> str:
         f"Background IoU {pct(results['background_iou'])} %; {results['frames']} frames; detection over the "
         f"instances at least {100 * results['min_visib_fract']:g} % visible.",
     ]
+    ap = results.get("mask_ap")
+    if ap and ap["ap"] is not None:
+        lines.append(
+            f"Mask AP (COCO, IoU 0.5:0.95) {pct(ap['ap'])}, AP50 {pct(ap['ap50'])}, AP75 {pct(ap['ap75'])} "
+            "(one detection per object and frame, scored by its mean confidence)."
+        )
     return "\n".join(lines) + "\n"
 
 

@@ -18,6 +18,7 @@ box's crop window).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -33,6 +34,10 @@ __all__ = [
     "SegmenterConfig",
     "ObjectRegion",
     "network",
+    "init_params",
+    "backbone_block",
+    "stored_params",
+    "loaded_params",
     "network_size",
     "prepare_image",
     "label_image",
@@ -55,14 +60,84 @@ __all__ = [
 class SegmenterConfig(NamedTuple):
     num_objects: int  #: N; the network has N + 1 classes
     scale: float = 0.4  #: image downscaling before the network
-    widths: tuple = (12, 24, 48, 96)  #: encoder stage widths
+    widths: tuple = (12, 24, 48, 96)  #: encoder stage widths (backbone "none")
     norm: str = "none"  #: normalisation layers (:data:`ctxpose_jax.models.segmenter.NORMS`)
     stem: int = 1  #: space-to-depth factor of the input (:data:`ctxpose_jax.models.segmenter.STEMS`)
+    #: "none": the encoder-decoder trained from scratch; or a pretrained backbone of
+    #: :data:`ctxpose_jax.models.pretrained_segmenter.BACKBONES` under a trained decoder
+    backbone: str = "none"
+    decoder_width: int = 96  #: channels of the pretrained backbone's decoder
 
 
-def network(config: SegmenterConfig) -> Segmenter:
-    """The :class:`~ctxpose_jax.models.segmenter.Segmenter` that ``config`` describes."""
+def network(config: SegmenterConfig):
+    """The network that ``config`` describes: :class:`~ctxpose_jax.models.segmenter.Segmenter`
+    or, with a backbone, :class:`~ctxpose_jax.models.pretrained_segmenter.PretrainedSegmenter`."""
+    if config.backbone != "none":
+        from ctxpose_jax.models.pretrained_segmenter import PretrainedSegmenter
+
+        return PretrainedSegmenter(config.num_objects + 1, config.backbone, config.decoder_width)
     return Segmenter(config.num_objects + 1, tuple(config.widths), config.norm, config.stem)
+
+
+def _pretrained_backbone(config: SegmenterConfig) -> dict:
+    """The package's backbone parameters, as many blocks as the network uses (a new dict of
+    the cached, read-only arrays)."""
+    return dict(_package_backbone(config.backbone))
+
+
+@functools.cache
+def _package_backbone(backbone: str) -> dict:
+    from ctxpose_jax.models import efficientnet
+    from ctxpose_jax.models.pretrained_segmenter import BACKBONES, feature_blocks
+
+    variant = BACKBONES[backbone]
+    used = max(feature_blocks(variant))
+    params = efficientnet.pretrained_params(variant)["params"]
+    for layer in params.values():
+        for array in layer.values():
+            array.setflags(write=False)
+    return {k: v for k, v in params.items() if backbone_block(k) <= used}
+
+
+def init_params(config: SegmenterConfig, rng: jax.Array, size: tuple[int, int]) -> dict:
+    """The network's parameters for images of ``size = (h, w)``: random, with a backbone's
+    pretrained ones in place (``params["backbone"]``)."""
+    params = network(config).init(rng, jnp.zeros((1, *size, 3), jnp.float32))
+    if config.backbone == "none":
+        return params
+    backbone = _pretrained_backbone(config)
+    shapes = jax.tree.map(np.shape, params["params"]["backbone"])
+    if shapes != jax.tree.map(np.shape, backbone):
+        raise ValueError(f"the pretrained {config.backbone} does not fit the network's backbone")
+    return {"params": {**params["params"], "backbone": backbone}}
+
+
+def backbone_block(name: str) -> int:
+    """The block index of a backbone layer's name (``stem``: -1)."""
+    return -1 if name == "stem" else int(name[5:].split("_")[0])
+
+
+def stored_params(config: SegmenterConfig, params: dict) -> dict:
+    """What a segmenter directory stores of ``params``: without the backbone layers that equal
+    the package's pretrained ones (they are read from the package when loaded)."""
+    if config.backbone == "none":
+        return params
+    pretrained = _pretrained_backbone(config)
+    changed = {
+        name: layer
+        for name, layer in params["params"]["backbone"].items()
+        if any(not np.array_equal(np.asarray(v), pretrained[name][k]) for k, v in layer.items())
+    }
+    rest = {k: v for k, v in params["params"].items() if k != "backbone"}
+    return {"params": {**rest, **({"backbone": changed} if changed else {})}}
+
+
+def loaded_params(config: SegmenterConfig, params: dict) -> dict:
+    """Stored parameters (:func:`stored_params`) with the backbone's missing layers from the package."""
+    if config.backbone == "none":
+        return params
+    backbone = {**_pretrained_backbone(config), **params["params"].get("backbone", {})}
+    return {"params": {**params["params"], "backbone": backbone}}
 
 
 def network_size(height: int, width: int, scale: float, multiple: int = 16) -> tuple[int, int]:
@@ -206,27 +281,37 @@ def final_labels(
     return one_region_per_object(labels, num_objects, confidence) if one_region else labels
 
 
-def labeller(params, config: SegmenterConfig, one_region: bool = True, min_confidence: float = 0.0):
+def labeller(
+    params, config: SegmenterConfig, one_region: bool = True, min_confidence: float = 0.0, with_confidence: bool = False
+):
     """A host-side ``(H, W, 3)`` uint8 RGB -> ``(H, W)`` int32 labels function of a
     trained segmenter: :func:`prepare_image`, then :func:`segment` (as
     :func:`ensemble_outputs` of one member), then :func:`final_labels` (pixels less
-    sure than ``min_confidence`` made background; ``one_region``)."""
-    return ensemble_labeller([(params, config)], one_region, min_confidence)
+    sure than ``min_confidence`` made background; ``one_region``); ``with_confidence``:
+    as :func:`ensemble_labeller`."""
+    return ensemble_labeller([(params, config)], one_region, min_confidence, with_confidence)
 
 
-def ensemble_labeller(members: Sequence[tuple], one_region: bool = True, min_confidence: float = 0.0):
+def ensemble_labeller(
+    members: Sequence[tuple], one_region: bool = True, min_confidence: float = 0.0, with_confidence: bool = False
+):
     """:func:`labeller` of several segmenters of the same classes: :func:`ensemble_outputs`,
     then :func:`final_labels`.
 
     Args:
       members: ``(params, config)`` of each segmenter (one member: :func:`labeller`).
+      with_confidence: return ``(labels, confidence)``, the second the ``(H, W)`` float32
+        probability of each pixel's class (what scores a detected object in
+        :func:`~ctxpose_jax.evaluation.evaluate_segmentation`'s mask AP).
     """
     _check_min_confidence(min_confidence)
     outputs = ensemble_outputs(members)
     num_objects = members[0][1].num_objects
 
-    def label(rgb: np.ndarray) -> np.ndarray:
-        return final_labels(*outputs(rgb), num_objects, one_region, min_confidence)
+    def label(rgb: np.ndarray):
+        labels, confidence = outputs(rgb)
+        final = final_labels(labels, confidence, num_objects, one_region, min_confidence)
+        return (final, confidence) if with_confidence else final
 
     return label
 
@@ -255,7 +340,9 @@ def ensemble_outputs(members: Sequence[tuple]):
     @functools.lru_cache(maxsize=4)
     def compiled(shape):
         def run(params, images):
-            mean = sum(probabilities(p, x, c, shape) for p, x, c in zip(params, images, configs)) / len(configs)
+            mean = sum(probabilities(p, x, c, shape) for p, x, c in zip(params, images, configs, strict=True)) / len(
+                configs
+            )
             return jnp.argmax(mean, axis=-1).astype(jnp.int32), jnp.max(mean, axis=-1)
 
         return jax.jit(run)
@@ -265,7 +352,8 @@ def ensemble_outputs(members: Sequence[tuple]):
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
         images = tuple(
-            prepare_image(rgb, network_size(*rgb.shape[:2], c.scale, m))[None] for c, m in zip(configs, multiples)
+            prepare_image(rgb, network_size(*rgb.shape[:2], c.scale, m))[None]
+            for c, m in zip(configs, multiples, strict=True)
         )
         labels, confidence = compiled(rgb.shape[:2])(params, images)
         return np.asarray(labels)[0], np.asarray(confidence)[0]

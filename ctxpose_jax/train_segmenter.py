@@ -27,6 +27,7 @@ import pathlib
 import time
 
 import cv2
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,7 +37,7 @@ from tqdm import tqdm
 from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import SegmenterTrainConfig, TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import _colour_jitter
-from ctxpose_jax.models.segmenter import STEMS, Segmenter
+from ctxpose_jax.models.segmenter import STEMS
 
 __all__ = [
     "train_and_evaluate_segmenter",
@@ -158,14 +159,50 @@ def learning_rate_schedule(segmenter: SegmenterTrainConfig) -> optax.Schedule:
     return optax.warmup_cosine_decay_schedule(0.0, segmenter.learning_rate, warmup, steps)
 
 
-def segmenter_train_step(state: dict, images, labels, *, net, tx, class_weights):
+def split_trainable(params: dict, finetune_blocks: int) -> tuple[dict, dict]:
+    """``(trainable, frozen)`` parts of a segmenter's parameters: everything but a pretrained
+    backbone learns, and of the backbone its last ``finetune_blocks`` layers' blocks (the stem
+    counts as a block before the first). :func:`merge_params` joins them again."""
+    flat = flax.traverse_util.flatten_dict(params)
+    backbone = sorted({segmentation.backbone_block(k[2]) for k in flat if k[:2] == ("params", "backbone")})
+    learning = set(backbone[len(backbone) - finetune_blocks :]) if finetune_blocks > 0 else set()
+    frozen = {k for k in flat if k[:2] == ("params", "backbone") and segmentation.backbone_block(k[2]) not in learning}
+    unflatten = flax.traverse_util.unflatten_dict
+    return unflatten({k: v for k, v in flat.items() if k not in frozen}), unflatten({k: flat[k] for k in frozen})
+
+
+def merge_params(trainable: dict, frozen: dict) -> dict:
+    """The inverse of :func:`split_trainable`."""
+    flat = flax.traverse_util.flatten_dict
+    return flax.traverse_util.unflatten_dict({**flat(frozen), **flat(trainable)})
+
+
+def optimiser(segmenter: SegmenterTrainConfig) -> optax.GradientTransformation:
+    """Adam on :func:`learning_rate_schedule`; pretrained backbone layers that learn take
+    ``backbone_learning_rate`` times its step size."""
+    schedule = learning_rate_schedule(segmenter)
+    if segmenter.backbone == "none" or segmenter.finetune_blocks == 0:
+        return optax.adam(schedule)
+    labels = lambda params: jax.tree_util.tree_map_with_path(
+        lambda path, _: "backbone" if jax.tree_util.keystr(path).startswith("['params']['backbone']") else "decoder",
+        params,
+    )  # fmt: skip
+    backbone_schedule = lambda step: segmenter.backbone_learning_rate * schedule(step)
+    return optax.multi_transform({"decoder": optax.adam(schedule), "backbone": optax.adam(backbone_schedule)}, labels)
+
+
+def segmenter_train_step(state: dict, images, labels, frozen=None, *, net, tx, class_weights):
     """One optimiser step of the segmenter: ``(state, loss)``, ``state`` a dict of
-    ``step``, ``params`` and ``opt_state``; ``images`` ``(B, h, w, 3)`` network-size,
-    ``labels`` ``(B, h, w)``, ``class_weights`` ``(C,)`` each class's pixel weight in
-    :func:`~ctxpose_jax.segmentation.segmentation_loss`. Pure; the caller jits it
-    (the training loop donates ``state``)."""
+    ``step``, ``params`` (the trainable ones) and ``opt_state``; ``images`` ``(B, h, w, 3)``
+    network-size, ``labels`` ``(B, h, w)``, ``frozen`` the parameters that do not learn
+    (:func:`split_trainable`; no gradient is computed for them), ``class_weights`` ``(C,)``
+    each class's pixel weight in :func:`~ctxpose_jax.segmentation.segmentation_loss`. Pure;
+    the caller jits it (the training loop donates ``state``)."""
+    frozen = {} if frozen is None else frozen
     loss, grads = jax.value_and_grad(
-        lambda p: segmentation.segmentation_loss(net.apply(p, images), labels, class_weights=class_weights)
+        lambda p: segmentation.segmentation_loss(
+            net.apply(merge_params(p, frozen), images), labels, class_weights=class_weights
+        )
     )(state["params"])
     updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
     return {
@@ -182,30 +219,34 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     if config.segmenter.stem not in STEMS:
         raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
-    multiple = Segmenter(1, tuple(config.segmenter.widths), stem=config.segmenter.stem).size_multiple
+    seg = config.segmenter
+    probe = segmentation.SegmenterConfig(1, seg.scale, tuple(seg.widths), seg.norm, seg.stem, seg.backbone,
+                                         seg.decoder_width)  # fmt: skip
+    multiple = segmentation.network(probe).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     _check_colour_jitter(config.segmenter.colour_jitter)
+    if config.segmenter.finetune_blocks < 0 or not config.segmenter.backbone_learning_rate > 0:
+        raise ValueError(
+            f"segmenter.finetune_blocks must be >= 0 and segmenter.backbone_learning_rate > 0, got "
+            f"{config.segmenter.finetune_blocks} and {config.segmenter.backbone_learning_rate}"
+        )
     if not 0.0 <= config.segmenter.greyscale <= 1.0:
         raise ValueError(f"segmenter.greyscale must be a probability in [0, 1], got {config.segmenter.greyscale}")
     if config.segmenter.snapshot_every < 0:
         raise ValueError(f"segmenter.snapshot_every must be >= 0 (0: none), got {config.segmenter.snapshot_every}")
-    schedule = learning_rate_schedule(config.segmenter)
+    learning_rate_schedule(config.segmenter)  # refuses a bad warm-up before any data is read
     (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()
     first, _ = train_ds.frame_instances(groups[0])
     size = segmentation.network_size(*first.depth.shape, config.segmenter.scale, multiple)
     _check_crop(config.segmenter.crop, multiple, size)
-    seg_config = segmentation.SegmenterConfig(
-        len(train_ds.object_ids),
-        config.segmenter.scale,
-        tuple(config.segmenter.widths),
-        config.segmenter.norm,
-        config.segmenter.stem,
-    )
+    seg_config = probe._replace(num_objects=len(train_ds.object_ids))
     net = segmentation.network(seg_config)
-    params = net.init(jax.random.PRNGKey(config.seed), jnp.zeros((1, *size, 3), jnp.float32))
-    tx = optax.adam(schedule)
+    params, frozen = split_trainable(
+        segmentation.init_params(seg_config, jax.random.PRNGKey(config.seed), size), seg.finetune_blocks
+    )
+    tx = optimiser(seg)
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
     manager = checkpoints.training_manager(workdir / "segmenter_checkpoints")
     meta = {"train_seconds": 0.0, "history": []}
@@ -227,7 +268,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         checkpoints.export_segmenter(
             directory,
             seg_config,
-            jax.device_get(state["params"]),
+            jax.device_get(merge_params(state["params"], frozen)),
             {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape), "step": step},
         )
 
@@ -235,10 +276,10 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     every = config.segmenter.snapshot_every
     bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
-    with open(workdir / "segmenter_metrics.jsonl", "a") as log:
+    with files.open_step_log(workdir / "segmenter_metrics.jsonl", step) as log:
         while step < config.segmenter.steps:
             images, labels = _batch(train_ds, groups, config, size, step)
-            state, loss = train_step(state, images, labels)
+            state, loss = train_step(state, images, labels, frozen)
             step += 1
             loss = float(loss)
             if not np.isfinite(loss):
@@ -259,7 +300,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
 
     eval_start = time.perf_counter()
     results = evaluation.evaluate_segmentation(
-        segmentation.labeller(state["params"], seg_config, one_region=True),
+        segmentation.labeller(merge_params(state["params"], frozen), seg_config, one_region=True),
         test_ds,
         picture_dir=workdir / "segmenter_pictures",
         pictures=4,

@@ -512,6 +512,7 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
         assert v["iou"] == v["precision"] == v["recall"] == 1.0 and v["detected"] == v["instances"]
     visible = sum(dataset.visib_fract(i) >= 0.1 for i in range(len(dataset)))
     assert perfect["instances"] == visible and perfect["mean"]["detection_rate"] == 1.0
+    assert perfect["mask_ap"] == {"ap": 1.0, "ap50": 1.0, "ap75": 1.0}
     assert sorted(p.name for p in tmp_path.glob("*.png"))[-1] == "confusion.png" and len(perfect["pictures"]) == 3
     panel = cv2.imread(perfect["pictures"][0])
     frame = dataset.instance(0)[0]
@@ -521,6 +522,7 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
     for v in empty["objects"].values():
         assert v["iou"] == v["precision"] == v["recall"] == v["detection_rate"] == 0.0
     assert empty["mean"]["iou"] == 0.0 and 0.5 < empty["background_iou"] < 1.0
+    assert empty["mask_ap"] == {"ap": 0.0, "ap50": 0.0, "ap75": 0.0}
 
     # The first object's pixels labelled as the second's: both lose, the others keep 1.0.
     first, second = list(perfect["objects"])[:2]
@@ -531,8 +533,16 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
     assert swapped["objects"][first]["iou"] == 0.0 and swapped["objects"][first]["recall"] == 0.0
     assert swapped["objects"][second]["precision"] < 1.0 and swapped["objects"][second]["recall"] == 1.0
     assert swapped["confusion"][a][b] > 0 and swapped["confusion"][a][a] == 0
+    assert swapped["mask_ap"]["ap"] < 1.0
     table = reports.segmentation_table(swapped)
-    assert table.count("| mean |") == 1 and f"| {first} |" in table
+    assert table.count("| mean |") == 1 and f"| {first} |" in table and "Mask AP (COCO, IoU 0.5:0.95)" in table
+
+    # (labels, confidence) pairs are taken too.
+    truth_labels = _LabelsOf(dataset, lambda t: t)
+    scored = evaluation.evaluate_segmentation(
+        lambda rgb: (truth_labels(rgb), np.full(truth_labels(rgb).shape, 0.7, np.float32)), dataset, progress=False
+    )
+    assert scored["mask_ap"]["ap"] == 1.0 and scored["mean"] == perfect["mean"]
 
 
 def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):

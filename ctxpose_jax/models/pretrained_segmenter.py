@@ -1,0 +1,89 @@
+"""Semantic segmentation on ImageNet-pretrained features: image ``(B, H, W, 3)`` -> logits
+``(B, H, W, N + 1)``.
+
+The backbone is :class:`~ctxpose_jax.models.efficientnet.EfficientNetLite` (its weights
+from the package that ships them, :func:`~ctxpose_jax.models.efficientnet.pretrained_params`);
+the decoder, the only part trained by default, is FPN-like: the outputs of the blocks at
+strides 8, 16 and 32 are each projected by a 1x1 convolution to ``width`` channels,
+upsampled to stride 8 (bilinear) and summed; two 3x3 convolutions (group normalisation,
+ReLU) refine the sum, which is upsampled to stride 4 and joined with the stride-4 block's
+projection; a 3x3 convolution and a 1x1 classifier give the logits at stride 4, upsampled
+bilinearly to the image. Classes as :class:`~ctxpose_jax.models.segmenter.Segmenter`'s:
+background 0, object ``k`` as ``k + 1``.
+
+The input is the segmenter's usual one (RGB with ImageNet's mean and standard deviation,
+:func:`ctxpose_jax.input_pipeline.normalise_image`); the network takes it back to the
+backbone's own scale first. ``H`` and ``W`` must be multiples of 32.
+
+The backbone's parameters sit under ``params["backbone"]``: whether they learn is the
+optimiser's choice (:func:`ctxpose_jax.segmentation.trainable_mask`), and a saved segmenter
+stores only the backbone parameters that differ from the package's
+(:mod:`ctxpose_jax.checkpoints`).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ctxpose_jax.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
+from ctxpose_jax.models.efficientnet import EfficientNetLite, block_specs
+
+__all__ = ["PretrainedSegmenter", "BACKBONES", "feature_blocks"]
+
+#: backbone name -> EfficientNet-Lite variant
+BACKBONES = {"efficientnet-lite0": "lite0", "efficientnet-lite1": "lite1", "efficientnet-lite2": "lite2"}
+
+
+def feature_blocks(variant: str) -> tuple[int, int, int, int]:
+    """The last block of the stride-4, -8, -16 and -32 stages of ``variant``."""
+    specs = block_specs(variant)
+    stride, last = 2, {}
+    for i, spec in enumerate(specs):
+        stride *= spec.stride
+        last[stride] = i
+    return last[4], last[8], last[16], last[32]
+
+
+class PretrainedSegmenter(nn.Module):
+    num_classes: int  #: objects + 1 (background is class 0)
+    backbone: str = "efficientnet-lite0"  #: one of :data:`BACKBONES`
+    width: int = 96  #: channels of the decoder
+    dtype: jnp.dtype = jnp.float32  #: the backbone's computation dtype
+
+    size_multiple = 32
+
+    @nn.compact
+    def __call__(self, image):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {sorted(BACKBONES)}, got {self.backbone!r}")
+        m = self.size_multiple
+        if image.ndim != 4 or image.shape[-1] != 3 or image.shape[1] % m or image.shape[2] % m:
+            raise ValueError(f"image must be (B, H, W, 3) with H and W multiples of {m}, got {image.shape}")
+        if self.width <= 0 or self.width % 16:
+            raise ValueError(f"width must be a positive multiple of 16, got {self.width}")
+        variant = BACKBONES[self.backbone]
+        # ImageNet-normalised RGB -> 0-255 -> the backbone's (x - 127) / 128.
+        rgb255 = (image * jnp.asarray(IMAGENET_STD, image.dtype) + jnp.asarray(IMAGENET_MEAN, image.dtype)) * 255.0
+        s4, s8, s16, s32 = EfficientNetLite(variant, feature_blocks(variant), dtype=self.dtype, name="backbone")(
+            (rgb255 - 127.0) / 128.0
+        )
+        s4, s8, s16, s32 = (f.astype(jnp.float32) for f in (s4, s8, s16, s32))
+        batch, height, width, _ = image.shape
+
+        def up(x, like):
+            return jax.image.resize(x, (*like.shape[:3], x.shape[-1]), "bilinear")
+
+        def conv3(x, features, name):
+            x = nn.Conv(features, (3, 3), padding="SAME", use_bias=False, name=name)(x)
+            return nn.relu(nn.GroupNorm(num_groups=None, group_size=8, name=f"{name}_norm")(x))
+
+        top = nn.Conv(self.width, (1, 1), name="lateral32")(s32)
+        x = nn.Conv(self.width, (1, 1), name="lateral8")(s8)
+        x = x + up(nn.Conv(self.width, (1, 1), name="lateral16")(s16), x) + up(top, x)
+        x = conv3(conv3(x, self.width, "refine8_a"), self.width, "refine8_b")
+        fine = nn.Conv(self.width // 2, (1, 1), name="lateral4")(s4)
+        x = conv3(jnp.concatenate([up(x, fine), fine], axis=-1), self.width // 2, "refine4")
+        logits = nn.Conv(self.num_classes, (1, 1), name="classifier")(x)
+        return jax.image.resize(logits, (batch, height, width, self.num_classes), "bilinear")

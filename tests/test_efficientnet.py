@@ -1,0 +1,166 @@
+"""The ImageNet-pretrained EfficientNet-Lite0: the ``.pth`` reader, the network against
+PyTorch's forward of the same file, and a photograph classified as what it shows."""
+
+import io
+import math
+import pickle
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import GOLDEN
+
+from ctxpose_jax import pth_reader
+from ctxpose_jax.models import efficientnet
+
+CAT_CLASSES = set(range(281, 286))  # ImageNet's tabby, tiger, Persian, Siamese and Egyptian cats
+
+
+@pytest.fixture(scope="module")
+def state_dict():
+    return pth_reader.read_state_dict(efficientnet.weights_file("lite0"))
+
+
+@pytest.fixture(scope="module")
+def classifier(state_dict):
+    params = efficientnet.params_from_state_dict(state_dict, "lite0")
+    net = efficientnet.EfficientNetLite("lite0", outputs=(), classify=True)
+    return jax.jit(lambda x: net.apply(params, efficientnet.normalise(x))[-1])
+
+
+@pytest.fixture(scope="module")
+def golden():
+    return dict(np.load(GOLDEN / "efficientnet_lite0_chelsea.npz"))
+
+
+def test_reader_gives_the_state_dict(state_dict):
+    assert len(state_dict) == 296 and sum(v.size for v in state_dict.values()) == 4_694_073
+    assert state_dict["_conv_stem.weight"].shape == (32, 3, 3, 3) and state_dict["_fc.weight"].shape == (1000, 1280)
+    assert state_dict["_bn0.num_batches_tracked"].dtype == np.int64
+    assert [s.out_channels for s in efficientnet.block_specs("lite0")] == [16, 24, 24, 40, 40, 80, 80, 80, 112, 112,
+                                                                            112, 192, 192, 192, 192, 320]  # fmt: skip
+
+
+def test_the_stored_crop_is_classified_as_pytorch_does_and_as_a_cat(classifier, golden):
+    logits = np.asarray(classifier(golden["image"][None]))[0]
+    np.testing.assert_allclose(logits, golden["logits"], atol=2e-3 * np.abs(golden["logits"]).max())
+    top5 = np.argsort(-logits)[:5]
+    assert top5[0] == np.argmax(golden["logits"]) and len(CAT_CLASSES & set(top5.tolist())) >= 3, top5
+
+
+def test_chelsea_is_a_cat_and_coffee_an_espresso(classifier):
+    skimage = pytest.importorskip("skimage.data")
+    for name, expected in (("chelsea", CAT_CLASSES), ("coffee", {967})):
+        image = getattr(skimage, name)()
+        crop = centre_crop(image, 224)
+        probabilities = np.asarray(jax.nn.softmax(classifier(crop[None])[0]))
+        top5 = set(np.argsort(-probabilities)[:5].tolist())
+        assert expected & top5, (name, sorted(top5))
+
+
+def centre_crop(image, size):
+    import cv2
+
+    h, w = image.shape[:2]
+    scale = size / min(h, w)
+    resized = cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+    y0, x0 = (resized.shape[0] - size) // 2, (resized.shape[1] - size) // 2
+    return resized[y0 : y0 + size, x0 : x0 + size]
+
+
+def test_features_have_the_stage_strides_and_work_under_jit_and_batches():
+    params = efficientnet.pretrained_params("lite0")
+    net = efficientnet.EfficientNetLite("lite0", outputs=(2, 4, 10, 15))
+    x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 96, 128, 3)), jnp.float32)
+    features = jax.jit(net.apply)(params, x)
+    assert [f.shape for f in features] == [(3, 24, 32, 24), (3, 12, 16, 40), (3, 6, 8, 112), (3, 3, 4, 320)]
+    single = net.apply(params, x[1:2])
+    for a, b in zip(features, single, strict=True):
+        np.testing.assert_allclose(a[1:2], b, atol=1e-4)
+    with pytest.raises(ValueError, match="x must be"):
+        net.apply(params, x[..., :2])
+    with pytest.raises(ValueError, match="outputs"):
+        efficientnet.EfficientNetLite("lite0", outputs=(16,)).apply(params, x)
+
+
+def test_bad_files_and_state_dicts_are_refused_by_name(tmp_path, state_dict):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("ran",))
+
+    path = tmp_path / "evil.pth"
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as z:
+        z.writestr("archive/data.pkl", pickle.dumps({"w": Evil()}, protocol=2))
+    path.write_bytes(buffer.getvalue())
+    with pytest.raises(pth_reader.PthFormatError, match="refusing global (builtins|__builtin__).print"):
+        pth_reader.read_state_dict(path)
+    (tmp_path / "plain.pth").write_bytes(b"not a pickle at all")
+    with pytest.raises(pth_reader.PthFormatError, match="plain.pth: not a PyTorch file"):
+        pth_reader.read_state_dict(tmp_path / "plain.pth")
+    with pytest.raises(pth_reader.PthFormatError, match="missing.pth: cannot read"):
+        pth_reader.read_state_dict(tmp_path / "missing.pth")
+    broken = dict(state_dict)
+    broken.pop("_blocks.3._depthwise_conv.weight")
+    with pytest.raises(efficientnet.PretrainedWeightsError, match="_blocks.3._depthwise_conv.weight"):
+        efficientnet.params_from_state_dict(broken)
+    wrong = dict(state_dict, **{"_blocks.3._project_conv.weight": np.zeros((41, 144, 1, 1), np.float32)})
+    with pytest.raises(efficientnet.PretrainedWeightsError, match=r"_project_conv.weight has shape \(41, 144, 1, 1\)"):
+        efficientnet.params_from_state_dict(wrong)
+    wrong = dict(state_dict, **{"_blocks.3._depthwise_conv.weight": np.zeros((144, 1, 3, 3), np.float32)})
+    with pytest.raises(efficientnet.PretrainedWeightsError, match="block3_depthwise.kernel has shape"):
+        efficientnet.params_from_state_dict(wrong)
+    with pytest.raises(ValueError, match="unknown EfficientNet variant"):
+        efficientnet.block_specs("b7")
+
+
+def torch_forward(state, image):
+    """EfficientNet-Lite's forward written with PyTorch's functional operations on the raw
+    state dict: TensorFlow "SAME" padding, batch norm in inference mode (epsilon 1e-3)."""
+    import torch
+    import torch.nn.functional as F
+
+    tensors = {k: torch.from_numpy(np.array(v)) for k, v in state.items()}
+
+    def same(x, kernel, stride):
+        pads = []
+        for size in (x.shape[3], x.shape[2]):
+            total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+            pads += [total // 2, total - total // 2]
+        return F.pad(x, pads)
+
+    def conv_bn(x, conv, bn, stride=1, groups=1, relu=True):
+        weight = tensors[f"{conv}.weight"]
+        x = F.conv2d(same(x, weight.shape[-1], stride), weight, stride=stride, groups=groups)
+        x = F.batch_norm(x, tensors[f"{bn}.running_mean"], tensors[f"{bn}.running_var"], tensors[f"{bn}.weight"],
+                         tensors[f"{bn}.bias"], training=False, eps=1e-3)  # fmt: skip
+        return F.relu6(x) if relu else x
+
+    x = (torch.from_numpy(np.asarray(image, np.float32)).permute(0, 3, 1, 2) - 127.0) / 128.0
+    with torch.no_grad():
+        x = conv_bn(x, "_conv_stem", "_bn0", stride=2)
+        for i, spec in enumerate(efficientnet.block_specs("lite0")):
+            b, inputs = f"_blocks.{i}", x
+            if spec.expansion != 1:
+                x = conv_bn(x, f"{b}._expand_conv", f"{b}._bn0")
+            x = conv_bn(x, f"{b}._depthwise_conv", f"{b}._bn1", spec.stride, groups=x.shape[1])
+            x = conv_bn(x, f"{b}._project_conv", f"{b}._bn2", relu=False)
+            if spec.stride == 1 and spec.in_channels == spec.out_channels:
+                x = x + inputs
+        x = conv_bn(x, "_conv_head", "_bn1").mean(dim=(2, 3))
+        return F.linear(x, tensors["_fc.weight"], tensors["_fc.bias"]).numpy()
+
+
+def test_matches_pytorch_forward_of_the_same_file(state_dict, classifier, golden):
+    pytest.importorskip("torch", reason="the torch extra")
+    expected = torch_forward(state_dict, golden["image"][None])[0]
+    np.testing.assert_allclose(expected, golden["logits"], atol=1e-4 * np.abs(expected).max())
+    x = np.random.default_rng(1).uniform(0, 255, (2, 100, 132, 3)).astype(np.float32)
+    np.testing.assert_allclose(
+        np.asarray(classifier(x)),
+        torch_forward(state_dict, x),
+        atol=2e-3 * max(1.0, float(np.abs(classifier(x)).max())),
+        rtol=0,
+    )

@@ -1,0 +1,90 @@
+"""The segmenter on the pretrained EfficientNet-Lite0: its parameters, what learns, what a
+segmenter directory stores, and a training step."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from trees import assert_trees_close
+
+from ctxpose_jax import checkpoints, segmentation
+from ctxpose_jax.config import SegmenterTrainConfig
+from ctxpose_jax.models import efficientnet
+from ctxpose_jax.models.pretrained_segmenter import PretrainedSegmenter, feature_blocks
+from ctxpose_jax.train_segmenter import merge_params, optimiser, segmenter_train_step, split_trainable
+
+CONFIG = segmentation.SegmenterConfig(3, scale=1.0, backbone="efficientnet-lite0", decoder_width=32)
+SIZE = (64, 96)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return segmentation.init_params(CONFIG, jax.random.key(0), SIZE)
+
+
+def test_the_backbone_is_the_package_network_and_logits_have_the_image_size(params):
+    assert feature_blocks("lite0") == (2, 4, 10, 15)
+    pretrained = efficientnet.pretrained_params("lite0")["params"]
+    backbone = params["params"]["backbone"]
+    assert set(backbone) == set(pretrained) - {"head", "classifier"}
+    assert_trees_close(backbone, {k: pretrained[k] for k in backbone})
+    images = jnp.asarray(np.random.default_rng(0).standard_normal((2, *SIZE, 3)), jnp.float32)
+    logits = jax.jit(segmentation.network(CONFIG).apply)(params, images)
+    assert logits.shape == (2, *SIZE, 4)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        segmentation.network(CONFIG).apply(params, images[:, :48])
+    with pytest.raises(ValueError, match="width must be a positive multiple of 16"):
+        PretrainedSegmenter(4, width=24).init(jax.random.key(0), images)
+
+
+def test_frozen_and_fine_tuned_parts(params):
+    trainable, frozen = split_trainable(params, 0)
+    assert "backbone" not in trainable["params"] and set(frozen["params"]) == {"backbone"}
+    assert_trees_close(merge_params(trainable, frozen), params)
+    trainable, frozen = split_trainable(params, 2)
+    learning = [f"block{b}_{layer}" for b in (14, 15) for layer in ("depthwise", "expand", "project")]
+    assert sorted(trainable["params"]["backbone"]) == learning
+    assert "block13_project" in frozen["params"]["backbone"]
+
+
+def test_a_directory_stores_only_what_training_changed(params, tmp_path):
+    checkpoints.save_segmenter(tmp_path / "frozen", CONFIG, params)
+    stored = checkpoints.ocp.StandardCheckpointer().restore(tmp_path / "frozen" / "params")
+    assert "backbone" not in stored["params"]
+    config, loaded, _ = checkpoints.load_segmenter(tmp_path / "frozen")
+    assert config == CONFIG
+    assert_trees_close(loaded, params)
+    tuned = jax.tree.map(np.asarray, params)
+    tuned["params"]["backbone"]["block15_project"] = {
+        k: v + 0.5 for k, v in tuned["params"]["backbone"]["block15_project"].items()
+    }
+    checkpoints.save_segmenter(tmp_path / "tuned", CONFIG, tuned)
+    stored = checkpoints.ocp.StandardCheckpointer().restore(tmp_path / "tuned" / "params")
+    assert list(stored["params"]["backbone"]) == ["block15_project"]
+    assert_trees_close(checkpoints.load_segmenter(tmp_path / "tuned")[1], tuned)
+
+
+@pytest.mark.parametrize("finetune_blocks", [0, 1])
+def test_training_steps_lower_the_loss_and_leave_frozen_layers(params, finetune_blocks):
+    seg = SegmenterTrainConfig(steps=20, learning_rate=3e-3, backbone="efficientnet-lite0",
+                               finetune_blocks=finetune_blocks)  # fmt: skip
+    trainable, frozen = split_trainable(params, finetune_blocks)
+    tx = optimiser(seg)
+    state = {"step": jnp.zeros((), jnp.int32), "params": trainable, "opt_state": tx.init(trainable)}
+    rng = np.random.default_rng(1)
+    images = jnp.asarray(rng.standard_normal((2, *SIZE, 3)), jnp.float32)
+    labels = jnp.asarray((images[..., 0] > 0.5).astype(np.int32) * 2)
+    step = jax.jit(functools.partial(segmenter_train_step, net=segmentation.network(CONFIG), tx=tx,
+                                     class_weights=jnp.ones(4)))  # fmt: skip
+    losses = []
+    for _ in range(8):
+        state, loss = step(state, images, labels, frozen)
+        losses.append(float(loss))
+    assert losses[-1] < 0.8 * losses[0], losses
+    after = merge_params(state["params"], frozen)
+    assert_trees_close(after["params"]["backbone"]["block14_project"], params["params"]["backbone"]["block14_project"])
+    changed = not np.allclose(after["params"]["backbone"]["block15_project"]["kernel"],
+                              params["params"]["backbone"]["block15_project"]["kernel"])  # fmt: skip
+    assert changed == (finetune_blocks == 1)
