@@ -105,7 +105,8 @@ def test_release_estimates_poses_with_gt_and_predicted_masks(predictor):
         assert close_t >= min_t and close_r >= min_r, (given is None, close_t, close_r)
 
 
-def test_predict_command_runs_on_the_release(tmp_path):
+@pytest.mark.slow
+def test_predict_command_runs_on_the_release(tmp_path, predictor):
     out = tmp_path / "out"
     command = [
         sys.executable,
@@ -127,3 +128,12 @@ def test_predict_command_runs_on_the_release(tmp_path):
     assert (out / "overlay.png").is_file()
     found = [o for o in predictions["objects"] if o["lost"] is None]
     assert found and all(np.shape(o["R"]) == (3, 3) and len(o["t"]) == 3 for o in found)
+    # The command's poses are the in-process Predictor's on the same frame.
+    rgb, depth, K, _, _ = read_frame()
+    expected = predictor.predict(rgb, depth, K)
+    assert [o["obj_id"] for o in predictions["objects"]] == [d.obj_id for d in expected]
+    for o, d in zip(predictions["objects"], expected, strict=True):
+        assert o["lost"] == d.lost
+        if d.lost is None:
+            np.testing.assert_allclose(o["R"], d.R, atol=1e-4)
+            np.testing.assert_allclose(o["t"], d.t, atol=1e-5)
