@@ -222,6 +222,7 @@ def test_row_block_dense_is_a_dense_layer():
         blocks.apply(variables, x[..., 4:], 5, method=fusion.RowBlockDense.rows)
 
 
+@pytest.mark.slow
 def test_vmap_and_grad(light_model):
     model, params = light_model
     batches = jax.tree.map(lambda a, b: jnp.stack([a, b]), random_batch(seed=1), random_batch(seed=2))
@@ -328,6 +329,7 @@ def test_centred_cloud_makes_the_estimate_follow_a_shift(coordinate_model):
     np.testing.assert_allclose(b.translations, a.translations + shift, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_bfloat16_products_match_float32_closely():
     x = jnp.asarray(np.random.default_rng(7).standard_normal((2, 16, 24)), jnp.float32)
     k = jnp.asarray(np.random.default_rng(8).standard_normal((24, 8)), jnp.float32)

@@ -66,6 +66,7 @@ def test_a_directory_stores_only_what_training_changed(params, tmp_path):
     assert_trees_close(checkpoints.load_segmenter(tmp_path / "tuned")[1], tuned)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("finetune_blocks", [0, 1])
 def test_training_steps_lower_the_loss_and_leave_frozen_layers(params, finetune_blocks):
     seg = SegmenterTrainConfig(steps=20, learning_rate=3e-3, backbone="efficientnet-lite0",

@@ -117,6 +117,7 @@ def tiny_setup(batch_size=4, **model_options):
     return mc, model, params, batch, sym, phases
 
 
+@pytest.mark.slow
 def test_nonfinite_batch_changes_nothing():
     mc, model, params, batch, sym, phases = tiny_setup()
     state = steps.init_state(params, mc.mode, 0)
@@ -132,6 +133,7 @@ def test_nonfinite_batch_changes_nothing():
     assert_trees_close(new_state.opt_state, good_state.opt_state)
 
 
+@pytest.mark.slow
 def test_frozen_groups_keep_parameters_and_optimiser_state():
     mc, model, params, batch, sym, phases = tiny_setup()
     state = steps.init_state(params, mc.mode, 0)
@@ -151,6 +153,7 @@ def test_frozen_groups_keep_parameters_and_optimiser_state():
     "symmetric_loss,options",
     [("nearest", {}), ("symmetry_aware", {}), ("nearest", {"centre_points": True, "dense_coordinates": True})],
 )
+@pytest.mark.slow
 def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
     mc, model, params, batch, sym, phases = tiny_setup(**options)
     state = steps.init_state(params, mc.mode, 0)
@@ -166,6 +169,7 @@ def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
     assert losses[-1] < 0.7 * losses[0], losses
 
 
+@pytest.mark.slow
 def test_eval_step_appends_icp_from_the_chosen_refinement_stage():
     from ctxpose_jax import fitting
 
@@ -220,6 +224,7 @@ def sgd_steps(mc, model, params, batch, sym, phases, placement=None, steps_count
     return state.params, losses
 
 
+@pytest.mark.slow
 def test_data_parallel_matches_one_device(tmp_path):
     mc, model, params, batch, sym, phases = tiny_setup()
     one_params, one_losses = sgd_steps(mc, model, params, batch, sym, phases)
