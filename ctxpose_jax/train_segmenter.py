@@ -164,9 +164,10 @@ def split_trainable(params: dict, finetune_blocks: int) -> tuple[dict, dict]:
     backbone learns, and of the backbone its last ``finetune_blocks`` layers' blocks (the stem
     counts as a block before the first). :func:`merge_params` joins them again."""
     flat = flax.traverse_util.flatten_dict(params)
-    backbone = sorted({segmentation.backbone_block(k[2]) for k in flat if k[:2] == ("params", "backbone")})
-    learning = set(backbone[len(backbone) - finetune_blocks :]) if finetune_blocks > 0 else set()
-    frozen = {k for k in flat if k[:2] == ("params", "backbone") and segmentation.backbone_block(k[2]) not in learning}
+    block = {k: segmentation.backbone_block(k[2]) for k in flat if k[:2] == ("params", "backbone")}
+    blocks = sorted(set(block.values()))
+    learning = set(blocks[len(blocks) - finetune_blocks :]) if finetune_blocks > 0 else set()
+    frozen = {k for k, b in block.items() if b not in learning}
     unflatten = flax.traverse_util.unflatten_dict
     return unflatten({k: v for k, v in flat.items() if k not in frozen}), unflatten({k: flat[k] for k in frozen})
 
