@@ -26,6 +26,9 @@ from ctxpose_jax import train
 
 
 def load_config(name: str) -> config_lib.TrainConfig:
+    """The TrainConfig of ``NAME`` (a module under configs/ or a path) or ``NAME:ARG``
+    (that module's ``get_config(ARG)``: a named variant of the experiment)."""
+    name, _, arg = name.partition(":")
     path = pathlib.Path(name)
     if not path.suffix:
         path = pathlib.Path(__file__).resolve().parent / "configs" / f"{name}.py"
@@ -34,12 +37,16 @@ def load_config(name: str) -> config_lib.TrainConfig:
     spec = importlib.util.spec_from_file_location(f"configs.{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.get_config()
+    return module.get_config(arg) if arg else module.get_config()
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="demo", help="a name under configs/ or a path to a config file")
+    parser.add_argument(
+        "--config",
+        default="demo",
+        help="a name under configs/ or a path to a config file, optionally :VARIANT (its get_config argument)",
+    )
     parser.add_argument("--workdir", default=None, help="output directory (default: workdir/<config name>)")
     parser.add_argument(
         "--stage",
@@ -56,7 +63,8 @@ def main(argv=None):
         import jax
 
         jax.distributed.initialize()
-    workdir = args.workdir or os.path.join("workdir", pathlib.Path(args.config).stem)
+    name, _, variant = args.config.partition(":")
+    workdir = args.workdir or os.path.join("workdir", pathlib.Path(name).stem + (f"_{variant}" if variant else ""))
     if args.stage == "segmenter":
         from ctxpose_jax import train_segmenter
 

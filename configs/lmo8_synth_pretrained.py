@@ -1,7 +1,8 @@
 """``lmo8_synth_randomised`` with half its pictures real photographs and a segmenter on the
-ImageNet-pretrained EfficientNet-Lite0 (frozen) under a trained FPN-style decoder.
+ImageNet-pretrained EfficientNet-Lite0 under a trained FPN-style decoder.
 
     python train.py --config lmo8_synth_pretrained --stage segmenter
+    python train.py --config lmo8_synth_pretrained:background,photometric --stage segmenter
     python evaluate.py --segmentation --checkpoint workdir/lmo8_synth_pretrained \\
         --dataset PATH/TO/lmo --split test_rgb
 
@@ -9,23 +10,38 @@ The segmenter sees the frames at full resolution (scale 1), trained on random 25
 crops of them so that a step costs a quarter of a whole frame's backbone pass; the test
 frames are seen whole. Data: data/lmo8_synth_photos (the scenes of ``lmo8_synth``, the
 randomised appearance, half the textures photographs of the ``photos`` extra).
+
+The variant argument is a comma-separated list of the training levers of
+:data:`VARIANTS` (measured in docs/sim_to_real.md); without one the backbone is frozen
+and the frames are used as rendered (with the colour jitter).
 """
 
 from configs import lmo8_synth_randomised
 from ctxpose_jax.config import TrainConfig
 
+#: lever -> the segmenter fields it sets
+VARIANTS = {
+    "background": {"photograph_background": 0.8},  # real photographs behind the objects in 80 % of the frames
+    "photometric": {"photometric": 0.8},  # the strong photometric chain on 80 % of the frames
+    "finetune": {"finetune_blocks": 5},  # the backbone's last five blocks learn at a tenth of the step size
+}
 
-def get_config() -> TrainConfig:
+
+def get_config(variant: str = "") -> TrainConfig:
     config = lmo8_synth_randomised.get_config()
+    segmenter = config.segmenter._replace(
+        backbone="efficientnet-lite0",
+        scale=1.0,
+        crop=(256, 320),
+        zoom=0.3,
+        steps=1200,
+        learning_rate=1e-3,
+        warmup_steps=50,
+    )
+    for lever in filter(None, variant.split(",")):
+        if lever not in VARIANTS:
+            raise ValueError(f"unknown variant {lever!r} of lmo8_synth_pretrained; known: {sorted(VARIANTS)}")
+        segmenter = segmenter._replace(**VARIANTS[lever])
     return config._replace(
-        data=config.data._replace(synth_photographs=0.5, root="data/lmo8_synth_photos"),
-        segmenter=config.segmenter._replace(
-            backbone="efficientnet-lite0",
-            scale=1.0,
-            crop=(256, 320),
-            zoom=0.3,
-            steps=1200,
-            learning_rate=1e-3,
-            warmup_steps=50,
-        ),
+        data=config.data._replace(synth_photographs=0.5, root="data/lmo8_synth_photos"), segmenter=segmenter
     )

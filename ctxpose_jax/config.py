@@ -116,6 +116,12 @@ class SegmenterTrainConfig(NamedTuple):
     #: in all three channels, so that the objects must be told from clutter of their colours by shape
     #: (0: every frame in colour, the random draws of before)
     greyscale: float = 0.0
+    #: probability that a training frame's non-object pixels (label 0) are replaced by a crop of a real
+    #: photograph, object edges feathered (augment.photograph_background; needs the photos extra)
+    photograph_background: float = 0.0
+    #: probability that a training frame (with pipeline.augment) then goes through the strong photometric
+    #: chain (augment.photometric: blur, sharpness, contrast, brightness, colour, hue, noise)
+    photometric: float = 0.0
     #: "none": the encoder-decoder above, trained from scratch; "efficientnet-lite0" (or -lite1, -lite2): an
     #: ImageNet-pretrained backbone (weights from its PyPI package) under a trained decoder; widths, norm and
     #: stem then do not apply

@@ -21,6 +21,7 @@ synthetic data); LineMOD's preprocessed frames annotate one object each.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import json
 import pathlib
@@ -34,7 +35,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, data, evaluation, files, reports, segmentation
+from ctxpose_jax import augment, checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import SegmenterTrainConfig, TrainConfig, to_dict
 from ctxpose_jax.input_pipeline import _colour_jitter
 from ctxpose_jax.models.segmenter import STEMS
@@ -122,8 +123,13 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
     for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
         frame, _, full = dataset.frame_labels(groups[g])
         rgb, full = random_zoom(frame.rgb, full, rng, config.segmenter.zoom)
+        seg = config.segmenter
+        if seg.photograph_background > 0 and rng.uniform() < seg.photograph_background:
+            rgb = augment.photograph_background(rgb, full, rng)
         if config.pipeline.augment:
             rgb = _colour_jitter(rgb, rng, config.segmenter.colour_jitter)
+            if seg.photometric > 0 and rng.uniform() < seg.photometric:
+                rgb = augment.photometric(rgb, rng)
             if config.segmenter.greyscale > 0 and rng.uniform() < config.segmenter.greyscale:
                 rgb = np.repeat(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=-1)
         image, label = segmentation.prepare_image(rgb, size), segmentation.resize_labels(full, size)
@@ -231,8 +237,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             f"segmenter.finetune_blocks must be >= 0 and segmenter.backbone_learning_rate > 0, got "
             f"{config.segmenter.finetune_blocks} and {config.segmenter.backbone_learning_rate}"
         )
-    if not 0.0 <= config.segmenter.greyscale <= 1.0:
-        raise ValueError(f"segmenter.greyscale must be a probability in [0, 1], got {config.segmenter.greyscale}")
+    for name in ("greyscale", "photograph_background", "photometric"):
+        if not 0.0 <= getattr(config.segmenter, name) <= 1.0:
+            raise ValueError(f"segmenter.{name} must be a probability in [0, 1], got {getattr(config.segmenter, name)}")
     if config.segmenter.snapshot_every < 0:
         raise ValueError(f"segmenter.snapshot_every must be >= 0 (0: none), got {config.segmenter.snapshot_every}")
     learning_rate_schedule(config.segmenter)  # refuses a bad warm-up before any data is read
@@ -277,9 +284,16 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     every = config.segmenter.snapshot_every
     bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
     started = time.perf_counter()
-    with files.open_step_log(workdir / "segmenter_metrics.jsonl", step) as log:
+    # The next batch is prepared in a thread while the step runs (a batch depends only on the seed and its step).
+    prefetch = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    next_batch = (
+        prefetch.submit(_batch, train_ds, groups, config, size, step) if step < config.segmenter.steps else None
+    )
+    with prefetch, files.open_step_log(workdir / "segmenter_metrics.jsonl", step) as log:
         while step < config.segmenter.steps:
-            images, labels = _batch(train_ds, groups, config, size, step)
+            images, labels = next_batch.result()
+            if step + 1 < config.segmenter.steps:
+                next_batch = prefetch.submit(_batch, train_ds, groups, config, size, step + 1)
             state, loss = train_step(state, images, labels, frozen)
             step += 1
             loss = float(loss)

@@ -432,6 +432,31 @@ def test_segmenter_greyscale_frames_keep_their_labels_and_are_checked(tmp_path):
     assert not (tmp_path / "segmenter_config.json").exists()
 
 
+@pytest.mark.parametrize("lever", ["photograph_background", "photometric"])
+def test_segmenter_background_and_photometric_levers_keep_labels_and_are_checked(tmp_path, lever):
+    pytest.importorskip("skimage", reason="photograph backgrounds need the photos extra")
+    from ctxpose_jax import config as config_lib
+    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+
+    one_frame, _, _ = _one_frame_dataset(1)
+
+    def batch(probability, step=2):
+        config = config_lib.TrainConfig()
+        config = config._replace(segmenter=config.segmenter._replace(batch_size=4, **{lever: probability}))
+        return _batch(one_frame, [[0]], config, (48, 64), step=step)
+
+    plain, plain_labels = batch(0.0)
+    changed, changed_labels = batch(1.0)
+    np.testing.assert_array_equal(changed_labels, plain_labels)  # appearance only: the labels never move
+    assert all(np.abs(a - b).mean() > 1e-3 for a, b in zip(changed, plain, strict=True))
+    np.testing.assert_array_equal(batch(1.0)[0], changed)  # deterministic for a step
+    config = config_lib.TrainConfig()
+    for bad in [-0.1, 1.5]:
+        with pytest.raises(ValueError, match=rf"segmenter.{lever} must be a probability"):
+            train_and_evaluate_segmenter(config._replace(segmenter=config.segmenter._replace(**{lever: bad})), tmp_path)
+    assert not (tmp_path / "segmenter_config.json").exists()
+
+
 def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_path):
     import optax
 
