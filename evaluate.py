@@ -60,6 +60,7 @@ import argparse
 import json
 import pathlib
 
+import ctxpose_jax
 from ctxpose_jax import data, evaluation, files, reports
 from ctxpose_jax.config import DataConfig
 from ctxpose_jax.datasets import bop, linemod
@@ -74,6 +75,7 @@ def open_dataset(path, split: str, object_ids, min_visib_fract: float, depth_opt
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"ctxpose-jax {ctxpose_jax.__version__}")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="training workdir or model directory to evaluate")
     source.add_argument("--results", help="BOP results CSV to score")
@@ -145,6 +147,7 @@ def main(argv=None):
     if args.icp:
         predictor = predictor.with_icp(args.icp, sample_model_points(dataset.model_vertices, args.icp_points))
     masks = "gt" if isinstance(dataset, linemod.LinemodDataset) and args.split == "eval" else args.masks
+    out.mkdir(parents=True, exist_ok=True)
     results = evaluation.evaluate_predictor(
         predictor,
         dataset,
@@ -153,6 +156,7 @@ def main(argv=None):
         overlay_dir=out / "overlays",
         overlays=args.overlays,
         progress=not args.no_progress,
+        results_csv=out / "results_bop.csv",
     )
     results.update(
         checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split, one_region=predictor.one_region

@@ -21,6 +21,7 @@ import importlib.util
 import os
 import pathlib
 
+import ctxpose_jax
 from ctxpose_jax import config as config_lib
 from ctxpose_jax import train
 
@@ -47,6 +48,7 @@ def main(argv=None):
         default="demo",
         help="a name under configs/ or a path to a config file, optionally :VARIANT (its get_config argument)",
     )
+    parser.add_argument("--version", action="version", version=f"ctxpose-jax {ctxpose_jax.__version__}")
     parser.add_argument("--workdir", default=None, help="output directory (default: workdir/<config name>)")
     parser.add_argument(
         "--stage",

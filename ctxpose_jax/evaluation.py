@@ -315,6 +315,7 @@ def evaluate_predictor(
     overlay_dir=None,
     overlays: int = 0,
     progress: bool = True,
+    results_csv=None,
 ) -> dict:
     """Runs a :class:`~ctxpose_jax.predict.Predictor` on every frame of ``dataset`` and scores it.
 
@@ -326,6 +327,10 @@ def evaluate_predictor(
     BOP's MSSD / MSPD average recalls, after each number of refinement
     ``iterations`` (one refinement run to the largest, scored at each) and, when
     the predictor runs ICP, after ICP from the largest (stage ``"N+icp"``).
+
+    ``results_csv``: also write the poses of the last stage as a BOP19 results file
+    (:func:`~ctxpose_jax.datasets.bop.write_results_csv`; scene and image ids from the frames'
+    BOP or LineMOD paths, the frame's seconds as its time).
 
     Returns the ``results.json`` dictionary (see ``evaluate.py``).
     """
@@ -357,7 +362,7 @@ def evaluate_predictor(
 
     if groups:  # compile before timing: one untimed call on the first frame
         run(*dataset.frame_instances(groups[0]))
-    rows, times, lost_reasons = _Rows(), [], defaultdict(int)
+    rows, times, lost_reasons, estimates = _Rows(), [], defaultdict(int), []
     width = None
     written = []
     for g, group in enumerate(tqdm(groups, desc="evaluating", unit="frame", disable=not progress)):
@@ -366,6 +371,13 @@ def evaluate_predictor(
         detections, stage = run(frame, instances)
         if stage is not None:
             times.append(stage)
+        scene_id, im_id = _frame_ids(frame.source, g)
+        estimates += [
+            bop.Estimate(scene_id, im_id, d.obj_id, d.confidence, d.rotations[rows_of[-1]], d.translations[rows_of[-1]],
+                         stage.total if stage is not None else -1.0)
+            for d in detections
+            if d.lost is None
+        ]  # fmt: skip
         by_id, used = {d.obj_id: d for d in detections}, set()
         for inst in instances:
             d = by_id[inst.obj_id]
@@ -387,6 +399,8 @@ def evaluate_predictor(
             cv2.imwrite(str(path), image[..., ::-1])
             written.append(str(path))
     result = _scores(rows.rows, dataset, stages, k, width or 640)
+    if results_csv is not None:
+        bop.write_results_csv(results_csv, estimates)
     stage_names = predict_lib.StageTimes._fields
     median = {n: float(np.median([getattr(t, n) for t in times])) if times else float("nan") for n in stage_names}
     median["total"] = float(np.median([t.total for t in times])) if times else float("nan")
@@ -405,6 +419,15 @@ def evaluate_predictor(
         overlays=written,
     )
     return result
+
+
+def _frame_ids(source: str, index: int) -> tuple[int, int]:
+    """``(scene_id, im_id)`` of a frame from its BOP (``.../000002/000003``) or LineMOD
+    (``.../data/01/0004``) source path; ``(0, index)`` for any other."""
+    parts = pathlib.PurePath(source).parts[-2:]
+    if len(parts) == 2 and all(p.isdigit() for p in parts):
+        return int(parts[0]), int(parts[1])
+    return 0, index
 
 
 class _CocoMasks:

@@ -8,7 +8,7 @@ import os
 import pathlib
 import tempfile
 
-__all__ = ["write_json_atomically", "open_step_log"]
+__all__ = ["write_json_atomically", "write_text_atomically", "open_step_log"]
 
 
 def _replace_atomically(path: pathlib.Path, write) -> None:
@@ -28,6 +28,11 @@ def _replace_atomically(path: pathlib.Path, write) -> None:
 def write_json_atomically(path, payload) -> None:
     """Writes JSON to a temporary file beside ``path``, then renames it over ``path``."""
     _replace_atomically(pathlib.Path(path), lambda f: json.dump(payload, f, indent=2))
+
+
+def write_text_atomically(path, text: str) -> None:
+    """Writes ``text`` to a temporary file beside ``path``, then renames it over ``path``."""
+    _replace_atomically(pathlib.Path(path), lambda f: f.write(text))
 
 
 def open_step_log(path, last_step: int):

@@ -1,15 +1,21 @@
 """From an RGB-D frame to object poses: :class:`Predictor` and its command line.
 
-    python -m ctxpose_jax.predict --checkpoint DIR --rgb a.png --depth b.png --camera cam.json --out DIR
-                                  [--objects 1 5 ...] [--iterations 2] [--models MODELS_DIR]
+    python -m ctxpose_jax.predict --checkpoint DIR (--rgb a.png --depth b.png --camera cam.json
+                                  | --scene BOP_SCENE_DIR --image-id N) --out OUT
+                                  [--masks LABELS.png|MASK_VISIB_DIR] [--objects 1 5 ...]
+                                  [--iterations 2] [--models MODELS_DIR [--icp 60 --icp-points 2000]]
 
 ``DIR`` is a training workdir (``model/`` and, for predicted masks, ``segmenter/``
 from ``train.py --stage segmenter``) or a model directory. The camera file is
 JSON with ``cam_K`` (9 numbers, row-major, as BOP's ``scene_camera.json``
 entries) or ``K`` (3 x 3), or BOP's ``camera.json`` (``fx``, ``fy``, ``cx``,
-``cy``); ``depth_scale`` (mm per depth unit, default 1) converts the 16-bit depth
-PNG. Writes ``OUT/predictions.json`` (per object: id, R, t in metres, confidence,
-box, or the reason it was lost) and ``OUT/overlay.png``.
+``cy``), or a BOP ``scene_camera.json`` (the entry of ``--image-id``); ``depth_scale``
+(mm per depth unit, default 1) converts the 16-bit depth PNG. ``--masks`` replaces the
+segmenter: a label image (pixel value = object id) or a BOP ``mask_visib`` directory.
+Writes ``OUT/predictions.json`` (per object: id, R, t in metres, confidence, box, or the
+reason it was lost), ``OUT/results_bop.csv`` (the BOP19 results format: R row-major, t in
+mm, the frame's seconds) and ``OUT/overlay.png``. A file that cannot be used ends the
+command with one line naming it and exit code 2.
 
 The pipeline per frame: segmentation (or given masks), then one sample per
 object (crop, cloud; :mod:`ctxpose_jax.input_pipeline`), then the frame's
@@ -40,7 +46,7 @@ from ctxpose_jax import checkpoints, files, fitting, input_pipeline, segmentatio
 from ctxpose_jax.input_pipeline import largest_region_bbox
 from ctxpose_jax.models import PoseBatch, pose_model
 
-__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "sample_model_points", "main"]
+__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "read_masks", "sample_model_points", "main"]
 
 
 class Detection(NamedTuple):
@@ -361,15 +367,25 @@ def sample_model_points(vertices: dict, count: int = 1000, seed: int = 0) -> dic
     return {o: np.asarray(v)[rng.choice(len(v), count, replace=len(v) < count)] for o, v in vertices.items()}
 
 
-def read_camera(path) -> tuple[np.ndarray, float]:
-    """``(K, depth_scale)`` from a camera JSON file (see the module docstring)."""
+def read_camera(path, image_id: int | None = None) -> tuple[np.ndarray, float]:
+    """``(K, depth_scale)`` from a camera JSON file (see the module docstring). A BOP
+    ``scene_camera.json`` (image id -> entry) of several images needs ``image_id``."""
     path = pathlib.Path(path)
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: cannot read camera JSON ({err})") from err
-    if isinstance(data, dict) and len(data) == 1 and isinstance(next(iter(data.values())), dict):
-        data = next(iter(data.values()))  # a one-image scene_camera.json
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a camera file holds a JSON object, got {type(data).__name__}")
+    if data and all(isinstance(v, dict) for v in data.values()):  # BOP scene_camera.json: image id -> camera
+        if image_id is None:
+            if len(data) != 1:
+                raise ValueError(f"{path}: holds the cameras of {len(data)} images; give the image id (--image-id)")
+            data = next(iter(data.values()))
+        elif str(int(image_id)) in data:
+            data = data[str(int(image_id))]
+        else:
+            raise ValueError(f"{path}: no camera for image {image_id}")
     if "cam_K" in data:
         K = np.asarray(data["cam_K"], np.float64)
     elif "K" in data:
@@ -381,6 +397,42 @@ def read_camera(path) -> tuple[np.ndarray, float]:
     if K.size != 9:
         raise ValueError(f"{path}: camera matrix must have 9 entries, got {K.size}")
     return K.reshape(3, 3), float(data.get("depth_scale", 1.0))
+
+
+def read_masks(path, image_id: int | None = None) -> dict[int, np.ndarray]:
+    """``{obj_id: (H, W) bool}`` visible masks from ``path``: a label image (each non-zero
+    value an object id), or a BOP ``mask_visib`` directory (``{im_id:06d}_{k:06d}.png``, ``k``
+    the ``k``-th entry of the image in the ``scene_gt.json`` beside the directory, which gives
+    its object id; ``image_id`` may be left out when the directory holds one image)."""
+    import cv2
+
+    path = pathlib.Path(path)
+    if path.is_file():
+        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if labels is None or labels.ndim != 2:
+            raise ValueError(f"{path}: missing, unreadable or not a single-channel label image")
+        return {int(v): labels == v for v in np.unique(labels) if v != 0}
+    if not path.is_dir():
+        raise ValueError(f"{path}: masks must be a label image or a BOP mask_visib directory")
+    names = sorted(path.glob("*_*.png"))
+    images = sorted({int(n.stem.split("_")[0]) for n in names if n.stem.split("_")[0].isdigit()})
+    if image_id is None:
+        if len(images) != 1:
+            raise ValueError(f"{path}: holds the masks of {len(images)} images; give the image id (--image-id)")
+        image_id = images[0]
+    from ctxpose_jax.datasets import bop
+
+    entries = bop.load_scene_gt(path.parent).get(int(image_id))
+    if entries is None:
+        raise ValueError(f"{path.parent / 'scene_gt.json'}: no ground-truth entries for image {image_id}")
+    masks = {}
+    for k, entry in enumerate(entries):
+        name = path / f"{int(image_id):06d}_{k:06d}.png"
+        mask = cv2.imread(str(name), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise ValueError(f"{name}: missing or unreadable mask of object {entry['obj_id']}")
+        masks[int(entry["obj_id"])] = mask > 0
+    return masks
 
 
 def overlay(
@@ -423,25 +475,78 @@ def _model_extents(models_dir) -> dict:
     }
 
 
+def _read_frame(args):
+    """``(rgb, depth in metres, K, masks or None, scene_id, im_id)`` named by the command line;
+    a file that cannot be used raises ``ValueError`` naming it."""
+    import cv2
+
+    if args.scene:
+        scene = pathlib.Path(args.scene)
+        if args.image_id is None:
+            raise ValueError("--scene needs --image-id")
+        stem = f"{args.image_id:06d}"
+        found = [p for p in (scene / "rgb" / f"{stem}.png", scene / "rgb" / f"{stem}.jpg") if p.is_file()]
+        rgb_path = found[0] if found else scene / "rgb" / f"{stem}.png"
+        depth_path, camera_path = scene / "depth" / f"{stem}.png", scene / "scene_camera.json"
+        scene_id = args.scene_id if args.scene_id is not None else int(scene.name) if scene.name.isdigit() else 0
+    else:
+        missing = [name for name in ("rgb", "depth", "camera") if getattr(args, name) is None]
+        if missing:
+            raise ValueError(f"give --{', --'.join(missing)} (or --scene DIR --image-id N)")
+        rgb_path, depth_path, camera_path = pathlib.Path(args.rgb), pathlib.Path(args.depth), args.camera
+        scene_id = args.scene_id if args.scene_id is not None else 0
+    bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{rgb_path}: missing or unreadable image")
+    raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2:
+        raise ValueError(f"{depth_path}: missing, unreadable or not a single-channel depth image")
+    if raw.shape != bgr.shape[:2]:
+        raise ValueError(f"{depth_path}: depth {raw.shape} and colour {bgr.shape[:2]} differ in size")
+    K, depth_scale = read_camera(camera_path, args.image_id)
+    masks = read_masks(args.masks, args.image_id) if args.masks else None
+    if masks is not None and any(m.shape != raw.shape for m in masks.values()):
+        raise ValueError(f"{args.masks}: masks are not of the frame's size {raw.shape}")
+    rgb = np.ascontiguousarray(bgr[..., ::-1])
+    depth = raw.astype(np.float32) * np.float32(depth_scale * 1e-3)
+    return rgb, depth, K, masks, scene_id, args.image_id if args.image_id is not None else 0
+
+
 def main(argv=None):
     import cv2
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from ctxpose_jax import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="python -m ctxpose_jax.predict",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
     parser.add_argument("--checkpoint", required=True, help="training workdir or model directory")
-    parser.add_argument("--rgb", required=True, help="colour image")
-    parser.add_argument("--depth", required=True, help="16-bit depth PNG (depth_scale mm per unit)")
-    parser.add_argument("--camera", required=True, help="camera JSON (cam_K / K / fx fy cx cy, depth_scale)")
+    parser.add_argument("--rgb", help="colour image")
+    parser.add_argument("--depth", help="16-bit depth PNG (depth_scale mm per unit)")
+    parser.add_argument("--camera", help="camera JSON (cam_K / K / fx fy cx cy, depth_scale; or scene_camera.json)")
+    parser.add_argument("--scene", help="a BOP scene directory instead of --rgb/--depth/--camera (needs --image-id)")
+    parser.add_argument("--image-id", type=int, default=None, help="the image's id in a BOP scene or scene_camera.json")
+    parser.add_argument("--scene-id", type=int, default=None, help="scene id in the BOP results CSV (default: the "
+                        "--scene directory's number, or 0)")  # fmt: skip
+    parser.add_argument("--masks", default=None, help="visible masks instead of the segmenter: a label image "
+                        "(pixel value = object id) or a BOP mask_visib directory")  # fmt: skip
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--objects", type=int, nargs="*", default=None, help="object ids to look for")
-    parser.add_argument("--iterations", type=int, default=2, help="refinement iterations")
+    parser.add_argument("--iterations", type=int, default=2, help="refinement iterations (default: %(default)s)")
     parser.add_argument("--models", default=None, help="BOP models directory, for boxes in the overlay (and ICP)")
     parser.add_argument(
         "--icp",
         type=int,
         default=0,
         metavar="N",
-        help="N ICP iterations against the observed cloud after the refinement (needs --models)",
+        help="N ICP iterations against the observed cloud after the refinement (needs --models; 60 in the "
+        "published figures)",
     )
+    parser.add_argument("--icp-points", type=int, default=2000, help="model points per object for ICP "
+                        "(default: %(default)s)")  # fmt: skip
     parser.add_argument(
         "--all-regions",
         action="store_true",
@@ -450,41 +555,47 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.icp and not args.models:
         parser.error("--icp needs --models (the object models ICP fits to the cloud)")
-    model_points = None
-    if args.icp:
-        from ctxpose_jax.datasets import bop
+    try:
+        rgb, depth, K, masks, scene_id, im_id = _read_frame(args)
+        model_points = None
+        if args.icp:
+            from ctxpose_jax.datasets import bop
 
-        info = bop.load_models_info(args.models)
-        model_points = sample_model_points({o: bop.load_model_points(args.models, o) for o in info})
-    predictor = Predictor.load(
-        args.checkpoint,
-        iterations=args.iterations,
-        icp_iterations=args.icp,
-        model_points=model_points,
-        one_region=not args.all_regions,
-    )
-    bgr = cv2.imread(args.rgb, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise SystemExit(f"{args.rgb}: missing or unreadable image")
-    raw = cv2.imread(args.depth, cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.ndim != 2:
-        raise SystemExit(f"{args.depth}: missing, unreadable or not a single-channel depth image")
-    K, depth_scale = read_camera(args.camera)
-    rgb = np.ascontiguousarray(bgr[..., ::-1])
-    depth = raw.astype(np.float32) * np.float32(depth_scale * 1e-3)
-    detections, times = predictor.predict_with_times(rgb, depth, K, args.objects)
+            info = bop.load_models_info(args.models)
+            vertices = {o: bop.load_model_points(args.models, o) for o in info}
+            model_points = sample_model_points(vertices, args.icp_points)
+        predictor = Predictor.load(
+            args.checkpoint,
+            iterations=args.iterations,
+            icp_iterations=args.icp,
+            model_points=model_points,
+            one_region=not args.all_regions,
+        )
+        extents = _model_extents(args.models) if args.models else predictor.extents
+        detections, times = predictor.predict_with_times(rgb, depth, K, args.objects, masks)
+    except (ValueError, OSError) as err:
+        parser.exit(2, f"error: {err}\n")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     files.write_json_atomically(
         out / "predictions.json",
         {
             "units": "metres; x_cam = R x_model + t",
+            "scene_id": scene_id,
+            "im_id": im_id,
             "iterations": args.iterations,
+            "icp_iterations": args.icp,
             "seconds_including_compilation": times._asdict(),
             "objects": [d.to_json() for d in detections],
         },
     )
-    extents = _model_extents(args.models) if args.models else predictor.extents
+    from ctxpose_jax.datasets import bop
+
+    seconds = float(sum(times))
+    bop.write_results_csv(
+        out / "results_bop.csv",
+        [bop.Estimate(scene_id, im_id, d.obj_id, d.confidence, d.R, d.t, seconds) for d in detections if not d.lost],
+    )
     image = overlay(rgb, K, detections, extents, predictor.diameters)
     cv2.imwrite(str(out / "overlay.png"), image[..., ::-1])
     for d in detections:
@@ -492,7 +603,7 @@ def main(argv=None):
             f"object {d.obj_id}: "
             + (f"lost ({d.lost})" if d.lost else f"t = {np.round(d.t, 4).tolist()} m, confidence {d.confidence:.3f}")
         )
-    print(f"wrote {out / 'predictions.json'} and {out / 'overlay.png'}")
+    print(f"wrote {out / 'predictions.json'}, {out / 'results_bop.csv'} and {out / 'overlay.png'}")
 
 
 if __name__ == "__main__":

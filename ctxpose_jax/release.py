@@ -157,14 +157,17 @@ def release(
     real_segmentation=None,
     name: str | None = None,
     notes=None,
+    force: bool = False,
 ) -> dict:
-    """Writes the release directory ``out`` (replacing one there) from ``workdir``;
-    returns the sizes and the rounding the storage made. ``notes``: a Markdown file
-    appended to the card."""
+    """Writes the release directory ``out`` from ``workdir``; returns the sizes and the
+    rounding the storage made. ``notes``: a Markdown file appended to the card. An existing
+    ``out`` is refused (``FileExistsError``) unless ``force``, which replaces it whole."""
     from ctxpose_jax.predict import _resolve
 
     source, location = str(workdir), str(out)
     workdir, out = pathlib.Path(workdir).resolve(), pathlib.Path(out)
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} exists; pass --force (force=True) to replace it")
     model_dir, segmenter_dir = _resolve(workdir)
     if segmenter is not None:
         segmenter_dir = pathlib.Path(segmenter)
@@ -211,16 +214,21 @@ def release(
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("workdir", help="training workdir (model/, optionally segmenter/)")
-    parser.add_argument("out", help="release directory to write (replaced if it exists)")
+    parser.add_argument("out", help="release directory to write (refused if it exists, unless --force)")
+    parser.add_argument("--force", action="store_true", help="replace an existing release directory")
     parser.add_argument("--segmenter", default=None, help="segmenter directory, if not the workdir's")
     parser.add_argument("--storage", default="float16", choices=checkpoints.STORAGE_DTYPES, help="parameter storage")
     parser.add_argument("--real-segmentation", default=None, help="evaluate.py --segmentation's JSON on real frames")
     parser.add_argument("--notes", default=None, help="Markdown file appended to the card (limits, other results)")
     parser.add_argument("--name", default=None, help="name in the card (default: OUT's name)")
     args = parser.parse_args(argv)
-    report = release(
-        args.workdir, args.out, args.segmenter, args.storage, args.real_segmentation, args.name, args.notes
-    )
+    try:
+        report = release(
+            args.workdir, args.out, args.segmenter, args.storage, args.real_segmentation, args.name, args.notes,
+            force=args.force,
+        )  # fmt: skip
+    except (ValueError, OSError) as err:
+        parser.exit(2, f"error: {err}\n")
     print(json.dumps(report, indent=2))
 
 

@@ -247,6 +247,79 @@ def test_predict_cli_writes_json_and_overlay(trained, predictor, test_frame, tmp
         if d.lost is None:
             np.testing.assert_allclose(o["R"], d.R, atol=1e-5)
             np.testing.assert_allclose(o["t"], d.t, atol=1e-6)
+    # The BOP results file holds the same poses (t in mm) for the found objects, read back by the BOP reader.
+    rows = bop.load_results_csv(tmp_path / "out" / "results_bop.csv")
+    assert [r.obj_id for r in rows] == [d.obj_id for d in found]
+    for r, d in zip(rows, found, strict=True):
+        assert (r.scene_id, r.im_id) == (0, 0) and r.score == pytest.approx(d.confidence, rel=1e-5) and r.time > 0
+        np.testing.assert_allclose(r.R, d.R, atol=1e-6)
+        np.testing.assert_allclose(r.t, d.t, atol=1e-6)
+
+
+def test_read_camera_picks_the_image_of_a_scene_camera_file(tmp_path):
+    cameras = {str(i): {"cam_K": [500 + i, 0, 320, 0, 510, 240, 0, 0, 1], "depth_scale": 0.1 * i} for i in (3, 7)}
+    (tmp_path / "scene_camera.json").write_text(json.dumps(cameras))
+    K, scale = read_camera(tmp_path / "scene_camera.json", image_id=7)
+    assert K[0, 0] == 507 and scale == pytest.approx(0.7)
+    with pytest.raises(ValueError, match=r"scene_camera.json: holds the cameras of 2 images; give the image id"):
+        read_camera(tmp_path / "scene_camera.json")
+    with pytest.raises(ValueError, match=r"scene_camera.json: no camera for image 5"):
+        read_camera(tmp_path / "scene_camera.json", image_id=5)
+
+
+def test_read_masks_from_a_label_image_and_a_bop_mask_visib_directory(tmp_path):
+    from ctxpose_jax.predict import read_masks
+
+    labels = np.zeros((12, 16), np.uint8)
+    labels[2:5, 3:9], labels[7:11, 10:15] = 5, 9
+    cv2.imwrite(str(tmp_path / "labels.png"), labels)
+    masks = read_masks(tmp_path / "labels.png")
+    assert sorted(masks) == [5, 9] and masks[5].sum() == 18 and masks[9].sum() == 20
+    scene = tmp_path / "000002"
+    (scene / "mask_visib").mkdir(parents=True)
+    gt = {"4": [{"obj_id": 9, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 500]},
+                {"obj_id": 5, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 600]}]}  # fmt: skip
+    (scene / "scene_gt.json").write_text(json.dumps(gt))
+    cv2.imwrite(str(scene / "mask_visib" / "000004_000000.png"), (labels == 9).astype(np.uint8) * 255)
+    cv2.imwrite(str(scene / "mask_visib" / "000004_000001.png"), (labels == 5).astype(np.uint8) * 255)
+    for image_id in (None, 4):
+        bop_masks = read_masks(scene / "mask_visib", image_id)
+        assert sorted(bop_masks) == [5, 9]
+        np.testing.assert_array_equal(bop_masks[9], labels == 9)
+        np.testing.assert_array_equal(bop_masks[5], labels == 5)
+    with pytest.raises(ValueError, match="no ground-truth entries for image 8"):
+        read_masks(scene / "mask_visib", 8)
+    with pytest.raises(ValueError, match="label image or a BOP mask_visib directory"):
+        read_masks(tmp_path / "nothing")
+
+
+def test_predict_cli_bad_files_end_in_one_line_and_exit_code_2(tmp_path, capsys):
+    from ctxpose_jax import predict
+
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "depth.png"), np.zeros((8, 8), np.uint16))
+    (tmp_path / "cam.json").write_text("{not json")
+    common = ["--checkpoint", str(tmp_path / "no_model"), "--out", str(tmp_path / "out")]
+    cases = [
+        (["--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
+          str(tmp_path / "cam.json")], "cam.json: cannot read camera JSON"),
+        (["--rgb", str(tmp_path / "missing.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
+          str(tmp_path / "cam.json")], "missing.png: missing or unreadable image"),
+        (["--rgb", str(tmp_path / "rgb.png")], "give --depth, --camera"),
+        (["--scene", str(tmp_path)], "--scene needs --image-id"),
+    ]  # fmt: skip
+    for arguments, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            predict.main([*common, *arguments])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+    (tmp_path / "cam.json").write_text(json.dumps({"cam_K": [500, 0, 4, 0, 500, 4, 0, 0, 1]}))
+    with pytest.raises(SystemExit) as stop:  # a checkpoint that is not a model directory: one line too
+        predict.main([*common, "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
+                      "--camera", str(tmp_path / "cam.json")])  # fmt: skip
+    assert stop.value.code == 2 and "no_model" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize(
@@ -297,7 +370,8 @@ def test_predict_cli_with_icp_against_the_models(trained, test_frame, tmp_path):
     (tmp_path / "cam.json").write_text(json.dumps({"cam_K": np.asarray(frame.K).ravel().tolist()}))
     command = [sys.executable, "-m", "ctxpose_jax.predict", "--checkpoint", str(workdir),
                "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
-               "--camera", str(tmp_path / "cam.json"), "--objects", *[str(i.obj_id) for i in instances]]  # fmt: skip
+               "--camera", str(tmp_path / "cam.json"), "--objects", *[str(i.obj_id) for i in instances],
+               "--icp-points", "1000"]  # fmt: skip
     refused = subprocess.run([*command, "--out", str(tmp_path / "x"), "--icp", "5"], capture_output=True, text=True,
                              timeout=600, cwd=ROOT)  # fmt: skip
     assert refused.returncode == 2 and "--icp needs --models" in refused.stderr
@@ -352,12 +426,27 @@ class _GroundTruthPredictor:
         return out, StageTimes(0.0, 0.0, 0.0, 0.0)
 
 
-def test_evaluation_counts_lost_instances_as_failures(trained):
+def test_evaluation_counts_lost_instances_as_failures(trained, tmp_path):
     dataset = bop.BopDataset(trained[1], "test")
     lost_object = dataset.instance(0)[1].obj_id
     results = evaluation.evaluate_predictor(
-        _GroundTruthPredictor(dataset, [lost_object]), dataset, (0, 2), masks="gt", progress=False
+        _GroundTruthPredictor(dataset, [lost_object]),
+        dataset,
+        (0, 2),
+        masks="gt",
+        progress=False,
+        results_csv=tmp_path / "results_bop.csv",
     )
+    # The BOP results file: one row per found instance with its frame's ids, read back and scored by the BOP scorer.
+    rows = bop.load_results_csv(tmp_path / "results_bop.csv")
+    found = [(inst, group) for group in dataset.frame_groups() for inst in dataset.frame_instances(group)[1]]
+    found = [inst for inst, _ in found if inst.obj_id != lost_object]
+    assert len(rows) == len(found) > 0 and lost_object not in {r.obj_id for r in rows}
+    scenes = {int(p.name) for p in (trained[1] / "test").iterdir() if p.is_dir()}
+    assert {r.scene_id for r in rows} <= scenes and all(r.score == 1.0 for r in rows)
+    rescored = evaluation.score_estimates(trained[1], rows)
+    for o, v in rescored["objects"].items():
+        assert v["add_accuracy"] == (0.0 if o == lost_object else 1.0), o
     for o, v in results["objects"].items():
         expected = 0.0 if o == lost_object else 1.0
         assert v["iterations"]["2"]["add_accuracy"] == expected, o
@@ -636,6 +725,15 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     released = Predictor.load(out)
     frame, _ = test_frame
     assert np.mean(released.segment(frame.rgb) == predictor.segment(frame.rgb)) > 0.99
+    card = (out / "MODEL_CARD.md").read_text()
+    (out / "MODEL_CARD.md").write_text("edited")
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:  # an existing release is not replaced silently
+        release.main([str(workdir), str(out), "--name", "tiny", "--notes", str(notes)])
+    assert stop.value.code == 2 and "exists; pass --force" in capsys.readouterr().err
+    assert (out / "MODEL_CARD.md").read_text() == "edited"
+    release.main([str(workdir), str(out), "--name", "tiny", "--notes", str(notes), "--force"])
+    assert (out / "MODEL_CARD.md").read_text() == card
 
 
 def test_parameters_float16_cannot_hold_are_refused_by_name(tmp_path):

@@ -21,6 +21,7 @@ from ctxpose_jax.input_pipeline import Frame, Instance, bbox_of
 
 __all__ = [
     "BopFormatError",
+    "write_results_csv",
     "ObjectInfo",
     "load_models_info",
     "load_model_points",
@@ -172,6 +173,28 @@ def load_results_csv(path) -> list[Estimate]:
             except ValueError as err:
                 raise BopFormatError(f"{path}: line {line}: {err}") from err
     return estimates
+
+
+def write_results_csv(path, estimates) -> None:
+    """Writes ``estimates`` (:class:`Estimate`, ``t`` in metres) as a BOP19 results file
+    (``scene_id,im_id,obj_id,score,R,t,time``; ``R`` row-major, ``t`` in mm, ``time`` the
+    image's seconds, -1 if unknown), atomically; :func:`load_results_csv` and the BOP toolkit's
+    ``eval_bop19_pose.py`` read it."""
+    import io
+
+    from ctxpose_jax import files
+
+    out = io.StringIO()
+    out.write("scene_id,im_id,obj_id,score,R,t,time\n")
+    for e in estimates:
+        R, t = np.asarray(e.R, np.float64).reshape(9), np.asarray(e.t, np.float64).reshape(3) / MM
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and np.isfinite(e.score)):
+            raise ValueError(f"estimate of object {e.obj_id} in image {e.im_id}: non-finite pose or score")
+        out.write(
+            f"{int(e.scene_id)},{int(e.im_id)},{int(e.obj_id)},{float(e.score):.6g},"
+            f"{' '.join(f'{v:.9g}' for v in R)},{' '.join(f'{v:.6f}' for v in t)},{float(e.time):.6f}\n"
+        )
+    files.write_text_atomically(path, out.getvalue())
 
 
 def load_scene_gt_info(scene_dir) -> dict[int, list[dict]] | None:
