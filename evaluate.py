@@ -41,7 +41,7 @@ With ``--results``: scores a BOP results CSV (mm) instead (ADD(-S), AUC, MSSD, M
 
 With ``--segmentation``: scores the checkpoint's segmenter alone (a workdir with
 ``segmenter/`` or a segmenter directory; no pose model needed), on a split that
-needs no depth (e.g. LM-O's RGB-only frames: ``--dataset ../shared/data/lmo --split
+needs no depth (e.g. LM-O's RGB-only frames: ``--dataset PATH/lmo --split
 test_rgb``): per-object IoU, precision, recall and detection rate (IoU >= 0.5 with
 the visible mask, instances at least ``--min-visib`` visible) against visible masks
 rendered from the GT poses (without depth, occluders that are not annotated count as
@@ -53,7 +53,7 @@ confusion matrix ``confusion.png``); schema of the JSON in
 Predicted masks keep each object's most confident connected region only
 (:func:`ctxpose_jax.segmentation.one_region_per_object`: one instance of each
 object per frame, as in LineMOD, LM-O and YCB-V); ``--all-regions`` keeps every
-pixel of its class (how ``docs/sim_to_real.md`` scored its rows before session 14).
+pixel of its class (the reference's masks).
 """
 
 import argparse

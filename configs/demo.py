@@ -10,7 +10,7 @@ The recipe of docs/learning.md on top of the paper's networks: the centred cloud
 dense model coordinates with a rigid fit for the non-symmetric objects, bfloat16
 products where the CPU has AMX-BF16 units, batches of one object type, 128 points, and 60
 ICP iterations on 2,000 model points after the refinement at test time.
-Result on the 2-core development machine (Intel Xeon, AMX-BF16; fresh clone,
+Result on a 2-core CPU (Intel Xeon, AMX-BF16; fresh clone,
 2026-12-15): 2,813 steps in 17.0 min of training (the time limit), 0.8 min of
 evaluation, 79.9 % mean ADD(-S) < 0.1 d after 2 refinement iterations and ICP on the
 held-out scenes (symmetric objects 97.2 %, non-symmetric 71.2 %, their median rotation

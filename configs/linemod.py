@@ -3,7 +3,7 @@
     python train.py --config linemod --set data.root=/path/to/Linemod_preprocessed
 
 PSPNet-ResNet18 encoder, 500 points, the reference's hyper-parameters
-(shared/reference/densefusion.md section 6): Adam at 1e-4 (our batch-mean
+(DenseFusion's ``tools/train.py``): Adam at 1e-4 (our batch-mean
 gradient of 8 samples is the equivalent of its 8 summed single-sample gradients,
 Adam being scale-invariant), w 0.015, both decayed by 0.3 at a validation
 distance of 0.016 m, refiner from 0.013 m with 2 training iterations, 3 cm

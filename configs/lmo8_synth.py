@@ -12,7 +12,7 @@ products where the CPU has AMX-BF16 units, batches of one object type, 128 point
 after the refinement) with an hour of training instead of 17 minutes.
 ``lmo8_synth_baseline`` keeps the paper's settings without the recipe.
 
-Result on the 2-core development machine (Intel Xeon, AMX-BF16; 2026-12-15; a few
+Result on a 2-core CPU (Intel Xeon, AMX-BF16; 2026-12-15; a few
 short test runs shared the cores for about 3 of the minutes): 9,000 steps in 41.7 min
 of training, 0.7 min of evaluation, **68.8 % mean ADD(-S) < 0.1 d** after 2 refinement
 iterations and ICP on the held-out scenes (symmetric objects 98.6 %, non-symmetric

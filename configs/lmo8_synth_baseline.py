@@ -7,7 +7,7 @@ hypotheses only, 256 points, float32, mixed batches), 2,000 steps of 8 without a
 limit, no ICP: the benchmark of ``scripts/paper_claim.py`` (``docs/results.md``), kept so
 that its numbers reproduce. Same data as ``lmo8_synth`` (data/lmo8_synth).
 
-Result on the 2-core development machine (sharing the cores with a segmenter
+Result on a 2-core CPU (sharing the cores with a segmenter
 training, so the time is an upper bound): 44.1 min of training, 17.3 % mean ADD(-S)
 < 0.1 d after 2 refinement iterations on the held-out scenes (eggbox 65.3 %, glue
 72.2 %, the six non-symmetric objects 0-1.2 %).

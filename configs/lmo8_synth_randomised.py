@@ -12,7 +12,7 @@ AMX-BF16 units (its 9,000 steps took 42 minutes with them; at this run's 2.2 est
 per second, 9,000 steps would reach the refiner's start after about 55 minutes and the hour
 would cut the schedule near 7,900 steps: an estimate, not run).
 
-Result on the 2-core development machine (AMD EPYC, no AMX-BF16; 2026-12-20; each stage
+Result on a 2-core CPU (AMD EPYC, no AMX-BF16; 2026-12-20; each stage
 alone on the machine): pose networks 5,400 steps in 44.4 min, **57.8 % mean ADD(-S) <
 0.1 d** after 2 refinement iterations and ICP on the held-out randomised scenes (symmetric
 99.3 %, non-symmetric 44.0 %), 35.7 % without ICP; on the real LM-O RGB-D frame 5 of 8

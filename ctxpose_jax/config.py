@@ -114,7 +114,7 @@ class SegmenterTrainConfig(NamedTuple):
     colour_jitter: tuple = (0.2, 0.2, 0.2, 0.05)
     #: probability that a training frame (with pipeline.augment) is made grey, after the jitter: its luma
     #: in all three channels, so that the objects must be told from clutter of their colours by shape
-    #: (0: every frame in colour, the random draws of before)
+    #: (0: every frame in colour; no random number is drawn for it)
     greyscale: float = 0.0
     #: probability that a training frame's non-object pixels (label 0) are replaced by a crop of a real
     #: photograph, object edges feathered (augment.photograph_background; needs the photos extra)

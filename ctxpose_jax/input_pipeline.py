@@ -1,7 +1,7 @@
 """From RGB-D frames on disk to fixed-shape batches for the jitted networks.
 
 Per object instance, as the reference DenseFusion prepares it
-(``shared/reference/densefusion.md`` section 5):
+(DenseFusion's ``datasets/linemod/dataset.py``):
 
 1. the bounding box is grown to DenseFusion's crop: height and width each
    rounded up to the next value of the border list ``[40, 80, ..., 680]``,

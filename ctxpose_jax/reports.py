@@ -26,7 +26,8 @@ __all__ = [
 
 
 def plot_curves(history: list[dict], path: pathlib.Path) -> None:
-    """Training loss and validation distance against the step, drawn with OpenCV."""
+    """Training loss and validation distance against the step (first and last step labelled on the
+    x axis), drawn with OpenCV."""
     w, h, pad = 800, 300, 40
     image = np.full((h * 2, w, 3), 255, np.uint8)
     for panel, (key, label) in enumerate([("loss", "training loss"), ("val_distance", "validation distance (m)")]):
@@ -43,6 +44,9 @@ def plot_curves(history: list[dict], path: pathlib.Path) -> None:
         cv2.polylines(image, [np.stack([u, v], -1).astype(np.int32)], False, (200, 80, 0), 2)
         cv2.putText(image, f"{hi:.4g}", (2, y0 + pad + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
         cv2.putText(image, f"{lo:.4g}", (2, y0 + h - pad // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+        base = y0 + h - 4
+        cv2.putText(image, f"step {int(xs.min())}", (pad, base), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+        cv2.putText(image, f"{int(xs.max())}", (w - pad - 30, base), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
     cv2.imwrite(str(path), image)
 
 

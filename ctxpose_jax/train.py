@@ -195,7 +195,14 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
                     f"unchanged (latest checkpoint: {workdir / 'checkpoints' / 'latest'})"
                 )
             meta["nonfinite_skipped"] += 1
-        bar.set_postfix(loss=f"{float(m.loss):.4f}", dist=f"{float(m.estimator_distance):.4f}")
+        postfix = {"loss": f"{float(m.loss):.4f}", "dist": f"{float(m.estimator_distance):.4f}"}
+        if config.max_train_minutes:
+            # The bar's total is the step the time limit will stop at, at the rate so far (the planned steps at most).
+            left = 60 * config.max_train_minutes - elapsed()
+            rate = (step - start_step) / max(time.perf_counter() - started, 1e-9)
+            bar.total = min(optim.steps, step + max(int(rate * left), 0))
+            postfix["left"] = f"{max(left, 0) / 60:.1f} min"
+        bar.set_postfix(postfix)
         bar.update()
         record = {
             "step": step,
@@ -217,9 +224,17 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
             if val < progress.best_overall:
                 progress = progress._replace(best_overall=val)
                 save(best, step)
+            if config.progress:
+                by_type = ", ".join(f"{t} {100 * d:.2f} cm" for t, d in distances.items())
+                tqdm.write(
+                    f"step {step}: validation distance {100 * val:.2f} cm ({by_type})"
+                    + (" best" if val <= progress.best_overall else "")
+                )
         elif optim.lr_schedule != "constant":
             state = with_rates(state, progress, step)
         meta["history"].append(record)
+        if "val_distance" in record:
+            reports.plot_curves(meta["history"], workdir / "curves.png")  # the picture follows the run
         metrics_file.write(json.dumps(record) + "\n")
         metrics_file.flush()
         if step % config.checkpoint_every == 0 or step == optim.steps:

@@ -19,8 +19,8 @@ frames, held-out synthetic, real; into each snapshot's folder) and tabulated aga
 the steps in ``WORKDIR/<variant>/snapshots.md``. The
 comparison goes to ``WORKDIR/table.md`` and ``table.json``, with the machine, the
 training minutes, the training frames' and the held-out synthetic scores (as the
-training scored them: one region per object since session 14, every region before;
-marked) beside the real ones.
+training scored them: one region per object, or every region of the class in the
+trainings that kept every region, marked) beside the real ones.
 """
 
 from __future__ import annotations
@@ -362,7 +362,7 @@ def write_table(rows: dict, machine: dict) -> str:
     lines += [
         "",
         "Real scores with one region per object (the default masks) unless said; per-object IoU likewise. "
-        "* synthetic scores of a training that kept every region of each class (before session 14).",
+        "* synthetic scores of a training that kept every region of each class.",
         f"Machine: {machine['cpu']}, {machine['cores_available']} cores, jax {machine['jax']}.",
     ]
     return "\n".join(lines) + "\n"

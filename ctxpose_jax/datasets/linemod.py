@@ -2,7 +2,7 @@
 an exporter from any BOP dataset (for tests, and for training the reference code
 on our synthetic data).
 
-Layout (``shared/reference/densefusion.md`` section 5)::
+Layout (DenseFusion's ``Linemod_preprocessed``)::
 
     ROOT/data/XX/rgb/NNNN.png, depth/NNNN.png (uint16 mm), mask/NNNN.png (255 = object)
     ROOT/data/XX/gt.yml       {frame: [{cam_R_m2c, cam_t_m2c (mm), obj_bb [x, y, w, h], obj_id}]}

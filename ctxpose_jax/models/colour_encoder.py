@@ -4,7 +4,7 @@ or ``(B, N, 32)`` at ``N`` chosen pixels.
 * :class:`PSPNetEncoder` - DenseFusion's ``ModifiedResnet``: PSPNet on a dilated
   ResNet-18 without batch norm and without conv biases, a three-stage bilinear
   decoder with PReLU, and a log-softmax over the 32 embedding channels. Layer by
-  layer as the reference (``shared/reference/densefusion.md`` section 1), so its
+  layer as the reference (DenseFusion's ``lib/pspnet.py``), so its
   weights load unchanged.
   Its decoder runs each convolution's channel products before the bilinear
   upsampling that precedes it (they commute): the same values to float32 rounding,

@@ -89,8 +89,8 @@ def separable(x: jnp.ndarray, rows: np.ndarray, cols: np.ndarray) -> jnp.ndarray
     A linear map, so its gradient is the map of the transposed matrices. Both
     directions run as batched matrix products, except that matrices with at most
     two non-zeros per row (bilinear resampling) are applied by gathering those
-    two: on the project's Xeon a batch of 8 maps of 15 x 15 x 1,024 went to
-    30 x 30 in 7.9 ms this way, 16 ms as matrix products and 25 ms as one einsum.
+    two, which XLA's CPU backend runs faster than the products or one einsum
+    (docs/speed.md).
     """
     rows, cols = np.asarray(rows, np.float32), np.asarray(cols, np.float32)
     taps = _two_taps(rows), _two_taps(cols)
@@ -198,8 +198,7 @@ def bfloat16_matmul(x, kernel):
     accumulation and result, in the forward and both gradient products.
 
     XLA's CPU backend runs such products on the AMX units where the
-    processor has them (on the project's Xeon a 2,048 x 1,408 x 640 product took
-    4.4 ms against 13.1 in float32); the default VJP of a mixed-precision product
+    processor has them (about 3x float32's speed, docs/speed.md); the default VJP of a mixed-precision product
     would fall back to float32 for the two backward products. The kernel gradient
     ``x^T g`` contracts the rows of both operands, which that fast path does not
     take, so ``x`` is transposed into a copy first (:func:`_rows_to_columns`).
@@ -242,10 +241,8 @@ def bfloat16_is_fast(cpu_flags: frozenset[str] | None = None) -> bool:
     on CPUs with AMX-BF16 (``amx_bf16`` in ``/proc/cpuinfo``'s flags, or in
     ``cpu_flags`` where given; False where they cannot be read).
 
-    AVX-512-BF16 alone does not count: on a 2-core Xeon with ``avx512_bf16`` and
-    ``avx512_fp16`` but no AMX (2026-12-19), a 2,048^3 product ran at 198 GFLOP/s in
-    float32 and 140-160 in bfloat16 under XLA (PyTorch: 180 and 115), against 270 and
-    1,297 on a Xeon with AMX (docs/speed.md).
+    AVX-512-BF16 alone does not count: without AMX, XLA's bfloat16 products are slower
+    than its float32 ones (docs/speed.md).
     """
     if jax.default_backend() != "cpu":
         return True
@@ -287,8 +284,7 @@ def dense(features: int, compute_dtype: str = "float32", **kwargs) -> nn.Dense:
 
 
 #: Convolutions with fewer input channels stay float32 under ``"bfloat16"``: for them
-#: XLA's float32 convolution beat every bfloat16 form measured on the project's Xeon
-#: (e.g. 64 -> 64 channels at 120 x 120: 4.1 ms float32, 13.3 ms as bfloat16 products).
+#: XLA's float32 convolution beats every bfloat16 form (docs/speed.md).
 BFLOAT16_CONV_MIN_CHANNELS = 128
 
 
@@ -382,13 +378,9 @@ def float32_conv_general_dilated(
     gradient as one product per tap, ``tap^T g`` (the same values to float32
     rounding).
 
-    XLA's CPU kernel-gradient convolution is its slow part: on the project's AMD
-    EPYC (AVX2) a batch of 8 took 800-860 ms for the kernel gradient of a 3 x 3
-    convolution of 1,024 -> 256 channels at 30 x 30 (the input gradient 219 ms, the
-    forward 384 ms) and 1,867 ms for 64 -> 64 channels at 120 x 120; the tap products
-    took 470-510 and 368 ms. At 48 input channels the tap products were still
-    faster (8.4 against 25 ms), at 36 and below slower (12 -> 12 channels at
-    192 x 256: 79 against 23 ms); the threshold of 64 keeps a margin.
+    XLA's CPU kernel-gradient convolution is its slow part: the tap products are
+    faster than it from about 48 input channels up and slower at 36 and below
+    (docs/speed.md); the threshold of 64 keeps a margin.
     """
     _check_conv_arguments(lhs, rhs, dimension_numbers, feature_group_count, lhs_dilation, "float32")
     strides, dilation = tuple(window_strides), tuple(rhs_dilation or (1, 1))

@@ -8,8 +8,8 @@
     poses = jax.jit(model.estimate_pose, static_argnums=2)(params, batch, 2)
     R, t = poses.rotations[-1], poses.translations[-1]   # after 2 refinement iterations
 
-``init`` is jitted too: run eagerly, it compiles each of its operations on its own
-(for the tiny light model of the tests, 25 s on a 2-core AMD EPYC against 12 s jitted).
+``init`` is jitted too: run eagerly, it compiles each of its operations on its own,
+which takes about twice as long.
 
 Conventions: poses map model to camera (``x_cam = R x_model + t``), metres,
 quaternions ``(w, x, y, z)``.

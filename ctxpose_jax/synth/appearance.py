@@ -141,9 +141,9 @@ def random_picture(
 ) -> np.ndarray:
     """A dead-leaves picture (two times in three) or stripes, with some grain; with
     probability ``photographs`` a crop of a real photograph instead
-    (:func:`~ctxpose_jax.synth.photographs.photograph`; 0 draws exactly the pictures
-    of before the option). ``saturation``: the largest HSV saturation of the drawn
-    colours (photographs keep theirs; 1 draws exactly the pictures of before)."""
+    (:func:`~ctxpose_jax.synth.photographs.photograph`; at 0 no random number is drawn
+    for it). ``saturation``: the largest HSV saturation of the drawn colours
+    (photographs keep theirs; at 1 the colours are drawn unscaled)."""
     if photographs > 0 and rng.uniform() < photographs:
         picture = photographs_lib.photograph(rng, size)
     elif rng.uniform() < 2 / 3:
@@ -185,7 +185,7 @@ def table_texture(rng: np.random.Generator, photographs: float = 0.0, saturation
     """The table of one scene: a plain, wooden or tiled board (about 1 m across,
     repeating), with up to five printed sheets and, one time in two, a fiducial ring.
     ``photographs``: the probability that a sheet is a photograph (:func:`random_picture`);
-    ``saturation``: the colours' saturation scale (1: as before the option; the wood's
+    ``saturation``: the colours' saturation scale (1: unscaled; the wood's
     range 0.3-0.8 and every other colour's 0-1 are multiplied by it)."""
     check_saturation(saturation)
     size = TEXTURE_SIZE
@@ -263,7 +263,7 @@ def background_picture(
 ) -> np.ndarray:
     """The ``(size, size, 3)`` picture behind the scene: dead leaves (colours' HSV
     saturation up to ``saturation``), or with probability ``photographs`` a photograph
-    (0 and 1 draw exactly the pictures of before the options)."""
+    (at 0 no random number is drawn for the choice; at 1 the colours are unscaled)."""
     if photographs > 0 and rng.uniform() < photographs:
         return photographs_lib.photograph(rng, size)
     return dead_leaves(rng, size, saturation=saturation)

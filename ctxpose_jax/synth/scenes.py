@@ -209,22 +209,22 @@ def sample_scene(
     ``object_coloured``: randomised appearance only, the probability that a distractor
     is painted in the colours of one of the catalogue's objects
     (:func:`~ctxpose_jax.synth.appearance.object_coloured_texture`) instead of any
-    colours; 0 draws exactly the scenes of before the option.
+    colours.
     ``photographs``: randomised appearance only, the probability that a picture (the
     background, a sheet on the table, a distractor's paint) is a real photograph
-    (:mod:`~ctxpose_jax.synth.photographs`); 0 draws exactly the scenes of before.
+    (:mod:`~ctxpose_jax.synth.photographs`).
     ``saturation``: randomised appearance only, the largest HSV saturation of the
     clutter's drawn colours (table, distractors, background; the objects and
-    photographs keep theirs), in [0, 1]; 1 draws exactly the scenes of before.
+    photographs keep theirs), in [0, 1] (1: unscaled).
     ``upright``: the probability that an object stands in its model frame's upright
     pose (the model's z axis up, turned about it at random) instead of one of its
     stable rest poses: the pose LineMOD's objects stand in (in LM-O's RGB-D frame
     000002/000003 every object's z axis is within 2-19 degrees of the table's normal),
     which the convex hull's stable poses give some objects rarely or never
-    (the driller, the glue); 0 draws exactly the scenes of before.
+    (the driller, the glue).
     ``compound``: the probability that a distractor is a shape of several parts
     (:func:`_compound_distractor`: a mug, a bottle, a toy car, ...) instead of one
-    primitive; 0 draws exactly the scenes of before.
+    primitive.
     ``room``: randomised appearance only, the probability that the table is a finite
     board on legs (0.6-1.6 m a side, 2-5 cm thick, its edges painted apart) standing on
     a floor 0.65-0.8 m below it, inside four walls 1.7-3 m from the scene's centre
@@ -232,12 +232,15 @@ def sample_scene(
     (:func:`~ctxpose_jax.synth.appearance.room_texture`); else the table is a 3 m
     board before a background picture. The room is drawn after everything else, so
     a scene with a room has the objects, distractors and textures of the same scene
-    without; 0 draws exactly the scenes of before.
+    without.
     ``plain_distractors``: randomised appearance only, the probability that a
     distractor not painted in the objects' colours wears one plain colour instead of
     a picture (:func:`~ctxpose_jax.synth.appearance.distractor_texture`); the default,
-    :data:`~ctxpose_jax.synth.appearance.PLAIN_DISTRACTORS`, draws exactly the scenes
-    of before the option.
+    :data:`~ctxpose_jax.synth.appearance.PLAIN_DISTRACTORS`.
+
+    Each probability option draws no random number at 0 (at 1 for ``saturation``, and at
+    its default for ``plain_distractors``), so that setting one option leaves the draws of
+    every scene made without it unchanged (the tests compare them).
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -459,8 +462,8 @@ def render_frame(
 
     ``intersectors`` caches the per-object :class:`~ctxpose_jax.render.RayTracer`
     used for the amodal masks (keyed by object id) between frames. ``shadows``: the
-    light casts shadows (:func:`_cast_shadows`); without, the frame is exactly the one
-    of before the option.
+    light casts shadows (:func:`_cast_shadows`); without, no shadow ray is cast and the
+    frame's random draws are unchanged.
     """
     R_wc, t_wc = camera
     placements = scene.objects + scene.clutter
