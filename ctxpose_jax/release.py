@@ -59,9 +59,21 @@ def _percent(x) -> str:
 
 
 def _card(
-    name, workdir, source, location, config, seg_config, sizes, rounding, storage_dtype, real_segmentation, notes
+    name,
+    workdir,
+    source,
+    location,
+    config,
+    seg_config,
+    sizes,
+    rounding,
+    storage_dtype,
+    real_segmentation,
+    notes,
+    metadata=None,
 ):
-    """The model card; ``source`` and ``location``: the workdir and the release directory as the user named them."""
+    """The model card; ``source`` and ``location``: the workdir and the release directory as the user named them;
+    ``metadata``: the pose model's (object ids, symmetric ids, diameters)."""
     results = _read_json(workdir / "results.json")
     seg_results = _read_json(workdir / "segmenter_results.json")
     train_config = _read_json(workdir / "config.json") or {}
@@ -87,6 +99,27 @@ def _card(
             f"- Segmenter: {network}, image scale {seg_config.scale}, "
             f"{sizes['segmenter_params']:,} parameters ({sizes['segmenter_bytes'] / 1e6:.1f} MB on disk)."
         )
+    metadata = metadata or {}
+    if metadata.get("object_ids"):
+        symmetric = set(metadata.get("symmetric_ids", []))
+        diameters = metadata.get("diameters", {})
+        lines += ["", "## Objects", ""]
+        for o in metadata["object_ids"]:
+            d = diameters.get(str(o))
+            kind = "symmetric" if o in symmetric else "non-symmetric"
+            lines.append(f"- object {o}: {kind}" + ("" if d is None else f", diameter {1000 * d:.1f} mm"))
+        lines += ["", "Object ids are those of the training data's models (`models_info.json`).", ""]
+        lines += [
+            "## Inputs",
+            "",
+            "An RGB image (uint8), a depth image (metres inside; a 16-bit PNG is scaled by `depth_scale` mm per unit) "
+            "and the camera matrix (OpenCV pinhole); optionally a visible mask per object instead of the segmenter. "
+            "Outputs per object: `R`, `t` (metres, `x_cam = R x_model + t`) and a confidence, or the reason the object "
+            "was not found.",
+            "",
+            "## The networks' details",
+            "",
+        ]
     lines += [
         f"- Parameters stored in {storage_dtype} (float32 once loaded): the largest change to a parameter "
         f"is {rounding['max_abs']:.2e} ({rounding['max_rel']:.2e} of that parameter's largest magnitude). "
@@ -146,6 +179,13 @@ def _card(
     ]
     if notes:
         lines += ["## Limits and notes", "", notes.strip(), ""]
+    lines += ["## Licences", "", "The code and these parameters: MIT (the ctxpose-jax licence)."]
+    if seg_config is not None and seg_config.backbone != "none":
+        lines.append(
+            f"The frozen {seg_config.backbone} backbone's weights are read at load time from its PyPI package "
+            f"(`{seg_config.backbone}-pytorch-model`, Apache-2.0) and are not stored here."
+        )
+    lines += ["The object models and any real data keep the licences of their datasets.", ""]
     return "\n".join(lines)
 
 
@@ -203,6 +243,7 @@ def release(
             storage_dtype,
             real,
             notes_text,
+            metadata,
         )
         (staging / "MODEL_CARD.md").write_text(card)
 
