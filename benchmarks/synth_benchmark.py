@@ -43,7 +43,7 @@ def breakdown(n_frames: int = 10) -> dict:
             t2 = time.perf_counter()
             albedo = out.colour.copy()
             table = out.instance == len(scene.objects) + len(scene.clutter) - 1
-            albedo[table] = scenes._table_texture(((out.point - t_wc) @ R_wc)[table], scene.table_hues)
+            albedo[table] = scenes.table_albedo(((out.point - t_wc) @ R_wc)[table], scene.table_hues)
             rgb = render.shade(out, albedo, np.array([0.2, -0.5, -1.0]), 0.8, 0.3)
             rgb = np.where((out.instance >= 0)[..., None], rgb, scenes._background(scene.background_seed, h, w))
             t3 = time.perf_counter()

@@ -1,5 +1,7 @@
-"""Image augmentations of the segmenter's training frames (NumPy and OpenCV, host side).
+"""Image augmentations of training images (NumPy and OpenCV, host side).
 
+* :func:`colour_jitter`: mild brightness, contrast, saturation and hue changes (the pose
+  crops' and the segmenter frames' default).
 * :func:`photometric`: a chain of strong photometric changes of the kind that
   synthetic-only pose methods train with (CosyPose's and GDRNPP's: blur, sharpness,
   contrast, brightness, colour, hue, sensor noise), each step applied with its own
@@ -8,7 +10,7 @@
   crops of real photographs (:mod:`ctxpose_jax.synth.photographs`), the objects' edges
   blended over a pixel or two, so that the rendered objects appear on real clutter.
 
-Both take and return ``(H, W, 3)`` uint8 RGB and are deterministic given the rng.
+All take and return ``(H, W, 3)`` uint8 RGB and are deterministic given the rng.
 """
 
 from __future__ import annotations
@@ -16,7 +18,23 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["photometric", "photograph_background"]
+__all__ = ["colour_jitter", "photometric", "photograph_background"]
+
+
+def colour_jitter(image: np.ndarray, rng: np.random.Generator, strength) -> np.ndarray:
+    """``image`` ``(H, W, 3)`` uint8 RGB with its brightness, contrast and saturation scaled by
+    factors drawn in ``[1 - x, 1 + x]`` and its hue turned by up to ``h`` turns, for ``strength =
+    (brightness, contrast, saturation, h)``. Returns uint8 RGB."""
+    b, c, s, h = strength
+    x = image.astype(np.float32) / 255.0
+    x = x * rng.uniform(1 - b, 1 + b)
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(1 - c, 1 + c) + mean
+    grey = x.mean(axis=-1, keepdims=True)
+    x = (x - grey) * rng.uniform(1 - s, 1 + s) + grey
+    hsv = cv2.cvtColor(np.clip(x, 0, 1).astype(np.float32), cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = (hsv[..., 0] + 360.0 * rng.uniform(-h, h)) % 360.0
+    return np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0, 0, 255).astype(np.uint8)
 
 
 def _blend(x: np.ndarray, other: np.ndarray, factor: float) -> np.ndarray:

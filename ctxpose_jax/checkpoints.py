@@ -30,6 +30,8 @@ from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.models import ModelConfig
 
 __all__ = [
+    "model_directories",
+    "replace_directory",
     "training_manager",
     "save_state",
     "restore_state",
@@ -113,9 +115,25 @@ def restore_state(manager: ocp.CheckpointManager, like: dict, step: int | None =
     return restored["state"], restored["meta"]
 
 
-def _export(directory, save_fn, *args) -> pathlib.Path:
-    """Writes a model beside ``directory``, then swaps it in: a rerun replaces the
-    model, and a crash leaves the old one (or none), never half of one."""
+def model_directories(checkpoint) -> tuple[pathlib.Path, pathlib.Path | None]:
+    """``(model directory, segmenter directory or None)`` of ``checkpoint``: a model directory
+    (``model.json``) or a training workdir (``model/``), the segmenter beside or inside it."""
+    root = pathlib.Path(checkpoint)
+    if (root / "model.json").is_file():
+        model_dir = root
+    elif (root / "model" / "model.json").is_file():
+        model_dir = root / "model"
+    else:
+        raise FileNotFoundError(f"{root}: neither a model directory (model.json) nor a training workdir (model/)")
+    for candidate in (root / "segmenter", model_dir.parent / "segmenter"):
+        if (candidate / "segmenter.json").is_file():
+            return model_dir, candidate
+    return model_dir, None
+
+
+def replace_directory(directory, save_fn, *args) -> pathlib.Path:
+    """``save_fn(staging, *args)`` writes beside ``directory``, then the result is swapped in: a
+    rerun replaces the directory, and a crash leaves the old one (or none), never half of one."""
     directory = pathlib.Path(directory)
     staging = directory.with_name(f".{directory.name}.new")
     shutil.rmtree(staging, ignore_errors=True)
@@ -174,7 +192,7 @@ def export_model(
     directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """:func:`save_model` to ``directory``, replacing the model it may hold."""
-    return _export(directory, save_model, config, params, metadata, storage_dtype)
+    return replace_directory(directory, save_model, config, params, metadata, storage_dtype)
 
 
 def load_model(directory):
@@ -197,7 +215,7 @@ def export_segmenter(
     directory, config, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """:func:`save_segmenter` to ``directory``, replacing the segmenter it may hold."""
-    return _export(directory, save_segmenter, config, params, metadata, storage_dtype)
+    return replace_directory(directory, save_segmenter, config, params, metadata, storage_dtype)
 
 
 def load_segmenter(directory):

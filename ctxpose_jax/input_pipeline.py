@@ -41,6 +41,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from ctxpose_jax import augment
+
 __all__ = [
     "BORDER_LIST",
     "PipelineConfig",
@@ -209,19 +211,6 @@ def normalise_image(image: np.ndarray, reference: bool = False) -> np.ndarray:
     return (x / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
 
 
-def _colour_jitter(crop: np.ndarray, rng: np.random.Generator, strength) -> np.ndarray:
-    b, c, s, h = strength
-    x = crop.astype(np.float32) / 255.0
-    x = x * rng.uniform(1 - b, 1 + b)
-    mean = x.mean()
-    x = (x - mean) * rng.uniform(1 - c, 1 + c) + mean
-    grey = x.mean(axis=-1, keepdims=True)
-    x = (x - grey) * rng.uniform(1 - s, 1 + s) + grey
-    hsv = cv2.cvtColor(np.clip(x, 0, 1).astype(np.float32), cv2.COLOR_RGB2HSV)
-    hsv[..., 0] = (hsv[..., 0] + 360.0 * rng.uniform(-h, h)) % 360.0
-    return np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0, 0, 255).astype(np.uint8)
-
-
 def _cut_occluder(crop: np.ndarray, mask: np.ndarray, rng: np.random.Generator):
     """Pastes a random-coloured box over part of the object: its pixels leave the
     mask (as a real occluder's would) and show clutter instead."""
@@ -287,7 +276,7 @@ def prepare_sample(
         np.int32
     )
     if config.augment:
-        crop = _colour_jitter(crop, rng, config.colour_jitter)
+        crop = augment.colour_jitter(crop, rng, config.colour_jitter)
     image = normalise_image(
         cv2.resize(np.ascontiguousarray(crop), (s, s), interpolation=cv2.INTER_LINEAR), config.reference_normalisation
     )

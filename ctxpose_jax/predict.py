@@ -93,20 +93,6 @@ def _bucket(n: int) -> int:
     return 3 * power // 4 if power >= 4 and 3 * power // 4 >= n else power
 
 
-def _resolve(checkpoint) -> tuple[pathlib.Path, pathlib.Path | None]:
-    root = pathlib.Path(checkpoint)
-    if (root / "model.json").is_file():
-        model_dir = root
-    elif (root / "model" / "model.json").is_file():
-        model_dir = root / "model"
-    else:
-        raise FileNotFoundError(f"{root}: neither a model directory (model.json) nor a training workdir (model/)")
-    for candidate in (root / "segmenter", model_dir.parent / "segmenter"):
-        if (candidate / "segmenter.json").is_file():
-            return model_dir, candidate
-    return model_dir, None
-
-
 class Predictor:
     """Poses of known objects in RGB-D frames, from a trained checkpoint.
 
@@ -194,7 +180,7 @@ class Predictor:
     @classmethod
     def load(cls, checkpoint, iterations: int = 2, **kwargs) -> Predictor:
         """From a training workdir (``model/``, optional ``segmenter/``) or a model directory."""
-        model_dir, segmenter_dir = _resolve(checkpoint)
+        model_dir, segmenter_dir = checkpoints.model_directories(checkpoint)
         config, params, metadata = checkpoints.load_model(model_dir)
         segmenter = checkpoints.load_segmenter(segmenter_dir) if segmenter_dir else None
         return cls(config, params, metadata, segmenter, iterations, **kwargs)

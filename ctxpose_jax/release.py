@@ -202,13 +202,11 @@ def release(
     """Writes the release directory ``out`` from ``workdir``; returns the sizes and the
     rounding the storage made. ``notes``: a Markdown file appended to the card. An existing
     ``out`` is refused (``FileExistsError``) unless ``force``, which replaces it whole."""
-    from ctxpose_jax.predict import _resolve
-
     source, location = str(workdir), str(out)
     workdir, out = pathlib.Path(workdir).resolve(), pathlib.Path(out)
     if out.exists() and not force:
         raise FileExistsError(f"{out} exists; pass --force (force=True) to replace it")
-    model_dir, segmenter_dir = _resolve(workdir)
+    model_dir, segmenter_dir = checkpoints.model_directories(workdir)
     if segmenter is not None:
         segmenter_dir = pathlib.Path(segmenter)
     config, params, metadata = checkpoints.load_model(model_dir)
@@ -247,7 +245,7 @@ def release(
         )
         (staging / "MODEL_CARD.md").write_text(card)
 
-    checkpoints._export(out, write)  # written beside OUT, then swapped in
+    checkpoints.replace_directory(out, write)  # written beside OUT, then swapped in
     sizes["total_bytes"] = _directory_bytes(out)
     return {"sizes": sizes, "rounding": rounding}
 

@@ -37,7 +37,6 @@ from tqdm import tqdm
 
 from ctxpose_jax import augment, checkpoints, data, evaluation, files, reports, segmentation
 from ctxpose_jax.config import SegmenterTrainConfig, TrainConfig, to_dict
-from ctxpose_jax.input_pipeline import _colour_jitter
 from ctxpose_jax.models.segmenter import STEMS
 
 __all__ = [
@@ -127,7 +126,7 @@ def _batch(dataset, groups, config: TrainConfig, size, step: int):
         if seg.photograph_background > 0 and rng.uniform() < seg.photograph_background:
             rgb = augment.photograph_background(rgb, full, rng)
         if config.pipeline.augment:
-            rgb = _colour_jitter(rgb, rng, config.segmenter.colour_jitter)
+            rgb = augment.colour_jitter(rgb, rng, config.segmenter.colour_jitter)
             if seg.photometric > 0 and rng.uniform() < seg.photometric:
                 rgb = augment.photometric(rgb, rng)
             if config.segmenter.greyscale > 0 and rng.uniform() < config.segmenter.greyscale:

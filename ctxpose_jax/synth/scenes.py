@@ -27,6 +27,7 @@ from ctxpose_jax.synth import appearance as appearance_lib
 from ctxpose_jax.synth.catalogue import CatalogueObject
 
 __all__ = [
+    "table_albedo",
     "APPEARANCES",
     "LINEMOD_K",
     "Placement",
@@ -425,7 +426,9 @@ def sample_camera(
     return look_at(eye, target, roll=rng.normal(0, np.radians(8)))
 
 
-def _table_texture(points_world: np.ndarray, hues: np.ndarray) -> np.ndarray:
+def table_albedo(points_world: np.ndarray, hues: np.ndarray) -> np.ndarray:
+    """The plain appearance's table colour at ``(..., 3)`` world points: wood grain on a
+    checkerboard of 15 cm tiles in the scene's two ``hues``."""
     x, y = points_world[..., 0].astype(np.float32), points_world[..., 1].astype(np.float32)
     grain = 0.5 + 0.5 * np.sin(40 * x + 3 * np.sin(7 * y)) * np.sin(9 * y)
     tiles = ((np.floor(x / 0.15) + np.floor(y / 0.15)) % 2)[..., None]
@@ -475,7 +478,7 @@ def render_frame(
     albedo = rendered.colour.copy()
     world = (rendered.point - t_wc) @ R_wc
     if scene.table is None:
-        albedo[on_table] = _table_texture(world[on_table], scene.table_hues)
+        albedo[on_table] = table_albedo(world[on_table], scene.table_hues)
         light = np.array([rng.normal(0, 0.5), rng.normal(-0.5, 0.4), -1.0], np.float32)
         intensity, ambient = np.float32(rng.uniform(0.5, 1.0)), np.float32(rng.uniform(0.15, 0.45))
         lit = _cast_shadows(scene, rendered, camera, light, rng) if shadows else None
