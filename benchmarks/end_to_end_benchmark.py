@@ -24,7 +24,7 @@ import statistics
 import jax
 import numpy as np
 
-from ctxpose_jax import segmentation
+from ctxpose_jax import checkpoints, segmentation
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 from ctxpose_jax.predict import Predictor
 
@@ -74,7 +74,7 @@ def main():
             np.zeros(1, bool),
         )
         params = model.init(jax.random.key(0), dummy)
-        metadata = {"object_ids": object_ids, "symmetric_ids": [1, 2, 3], **setting}
+        metadata = checkpoints.ModelMetadata(tuple(object_ids), (1, 2, 3), **setting)
         predictor = Predictor(config, params, metadata, (seg_config, seg_params, {"object_ids": object_ids}))
         seg_ms = median_ms(lambda: predictor.segment(frame.rgb), args.repeats)
         for iterations in (2, 10):

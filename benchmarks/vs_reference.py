@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax import steps
+from ctxpose_jax import checkpoints, steps
 from ctxpose_jax.models import PoseBatch, densefusion_import, pose_model
 
 import common
@@ -336,7 +336,7 @@ def main(argv=None):
         seg_config = segmentation.SegmenterConfig(len(object_ids))
         size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
         seg_params = segmentation.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
-        metadata = {"object_ids": object_ids, "symmetric_ids": [1, 2, 3], "crop_size": CROP, "num_points": POINTS}
+        metadata = checkpoints.ModelMetadata(tuple(object_ids), (1, 2, 3), crop_size=CROP, num_points=POINTS)
         estimator.eval(), refiner.eval()
         xt = to_torch(reference_inputs(0, symmetric=False))
         contestants = {"reference, one object": lambda: reference_pose(estimator, refiner, tf, xt)}

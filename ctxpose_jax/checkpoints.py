@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import pathlib
 import shutil
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -30,6 +30,7 @@ from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.models import ModelConfig
 
 __all__ = [
+    "ModelMetadata",
     "model_directories",
     "replace_directory",
     "training_manager",
@@ -143,6 +144,52 @@ def replace_directory(directory, save_fn, *args) -> pathlib.Path:
     return directory
 
 
+class ModelMetadata(NamedTuple):
+    """What a pose-model directory records besides its networks (``model.json``'s
+    ``metadata``): the objects and the inputs the networks expect."""
+
+    object_ids: tuple = ()  #: the training data's object ids, in the networks' class order
+    symmetric_ids: tuple = ()  #: those of them treated as symmetric
+    diameters: dict = {}  #: obj id -> diameter in metres
+    extents: dict = {}  #: obj id -> (3,) model bounding-box extents in metres (for overlays)
+    crop_size: int = 0  #: the square colour crop's side in pixels (0: not recorded)
+    num_points: int = 0  #: observed points per object (0: not recorded)
+    image_normalisation: str = "imagenet"  #: "imagenet" (0..1 values) or "reference" (DenseFusion's 0..255)
+    source: dict = {}  #: provenance, e.g. the files of a converted reference checkpoint
+
+    def to_json(self) -> dict:
+        """The JSON object ``model.json`` stores (object ids as keys become strings)."""
+        return {
+            "object_ids": [int(o) for o in self.object_ids],
+            "symmetric_ids": sorted(int(o) for o in self.symmetric_ids),
+            "diameters": {str(k): float(v) for k, v in self.diameters.items()},
+            "extents": {str(k): [float(x) for x in v] for k, v in self.extents.items()},
+            "crop_size": int(self.crop_size),
+            "num_points": int(self.num_points),
+            "image_normalisation": self.image_normalisation,
+            **self.source,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict, where="model.json") -> ModelMetadata:
+        """The inverse of :meth:`to_json`; keys it does not know go to ``source``. A malformed
+        field raises ``ValueError`` naming ``where`` and the field."""
+        known = set(cls._fields) - {"source"}
+        try:
+            return cls(
+                object_ids=tuple(int(o) for o in data.get("object_ids", ())),
+                symmetric_ids=tuple(int(o) for o in data.get("symmetric_ids", ())),
+                diameters={int(k): float(v) for k, v in data.get("diameters", {}).items()},
+                extents={int(k): np.asarray(v, np.float64) for k, v in data.get("extents", {}).items()},
+                crop_size=int(data.get("crop_size", 0)),
+                num_points=int(data.get("num_points", 0)),
+                image_normalisation=str(data.get("image_normalisation", "imagenet")),
+                source={k: v for k, v in data.items() if k not in known},
+            )
+        except (TypeError, ValueError, AttributeError) as err:
+            raise ValueError(f"{where}: field 'metadata' is malformed ({err})") from err
+
+
 def _save(directory, info_name: str, config, params, metadata, storage_dtype: str = "float32") -> pathlib.Path:
     stored = _stored(params, storage_dtype)
     directory = pathlib.Path(directory).resolve()
@@ -158,7 +205,7 @@ def _save(directory, info_name: str, config, params, metadata, storage_dtype: st
             "format_version": FORMAT_VERSION,
             "storage_dtype": storage_dtype,
             "config": config._asdict(),
-            "metadata": metadata or {},
+            "metadata": metadata.to_json() if isinstance(metadata, ModelMetadata) else metadata or {},
         },
     )
     return directory
@@ -181,7 +228,7 @@ def _load(directory, info_name: str, config_type):
 
 
 def save_model(
-    directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+    directory, config: ModelConfig, params, metadata: ModelMetadata | None = None, storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """Writes pose-model ``params`` and ``config`` to ``directory`` (created; must not
     hold a model), the parameters stored in ``storage_dtype`` (:data:`STORAGE_DTYPES`)."""
@@ -189,15 +236,16 @@ def save_model(
 
 
 def export_model(
-    directory, config: ModelConfig, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+    directory, config: ModelConfig, params, metadata: ModelMetadata | None = None, storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """:func:`save_model` to ``directory``, replacing the model it may hold."""
     return replace_directory(directory, save_model, config, params, metadata, storage_dtype)
 
 
-def load_model(directory):
+def load_model(directory) -> tuple[ModelConfig, Any, ModelMetadata]:
     """Reads a pose-model directory: ``(config, params, metadata)``."""
-    return _load(directory, "model.json", ModelConfig)
+    config, params, metadata = _load(directory, "model.json", ModelConfig)
+    return config, params, ModelMetadata.from_json(metadata, pathlib.Path(directory) / "model.json")
 
 
 def save_segmenter(

@@ -63,12 +63,14 @@ def main(argv=None) -> int:
             args.out,
             config,
             params,
-            {
-                "source": "DenseFusion reference checkpoint",
-                "estimator_file": str(args.estimator),
-                "refiner_file": str(args.refiner),
-                "image_normalisation": "reference",
-            },
+            checkpoints.ModelMetadata(
+                image_normalisation="reference",
+                source={
+                    "source": "DenseFusion reference checkpoint",
+                    "estimator_file": str(args.estimator),
+                    "refiner_file": str(args.refiner),
+                },
+            ),
         )
     except (OSError, RuntimeError, ValueError) as err:
         print(f"convert: {err}", file=sys.stderr)

@@ -117,7 +117,7 @@ class Predictor:
         self,
         model_config,
         params,
-        metadata: dict,
+        metadata: checkpoints.ModelMetadata,
         segmenter=None,
         iterations: int = 2,
         min_pixels: int = 50,
@@ -128,16 +128,18 @@ class Predictor:
     ):
         # On the device once: host (NumPy) parameters would be copied in at every call.
         self.model_config, self.params, self.metadata = model_config, jax.device_put(params), metadata
-        self.object_ids = [int(o) for o in metadata["object_ids"]]
-        self.symmetric_ids = set(int(o) for o in metadata.get("symmetric_ids", []))
-        self.diameters = {int(k): float(v) for k, v in metadata.get("diameters", {}).items()}
-        self.extents = {int(k): np.asarray(v) for k, v in metadata.get("extents", {}).items()}
+        if not metadata.object_ids or not metadata.crop_size or not metadata.num_points:
+            raise ValueError("the model's metadata must name its object ids, crop size and number of points")
+        self.object_ids = list(metadata.object_ids)
+        self.symmetric_ids = set(metadata.symmetric_ids)
+        self.diameters = dict(metadata.diameters)
+        self.extents = dict(metadata.extents)
         self.iterations, self.min_pixels, self.seed = iterations, min_pixels, seed
         self.pipeline = input_pipeline.PipelineConfig(
-            num_points=int(metadata["num_points"]),
+            num_points=metadata.num_points,
             num_model_points=1,
-            crop_size=int(metadata["crop_size"]),
-            reference_normalisation=metadata.get("image_normalisation") == "reference",
+            crop_size=metadata.crop_size,
+            reference_normalisation=metadata.image_normalisation == "reference",
         )
         self._model = pose_model(model_config)
         self._initial = jax.jit(self._model.initial_pose)

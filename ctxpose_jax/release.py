@@ -99,13 +99,11 @@ def _card(
             f"- Segmenter: {network}, image scale {seg_config.scale}, "
             f"{sizes['segmenter_params']:,} parameters ({sizes['segmenter_bytes'] / 1e6:.1f} MB on disk)."
         )
-    metadata = metadata or {}
-    if metadata.get("object_ids"):
-        symmetric = set(metadata.get("symmetric_ids", []))
-        diameters = metadata.get("diameters", {})
+    if metadata is not None and metadata.object_ids:
+        symmetric = set(metadata.symmetric_ids)
         lines += ["", "## Objects", ""]
-        for o in metadata["object_ids"]:
-            d = diameters.get(str(o))
+        for o in metadata.object_ids:
+            d = metadata.diameters.get(o)
             kind = "symmetric" if o in symmetric else "non-symmetric"
             lines.append(f"- object {o}: {kind}" + ("" if d is None else f", diameter {1000 * d:.1f} mm"))
         lines += ["", "Object ids are those of the training data's models (`models_info.json`).", ""]

@@ -95,16 +95,16 @@ def _test(model, params, dataset, config: TrainConfig) -> dict:
     )  # fmt: skip
 
 
-def _model_metadata(dataset, config: TrainConfig) -> dict:
-    return {
-        "object_ids": dataset.object_ids,
-        "symmetric_ids": sorted(dataset.symmetric_ids),
-        "diameters": {str(k): v for k, v in dataset.diameters.items()},
-        "crop_size": config.pipeline.crop_size,
-        "extents": {str(k): visualization.box_extents(v).tolist() for k, v in dataset.model_vertices.items()},
-        "num_points": config.pipeline.num_points,
-        "image_normalisation": "reference" if config.pipeline.reference_normalisation else "imagenet",
-    }
+def _model_metadata(dataset, config: TrainConfig) -> checkpoints.ModelMetadata:
+    return checkpoints.ModelMetadata(
+        object_ids=tuple(dataset.object_ids),
+        symmetric_ids=tuple(sorted(dataset.symmetric_ids)),
+        diameters=dict(dataset.diameters),
+        extents={k: visualization.box_extents(v) for k, v in dataset.model_vertices.items()},
+        crop_size=config.pipeline.crop_size,
+        num_points=config.pipeline.num_points,
+        image_normalisation="reference" if config.pipeline.reference_normalisation else "imagenet",
+    )
 
 
 def train_and_evaluate(config: TrainConfig, workdir) -> dict:

@@ -45,7 +45,7 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
     )
     assert run.returncode == 0, run.stderr
     config, params, metadata = checkpoints.load_model(out)
-    assert config.mode == mode and config.num_objects == 13 and metadata["image_normalisation"] == "reference"
+    assert config.mode == mode and config.num_objects == 13 and metadata.image_normalisation == "reference"
     # The loaded model computes what the directly converted densefusion model does.
     df_config, df_params = densefusion_import.from_densefusion(estimator_state, refiner_state)
     batch = small_batch()
