@@ -19,21 +19,18 @@ from __future__ import annotations
 
 import argparse
 import functools
-import pathlib
 import statistics
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 
-import common
+from ctxpose_jax import config as config_lib
+from ctxpose_jax import data, steps, train
+from ctxpose_jax.configs import load_config
+from ctxpose_jax.models import PoseBatch, layers, pose_model
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-import train as train_script  # noqa: E402
-from ctxpose_jax import config as config_lib  # noqa: E402
-from ctxpose_jax import data, steps, train  # noqa: E402
-from ctxpose_jax.models import PoseBatch, layers, pose_model  # noqa: E402
+import common
 
 #: Recipes compared with the demo config (overrides of it).
 VARIANTS = {
@@ -138,7 +135,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=12)
     args = parser.parse_args()
-    base = train_script.load_config("demo")
+    base = load_config("demo")
     results = {"matmul": matmul_rates(), "bfloat16_is_fast": layers.bfloat16_is_fast(), "steps": {}}
     print(results["matmul"], flush=True)
     for name, overrides in VARIANTS.items():

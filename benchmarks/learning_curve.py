@@ -26,17 +26,15 @@ import json
 import pathlib
 import shutil
 import statistics
-import sys
 
 import cv2
 import numpy as np
 
-import common
+from ctxpose_jax import config as config_lib
+from ctxpose_jax.configs import load_config
+from ctxpose_jax.train import train_and_evaluate
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-import train as train_script  # noqa: E402
-from ctxpose_jax import config as config_lib  # noqa: E402
-from ctxpose_jax.train import train_and_evaluate  # noqa: E402
+import common
 
 PLOT_COLOURS = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (180, 0, 180), (0, 0, 200), (120, 120, 0), (90, 90, 90)]
 
@@ -114,7 +112,7 @@ def main():
     parser.add_argument("--workdir", default=None, help="default: workdir/curves/NAME (started afresh)")
     parser.add_argument("--keep", action="store_true", help="resume an existing workdir instead of starting afresh")
     args = parser.parse_args()
-    config = train_script.load_config(args.config)
+    config = load_config(args.config)
     config = config._replace(progress=False, eval=config.eval._replace(test_iterations=(0, 2)))
     for assignment in args.set:
         config = config_lib.parse_override(config, assignment)

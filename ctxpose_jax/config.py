@@ -1,7 +1,7 @@
 """Training configuration: a :class:`TrainConfig` of one NamedTuple per part, each
 field commented, each part passed whole to what uses it (``config.model`` to
 :func:`~ctxpose_jax.models.pose_model`, ``config.pipeline`` to the input
-pipeline, ...). Experiment files under ``configs/`` return one from
+pipeline, ...). Experiment files under ``ctxpose_jax/configs/`` return one from
 ``get_config()``; ``train.py --set PART.FIELD=VALUE`` overrides fields from the
 command line (``--set model.encoder=pspnet``, ``--set optim.steps=500``)."""
 

@@ -27,7 +27,7 @@ import shutil
 import jax
 import numpy as np
 
-from ctxpose_jax import checkpoints
+from ctxpose_jax import __version__, checkpoints
 
 __all__ = ["release", "main"]
 
@@ -250,6 +250,7 @@ def release(
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
     parser.add_argument("workdir", help="training workdir (model/, optionally segmenter/)")
     parser.add_argument("out", help="release directory to write (refused if it exists, unless --force)")
     parser.add_argument("--force", action="store_true", help="replace an existing release directory")

@@ -18,9 +18,11 @@ validation distance), ``model/`` (the best parameters, for inference),
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
 import math
+import os
 import pathlib
 import time
 
@@ -31,12 +33,24 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from ctxpose_jax import checkpoints, curriculum, data, evaluation, files, reports, steps, visualization
+from ctxpose_jax import (
+    __version__,
+    checkpoints,
+    configs,
+    curriculum,
+    data,
+    evaluation,
+    files,
+    reports,
+    steps,
+    visualization,
+)
+from ctxpose_jax import config as config_lib
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel, layers, pose_model
 from ctxpose_jax.models.estimator import TYPES
 
-__all__ = ["train_and_evaluate", "create_train_state", "model_config_for"]
+__all__ = ["train_and_evaluate", "create_train_state", "model_config_for", "main"]
 
 
 def model_config_for(config: TrainConfig, dataset) -> ModelConfig:
@@ -267,3 +281,61 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     if config.progress:
         print(text)
     return results
+
+
+_CLI_HELP = """Trains and evaluates ctxpose-jax.
+
+    python train.py [--config demo|lmo8_synth|linemod|path/to/config.py] [--workdir DIR]
+                    [--stage pose|segmenter] [--set PART.FIELD=VALUE ...]
+
+With no arguments: the `demo` experiment (built-in synthetic data, generated on the
+first run) in workdir/demo. Fields of ctxpose_jax.config.TrainConfig can be
+overridden, e.g. --set optim.steps=500 --set model.mode=densefusion. Rerunning the same
+command resumes from the latest checkpoint.
+
+--stage segmenter trains the segmentation network of the same config's data
+instead (WORKDIR/segmenter/, used by ctxpose_jax.predict and evaluate.py next to
+WORKDIR/model/; fields segmenter.*).
+
+Multi-host: call with the same arguments on every host after setting
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID (see README.md).
+"""
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        prog="python train.py", description=_CLI_HELP, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--config",
+        default="demo",
+        help=f"one of {configs.names()} or a path to a config file, optionally :VARIANT (its get_config argument)",
+    )
+    parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
+    parser.add_argument("--workdir", default=None, help="output directory (default: workdir/<config name>)")
+    parser.add_argument(
+        "--stage",
+        default="pose",
+        choices=["pose", "segmenter"],
+        help="train the pose networks (default) or the segmenter",
+    )
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
+    args = parser.parse_args(argv)
+    try:
+        config = configs.load_config(args.config)
+    except ValueError as err:
+        parser.error(str(err))
+    for assignment in args.set:
+        config = config_lib.parse_override(config, assignment)
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        import jax
+
+        jax.distributed.initialize()
+    name, _, variant = args.config.partition(":")
+    workdir = args.workdir or os.path.join("workdir", pathlib.Path(name).stem + (f"_{variant}" if variant else ""))
+    if args.stage == "segmenter":
+        from ctxpose_jax import train_segmenter
+
+        train_segmenter.train_and_evaluate_segmenter(config, workdir)
+    else:
+        train_and_evaluate(config, workdir)

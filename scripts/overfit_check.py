@@ -11,19 +11,15 @@ when the demo's held-out accuracy stays low it is the budget, not the learning.
 
 import argparse
 import functools
-import pathlib
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
-import train as train_script  # noqa: E402
-from ctxpose_jax import data, input_pipeline, steps  # noqa: E402
-from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model  # noqa: E402
+from ctxpose_jax import data, input_pipeline, steps
+from ctxpose_jax.configs import load_config
+from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
 
 
 def main():
@@ -31,7 +27,7 @@ def main():
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--steps", type=int, default=200)
     args = parser.parse_args()
-    config = train_script.load_config("demo")._replace(progress=False)
+    config = load_config("demo")._replace(progress=False)
     train_ds, _, _ = data.open_splits(config.data)
     pipe = config.pipeline._replace(augment=False)
     rng, samples, i = np.random.default_rng(0), [], 0

@@ -34,8 +34,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import train as train_script  # noqa: E402
 from ctxpose_jax import config as config_lib  # noqa: E402
+from ctxpose_jax.configs import load_config  # noqa: E402
 
 import common  # noqa: E402  (benchmarks/common.py: machine description, timing)
 
@@ -47,7 +47,7 @@ VARIANTS = {
 
 
 def variant_config(name: str, seed: int, overrides=(), experiment: str = "lmo8_synth"):
-    config = train_script.load_config(experiment)._replace(seed=seed)
+    config = load_config(experiment)._replace(seed=seed)
     for assignment in [*VARIANTS[name], *overrides]:
         config = config_lib.parse_override(config, assignment)
     return config
@@ -160,7 +160,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--config", default="lmo8_synth", help="base experiment (configs/NAME)")
+    parser.add_argument("--config", default="lmo8_synth", help="base experiment (ctxpose_jax/configs/NAME)")
     parser.add_argument("--workdir", default=None, help="default: workdir/paper_claim/CONFIG")
     parser.add_argument("--out", default=None, help="where the Markdown table goes (default: WORKDIR/table.md)")
     parser.add_argument(

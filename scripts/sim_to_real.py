@@ -34,8 +34,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import train as train_script  # noqa: E402
 from ctxpose_jax import config as config_lib  # noqa: E402
+from ctxpose_jax.configs import load_config  # noqa: E402
 
 import common  # noqa: E402  (benchmarks/common.py: machine description)
 
@@ -254,7 +254,7 @@ VARIANTS = {
 
 
 def variant_config(name: str, overrides=()) -> config_lib.TrainConfig:
-    config = train_script.load_config("lmo8_synth")
+    config = load_config("lmo8_synth")
     for assignment in [*VARIANTS[name], *overrides]:
         config = config_lib.parse_override(config, assignment)
     return config

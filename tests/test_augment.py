@@ -1,6 +1,5 @@
 """The segmenter's training-frame augmentations (ctxpose_jax.augment) and the lmo8_synth_pretrained variants."""
 
-import importlib.util
 import pathlib
 
 import numpy as np
@@ -73,10 +72,9 @@ def test_photograph_background_refuses_mismatched_labels():
 
 
 def _load_config(name):
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.load_config(name)
+    from ctxpose_jax.configs import load_config
+
+    return load_config(name)
 
 
 def test_pretrained_config_variants_set_only_their_levers():

@@ -289,11 +289,11 @@ def test_training_states_of_another_format_are_refused_clearly(tmp_path):
 
 
 def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recipe(monkeypatch):
-    import train as train_script
+    from ctxpose_jax.configs import load_config, names
 
-    names = sorted(p.stem for p in (ROOT / "configs").glob("*.py") if p.stem != "__init__")
-    assert {"demo", "lmo8_synth", "lmo8_synth_randomised"} <= set(names)
-    configs = {name: train_script.load_config(name) for name in names}
+    shipped = names()
+    assert {"demo", "lmo8_synth", "lmo8_synth_randomised"} <= set(shipped)
+    configs = {name: load_config(name) for name in shipped}
     assert all(isinstance(c, config_lib.TrainConfig) for c in configs.values())
     # The docs' claim that the config's segmenter stage reproduces the base recipe's row.
     monkeypatch.syspath_prepend(str(ROOT / "scripts"))
@@ -365,9 +365,9 @@ def poisoned_train_step(bad_step):
 
 
 def tiny_config(data_dir, *settings):
-    import train as train_script
+    from ctxpose_jax.configs import load_config
 
-    config = train_script.load_config("demo")
+    config = load_config("demo")
     for assignment in [*tiny_training.TINY, f"data.root={data_dir}", *settings]:
         config = config_lib.parse_override(config, assignment)
     return config

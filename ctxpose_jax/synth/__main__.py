@@ -10,6 +10,7 @@ the same command keeps the frames already rendered.
 
 import argparse
 
+from ctxpose_jax import __version__
 from ctxpose_jax.synth.writer import GenerationConfig, generate
 
 
@@ -18,6 +19,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         prog="python -m ctxpose_jax.synth", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
 
     def probability(flag: str, text: str) -> None:
         field = flag[2:].replace("-", "_")

@@ -13,8 +13,8 @@ training, so the time is an upper bound): 44.1 min of training, 17.3 % mean ADD(
 72.2 %, the six non-symmetric objects 0-1.2 %).
 """
 
-from configs import demo
 from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.configs import demo
 
 
 def get_config() -> TrainConfig:

@@ -22,8 +22,8 @@ frames 16.9 % IoU and 22.7 % detection (``scripts/sim_to_real.py``'s
 ``randomised_groupnorm``, reproduced to the digit).
 """
 
-from configs import lmo8_synth
 from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.configs import lmo8_synth
 
 
 def get_config() -> TrainConfig:

@@ -16,8 +16,8 @@ The variant argument is a comma-separated list of the training levers of
 and the frames are used as rendered (with the colour jitter).
 """
 
-from configs import lmo8_synth_randomised
 from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.configs import lmo8_synth_randomised
 
 #: lever -> the segmenter fields it sets
 VARIANTS = {

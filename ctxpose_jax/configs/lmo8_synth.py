@@ -22,8 +22,8 @@ after 10 refinement iterations (the refiners, trained over the last 20 % of the 
 drift).
 """
 
-from configs import demo
 from ctxpose_jax.config import TrainConfig
+from ctxpose_jax.configs import demo
 
 
 def get_config() -> TrainConfig:

@@ -1,1 +1,0 @@
-"""Experiment configurations: each module's ``get_config()`` returns a TrainConfig."""

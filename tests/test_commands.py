@@ -1,0 +1,47 @@
+"""The installed commands ([project.scripts]) and the root scripts: each target exists and answers --version."""
+
+import importlib
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+import ctxpose_jax
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+tomllib = pytest.importorskip("tomllib", reason="reading pyproject.toml needs Python 3.11's tomllib")
+
+
+def _scripts() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+
+
+def test_the_commands_users_expect_are_declared():
+    expected = {"ctxpose-train", "ctxpose-predict", "ctxpose-release", "ctxpose-synth", "ctxpose-convert"}
+    assert expected <= set(_scripts())
+
+
+@pytest.mark.parametrize("command", sorted(_scripts()))
+def test_each_command_answers_version(command, capsys):
+    module_name, function = _scripts()[command].split(":")
+    main = getattr(importlib.import_module(module_name), function)
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    assert capsys.readouterr().out.strip() == f"ctxpose-jax {ctxpose_jax.__version__}"
+
+
+@pytest.mark.parametrize("script", ["train.py", "evaluate.py"])
+def test_root_scripts_answer_version(script):
+    run = subprocess.run([sys.executable, str(ROOT / script), "--version"], capture_output=True, text=True,
+                         timeout=300, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 0 and run.stdout.strip() == f"ctxpose-jax {ctxpose_jax.__version__}", run.stderr
+
+
+def test_train_refuses_an_unknown_config_in_one_line(capsys):
+    from ctxpose_jax.train import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--config", "no_such_config"])
+    assert stop.value.code == 2 and "no config 'no_such_config'" in capsys.readouterr().err
