@@ -137,3 +137,48 @@ def test_predict_command_runs_on_the_release(tmp_path, predictor):
         if d.lost is None:
             np.testing.assert_allclose(o["R"], d.R, atol=1e-4)
             np.testing.assert_allclose(o["t"], d.t, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_predict_command_reads_a_bop_scene_with_its_masks(tmp_path, predictor, capsys):
+    """``--scene DIR --image-id N --masks DIR/mask_visib``: the frame laid out as a BOP scene (image 7 of a
+    ``scene_camera.json`` of two images), its visible masks as ``mask_visib`` files, the poses those of the
+    in-process Predictor given the same masks, and the BOP results file holding them with the scene's ids."""
+    import shutil
+
+    import cv2
+
+    from ctxpose_jax import predict
+    from ctxpose_jax.datasets import bop
+
+    rgb, depth, K, _, masks = read_frame()
+    scene = tmp_path / "000042"
+    for sub in ("rgb", "depth", "mask_visib"):
+        (scene / sub).mkdir(parents=True)
+    shutil.copy(FRAME / "rgb.png", scene / "rgb" / "000007.png")
+    shutil.copy(FRAME / "depth.png", scene / "depth" / "000007.png")
+    camera = json.loads((FRAME / "camera.json").read_text())
+    (scene / "scene_camera.json").write_text(json.dumps({"3": {"cam_K": [1, 0, 0, 0, 1, 0, 0, 0, 1]}, "7": camera}))
+    entries = [{"obj_id": o, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 1000]} for o in masks]
+    (scene / "scene_gt.json").write_text(json.dumps({"7": entries}))
+    for k, o in enumerate(masks):
+        cv2.imwrite(str(scene / "mask_visib" / f"000007_{k:06d}.png"), masks[o].astype(np.uint8) * 255)
+    out = tmp_path / "out"
+    predict.main(["--checkpoint", str(RELEASE), "--scene", str(scene), "--image-id", "7",
+                  "--masks", str(scene / "mask_visib"), "--out", str(out)])  # fmt: skip
+    capsys.readouterr()
+    predictions = json.loads((out / "predictions.json").read_text())
+    expected = predictor.predict(rgb, depth, K, masks=masks)
+    assert (predictions["scene_id"], predictions["im_id"]) == (42, 7)
+    assert [o["obj_id"] for o in predictions["objects"]] == [d.obj_id for d in expected] == sorted(masks)
+    found = [d for d in expected if d.lost is None]
+    assert len(found) >= 4
+    for o, d in zip(predictions["objects"], expected, strict=True):
+        assert o["lost"] == d.lost
+        if d.lost is None:
+            np.testing.assert_allclose(o["R"], d.R, atol=1e-4)
+            np.testing.assert_allclose(o["t"], d.t, atol=1e-5)
+    rows = bop.load_results_csv(out / "results_bop.csv")
+    assert [(r.scene_id, r.im_id, r.obj_id) for r in rows] == [(42, 7, d.obj_id) for d in found]
+    for r, d in zip(rows, found, strict=True):
+        np.testing.assert_allclose(r.t, d.t, atol=1e-6)
