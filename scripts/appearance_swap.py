@@ -42,11 +42,9 @@ import cv2
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import evaluate  # noqa: E402
-from ctxpose_jax import render  # noqa: E402
+from ctxpose_jax import evaluate, render  # noqa: E402
 from ctxpose_jax.datasets import bop  # noqa: E402
 from ctxpose_jax.synth import appearance, catalogue  # noqa: E402
 

@@ -33,11 +33,14 @@ import sys
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import evaluate  # noqa: E402
-from ctxpose_jax import checkpoints, evaluation, segmentation  # noqa: E402
+from ctxpose_jax import (  # noqa: E402
+    checkpoints,
+    evaluate,
+    evaluation,
+    segmentation,
+)
 
 import common  # noqa: E402  (benchmarks/common.py: machine description)
 

@@ -31,7 +31,6 @@ import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from ctxpose_jax import config as config_lib  # noqa: E402
@@ -280,14 +279,14 @@ def _trained(config, workdir: pathlib.Path) -> bool:
 
 
 def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int, one_region: bool = True) -> dict:
-    import evaluate
+    from ctxpose_jax import evaluate
 
     out = workdir / (f"real_{split}" if one_region else f"real_{split}_all_regions")
     return evaluate.evaluate_segmentation(workdir, real, split, out, 0.1, pictures, False, one_region)
 
 
 def score_on_training_frames(workdir: pathlib.Path, config, pictures: int) -> dict:
-    import evaluate
+    from ctxpose_jax import evaluate
 
     data = config.data
     return evaluate.evaluate_segmentation(
@@ -299,7 +298,7 @@ def score_snapshots(workdir: pathlib.Path, config, real: str, split: str) -> lis
     """Scores every ``WORKDIR/segmenter_snapshots/step_*`` (``segmenter.snapshot_every``) on
     the training frames, the held-out synthetic split and the real split (one region per
     object, no pictures), each into its own folder of the snapshot: the fit against the steps."""
-    import evaluate
+    from ctxpose_jax import evaluate
 
     rows = []
     for snapshot in sorted((workdir / "segmenter_snapshots").glob("step_*")):

@@ -18,7 +18,14 @@ def _scripts() -> dict:
 
 
 def test_the_commands_users_expect_are_declared():
-    expected = {"ctxpose-train", "ctxpose-predict", "ctxpose-release", "ctxpose-synth", "ctxpose-convert"}
+    expected = {
+        "ctxpose-train",
+        "ctxpose-evaluate",
+        "ctxpose-predict",
+        "ctxpose-release",
+        "ctxpose-synth",
+        "ctxpose-convert",
+    }
     assert expected <= set(_scripts())
 
 

@@ -562,7 +562,7 @@ def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test
 
 
 def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
-    import evaluate
+    from ctxpose_jax import evaluate
     from ctxpose_jax.datasets import linemod
 
     counts = linemod.export_linemod(trained[1], tmp_path / "lm", split="test", test_every=2)
@@ -672,7 +672,7 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     assert results["one_region"] is True
     # Every region of each class (in this process: the flag's path through evaluate.main): the same
     # pixels or more labelled as each object.
-    import evaluate
+    from ctxpose_jax import evaluate
 
     every = evaluate.main([*alone[2:-1], str(tmp_path / "every"), "--segmentation", "--all-regions", "--no-progress"])
     assert every["one_region"] is False

@@ -530,7 +530,7 @@ def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(sy
     monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "scripts"))
     import segmenter_inference
 
-    import evaluate
+    from ctxpose_jax import evaluate
 
     object_ids = evaluate.open_dataset(synthetic_dataset, "train", None, 0.0, True).object_ids
     config = segmentation.SegmenterConfig(num_objects=len(object_ids), scale=0.25, widths=(4, 4, 4, 4))
