@@ -120,6 +120,13 @@ def main(argv=None):
     parser.add_argument("--out", default=None, help="output directory (default: CHECKPOINT/eval_SPLIT)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    try:
+        return _run(args, parser)
+    except (ValueError, OSError) as err:  # a file or directory that cannot be used: one line, no traceback
+        parser.exit(2, f"error: {err}\n")
+
+
+def _run(args, parser):
     if args.segmentation and args.results:
         parser.error("--segmentation scores a --checkpoint's segmenter, not a results file")
 

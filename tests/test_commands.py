@@ -52,3 +52,13 @@ def test_train_refuses_an_unknown_config_in_one_line(capsys):
     with pytest.raises(SystemExit) as stop:
         main(["--config", "no_such_config"])
     assert stop.value.code == 2 and "no config 'no_such_config'" in capsys.readouterr().err
+
+
+def test_evaluate_names_a_dataset_it_cannot_read_in_one_line(tmp_path, capsys):
+    from ctxpose_jax import evaluate
+
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main(["--results", str(tmp_path / "none.csv"), "--dataset", str(tmp_path / "nowhere")])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "nowhere" in err and err.count("\n") == 1, err
