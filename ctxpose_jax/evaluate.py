@@ -191,7 +191,7 @@ def segmenter_directory(checkpoint) -> pathlib.Path:
     root = pathlib.Path(checkpoint)
     seg_dir = root if (root / "segmenter.json").is_file() else root / "segmenter"
     if not (seg_dir / "segmenter.json").is_file():
-        raise SystemExit(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
+        raise ValueError(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
     return seg_dir
 
 
@@ -209,7 +209,7 @@ def evaluate_segmentation(
     object_ids = [int(o) for o in metadata["object_ids"]]
     dataset = open_dataset(dataset_path, split, object_ids, 0.0, depth_optional=True)
     if isinstance(dataset, linemod.LinemodDataset):
-        raise SystemExit(f"{dataset_path}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
+        raise ValueError(f"{dataset_path}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
     results = evaluation.evaluate_segmentation(
         segmentation.labeller(params, seg_config, one_region, with_confidence=True),
         dataset,

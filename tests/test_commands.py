@@ -57,8 +57,13 @@ def test_train_refuses_an_unknown_config_in_one_line(capsys):
 def test_evaluate_names_a_dataset_it_cannot_read_in_one_line(tmp_path, capsys):
     from ctxpose_jax import evaluate
 
-    with pytest.raises(SystemExit) as stop:
-        evaluate.main(["--results", str(tmp_path / "none.csv"), "--dataset", str(tmp_path / "nowhere")])
-    assert stop.value.code == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and "nowhere" in err and err.count("\n") == 1, err
+    (tmp_path / "est.csv").write_text("scene_id,im_id,obj_id,score,R,t,time\n")
+    cases = [(["--results", str(tmp_path / "none.csv")], "none.csv: results file not found"),
+             (["--results", str(tmp_path / "est.csv")], "nowhere"),
+             (["--segmentation", "--checkpoint", str(tmp_path / "no_model")], "no_model")]  # fmt: skip
+    for arguments, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            evaluate.main([*arguments, "--dataset", str(tmp_path / "nowhere")])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1, err

@@ -562,5 +562,5 @@ def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(sy
         segmenter_inference.main(["--segmenters", str(tmp_path / "seg0"), str(tmp_path / "seg0"), *data])
     with pytest.raises(SystemExit):
         segmenter_inference.main(["--segmenters", str(tmp_path / "seg0"), "--thresholds", "1.0", *data])
-    with pytest.raises(SystemExit, match="no segmenter"):
+    with pytest.raises(ValueError, match="no segmenter"):
         segmenter_inference.main(["--segmenters", str(tmp_path / "out"), *data])
