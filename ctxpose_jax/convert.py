@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-from ctxpose_jax import __version__, checkpoints
+from ctxpose_jax import __version__, checkpoints, cli
 from ctxpose_jax.models import densefusion_import
 
 
@@ -44,7 +44,7 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=cli.HelpFormatter)
     parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
     parser.add_argument("--estimator", required=True, help="reference PoseNet state dict (.pth or .npz)")
     parser.add_argument("--refiner", required=True, help="reference PoseRefineNet state dict (.pth or .npz)")

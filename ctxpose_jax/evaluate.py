@@ -63,7 +63,7 @@ import json
 import pathlib
 
 import ctxpose_jax
-from ctxpose_jax import data, evaluation, files, reports
+from ctxpose_jax import cli, data, evaluation, files, reports
 from ctxpose_jax.config import DataConfig
 from ctxpose_jax.datasets import bop, linemod
 
@@ -76,9 +76,7 @@ def open_dataset(path, split: str, object_ids, min_visib_fract: float, depth_opt
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        prog="python evaluate.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(prog="python evaluate.py", description=__doc__, formatter_class=cli.HelpFormatter)
     parser.add_argument("--version", action="version", version=f"ctxpose-jax {ctxpose_jax.__version__}")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="training workdir or model directory to evaluate")
@@ -102,9 +100,7 @@ def main(argv=None):
         metavar="N",
         help="also score N ICP iterations against the observed cloud after the largest refinement count",
     )
-    parser.add_argument(
-        "--icp-points", type=int, default=2000, help="model points per object for ICP (default: %(default)s)"
-    )
+    parser.add_argument("--icp-points", type=int, default=2000, help="model points per object for ICP")
     parser.add_argument(
         "--min-visib",
         type=float,
@@ -123,7 +119,7 @@ def main(argv=None):
     try:
         return _run(args, parser)
     except (ValueError, OSError) as err:  # a file or directory that cannot be used: one line, no traceback
-        parser.exit(2, f"error: {err}\n")
+        cli.fail(parser, err)
 
 
 def _run(args, parser):

@@ -42,7 +42,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from ctxpose_jax import checkpoints, files, fitting, input_pipeline, segmentation
+from ctxpose_jax import checkpoints, cli, files, fitting, input_pipeline, segmentation
 from ctxpose_jax.input_pipeline import largest_region_bbox
 from ctxpose_jax.models import PoseBatch, pose_model
 
@@ -508,7 +508,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         prog="python -m ctxpose_jax.predict",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=cli.HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
     parser.add_argument("--checkpoint", required=True, help="training workdir or model directory")
@@ -523,7 +523,7 @@ def main(argv=None):
                         "(pixel value = object id) or a BOP mask_visib directory")  # fmt: skip
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--objects", type=int, nargs="*", default=None, help="object ids to look for")
-    parser.add_argument("--iterations", type=int, default=2, help="refinement iterations (default: %(default)s)")
+    parser.add_argument("--iterations", type=int, default=2, help="refinement iterations")
     parser.add_argument("--models", default=None, help="BOP models directory, for boxes in the overlay (and ICP)")
     parser.add_argument(
         "--icp",
@@ -534,7 +534,7 @@ def main(argv=None):
         "published figures)",
     )
     parser.add_argument("--icp-points", type=int, default=2000, help="model points per object for ICP "
-                        "(default: %(default)s)")  # fmt: skip
+                       )  # fmt: skip
     parser.add_argument(
         "--all-regions",
         action="store_true",
@@ -562,7 +562,7 @@ def main(argv=None):
         extents = _model_extents(args.models) if args.models else predictor.extents
         detections, times = predictor.predict_with_times(rgb, depth, K, args.objects, masks)
     except (ValueError, OSError) as err:
-        parser.exit(2, f"error: {err}\n")
+        cli.fail(parser, err)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     files.write_json_atomically(

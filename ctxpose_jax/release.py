@@ -27,7 +27,7 @@ import shutil
 import jax
 import numpy as np
 
-from ctxpose_jax import __version__, checkpoints
+from ctxpose_jax import __version__, checkpoints, cli
 
 __all__ = ["release", "main"]
 
@@ -249,7 +249,7 @@ def release(
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=cli.HelpFormatter)
     parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
     parser.add_argument("workdir", help="training workdir (model/, optionally segmenter/)")
     parser.add_argument("out", help="release directory to write (refused if it exists, unless --force)")
@@ -266,7 +266,7 @@ def main(argv=None):
             force=args.force,
         )  # fmt: skip
     except (ValueError, OSError) as err:
-        parser.exit(2, f"error: {err}\n")
+        cli.fail(parser, err)
     print(json.dumps(report, indent=2))
 
 

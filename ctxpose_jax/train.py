@@ -36,6 +36,7 @@ from tqdm import tqdm
 from ctxpose_jax import (
     __version__,
     checkpoints,
+    cli,
     configs,
     curriculum,
     data,
@@ -303,9 +304,7 @@ JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID (see README.md).
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        prog="python train.py", description=_CLI_HELP, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(prog="python train.py", description=_CLI_HELP, formatter_class=cli.HelpFormatter)
     parser.add_argument(
         "--config",
         default="demo",
@@ -317,7 +316,7 @@ def main(argv=None):
         "--stage",
         default="pose",
         choices=["pose", "segmenter"],
-        help="train the pose networks (default) or the segmenter",
+        help="train the pose networks or the segmenter",
     )
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = parser.parse_args(argv)

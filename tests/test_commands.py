@@ -67,3 +67,14 @@ def test_evaluate_names_a_dataset_it_cannot_read_in_one_line(tmp_path, capsys):
         assert stop.value.code == 2
         err = capsys.readouterr().err
         assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+
+
+def test_help_shows_defaults_of_options_with_values_only(capsys):
+    from ctxpose_jax import predict
+
+    with pytest.raises(SystemExit):
+        predict.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "refinement iterations (default: 2)" in text and "model points per object for ICP (default: 2000)" in text
+    assert "(default: 0)" in text  # --icp
+    assert "(default: None)" not in text and "(default: False)" not in text

@@ -10,14 +10,14 @@ the same command keeps the frames already rendered.
 
 import argparse
 
-from ctxpose_jax import __version__
+from ctxpose_jax import __version__, cli
 from ctxpose_jax.synth.writer import GenerationConfig, generate
 
 
 def main(argv=None):
     defaults = GenerationConfig()
     parser = argparse.ArgumentParser(
-        prog="python -m ctxpose_jax.synth", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m ctxpose_jax.synth", description=__doc__, formatter_class=cli.HelpFormatter
     )
     parser.add_argument("--version", action="version", version=f"ctxpose-jax {__version__}")
 
@@ -73,7 +73,7 @@ def main(argv=None):
     probability("--room", "randomised only: probability that the table is a finite board on a floor inside walls")
     probability(
         "--plain-distractors",
-        "randomised only: probability that a distractor wears one plain colour, not a picture (default %(default)s)",
+        "randomised only: probability that a distractor wears one plain colour, not a picture",
     )
 
     def camera_range(flag: str, text: str) -> None:

@@ -46,6 +46,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from ctxpose_jax import cli
 from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import rasteriser, scenes, writer
@@ -433,7 +434,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         prog="python -m ctxpose_jax.synth.crosscheck",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=cli.HelpFormatter,
     )
     parser.add_argument("--out", required=True, help="output dataset directory (split test/)")
     parser.add_argument("--objects", default="builtin", help="'builtin' or a BOP models directory")
