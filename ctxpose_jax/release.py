@@ -136,6 +136,14 @@ def _card(
         )
     else:
         lines.append("The workdir has no `config.json`; the training settings are unknown.")
+    seg_train = _read_json(workdir / "segmenter_config.json")
+    if seg_train:
+        seg_data, seg = seg_train.get("data", {}), seg_train.get("segmenter", {})
+        lines += [
+            "",
+            f"Segmenter: data `{seg_data.get('kind', '?')}` at `{seg_data.get('root', '?')}`, {seg.get('steps', '?')} "
+            f"steps of {seg.get('batch_size', '?')}; the full configuration is `segmenter_training_config.json`.",
+        ]
     lines += ["", "## What it reaches", ""]
     if results:
         lines += [
@@ -226,6 +234,8 @@ def release(
             rounding.update({k: max(rounding[k], seg_rounding[k]) for k in rounding})
         if (workdir / "config.json").is_file():
             shutil.copyfile(workdir / "config.json", staging / "training_config.json")
+        if (workdir / "segmenter_config.json").is_file():
+            shutil.copyfile(workdir / "segmenter_config.json", staging / "segmenter_training_config.json")
         seg_config = segmenter[0] if segmenter is not None else None
         card = _card(
             name or out.name,

@@ -699,6 +699,7 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     card = (out / "MODEL_CARD.md").read_text()
     assert card.startswith("# tiny") and "stored in float16" in card and "| 2 |" in card and "Segmenter" in card
     assert (out / "training_config.json").is_file() and "Data `synthetic` at" in card
+    assert (out / "segmenter_training_config.json").is_file() and "Segmenter: data `synthetic` at" in card
     # The symmetric and non-symmetric means are filled in (the tiny data has both types).
     assert all(row.count(" %") == 3 for row in card.splitlines() if row.startswith("| 2 |"))
     assert f"--checkpoint {out} " in card and f"from `{workdir}`" in card
