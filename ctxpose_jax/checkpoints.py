@@ -151,7 +151,7 @@ class ModelMetadata(NamedTuple):
     object_ids: tuple = ()  #: the training data's object ids, in the networks' class order
     symmetric_ids: tuple = ()  #: those of them treated as symmetric
     diameters: dict = {}  #: obj id -> diameter in metres
-    extents: dict = {}  #: obj id -> (3,) model bounding-box extents in metres (for overlays)
+    extents: dict = {}  #: obj id -> the model's box (``visualization.box_extents``, metres; for overlays)
     crop_size: int = 0  #: the square colour crop's side in pixels (0: not recorded)
     num_points: int = 0  #: observed points per object (0: not recorded)
     image_normalisation: str = "imagenet"  #: "imagenet" (0..1 values) or "reference" (DenseFusion's 0..255)
@@ -163,7 +163,7 @@ class ModelMetadata(NamedTuple):
             "object_ids": [int(o) for o in self.object_ids],
             "symmetric_ids": sorted(int(o) for o in self.symmetric_ids),
             "diameters": {str(k): float(v) for k, v in self.diameters.items()},
-            "extents": {str(k): [float(x) for x in v] for k, v in self.extents.items()},
+            "extents": {str(k): np.asarray(v, np.float64).tolist() for k, v in self.extents.items()},
             "crop_size": int(self.crop_size),
             "num_points": int(self.num_points),
             "image_normalisation": self.image_normalisation,

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -5,7 +6,7 @@ import numpy as np
 import pytest
 
 from ctxpose_jax import checkpoints, convert
-from ctxpose_jax.models import PoseBatch, densefusion_import, pose_model
+from ctxpose_jax.models import ModelConfig, PoseBatch, densefusion_import, pose_model
 
 
 def small_batch():
@@ -102,3 +103,20 @@ def test_convert_reads_pth_with_torch(reference_weights, tmp_path):
     np.testing.assert_array_equal(
         params["trunk"]["params"]["fusion"]["conv5"]["bias"], estimator_state["feat.conv5.bias"]
     )
+
+
+def test_model_metadata_round_trips_through_a_model_directory(tmp_path):
+    from ctxpose_jax.checkpoints import ModelMetadata
+
+    extents = {5: np.array([[-0.05, -0.04, -0.03], [0.05, 0.04, 0.03]])}
+    metadata = ModelMetadata((1, 5), (5,), {1: 0.1, 5: 0.2}, extents, 64, 128, "imagenet", {"note": "x"})
+    params = {"params": {"dense": {"kernel": np.ones((2, 2), np.float32)}}}
+    checkpoints.save_model(tmp_path / "m", ModelConfig(num_objects=2, encoder="light"), params, metadata)
+    stored = json.loads((tmp_path / "m" / "model.json").read_text())["metadata"]
+    assert stored["object_ids"] == [1, 5] and stored["diameters"] == {"1": 0.1, "5": 0.2} and stored["note"] == "x"
+    _, _, loaded = checkpoints.load_model(tmp_path / "m")
+    assert loaded.object_ids == (1, 5) and loaded.symmetric_ids == (5,) and loaded.diameters == {1: 0.1, 5: 0.2}
+    np.testing.assert_array_equal(loaded.extents[5], extents[5])
+    assert (loaded.crop_size, loaded.num_points, loaded.source) == (64, 128, {"note": "x"})
+    with pytest.raises(ValueError, match=r"model.json: field 'metadata' is malformed"):
+        ModelMetadata.from_json({"object_ids": ["a"]}, "model.json")
