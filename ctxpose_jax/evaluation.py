@@ -371,13 +371,15 @@ def evaluate_predictor(
         detections, stage = run(frame, instances)
         if stage is not None:
             times.append(stage)
-        scene_id, im_id = _frame_ids(frame.source, g)
-        estimates += [
-            bop.Estimate(scene_id, im_id, d.obj_id, d.confidence, d.rotations[rows_of[-1]], d.translations[rows_of[-1]],
-                         stage.total if stage is not None else -1.0)
-            for d in detections
-            if d.lost is None
-        ]  # fmt: skip
+        if results_csv is not None:
+            scene_id, im_id = _frame_ids(frame.source, g)
+            seconds = stage.total if stage is not None else -1.0
+            estimates += [
+                bop.Estimate(scene_id, im_id, d.obj_id, d.confidence, d.rotations[rows_of[-1]],
+                             d.translations[rows_of[-1]], seconds)
+                for d in detections
+                if d.lost is None
+            ]  # fmt: skip
         by_id, used = {d.obj_id: d for d in detections}, set()
         for inst in instances:
             d = by_id[inst.obj_id]

@@ -27,7 +27,7 @@ skips and counts and evaluation scores as a failure.
 
 Image normalisation: by default ``(rgb / 255 - mean) / std`` (ImageNet mean and
 std); ``reference_normalisation=True`` applies the mean and std to 0..255 values
-as the reference does (its issue #39), for DenseFusion-compatible weights.
+as the reference's code does, for DenseFusion-compatible weights.
 """
 
 from __future__ import annotations

@@ -189,6 +189,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     metrics_file = files.open_step_log(workdir / "metrics.jsonl", start_step)
     bar = tqdm(total=optim.steps, initial=start_step, desc="training", unit="step", disable=not config.progress)
     started, batches = time.perf_counter(), iter(loader)
+    run_started = started  # ``started`` restarts at each checkpoint (the training-time bookkeeping); the rate does not
     elapsed = lambda: meta["train_seconds"] + time.perf_counter() - started
     while step < optim.steps:
         if config.max_train_minutes and elapsed() > 60 * config.max_train_minutes:
@@ -214,7 +215,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         if config.max_train_minutes:
             # The bar's total is the step the time limit will stop at, at the rate so far (the planned steps at most).
             left = 60 * config.max_train_minutes - elapsed()
-            rate = (step - start_step) / max(time.perf_counter() - started, 1e-9)
+            rate = (step - start_step) / max(time.perf_counter() - run_started, 1e-9)
             bar.total = min(optim.steps, step + max(int(rate * left), 0))
             postfix["left"] = f"{max(left, 0) / 60:.1f} min"
         bar.set_postfix(postfix)
@@ -286,7 +287,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
 
 _CLI_HELP = """Trains and evaluates ctxpose-jax.
 
-    python train.py [--config demo|lmo8_synth|linemod|path/to/config.py] [--workdir DIR]
+    python train.py [--config NAME[:VARIANT] | path/to/config.py] [--workdir DIR]
                     [--stage pose|segmenter] [--set PART.FIELD=VALUE ...]
 
 With no arguments: the `demo` experiment (built-in synthetic data, generated on the

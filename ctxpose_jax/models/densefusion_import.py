@@ -8,7 +8,7 @@ mode both heads (and both refiners) start from the reference's; the two extra
 layers of the non-symmetric ones start as the identity, so the converted model
 computes exactly what the reference does until it is trained further.
 
-The reference normalises images without dividing by 255 (its issue #39); models
+The reference's code normalises images without dividing by 255; models
 imported from it expect that normalisation (``reference_normalisation`` in the
 data pipeline).
 """

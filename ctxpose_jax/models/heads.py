@@ -88,7 +88,7 @@ class RefinerHead(nn.Module):
     Unlike the reference, the output layers start at the identity residual (zero
     kernels, biases of the identity rotation and ``0``): a refiner that has not learnt yet
     leaves the estimate as it is, where a randomly initialised one would scramble
-    it (the reference's refiner "first makes poses worse", its issues #108, #179).
+    it (the reference's refiner is known to make poses worse before it has learnt).
     """
 
     num_objects: int
