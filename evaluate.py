@@ -4,11 +4,11 @@
     python evaluate.py --results estimates.csv --dataset PATH
     python evaluate.py --segmentation --checkpoint DIR --dataset PATH --split SPLIT
 
-The same command as ``ctxpose-evaluate`` (:mod:`ctxpose_jax.evaluate`, where the options
+The same command as ``ctxpose-evaluate`` (:mod:`ctxpose_jax.cli.evaluate`, where the options
 and the output files are described; ``--help`` lists them).
 """
 
-from ctxpose_jax.evaluate import main
+from ctxpose_jax.cli.evaluate import main
 
 if __name__ == "__main__":
     main()

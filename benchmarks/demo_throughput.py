@@ -26,9 +26,10 @@ import jax
 import jax.numpy as jnp
 
 from ctxpose_jax import config as config_lib
-from ctxpose_jax import data, steps, train
 from ctxpose_jax.configs import load_config
 from ctxpose_jax.models import PoseBatch, layers, pose_model
+from ctxpose_jax.pose import training_step
+from ctxpose_jax.training import datasets, train_pose
 
 import common
 
@@ -60,8 +61,8 @@ def matmul_rates(n: int = 2048) -> dict:
 
 
 def _setup(config):
-    train_ds, _, _ = data.open_splits(config.data)
-    mc = train.model_config_for(config, train_ds)
+    train_ds, _, _ = datasets.open_splits(config.data)
+    mc = train_pose.model_config_for(config, train_ds)
     model = pose_model(mc)
     loader = train_ds.loader(
         config.pipeline, config.optim.batch_size, seed=0, workers=config.loader_workers,
@@ -73,17 +74,19 @@ def _setup(config):
         jax.random.PRNGKey(0), PoseBatch(held[0].image, held[0].points, held[0].choose, held[0].obj, held[0].symmetric)
     )
     fn = jax.jit(
-        functools.partial(steps.train_step, model=model, config=mc, coordinate_weight=config.optim.coordinate_weight),
+        functools.partial(
+            training_step.train_step, model=model, config=mc, coordinate_weight=config.optim.coordinate_weight
+        ),
         donate_argnums=0,
     )
-    phases = steps.Phases(jnp.full(2, config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
+    phases = training_step.Phases(jnp.full(2, config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
     sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.optim.sym_disc_step))
     return train_ds, mc, params, fn, phases, sym, held, batches
 
 
 def step_throughput(config, repeats: int) -> dict:
     _, mc, params, fn, phases, sym, held, _ = _setup(config)
-    state = steps.init_state(params, mc.mode, 0)
+    state = training_step.init_state(params, mc.mode, 0)
     flops = fn.lower(state, held[0], phases, sym).compile().cost_analysis()
     flops = (flops[0] if isinstance(flops, list) else flops).get("flops", float("nan"))
     state, m = fn(state, held[0], phases, sym)
@@ -108,7 +111,7 @@ def loader_vs_memory(config, steps_: int = 40) -> dict:
     train_ds, mc, params, fn, phases, sym, held, batches = _setup(config)
 
     def loop(next_batch):
-        state = steps.init_state(jax.tree.map(jnp.copy, params), mc.mode, 0)  # the step donates its state
+        state = training_step.init_state(jax.tree.map(jnp.copy, params), mc.mode, 0)  # the step donates its state
         state, m = fn(state, held[0], phases, sym)
         jax.block_until_ready(m.loss)
         start = time.perf_counter()

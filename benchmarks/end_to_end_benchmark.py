@@ -3,7 +3,7 @@
     python benchmarks/end_to_end_benchmark.py [--repeats 7]
 
 A 640 x 480 synthetic frame of the built-in objects (rendered here, nothing read
-from disk) goes through :class:`ctxpose_jax.predict.Predictor`: the segmenter
+from disk) goes through :class:`ctxpose_jax.inference.predictor.Predictor`: the segmenter
 (timed on its network; its untrained output would find random regions, so the
 objects' masks are then the rendered ones and every object is present),
 preparation, estimation and refinement, all objects in one batched call. For the
@@ -24,9 +24,10 @@ import statistics
 import jax
 import numpy as np
 
-from ctxpose_jax import checkpoints, segmentation
+from ctxpose_jax.inference.predictor import Predictor
+from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
-from ctxpose_jax.predict import Predictor
+from ctxpose_jax.segmentation import semantic
 
 import common
 
@@ -35,7 +36,7 @@ SETTINGS = {"pspnet": {"crop_size": 120, "num_points": 500}, "light": {"crop_siz
 
 def synthetic_frame(objects: int = 6, seed: int = 3):
     """``(Frame, {obj_id: visible mask}, object ids)`` of a rendered scene."""
-    from ctxpose_jax.input_pipeline import Frame
+    from ctxpose_jax.data.input_pipeline import Frame
     from ctxpose_jax.synth import catalogue, scenes
 
     objs = catalogue.builtin_catalogue()
@@ -58,9 +59,9 @@ def main():
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
     frame, masks, object_ids = synthetic_frame()
-    seg_config = segmentation.SegmenterConfig(len(object_ids))
-    size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
-    seg_params = segmentation.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
+    seg_config = semantic.SegmenterConfig(len(object_ids))
+    size = semantic.network_size(*frame.depth.shape, seg_config.scale)
+    seg_params = semantic.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
     results = {"frame_objects": len(masks)}
     for encoder, setting in SETTINGS.items():
         config = ModelConfig(len(object_ids), encoder, "context-aware")

@@ -32,7 +32,7 @@ import numpy as np
 
 from ctxpose_jax import config as config_lib
 from ctxpose_jax.configs import load_config
-from ctxpose_jax.train import train_and_evaluate
+from ctxpose_jax.training.train_pose import train_and_evaluate
 
 import common
 

@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax import geometry, losses
+from ctxpose_jax.lib3d import geometry
+from ctxpose_jax.pose import losses
 
 import common
 

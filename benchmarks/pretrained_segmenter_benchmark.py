@@ -15,13 +15,13 @@ import statistics
 import jax
 import numpy as np
 
-from ctxpose_jax import segmentation
+from ctxpose_jax.segmentation import semantic
 
 import common
 
 SEGMENTERS = {
-    "from scratch (12-24-48-96, group norm, scale 0.4)": segmentation.SegmenterConfig(8, 0.4, norm="group"),
-    "EfficientNet-Lite0, decoder 96, scale 1": segmentation.SegmenterConfig(8, 1.0, backbone="efficientnet-lite0"),
+    "from scratch (12-24-48-96, group norm, scale 0.4)": semantic.SegmenterConfig(8, 0.4, norm="group"),
+    "EfficientNet-Lite0, decoder 96, scale 1": semantic.SegmenterConfig(8, 1.0, backbone="efficientnet-lite0"),
 }
 
 
@@ -33,9 +33,9 @@ def main():
     rgb = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     built = {}
     for name, config in SEGMENTERS.items():
-        size = segmentation.network_size(480, 640, config.scale, segmentation.network(config).size_multiple)
-        params = segmentation.init_params(config, jax.random.PRNGKey(0), size)
-        built[name] = (segmentation.labeller(params, config), sum(x.size for x in jax.tree.leaves(params)), size)
+        size = semantic.network_size(480, 640, config.scale, semantic.network(config).size_multiple)
+        params = semantic.init_params(config, jax.random.PRNGKey(0), size)
+        built[name] = (semantic.labeller(params, config), sum(x.size for x in jax.tree.leaves(params)), size)
     timings = {name: [] for name in built}
     for _ in range(args.rounds):
         for name, (label, _, _) in built.items():

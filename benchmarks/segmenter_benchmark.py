@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from ctxpose_jax import segmentation
-from ctxpose_jax.train_segmenter import segmenter_train_step
+from ctxpose_jax.segmentation import semantic
+from ctxpose_jax.training.train_segmenter import segmenter_train_step
 
 import common
 
@@ -34,9 +34,9 @@ ARCHITECTURES = {  # name: (widths, stem, scale)
 
 
 def contestant(widths, stem, scale, batch: int):
-    config = segmentation.SegmenterConfig(8, scale, widths, "group", stem)
-    net = segmentation.network(config)
-    size = segmentation.network_size(480, 640, scale, net.size_multiple)
+    config = semantic.SegmenterConfig(8, scale, widths, "group", stem)
+    net = semantic.network(config)
+    size = semantic.network_size(480, 640, scale, net.size_multiple)
     key = jax.random.PRNGKey(0)
     images = jax.random.normal(key, (batch, *size, 3))
     labels = jax.random.randint(key, (batch, *size), 0, 9)

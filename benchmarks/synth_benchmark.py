@@ -19,7 +19,7 @@ import time
 import cv2
 import numpy as np
 
-from ctxpose_jax import render
+from ctxpose_jax.lib3d import render
 from ctxpose_jax.synth import catalogue, scenes, writer
 
 import common

@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax import input_pipeline as ip
-from ctxpose_jax import steps
+from ctxpose_jax.data import input_pipeline as ip
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+from ctxpose_jax.pose import training_step
 
 import common
 
@@ -55,7 +55,7 @@ def synthetic_batch(b, crop, n, symmetric, seed=0):
 def make_step(encoder, num_objects=8):
     mc = ModelConfig(num_objects, encoder, "context-aware")
     model = pose_model(mc)
-    fn = jax.jit(functools.partial(steps.train_step, model=model, config=mc), donate_argnums=0)
+    fn = jax.jit(functools.partial(training_step.train_step, model=model, config=mc), donate_argnums=0)
     return mc, model, fn
 
 
@@ -65,8 +65,8 @@ def step_timing(encoder, b, symmetric, repeats=8):
     params = model.init(
         jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
     )
-    state = steps.init_state(params, mc.mode, 0)
-    phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([False, False]))
+    state = training_step.init_state(params, mc.mode, 0)
+    phases = training_step.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([False, False]))
     sym = (jnp.tile(jnp.eye(3), (8, 1, 1, 1)), jnp.zeros((8, 1, 3)))
     state, m = fn(state, batch, phases, sym)
     jax.block_until_ready(m.loss)
@@ -81,24 +81,24 @@ def step_timing(encoder, b, symmetric, repeats=8):
 
 
 def loader_overhead(dataset_dir, steps_=30):
-    from ctxpose_jax.datasets import bop
+    from ctxpose_jax.data import bop
 
     ds = bop.BopDataset(dataset_dir, "train", min_visib_fract=0.1)
     pipe = ip.PipelineConfig(num_points=256, num_model_points=256, crop_size=64, augment=True)
     mc = ModelConfig(len(ds.object_ids), "light", "context-aware")
     model = pose_model(mc)
-    fn = jax.jit(functools.partial(steps.train_step, model=model, config=mc), donate_argnums=0)
+    fn = jax.jit(functools.partial(training_step.train_step, model=model, config=mc), donate_argnums=0)
     loader = ds.loader(pipe, 8, seed=0, workers=2)
     batches = iter(loader)
     first = next(batches)
     params = model.init(
         jax.random.PRNGKey(0), PoseBatch(first.image, first.points, first.choose, first.obj, first.symmetric)
     )
-    phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([False, False]))
+    phases = training_step.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([False, False]))
     sym = tuple(jnp.asarray(a) for a in ds.symmetry_arrays(0.05))
 
     def loop(next_batch):
-        state = steps.init_state(jax.tree.map(jnp.copy, params), mc.mode, 0)  # the step donates its state
+        state = training_step.init_state(jax.tree.map(jnp.copy, params), mc.mode, 0)  # the step donates its state
         state, m = fn(state, first, phases, sym)  # compiled and warm
         jax.block_until_ready(m.loss)
         start = time.perf_counter()

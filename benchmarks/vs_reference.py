@@ -24,7 +24,7 @@ import with :func:`ctxpose_jax.models.densefusion_import.from_densefusion`):
    the bfloat16 difference is reported, and so are the bfloat16 per-point outputs'
    difference to float32 and whether the same point's hypothesis wins (with random
    weights the top confidences differ by ~1e-5, so a tie may break the other way).
-2. **a 640 x 480 frame with 6 objects** through :class:`ctxpose_jax.predict.Predictor`
+2. **a 640 x 480 frame with 6 objects** through :class:`ctxpose_jax.inference.predictor.Predictor`
    (segmentation network, preparation, one batched estimate per object type, 2
    iterations; the masks are the rendered ones, the weights random), against six
    times the reference's one-object time (the reference has no frame pipeline).
@@ -61,8 +61,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax import checkpoints, steps
+from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models import PoseBatch, densefusion_import, pose_model
+from ctxpose_jax.pose import training_step
 
 import common
 
@@ -191,7 +192,7 @@ def our_batch(x, symmetric: bool, k: int = 1) -> PoseBatch:
 
 
 def our_train_batch(x, symmetric: bool, k: int):
-    from ctxpose_jax import input_pipeline as ip
+    from ctxpose_jax.data import input_pipeline as ip
 
     b = our_batch(x, symmetric, k)
     t = np.asarray(x["target"][0] - x["model_points"][0]).mean(0)
@@ -328,14 +329,14 @@ def main(argv=None):
     if "frame" not in args.skip:
         from end_to_end_benchmark import synthetic_frame
 
-        from ctxpose_jax import segmentation
-        from ctxpose_jax.predict import Predictor
+        from ctxpose_jax.inference.predictor import Predictor
+        from ctxpose_jax.segmentation import semantic
 
         frame, masks, object_ids = synthetic_frame(objects=6)
         masks = dict(list(masks.items())[:6])
-        seg_config = segmentation.SegmenterConfig(len(object_ids))
-        size = segmentation.network_size(*frame.depth.shape, seg_config.scale)
-        seg_params = segmentation.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
+        seg_config = semantic.SegmenterConfig(len(object_ids))
+        size = semantic.network_size(*frame.depth.shape, seg_config.scale)
+        seg_params = semantic.network(seg_config).init(jax.random.key(1), np.zeros((1, *size, 3), np.float32))
         metadata = checkpoints.ModelMetadata(tuple(object_ids), (1, 2, 3), crop_size=CROP, num_points=POINTS)
         estimator.eval(), refiner.eval()
         xt = to_torch(reference_inputs(0, symmetric=False))
@@ -382,12 +383,13 @@ def main(argv=None):
                 config, params = ours[mode]
                 config = config._replace(compute_dtype=dtype)
                 types_ = 1 if mode == "densefusion" else 2
-                phases = steps.Phases(jnp.full(types_, W), jnp.full(types_, True), jnp.full(types_, False))
+                phases = training_step.Phases(jnp.full(types_, W), jnp.full(types_, True), jnp.full(types_, False))
                 step = jax.jit(
-                    functools.partial(steps.train_step, model=pose_model(config), config=config), donate_argnums=0
+                    functools.partial(training_step.train_step, model=pose_model(config), config=config),
+                    donate_argnums=0,
                 )
                 for k in (1, 8):
-                    holder = {"state": steps.init_state(jax.tree.map(jnp.copy, params), mode, 0)}
+                    holder = {"state": training_step.init_state(jax.tree.map(jnp.copy, params), mode, 0)}
                     batch = our_train_batch(x, symmetric, k)
 
                     def run(step=step, holder=holder, batch=batch, phases=phases):

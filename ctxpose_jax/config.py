@@ -10,7 +10,7 @@ from __future__ import annotations
 import ast
 from typing import NamedTuple
 
-from ctxpose_jax.input_pipeline import PipelineConfig
+from ctxpose_jax.data.input_pipeline import PipelineConfig
 from ctxpose_jax.models import ModelConfig
 
 __all__ = [

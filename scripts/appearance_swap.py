@@ -44,8 +44,9 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from ctxpose_jax import evaluate, render  # noqa: E402
-from ctxpose_jax.datasets import bop  # noqa: E402
+from ctxpose_jax.cli import evaluate  # noqa: E402
+from ctxpose_jax.data import bop  # noqa: E402
+from ctxpose_jax.lib3d import render  # noqa: E402
 from ctxpose_jax.synth import appearance, catalogue  # noqa: E402
 
 import common  # noqa: E402  (benchmarks/common.py: machine description)

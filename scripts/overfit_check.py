@@ -17,9 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax import data, input_pipeline, steps
 from ctxpose_jax.configs import load_config
+from ctxpose_jax.data import input_pipeline
+from ctxpose_jax.evaluation import pose_accuracy
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+from ctxpose_jax.pose import training_step
+from ctxpose_jax.training import datasets
 
 
 def main():
@@ -28,7 +31,7 @@ def main():
     parser.add_argument("--steps", type=int, default=200)
     args = parser.parse_args()
     config = load_config("demo")._replace(progress=False)
-    train_ds, _, _ = data.open_splits(config.data)
+    train_ds, _, _ = datasets.open_splits(config.data)
     pipe = config.pipeline._replace(augment=False)
     rng, samples, i = np.random.default_rng(0), [], 0
     while len(samples) < 8:
@@ -43,13 +46,14 @@ def main():
     params = model.init(
         jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
     )
-    state = steps.set_learning_rates(
-        steps.init_state(params, model_config.mode, 1), {g: args.lr for g in steps.param_groups(model_config.mode)}
+    state = training_step.set_learning_rates(
+        training_step.init_state(params, model_config.mode, 1),
+        {g: args.lr for g in training_step.param_groups(model_config.mode)},
     )
-    phases = steps.Phases(jnp.full((2,), config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
+    phases = training_step.Phases(jnp.full((2,), config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
     sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.optim.sym_disc_step))
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=model_config), donate_argnums=0)
-    evaluate = jax.jit(functools.partial(steps.eval_step, model=model, iterations=0))
+    step = jax.jit(functools.partial(training_step.train_step, model=model, config=model_config), donate_argnums=0)
+    evaluate = jax.jit(functools.partial(pose_accuracy.eval_step, model=model, iterations=0))
     start = time.perf_counter()
     for k in range(args.steps):
         state, metrics = step(state, batch, phases, sym)

@@ -111,9 +111,11 @@ def time_variants(variants, experiment: str, repeats: int = 10) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from ctxpose_jax import data, evaluation, steps
+    from ctxpose_jax.evaluation import pose_accuracy
     from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
     from ctxpose_jax.models.estimator import TYPES
+    from ctxpose_jax.pose import training_step
+    from ctxpose_jax.training import datasets
 
     def median_ms(fn):
         return common.time_call(fn, repeats=repeats, warmup=1)["median_ms"]
@@ -121,9 +123,9 @@ def time_variants(variants, experiment: str, repeats: int = 10) -> dict:
     out = {}
     for name in variants:
         config = variant_config(name, 0, experiment=experiment)
-        train_ds, _, _ = data.open_splits(config.data)
+        train_ds, _, _ = datasets.open_splits(config.data)
         pipeline = config.pipeline._replace(augment=False)
-        _, batch = next(evaluation.evaluation_batches(train_ds, pipeline, config.optim.batch_size, 0))
+        _, batch = next(pose_accuracy.evaluation_batches(train_ds, pipeline, config.optim.batch_size, 0))
         model_config = ModelConfig(len(train_ds.object_ids), config.model.encoder, config.model.mode)
         model = pose_model(model_config)
         pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
@@ -132,10 +134,10 @@ def time_variants(variants, experiment: str, repeats: int = 10) -> dict:
         types = len(TYPES[model_config.mode])
         entry = {}
         for phase, (est, ref) in {"estimator_step_ms": (True, False), "refiner_step_ms": (False, True)}.items():
-            phases = steps.Phases(jnp.full(types, config.optim.w), jnp.full(types, est), jnp.full(types, ref))
+            phases = training_step.Phases(jnp.full(types, config.optim.w), jnp.full(types, est), jnp.full(types, ref))
             step = jax.jit(
                 functools.partial(
-                    steps.train_step,
+                    training_step.train_step,
                     model=model,
                     config=model_config,
                     symmetric_loss=config.optim.symmetric_loss,
@@ -143,7 +145,7 @@ def time_variants(variants, experiment: str, repeats: int = 10) -> dict:
                     train_refiner=ref,
                 )
             )
-            state = steps.init_state(params, model_config.mode, 0)
+            state = training_step.init_state(params, model_config.mode, 0)
             entry[phase] = median_ms(lambda: step(state, batch, phases, sym)[1].loss)
         for iterations in (2, 10):
             fn = jax.jit(model.estimate_pose, static_argnums=2)
@@ -176,7 +178,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     args.workdir = args.workdir or f"workdir/paper_claim/{args.config}"
     args.out = args.out or f"{args.workdir}/table.md"
-    from ctxpose_jax import train
+    from ctxpose_jax.training import train_pose
 
     runs = {}
     for name in args.variants:
@@ -191,7 +193,7 @@ def main(argv=None):
                 )
                 if not done:
                     print(f"== {name}, seed {seed} -> {workdir}", flush=True)
-                    train.train_and_evaluate(config, workdir)
+                    train_pose.train_and_evaluate(config, workdir)
             if results_file.is_file():
                 runs.setdefault(name, []).append(json.loads(results_file.read_text()))
     if not runs:

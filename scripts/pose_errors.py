@@ -12,9 +12,9 @@ import argparse
 
 import numpy as np
 
-from ctxpose_jax import metrics
-from ctxpose_jax.datasets import bop
-from ctxpose_jax.predict import Predictor
+from ctxpose_jax.data import bop
+from ctxpose_jax.evaluation import metrics
+from ctxpose_jax.inference.predictor import Predictor
 
 
 def main():

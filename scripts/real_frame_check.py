@@ -12,8 +12,8 @@ import pathlib
 import cv2
 import numpy as np
 
-from ctxpose_jax import geometry, input_pipeline, render
-from ctxpose_jax.datasets import bop
+from ctxpose_jax.data import bop, input_pipeline
+from ctxpose_jax.lib3d import geometry, render
 from ctxpose_jax.synth import catalogue
 
 

@@ -7,14 +7,14 @@
 
 A SPEC is one trained segmenter (a segmenter directory or a workdir with ``segmenter/``)
 or an ensemble, ``NAME=DIR+DIR[+DIR ...]``, whose labels come from the mean of its
-members' class probabilities (:func:`ctxpose_jax.segmentation.ensemble_outputs`). Each
+members' class probabilities (:func:`ctxpose_jax.segmentation.semantic.ensemble_outputs`). Each
 threshold ``t`` makes the pixels whose label's probability is below it background before
-one region per object is kept (:func:`ctxpose_jax.segmentation.final_labels` with
+one region per object is kept (:func:`ctxpose_jax.segmentation.semantic.final_labels` with
 ``min_confidence=t``; 0 keeps every pixel's label, as ``evaluate.py --segmentation``).
 
 For each SPEC the networks run once per frame of a synthetic held-out split and of the
 real split, and every threshold's labels are scored as ``evaluate.py --segmentation``
-does (:func:`ctxpose_jax.evaluation.evaluate_segmentation`; one region per object, masks
+does (:func:`ctxpose_jax.evaluation.segmentation_accuracy.evaluate_segmentation`; one region per object, masks
 rendered from the GT poses where the split has none). The threshold a user would pick is
 the one of the best mean IoU on the **synthetic** held-out frames ("chosen" in the
 table); the real frames are only evaluated on, as everywhere in ``docs/sim_to_real.md``,
@@ -35,12 +35,10 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from ctxpose_jax import (  # noqa: E402
-    checkpoints,
-    evaluate,
-    evaluation,
-    segmentation,
-)
+from ctxpose_jax.cli import evaluate  # noqa: E402
+from ctxpose_jax.evaluation import segmentation_accuracy  # noqa: E402
+from ctxpose_jax.io import checkpoints  # noqa: E402
+from ctxpose_jax.segmentation import semantic  # noqa: E402
 
 import common  # noqa: E402  (benchmarks/common.py: machine description)
 
@@ -89,8 +87,8 @@ def load_members(paths) -> tuple[list[tuple], list[int]]:
 
 
 def cached_outputs(members):
-    """:func:`ctxpose_jax.segmentation.ensemble_outputs` computed once per distinct image."""
-    outputs, cache = segmentation.ensemble_outputs(members), {}
+    """:func:`ctxpose_jax.segmentation.semantic.ensemble_outputs` computed once per distinct image."""
+    outputs, cache = semantic.ensemble_outputs(members), {}
 
     def cached(rgb: np.ndarray):
         key = hashlib.sha1(np.ascontiguousarray(rgb).tobytes()).hexdigest()
@@ -109,9 +107,9 @@ def sweep(name: str, members, datasets: dict, thresholds) -> list[dict]:
         for part, dataset in datasets.items():
 
             def label(rgb, t=t):
-                return segmentation.final_labels(*outputs(rgb), num_objects, True, t)
+                return semantic.final_labels(*outputs(rgb), num_objects, True, t)
 
-            result = evaluation.evaluate_segmentation(label, dataset, min_visib_fract=0.1, progress=False)
+            result = segmentation_accuracy.evaluate_segmentation(label, dataset, min_visib_fract=0.1, progress=False)
             row[part] = {**result["mean"], "objects": {k: v["iou"] for k, v in result["objects"].items()}}
         rows.append(row)
         scores = ", ".join(f"{p} IoU {row[p]['iou']:.3f} det {row[p]['detection_rate']:.3f}" for p in datasets)

@@ -7,7 +7,7 @@ Every variant is the ``lmo8_synth`` config's segmenter stage with its own overri
 (its own synthetic data directory when the generator changes). Each is trained with
 ``train_and_evaluate_segmenter`` into ``WORKDIR/<variant>`` (resumed, or skipped when
 its ``segmenter/`` exists with the same settings), then scored on the real frames with
-:func:`ctxpose_jax.evaluation.evaluate_segmentation` (masks rendered from the GT poses;
+:func:`ctxpose_jax.evaluation.segmentation_accuracy.evaluate_segmentation` (masks rendered from the GT poses;
 the frames are never trained or tuned on) twice: with one region per object (the
 default masks) into ``WORKDIR/<variant>/real_<split>/`` (``segmentation.json``,
 ``segmentation.md``, ``segmentation/`` pictures) and with every pixel of each class
@@ -279,14 +279,14 @@ def _trained(config, workdir: pathlib.Path) -> bool:
 
 
 def score_on_real(workdir: pathlib.Path, real: str, split: str, pictures: int, one_region: bool = True) -> dict:
-    from ctxpose_jax import evaluate
+    from ctxpose_jax.cli import evaluate
 
     out = workdir / (f"real_{split}" if one_region else f"real_{split}_all_regions")
     return evaluate.evaluate_segmentation(workdir, real, split, out, 0.1, pictures, False, one_region)
 
 
 def score_on_training_frames(workdir: pathlib.Path, config, pictures: int) -> dict:
-    from ctxpose_jax import evaluate
+    from ctxpose_jax.cli import evaluate
 
     data = config.data
     return evaluate.evaluate_segmentation(
@@ -298,7 +298,7 @@ def score_snapshots(workdir: pathlib.Path, config, real: str, split: str) -> lis
     """Scores every ``WORKDIR/segmenter_snapshots/step_*`` (``segmenter.snapshot_every``) on
     the training frames, the held-out synthetic split and the real split (one region per
     object, no pictures), each into its own folder of the snapshot: the fit against the steps."""
-    from ctxpose_jax import evaluate
+    from ctxpose_jax.cli import evaluate
 
     rows = []
     for snapshot in sorted((workdir / "segmenter_snapshots").glob("step_*")):
@@ -376,7 +376,7 @@ def main(argv=None):
     parser.add_argument("--pictures", type=int, default=4, help="real frames drawn per variant")
     parser.add_argument("--set", action="append", default=[], metavar="PART.FIELD=VALUE", help="for every variant")
     args = parser.parse_args(argv)
-    from ctxpose_jax import train_segmenter
+    from ctxpose_jax.training import train_segmenter
 
     rows = {}
     for name in args.variants:

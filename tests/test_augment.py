@@ -1,11 +1,11 @@
-"""The segmenter's training-frame augmentations (ctxpose_jax.augment) and the lmo8_synth_pretrained variants."""
+"""The segmenter's training-frame augmentations (ctxpose_jax.data.augment) and the lmo8_synth_pretrained variants."""
 
 import pathlib
 
 import numpy as np
 import pytest
 
-from ctxpose_jax import augment
+from ctxpose_jax.data import augment
 
 pytest.importorskip("skimage", reason="photograph backgrounds need the photos extra (scikit-image)")
 

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from ctxpose_jax import evaluation
-from ctxpose_jax.datasets import bop
+from ctxpose_jax.data import bop
+from ctxpose_jax.evaluation import bop_results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -45,7 +45,7 @@ def test_scores_count_lost_and_wrong_estimates(lmo_gt_dataset, tmp_path):
     csv = tmp_path / "est.csv"
     # Object 1 lost, object 5 off by 5 cm (> 0.1 x 201 mm? no: 50 mm > 20.1 mm -> wrong).
     write_results(csv, gt, skip={1}, shift_mm={5: np.array([50.0, 0, 0])})
-    scores = evaluation.score_estimates(lmo_path, bop.load_results_csv(csv))
+    scores = bop_results.score_estimates(lmo_path, bop.load_results_csv(csv))
     objects = scores["objects"]
     assert objects[1]["lost"] == 1 and objects[1]["add_accuracy"] == 0.0
     assert objects[5]["add_accuracy"] == 0.0

@@ -47,7 +47,7 @@ def test_root_scripts_answer_version(script):
 
 
 def test_train_refuses_an_unknown_config_in_one_line(capsys):
-    from ctxpose_jax.train import main
+    from ctxpose_jax.cli.train import main
 
     with pytest.raises(SystemExit) as stop:
         main(["--config", "no_such_config"])
@@ -55,7 +55,7 @@ def test_train_refuses_an_unknown_config_in_one_line(capsys):
 
 
 def test_evaluate_names_a_dataset_it_cannot_read_in_one_line(tmp_path, capsys):
-    from ctxpose_jax import evaluate
+    from ctxpose_jax.cli import evaluate
 
     (tmp_path / "est.csv").write_text("scene_id,im_id,obj_id,score,R,t,time\n")
     cases = [(["--results", str(tmp_path / "none.csv")], "none.csv: results file not found"),
@@ -70,7 +70,7 @@ def test_evaluate_names_a_dataset_it_cannot_read_in_one_line(tmp_path, capsys):
 
 
 def test_help_shows_defaults_of_options_with_values_only(capsys):
-    from ctxpose_jax import predict
+    from ctxpose_jax.cli import predict
 
     with pytest.raises(SystemExit):
         predict.main(["--help"])

@@ -5,7 +5,8 @@ import sys
 import numpy as np
 import pytest
 
-from ctxpose_jax import checkpoints, convert
+from ctxpose_jax.cli import convert as convert_command
+from ctxpose_jax.io import checkpoints, convert
 from ctxpose_jax.models import ModelConfig, PoseBatch, densefusion_import, pose_model
 
 
@@ -30,7 +31,7 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
         [
             sys.executable,
             "-m",
-            "ctxpose_jax.convert",
+            "ctxpose_jax.cli.convert",
             "--estimator",
             str(tmp_path / "est.npz"),
             "--refiner",
@@ -60,7 +61,7 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
 
 def test_convert_reports_missing_torch_or_file(tmp_path, capsys):
     assert (
-        convert.main(
+        convert_command.main(
             [
                 "--estimator",
                 str(tmp_path / "none.pth"),
@@ -87,7 +88,7 @@ def test_convert_reads_pth_with_torch(reference_weights, tmp_path):
     torch.save({k: torch.from_numpy(v) for k, v in estimator_state.items()}, tmp_path / "est.pth")
     torch.save({k: torch.from_numpy(v) for k, v in refiner_state.items()}, tmp_path / "ref.pth")
     assert (
-        convert.main(
+        convert_command.main(
             [
                 "--estimator",
                 str(tmp_path / "est.pth"),
@@ -106,7 +107,7 @@ def test_convert_reads_pth_with_torch(reference_weights, tmp_path):
 
 
 def test_model_metadata_round_trips_through_a_model_directory(tmp_path):
-    from ctxpose_jax.checkpoints import ModelMetadata
+    from ctxpose_jax.io.checkpoints import ModelMetadata
 
     extents = {5: np.array([[-0.05, -0.04, -0.03], [0.05, 0.04, 0.03]])}
     metadata = ModelMetadata((1, 5), (5,), {1: 0.1, 5: 0.2}, extents, 64, 128, "imagenet", {"note": "x"})

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from ctxpose_jax import render
-from ctxpose_jax.datasets import bop
+from ctxpose_jax.data import bop
+from ctxpose_jax.lib3d import render
 from ctxpose_jax.synth import catalogue, crosscheck, rasteriser, scenes
 
 K = scenes.LINEMOD_K

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from ctxpose_jax import curriculum
 from ctxpose_jax.config import OptimConfig
+from ctxpose_jax.training import curriculum
 
 TYPES = ("symmetric", "nonsymmetric")
 OPTIM = OptimConfig(steps=100, learning_rate=1e-3, lr_decay_rate=0.3, w=0.015, w_decay_rate=0.3,

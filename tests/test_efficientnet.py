@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from conftest import GOLDEN
 
-from ctxpose_jax import pth_reader
 from ctxpose_jax.models import efficientnet
+from ctxpose_jax.utils import pth_reader
 
 CAT_CLASSES = set(range(281, 286))  # ImageNet's tabby, tiger, Persian, Siamese and Egyptian cats
 

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from ctxpose_jax import fitting, geometry, metrics
+from ctxpose_jax.evaluation import metrics
+from ctxpose_jax.lib3d import geometry, icp
 
 
 def make_cases(n, rng):
@@ -38,8 +39,8 @@ def make_cases(n, rng):
 @pytest.mark.parametrize(
     "name, fit_one, steps",
     [
-        ("gradient", lambda R0, t0, cloud, model: fitting.fit_pose_to_cloud(R0, t0, cloud, model, 150), 150),
-        ("icp", lambda R0, t0, cloud, model: fitting.icp(R0, t0, cloud, model, 30), 30),
+        ("gradient", lambda R0, t0, cloud, model: icp.fit_pose_to_cloud(R0, t0, cloud, model, 150), 150),
+        ("icp", lambda R0, t0, cloud, model: icp.icp(R0, t0, cloud, model, 30), 30),
     ],
 )
 def test_fits_recover_a_perturbed_pose_batched_under_jit(name, fit_one, steps):
@@ -60,8 +61,8 @@ def test_icp_leaves_out_pairs_beyond_the_inlier_distance():
     model, R, t, clouds, R0, t0 = make_cases(1, np.random.default_rng(2))
     # Outliers 10 cm behind the object pull an untrimmed fit away; a 2 cm trim ignores them.
     cloud = jnp.concatenate([clouds[0], clouds[0][:60] + jnp.array([0.0, 0.0, 0.1])])
-    trimmed = jax.jit(lambda a, b: fitting.icp(a, b, cloud, model, 30, inlier_distance=0.02))(R0[0], t0[0])
-    untrimmed = jax.jit(lambda a, b: fitting.icp(a, b, cloud, model, 30))(R0[0], t0[0])
+    trimmed = jax.jit(lambda a, b: icp.icp(a, b, cloud, model, 30, inlier_distance=0.02))(R0[0], t0[0])
+    untrimmed = jax.jit(lambda a, b: icp.icp(a, b, cloud, model, 30))(R0[0], t0[0])
     err = lambda fit: float(metrics.add(fit.rotation, fit.translation, R[0], t[0], model))
     assert err(trimmed) < 0.004 < err(untrimmed)
 
@@ -69,8 +70,8 @@ def test_icp_leaves_out_pairs_beyond_the_inlier_distance():
 def test_icp_rejects_batched_inputs_with_a_clear_error():
     model, R, t, clouds, R0, t0 = make_cases(2, np.random.default_rng(3))
     with pytest.raises(ValueError, match="R0 must be"):
-        fitting.icp(R0, t0, clouds, model)
+        icp.icp(R0, t0, clouds, model)
     with pytest.raises(ValueError, match="cloud must be"):
-        fitting.icp(R0[0], t0[0], clouds, model)
+        icp.icp(R0[0], t0[0], clouds, model)
     with pytest.raises(ValueError, match="model_points must be"):
-        fitting.icp(R0[0], t0[0], clouds[0], model[:, :2])
+        icp.icp(R0[0], t0[0], clouds[0], model[:, :2])

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctxpose_jax import geometry
+from ctxpose_jax.lib3d import geometry
 
 
 def random_quaternions(n, seed=0):

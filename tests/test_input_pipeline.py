@@ -5,9 +5,9 @@ import shutil
 import numpy as np
 import pytest
 
-from ctxpose_jax import geometry
-from ctxpose_jax import input_pipeline as ip
-from ctxpose_jax.datasets import bop, linemod
+from ctxpose_jax.data import bop, linemod
+from ctxpose_jax.data import input_pipeline as ip
+from ctxpose_jax.lib3d import geometry
 
 K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
 

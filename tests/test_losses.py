@@ -3,7 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctxpose_jax import geometry, losses
+from ctxpose_jax.lib3d import geometry
+from ctxpose_jax.pose import losses
 
 CASES = [("nonsym", False), ("sym", True)]
 

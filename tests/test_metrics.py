@@ -3,7 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctxpose_jax import metrics
+from ctxpose_jax.evaluation import metrics
+from ctxpose_jax.lib3d import symmetry
 
 METRIC_KEYS = ["add", "adi", "mssd", "mspd", "re", "te", "proj"]
 
@@ -111,11 +112,11 @@ def test_symmetric_twins_score_as_bop_says(bop_vectors):
 def test_symmetry_transformations_match_bop(bop_vectors, lmo_models_info):
     info = lmo_models_info
     for oid in (1, 10, 11):
-        R, t = metrics.symmetry_transformations(info[str(oid)], max_sym_disc_step=0.01)
+        R, t = symmetry.symmetry_transformations(info[str(oid)], max_sym_disc_step=0.01)
         np.testing.assert_allclose(R, bop_vectors[f"sym_R_{oid}"], atol=1e-12)
         np.testing.assert_allclose(t, bop_vectors[f"sym_t_{oid}"], atol=1e-9)
     cylinder = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
-    R, t = metrics.symmetry_transformations(cylinder, 0.01)
+    R, t = symmetry.symmetry_transformations(cylinder, 0.01)
     np.testing.assert_allclose(R, bop_vectors["sym_R_99"], atol=1e-12)
     np.testing.assert_allclose(R[0], np.eye(3))
 
@@ -125,7 +126,7 @@ def test_symmetry_transformations_combine_and_scale():
         "symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 10, 0, 0, 0, 1]],
         "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 5]}],
     }
-    R, t = metrics.symmetry_transformations(info, max_sym_disc_step=0.5, unit_scale=0.001)
+    R, t = symmetry.symmetry_transformations(info, max_sym_disc_step=0.5, unit_scale=0.001)
     assert R.shape == (2 * 7, 3, 3) and t.shape == (14, 3)
     np.testing.assert_allclose(R[0], np.eye(3))
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
@@ -139,7 +140,7 @@ def test_symmetry_transformations_combine_and_scale():
     angles = np.degrees(np.arctan2(R[:7, 1, 0], R[:7, 0, 0])) % 360
     np.testing.assert_allclose(angles, np.arange(7) * 360 / 7, atol=1e-9)
     with pytest.raises(ValueError, match="symmetries_discrete\\[0\\]"):
-        metrics.symmetry_transformations({"symmetries_discrete": [[1, 0, 0]]})
+        symmetry.symmetry_transformations({"symmetries_discrete": [[1, 0, 0]]})
 
 
 def test_metrics_are_batched_over_hypotheses_and_jit():

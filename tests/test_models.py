@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from xla_cost import flops
 
-from ctxpose_jax import geometry, metrics
+from ctxpose_jax.evaluation import metrics
+from ctxpose_jax.lib3d import geometry
 from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, fusion, layers, pose_model
 
 

@@ -14,9 +14,10 @@ import pytest
 import tiny_training
 from trees import assert_trees_close
 
-from ctxpose_jax import evaluation, reports
-from ctxpose_jax.datasets import bop
-from ctxpose_jax.predict import Detection, Predictor, _bucket, read_camera
+from ctxpose_jax.data import bop
+from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy
+from ctxpose_jax.inference.predictor import Detection, Predictor, _bucket, read_camera
+from ctxpose_jax.training import reports
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SEGMENTER = ["segmenter.batch_size=2", "segmenter.scale=0.25"]
@@ -64,7 +65,7 @@ def test_segmenter_stage_writes_model_report_and_resumes(trained):
 
 
 def test_segmenter_snapshots_are_the_segmenter_at_their_steps(trained):
-    from ctxpose_jax import checkpoints
+    from ctxpose_jax.io import checkpoints
 
     workdir, _ = trained
     snapshots = sorted(p.name for p in (workdir / "segmenter_snapshots").iterdir())
@@ -85,7 +86,7 @@ def test_segmenter_snapshots_are_the_segmenter_at_their_steps(trained):
 
 def test_a_negative_snapshot_interval_is_refused_before_any_data_is_rendered(tmp_path):
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import train_and_evaluate_segmenter
+    from ctxpose_jax.training.train_segmenter import train_and_evaluate_segmenter
 
     config = config_lib.TrainConfig()
     bad = config._replace(segmenter=config.segmenter._replace(snapshot_every=-1))
@@ -96,14 +97,14 @@ def test_a_negative_snapshot_interval_is_refused_before_any_data_is_rendered(tmp
 
 def test_balanced_class_weights_come_from_the_training_labels(trained):
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax import segmentation
-    from ctxpose_jax.train_segmenter import _class_weights
+    from ctxpose_jax.segmentation import semantic
+    from ctxpose_jax.training.train_segmenter import _class_weights
 
     dataset = bop.BopDataset(trained[1], "train")
     groups = dataset.frame_groups()
     classes = len(dataset.object_ids) + 1
     frame, _ = dataset.frame_instances(groups[0])
-    size = segmentation.network_size(*frame.depth.shape, 0.25)
+    size = semantic.network_size(*frame.depth.shape, 0.25)
     config = config_lib.TrainConfig()
     plain = _class_weights(dataset, groups, config, size, classes)
     np.testing.assert_array_equal(plain, [1.0] + [5.0] * (classes - 1))
@@ -212,7 +213,7 @@ def test_predict_cli_writes_json_and_overlay(trained, predictor, test_frame, tmp
         [
             sys.executable,
             "-m",
-            "ctxpose_jax.predict",
+            "ctxpose_jax.cli.predict",
             "--checkpoint",
             str(workdir),
             "--rgb",
@@ -268,7 +269,7 @@ def test_read_camera_picks_the_image_of_a_scene_camera_file(tmp_path):
 
 
 def test_read_masks_from_a_label_image_and_a_bop_mask_visib_directory(tmp_path):
-    from ctxpose_jax.predict import read_masks
+    from ctxpose_jax.inference.predictor import read_masks
 
     labels = np.zeros((12, 16), np.uint8)
     labels[2:5, 3:9], labels[7:11, 10:15] = 5, 9
@@ -294,7 +295,7 @@ def test_read_masks_from_a_label_image_and_a_bop_mask_visib_directory(tmp_path):
 
 
 def test_predict_cli_bad_files_end_in_one_line_and_exit_code_2(tmp_path, capsys):
-    from ctxpose_jax import predict
+    from ctxpose_jax.cli import predict
 
     cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((8, 8, 3), np.uint8))
     cv2.imwrite(str(tmp_path / "depth.png"), np.zeros((8, 8), np.uint16))
@@ -368,7 +369,7 @@ def test_predict_cli_with_icp_against_the_models(trained, test_frame, tmp_path):
     cv2.imwrite(str(tmp_path / "rgb.png"), frame.rgb[..., ::-1])
     cv2.imwrite(str(tmp_path / "depth.png"), np.round(frame.depth * 1000).astype(np.uint16))
     (tmp_path / "cam.json").write_text(json.dumps({"cam_K": np.asarray(frame.K).ravel().tolist()}))
-    command = [sys.executable, "-m", "ctxpose_jax.predict", "--checkpoint", str(workdir),
+    command = [sys.executable, "-m", "ctxpose_jax.cli.predict", "--checkpoint", str(workdir),
                "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
                "--camera", str(tmp_path / "cam.json"), "--objects", *[str(i.obj_id) for i in instances],
                "--icp-points", "1000"]  # fmt: skip
@@ -380,7 +381,7 @@ def test_predict_cli_with_icp_against_the_models(trained, test_frame, tmp_path):
     assert run.returncode == 0, run.stdout + run.stderr
     with_icp = json.loads((tmp_path / "icp" / "predictions.json").read_text())["objects"]
     # The command's ICP is the in-process Predictor's with the models' points drawn the same way.
-    from ctxpose_jax.predict import sample_model_points
+    from ctxpose_jax.inference.predictor import sample_model_points
 
     info = bop.load_models_info(data_dir / "models")
     points = sample_model_points({o: bop.load_model_points(data_dir / "models", o) for o in info})
@@ -410,7 +411,7 @@ class _GroundTruthPredictor:
                 self.gt[(frame.rgb.tobytes(), i.obj_id)] = (np.asarray(i.R), np.asarray(i.t))
 
     def predict_with_times(self, rgb, depth, K, object_ids, masks, iterations):
-        from ctxpose_jax.predict import StageTimes
+        from ctxpose_jax.inference.predictor import StageTimes
 
         out = []
         for o in object_ids:
@@ -429,7 +430,7 @@ class _GroundTruthPredictor:
 def test_evaluation_counts_lost_instances_as_failures(trained, tmp_path):
     dataset = bop.BopDataset(trained[1], "test")
     lost_object = dataset.instance(0)[1].obj_id
-    results = evaluation.evaluate_predictor(
+    results = predictor_accuracy.evaluate_predictor(
         _GroundTruthPredictor(dataset, [lost_object]),
         dataset,
         (0, 2),
@@ -444,7 +445,7 @@ def test_evaluation_counts_lost_instances_as_failures(trained, tmp_path):
     assert len(rows) == len(found) > 0 and lost_object not in {r.obj_id for r in rows}
     scenes = {int(p.name) for p in (trained[1] / "test").iterdir() if p.is_dir()}
     assert {r.scene_id for r in rows} <= scenes and all(r.score == 1.0 for r in rows)
-    rescored = evaluation.score_estimates(trained[1], rows)
+    rescored = bop_results.score_estimates(trained[1], rows)
     for o, v in rescored["objects"].items():
         assert v["add_accuracy"] == (0.0 if o == lost_object else 1.0), o
     for o, v in results["objects"].items():
@@ -507,7 +508,7 @@ def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
 
 
 def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test_frame, tmp_path):
-    from ctxpose_jax.predict import sample_model_points
+    from ctxpose_jax.inference.predictor import sample_model_points
 
     workdir, data_dir = trained
     frame, instances = test_frame
@@ -562,13 +563,13 @@ def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test
 
 
 def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
-    from ctxpose_jax import evaluate
-    from ctxpose_jax.datasets import linemod
+    from ctxpose_jax.cli import evaluate
+    from ctxpose_jax.data import linemod
 
     counts = linemod.export_linemod(trained[1], tmp_path / "lm", split="test", test_every=2)
     dataset = evaluate.open_dataset(tmp_path / "lm", "test", predictor.object_ids, 0.0)
     assert isinstance(dataset, linemod.LinemodDataset) and len(dataset) > 0
-    results = evaluation.evaluate_predictor(predictor, dataset, (0, 2), masks="gt", progress=False)
+    results = predictor_accuracy.evaluate_predictor(predictor, dataset, (0, 2), masks="gt", progress=False)
     # LineMOD annotates one object per frame: one frame per instance.
     assert results["frames"] == results["instances"] == len(dataset) <= sum(counts.values())
     table = reports.results_table(results)
@@ -593,7 +594,7 @@ class _LabelsOf:
 
 def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path):
     dataset = bop.BopDataset(trained[1], "test")
-    perfect = evaluation.evaluate_segmentation(
+    perfect = segmentation_accuracy.evaluate_segmentation(
         _LabelsOf(dataset, lambda t: t), dataset, picture_dir=tmp_path, pictures=2, progress=False
     )
     assert perfect["objects"] and perfect["frames"] == 2 and perfect["background_iou"] == 1.0
@@ -607,7 +608,7 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
     frame = dataset.instance(0)[0]
     assert panel.shape[1] == 3 * frame.rgb.shape[1] and panel.shape[0] > frame.rgb.shape[0]
 
-    empty = evaluation.evaluate_segmentation(_LabelsOf(dataset, np.zeros_like), dataset, progress=False)
+    empty = segmentation_accuracy.evaluate_segmentation(_LabelsOf(dataset, np.zeros_like), dataset, progress=False)
     for v in empty["objects"].values():
         assert v["iou"] == v["precision"] == v["recall"] == v["detection_rate"] == 0.0
     assert empty["mean"]["iou"] == 0.0 and 0.5 < empty["background_iou"] < 1.0
@@ -616,7 +617,7 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
     # The first object's pixels labelled as the second's: both lose, the others keep 1.0.
     first, second = list(perfect["objects"])[:2]
     a, b = dataset.index_of(first) + 1, dataset.index_of(second) + 1
-    swapped = evaluation.evaluate_segmentation(
+    swapped = segmentation_accuracy.evaluate_segmentation(
         _LabelsOf(dataset, lambda t: np.where(t == a, b, t)), dataset, progress=False
     )
     assert swapped["objects"][first]["iou"] == 0.0 and swapped["objects"][first]["recall"] == 0.0
@@ -628,7 +629,7 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
 
     # (labels, confidence) pairs are taken too.
     truth_labels = _LabelsOf(dataset, lambda t: t)
-    scored = evaluation.evaluate_segmentation(
+    scored = segmentation_accuracy.evaluate_segmentation(
         lambda rgb: (truth_labels(rgb), np.full(truth_labels(rgb).shape, 0.7, np.float32)), dataset, progress=False
     )
     assert scored["mask_ap"]["ap"] == 1.0 and scored["mean"] == perfect["mean"]
@@ -672,7 +673,7 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
     assert results["one_region"] is True
     # Every region of each class (in this process: the flag's path through evaluate.main): the same
     # pixels or more labelled as each object.
-    from ctxpose_jax import evaluate
+    from ctxpose_jax.cli import evaluate
 
     every = evaluate.main([*alone[2:-1], str(tmp_path / "every"), "--segmentation", "--all-regions", "--no-progress"])
     assert every["one_region"] is False
@@ -684,7 +685,8 @@ def test_evaluate_segmentation_on_a_split_without_depth(trained, tmp_path):
 
 def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor, test_frame, tmp_path, capsys):
 
-    from ctxpose_jax import checkpoints, release
+    from ctxpose_jax.cli import release
+    from ctxpose_jax.io import checkpoints
     from ctxpose_jax.models import PoseBatch, pose_model
 
     workdir, _ = trained
@@ -742,8 +744,8 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
 
 
 def test_parameters_float16_cannot_hold_are_refused_by_name(tmp_path):
-    from ctxpose_jax import checkpoints
-    from ctxpose_jax.segmentation import SegmenterConfig
+    from ctxpose_jax.io import checkpoints
+    from ctxpose_jax.segmentation.semantic import SegmenterConfig
 
     params = {"params": {"conv": {"kernel": np.full((2, 2), 1e6, np.float32)}}}
     with pytest.raises(ValueError, match=r"\['params'\]\['conv'\]\['kernel'\].*beyond float16"):
@@ -755,7 +757,8 @@ def test_parameters_float16_cannot_hold_are_refused_by_name(tmp_path):
 
 
 def test_release_options_storage_segmenter_and_real_scores(trained, predictor, tmp_path, capsys):
-    from ctxpose_jax import checkpoints, release
+    from ctxpose_jax.cli import release
+    from ctxpose_jax.io import checkpoints
 
     workdir, _ = trained
     segmenter = tmp_path / "other_segmenter"

@@ -9,19 +9,20 @@ import numpy as np
 import pytest
 from trees import assert_trees_close
 
-from ctxpose_jax import checkpoints, segmentation
 from ctxpose_jax.config import SegmenterTrainConfig
+from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models import efficientnet
 from ctxpose_jax.models.pretrained_segmenter import PretrainedSegmenter, feature_blocks
-from ctxpose_jax.train_segmenter import merge_params, optimiser, segmenter_train_step, split_trainable
+from ctxpose_jax.segmentation import semantic
+from ctxpose_jax.training.train_segmenter import merge_params, optimiser, segmenter_train_step, split_trainable
 
-CONFIG = segmentation.SegmenterConfig(3, scale=1.0, backbone="efficientnet-lite0", decoder_width=32)
+CONFIG = semantic.SegmenterConfig(3, scale=1.0, backbone="efficientnet-lite0", decoder_width=32)
 SIZE = (64, 96)
 
 
 @pytest.fixture(scope="module")
 def params():
-    return segmentation.init_params(CONFIG, jax.random.key(0), SIZE)
+    return semantic.init_params(CONFIG, jax.random.key(0), SIZE)
 
 
 def test_the_backbone_is_the_package_network_and_logits_have_the_image_size(params):
@@ -31,10 +32,10 @@ def test_the_backbone_is_the_package_network_and_logits_have_the_image_size(para
     assert set(backbone) == set(pretrained) - {"head", "classifier"}
     assert_trees_close(backbone, {k: pretrained[k] for k in backbone})
     images = jnp.asarray(np.random.default_rng(0).standard_normal((2, *SIZE, 3)), jnp.float32)
-    logits = jax.jit(segmentation.network(CONFIG).apply)(params, images)
+    logits = jax.jit(semantic.network(CONFIG).apply)(params, images)
     assert logits.shape == (2, *SIZE, 4)
     with pytest.raises(ValueError, match="multiples of 32"):
-        segmentation.network(CONFIG).apply(params, images[:, :48])
+        semantic.network(CONFIG).apply(params, images[:, :48])
     with pytest.raises(ValueError, match="width must be a positive multiple of 16"):
         PretrainedSegmenter(4, width=24).init(jax.random.key(0), images)
 
@@ -77,7 +78,7 @@ def test_training_steps_lower_the_loss_and_leave_frozen_layers(params, finetune_
     rng = np.random.default_rng(1)
     images = jnp.asarray(rng.standard_normal((2, *SIZE, 3)), jnp.float32)
     labels = jnp.asarray((images[..., 0] > 0.5).astype(np.int32) * 2)
-    step = jax.jit(functools.partial(segmenter_train_step, net=segmentation.network(CONFIG), tx=tx,
+    step = jax.jit(functools.partial(segmenter_train_step, net=semantic.network(CONFIG), tx=tx,
                                      class_weights=jnp.ones(4)))  # fmt: skip
     losses = []
     for _ in range(8):

@@ -19,9 +19,10 @@ import jax
 import numpy as np
 import pytest
 
-from ctxpose_jax import checkpoints, metrics
-from ctxpose_jax.datasets import base
-from ctxpose_jax.predict import Predictor, read_camera
+from ctxpose_jax.data import dataset
+from ctxpose_jax.evaluation import metrics
+from ctxpose_jax.inference.predictor import Predictor, read_camera
+from ctxpose_jax.io import checkpoints
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RELEASE = ROOT / "models" / "lmo8_synth"
@@ -39,11 +40,11 @@ PREDICTED_MASKS = (0.03, 1, 0)
 def read_frame():
     import cv2
 
-    rgb = base.read_image(FRAME / "rgb.png", cv2.IMREAD_COLOR)[..., ::-1].copy()
+    rgb = dataset.read_image(FRAME / "rgb.png", cv2.IMREAD_COLOR)[..., ::-1].copy()
     K, depth_scale = read_camera(FRAME / "camera.json")
-    depth = base.read_depth(FRAME / "depth.png", depth_scale, rgb.shape[:2])
+    depth = dataset.read_depth(FRAME / "depth.png", depth_scale, rgb.shape[:2])
     gt = json.loads((FRAME / "gt.json").read_text())
-    masks = {g["obj_id"]: base.read_image(FRAME / f"mask_visib_obj_{g['obj_id']:06d}.png", 0) > 0 for g in gt}
+    masks = {g["obj_id"]: dataset.read_image(FRAME / f"mask_visib_obj_{g['obj_id']:06d}.png", 0) > 0 for g in gt}
     return rgb, depth, K, gt, masks
 
 
@@ -111,7 +112,7 @@ def test_predict_command_runs_on_the_release(tmp_path, predictor):
     command = [
         sys.executable,
         "-m",
-        "ctxpose_jax.predict",
+        "ctxpose_jax.cli.predict",
         "--checkpoint",
         str(RELEASE),
         "--rgb",
@@ -148,8 +149,8 @@ def test_predict_command_reads_a_bop_scene_with_its_masks(tmp_path, predictor, c
 
     import cv2
 
-    from ctxpose_jax import predict
-    from ctxpose_jax.datasets import bop
+    from ctxpose_jax.cli import predict
+    from ctxpose_jax.data import bop
 
     rgb, depth, K, _, masks = read_frame()
     scene = tmp_path / "000042"

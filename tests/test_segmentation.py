@@ -5,8 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctxpose_jax import segmentation
+from ctxpose_jax.data import input_pipeline
 from ctxpose_jax.models.segmenter import Segmenter, space_to_depth
+from ctxpose_jax.segmentation import semantic
 
 
 def test_label_image_and_regions_use_the_largest_component_for_the_box():
@@ -15,38 +16,38 @@ def test_label_image_and_regions_use_the_largest_component_for_the_box():
     mask_a[30:33, 50:53] = True  # small stray blob of the same class
     mask_b = np.zeros((40, 60), bool)
     mask_b[20:30, 30:40] = True
-    labels = segmentation.label_image((40, 60), [(0, mask_a), (2, mask_b)])
+    labels = input_pipeline.label_image((40, 60), [(0, mask_a), (2, mask_b)])
     assert labels.dtype == np.int32 and set(np.unique(labels)) == {0, 1, 3}
-    regions = segmentation.masks_from_labels(labels, num_objects=3)
+    regions = semantic.masks_from_labels(labels, num_objects=3)
     assert set(regions) == {0, 2}
     assert regions[0].bbox == (5, 5, 20, 10)  # the stray blob is left out of the box ...
     assert regions[0].mask[31, 51] and regions[0].pixels == 200 + 9  # ... but stays in the mask
     assert regions[2].bbox == (30, 20, 10, 10)
-    assert set(segmentation.masks_from_labels(labels, 3, min_pixels=150)) == {0}
+    assert set(semantic.masks_from_labels(labels, 3, min_pixels=150)) == {0}
 
 
 def test_confusion_and_iou():
     truth = np.array([[0, 0, 1, 1], [0, 2, 2, 1]])
     pred = np.array([[0, 1, 1, 1], [0, 2, 0, 1]])
-    confusion = segmentation.confusion_matrix(pred, truth, 4)
+    confusion = semantic.confusion_matrix(pred, truth, 4)
     assert confusion.sum() == 8 and confusion[0, 0] == 2 and confusion[0, 1] == 1 and confusion[2, 0] == 1
-    iou = segmentation.intersection_over_union(confusion)
+    iou = semantic.intersection_over_union(confusion)
     np.testing.assert_allclose(iou[:3], [2 / 4, 3 / 4, 1 / 2])
     assert np.isnan(iou[3])  # absent from both
     with pytest.raises(ValueError, match="differ in shape"):
-        segmentation.confusion_matrix(pred[:1], truth, 4)
+        semantic.confusion_matrix(pred[:1], truth, 4)
 
 
 def test_loss_jit_batched_and_shapes():
     logits = jnp.zeros((2, 8, 8, 3))
     labels = jnp.ones((2, 8, 8), jnp.int32)
-    np.testing.assert_allclose(jax.jit(segmentation.segmentation_loss)(logits, labels), np.log(3), rtol=1e-6)
+    np.testing.assert_allclose(jax.jit(semantic.segmentation_loss)(logits, labels), np.log(3), rtol=1e-6)
     confident = jnp.zeros((2, 8, 8, 3)).at[..., 1].set(20.0)
-    assert float(segmentation.segmentation_loss(confident, labels)) < 1e-6
-    grads = jax.grad(segmentation.segmentation_loss)(logits, labels)
+    assert float(semantic.segmentation_loss(confident, labels)) < 1e-6
+    grads = jax.grad(semantic.segmentation_loss)(logits, labels)
     assert np.all(np.isfinite(grads)) and float(grads[..., 1].sum()) < 0
     with pytest.raises(ValueError, match="do not match"):
-        segmentation.segmentation_loss(logits, labels[:, :4])
+        semantic.segmentation_loss(logits, labels[:, :4])
 
 
 def test_segmenter_shapes_and_network_size():
@@ -56,10 +57,10 @@ def test_segmenter_shapes_and_network_size():
     assert jax.jit(net.apply)(params, image).shape == (2, 32, 48, 4)
     with pytest.raises(ValueError, match="multiples of 16"):
         net.apply(params, jnp.zeros((1, 30, 48, 3)))
-    assert segmentation.network_size(480, 640, 0.4) == (192, 256)
-    assert segmentation.network_size(480, 640, 0.25) == (128, 160)
-    config = segmentation.SegmenterConfig(3, 0.5, (4, 8, 8, 8))
-    labels, confidence = jax.jit(segmentation.segment, static_argnums=(2, 3))(params, image, config, (64, 96))
+    assert semantic.network_size(480, 640, 0.4) == (192, 256)
+    assert semantic.network_size(480, 640, 0.25) == (128, 160)
+    config = semantic.SegmenterConfig(3, 0.5, (4, 8, 8, 8))
+    labels, confidence = jax.jit(semantic.segment, static_argnums=(2, 3))(params, image, config, (64, 96))
     assert labels.shape == confidence.shape == (2, 64, 96) and labels.dtype == jnp.int32
     assert int(labels.max()) <= 3 and confidence.dtype == jnp.float32
     assert float(confidence.min()) >= 1 / 4 - 1e-6 and float(confidence.max()) <= 1.0
@@ -71,20 +72,20 @@ def test_one_region_per_object_keeps_the_most_confident_region():
     labels[12:15, 20:23] = 1  # 9 pixels of the same class, elsewhere
     labels[10, 0] = labels[11, 1] = 2  # diagonal neighbours: one 8-connected region
     labels[18, 28] = 7  # not an object class of num_objects=3: kept
-    kept = segmentation.one_region_per_object(labels, 3)
+    kept = semantic.one_region_per_object(labels, 3)
     expected = labels.copy()
     expected[12:15, 20:23] = 0
     np.testing.assert_array_equal(kept, expected)
     confidence = np.full(labels.shape, 0.1, np.float32)
     confidence[12:15, 20:23] = 0.9  # 8.1 against 4.8: the small, sure region wins
-    kept = segmentation.one_region_per_object(labels, 3, confidence)
+    kept = semantic.one_region_per_object(labels, 3, confidence)
     assert np.count_nonzero(kept == 1) == 9 and kept[13, 21] == 1 and kept[3, 3] == 0
     np.testing.assert_array_equal(kept == 2, labels == 2)
-    np.testing.assert_array_equal(segmentation.one_region_per_object(np.zeros((4, 4), np.int32), 3), 0)
+    np.testing.assert_array_equal(semantic.one_region_per_object(np.zeros((4, 4), np.int32), 3), 0)
     with pytest.raises(ValueError, match=r"labels must be \(H, W\)"):
-        segmentation.one_region_per_object(labels[None], 3)
+        semantic.one_region_per_object(labels[None], 3)
     with pytest.raises(ValueError, match="confidence"):
-        segmentation.one_region_per_object(labels, 3, confidence[:5])
+        semantic.one_region_per_object(labels, 3, confidence[:5])
 
 
 def test_fifth_stage_halves_the_deepest_resolution_and_needs_multiples_of_32():
@@ -101,7 +102,7 @@ def test_fifth_stage_halves_the_deepest_resolution_and_needs_multiples_of_32():
         net.apply(params, jnp.zeros((1, 48, 64, 3)))
     with pytest.raises(ValueError, match="at least one encoder stage"):
         Segmenter(num_classes=3, widths=()).init(jax.random.PRNGKey(0), images[:1])
-    assert segmentation.network_size(480, 640, 0.4, net.size_multiple) == (192, 256)
+    assert semantic.network_size(480, 640, 0.4, net.size_multiple) == (192, 256)
 
 
 def test_group_normalised_segmenter_is_per_image_and_checks_its_widths():
@@ -124,17 +125,15 @@ def test_group_normalised_segmenter_is_per_image_and_checks_its_widths():
 
 
 def test_segmenter_directory_keeps_the_normalisation(tmp_path):
-    from ctxpose_jax import checkpoints
+    from ctxpose_jax.io import checkpoints
 
-    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4), norm="group")
+    config = semantic.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4), norm="group")
     params = Segmenter(3, config.widths, config.norm).init(jax.random.PRNGKey(0), jnp.zeros((1, 32, 48, 3)))
     checkpoints.export_segmenter(tmp_path / "seg", config, params)
     loaded, loaded_params, _ = checkpoints.load_segmenter(tmp_path / "seg")
     assert loaded == config
     rgb = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(
-        segmentation.labeller(loaded_params, loaded)(rgb), segmentation.labeller(params, config)(rgb)
-    )
+    np.testing.assert_array_equal(semantic.labeller(loaded_params, loaded)(rgb), semantic.labeller(params, config)(rgb))
 
 
 def test_space_to_depth_folds_each_block_into_channels():
@@ -150,10 +149,10 @@ def test_space_to_depth_folds_each_block_into_channels():
 
 
 def test_half_resolution_stem_keeps_the_output_size_and_checks_it(tmp_path):
-    from ctxpose_jax import checkpoints
+    from ctxpose_jax.io import checkpoints
 
-    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4), norm="group", stem=2)
-    net = segmentation.network(config)
+    config = semantic.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4), norm="group", stem=2)
+    net = semantic.network(config)
     assert net.size_multiple == 32
     images = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 64, 3))
     params = jax.jit(net.init)(jax.random.PRNGKey(0), images[:1])
@@ -165,16 +164,16 @@ def test_half_resolution_stem_keeps_the_output_size_and_checks_it(tmp_path):
         net.apply(params, jnp.zeros((1, 48, 64, 3)))
     with pytest.raises(ValueError, match="stem must be one of"):
         Segmenter(num_classes=3, widths=(4, 4, 4, 4), stem=3).init(jax.random.PRNGKey(0), images[:1])
-    assert segmentation.network_size(480, 640, 0.4, 32) == (192, 256)
-    assert segmentation.network_size(480, 640, 0.35, 32) == (160, 224)
+    assert semantic.network_size(480, 640, 0.4, 32) == (192, 256)
+    assert semantic.network_size(480, 640, 0.35, 32) == (160, 224)
     checkpoints.export_segmenter(tmp_path / "seg", config, params)
     loaded, loaded_params, _ = checkpoints.load_segmenter(tmp_path / "seg")
     assert loaded == config
     rgb = np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8)  # network image 32 x 32
-    labels = segmentation.labeller(loaded_params, loaded)(rgb)
+    labels = semantic.labeller(loaded_params, loaded)(rgb)
     assert labels.shape == (64, 80) and labels.max() <= 2
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import train_and_evaluate_segmenter
+    from ctxpose_jax.training.train_segmenter import train_and_evaluate_segmenter
 
     train_config = config_lib.TrainConfig()
     for segmenter in (train_config.segmenter._replace(stem=3), train_config.segmenter._replace(stem=2, crop=(48, 64))):
@@ -184,7 +183,7 @@ def test_half_resolution_stem_keeps_the_output_size_and_checks_it(tmp_path):
 
 
 def test_random_zoom_moves_colours_and_labels_together():
-    from ctxpose_jax.train_segmenter import random_zoom
+    from ctxpose_jax.training.train_segmenter import random_zoom
 
     labels = np.zeros((60, 80), np.int32)
     labels[10:30, 20:50], labels[35:55, 5:25] = 1, 7
@@ -214,25 +213,25 @@ def test_random_zoom_moves_colours_and_labels_together():
 def test_object_weight_shifts_the_loss_towards_object_pixels():
     labels = jnp.zeros((1, 4, 4), jnp.int32).at[0, 0, 0].set(1)
     wrong_on_object = jnp.zeros((1, 4, 4, 2)).at[..., 0].set(5.0)  # says background everywhere
-    plain = float(segmentation.segmentation_loss(wrong_on_object, labels))
-    weighted = float(segmentation.segmentation_loss(wrong_on_object, labels, object_weight=5.0))
+    plain = float(semantic.segmentation_loss(wrong_on_object, labels))
+    weighted = float(semantic.segmentation_loss(wrong_on_object, labels, object_weight=5.0))
     wrong, right = np.log1p(np.exp(5.0)), np.log1p(np.exp(-5.0))  # object pixel, background pixels
     np.testing.assert_allclose(plain, (wrong + 15 * right) / 16, rtol=1e-5)
     np.testing.assert_allclose(weighted, (5 * wrong + 15 * right) / 20, rtol=1e-5)
 
 
 def test_labeller_labels_full_size_images_and_rejects_wrong_ones():
-    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
+    config = semantic.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
     net = Segmenter(3, config.widths)
     params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 32, 48, 3)))
-    label = segmentation.labeller(params, config)
+    label = semantic.labeller(params, config)
     rgb = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
     labels = label(rgb)
     assert labels.shape == (64, 96) and labels.dtype == np.int32 and set(np.unique(labels)) <= {0, 1, 2}
-    size = segmentation.network_size(64, 96, 0.5)
-    direct, confidence = segmentation.segment(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))
-    np.testing.assert_array_equal(segmentation.labeller(params, config, one_region=False)(rgb), np.asarray(direct[0]))
-    one = segmentation.one_region_per_object(np.asarray(direct[0]), 2, np.asarray(confidence[0]))
+    size = semantic.network_size(64, 96, 0.5)
+    direct, confidence = semantic.segment(params, semantic.prepare_image(rgb, size)[None], config, (64, 96))
+    np.testing.assert_array_equal(semantic.labeller(params, config, one_region=False)(rgb), np.asarray(direct[0]))
+    one = semantic.one_region_per_object(np.asarray(direct[0]), 2, np.asarray(confidence[0]))
     np.testing.assert_array_equal(labels, one)
     for bad in (rgb[..., 0], rgb.astype(np.float32), rgb[..., :2]):
         with pytest.raises(ValueError, match="rgb must be"):
@@ -240,59 +239,57 @@ def test_labeller_labels_full_size_images_and_rejects_wrong_ones():
 
 
 def test_labeller_min_confidence_makes_unsure_pixels_background():
-    config = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
+    config = semantic.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
     params = Segmenter(3, config.widths).init(jax.random.PRNGKey(1), jnp.zeros((1, 32, 48, 3)))
     rgb = np.random.default_rng(1).integers(0, 255, (64, 96, 3), dtype=np.uint8)
-    size = segmentation.network_size(64, 96, 0.5)
-    direct, confidence = segmentation.segment(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))
+    size = semantic.network_size(64, 96, 0.5)
+    direct, confidence = semantic.segment(params, semantic.prepare_image(rgb, size)[None], config, (64, 96))
     direct, confidence = np.asarray(direct[0]), np.asarray(confidence[0])
     threshold = float(np.median(confidence))  # half the pixels fall below it
-    kept = segmentation.labeller(params, config, one_region=False, min_confidence=threshold)(rgb)
+    kept = semantic.labeller(params, config, one_region=False, min_confidence=threshold)(rgb)
     np.testing.assert_array_equal(kept, np.where(confidence < threshold, 0, direct))
     assert np.any((kept == 0) & (direct != 0))
-    one = segmentation.labeller(params, config, min_confidence=threshold)(rgb)
-    np.testing.assert_array_equal(one, segmentation.one_region_per_object(kept, 2, confidence))
+    one = semantic.labeller(params, config, min_confidence=threshold)(rgb)
+    np.testing.assert_array_equal(one, semantic.one_region_per_object(kept, 2, confidence))
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match="min_confidence"):
-            segmentation.labeller(params, config, min_confidence=bad)
+            semantic.labeller(params, config, min_confidence=bad)
 
 
 def test_ensemble_labeller_averages_its_members_probabilities():
-    small = segmentation.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
-    large = segmentation.SegmenterConfig(num_objects=2, scale=0.25, widths=(4, 8, 8, 8), norm="group")
+    small = semantic.SegmenterConfig(num_objects=2, scale=0.5, widths=(4, 4, 4, 4))
+    large = semantic.SegmenterConfig(num_objects=2, scale=0.25, widths=(4, 8, 8, 8), norm="group")
     rgb = np.random.default_rng(2).integers(0, 255, (64, 96, 3), dtype=np.uint8)
     members, mean = [], 0.0
     for seed, config in enumerate((small, large)):
-        size = segmentation.network_size(64, 96, config.scale)
-        params = segmentation.network(config).init(jax.random.PRNGKey(seed), jnp.zeros((1, *size, 3)))
+        size = semantic.network_size(64, 96, config.scale)
+        params = semantic.network(config).init(jax.random.PRNGKey(seed), jnp.zeros((1, *size, 3)))
         members.append((params, config))
         mean = (
             mean
-            + np.asarray(
-                segmentation.probabilities(params, segmentation.prepare_image(rgb, size)[None], config, (64, 96))
-            )[0]
+            + np.asarray(semantic.probabilities(params, semantic.prepare_image(rgb, size)[None], config, (64, 96)))[0]
         )
     mean = mean / 2
     np.testing.assert_allclose(mean.sum(-1), 1.0, rtol=1e-5)
-    labels = segmentation.ensemble_labeller(members, one_region=False)(rgb)
+    labels = semantic.ensemble_labeller(members, one_region=False)(rgb)
     np.testing.assert_array_equal(labels, np.argmax(mean, -1))
-    one = segmentation.ensemble_labeller(members)(rgb)
-    np.testing.assert_array_equal(one, segmentation.one_region_per_object(np.argmax(mean, -1), 2, mean.max(-1)))
-    size = segmentation.network_size(64, 96, small.scale)
-    direct = segmentation.segment(members[0][0], segmentation.prepare_image(rgb, size)[None], small, (64, 96))
-    alone = segmentation.ensemble_outputs(members[:1])(rgb)
+    one = semantic.ensemble_labeller(members)(rgb)
+    np.testing.assert_array_equal(one, semantic.one_region_per_object(np.argmax(mean, -1), 2, mean.max(-1)))
+    size = semantic.network_size(64, 96, small.scale)
+    direct = semantic.segment(members[0][0], semantic.prepare_image(rgb, size)[None], small, (64, 96))
+    alone = semantic.ensemble_outputs(members[:1])(rgb)
     np.testing.assert_array_equal(alone[0], np.asarray(direct[0][0]))
     np.testing.assert_allclose(alone[1], np.asarray(direct[1][0]), rtol=1e-6)
     with pytest.raises(ValueError, match="at least one"):
-        segmentation.ensemble_labeller([])
+        semantic.ensemble_labeller([])
     with pytest.raises(ValueError, match="different numbers of objects"):
-        segmentation.ensemble_labeller([members[0], (members[1][0], large._replace(num_objects=3))])
+        semantic.ensemble_labeller([members[0], (members[1][0], large._replace(num_objects=3))])
     with pytest.raises(ValueError, match="rgb must be"):
-        segmentation.ensemble_labeller(members)(rgb[..., 0])
+        semantic.ensemble_labeller(members)(rgb[..., 0])
 
 
 def test_segmentation_pictures_and_their_shape_checks():
-    from ctxpose_jax import visualization
+    from ctxpose_jax.utils import visualization
 
     rgb = np.full((40, 60, 3), 128, np.uint8)
     truth = np.zeros((40, 60), np.int32)
@@ -304,7 +301,7 @@ def test_segmentation_pictures_and_their_shape_checks():
     assert np.any(errors[15, 12] != 128) and np.all(errors[35, 50] == 128)  # a missed pixel tinted, background not
     with pytest.raises(ValueError, match="differ"):
         visualization.segmentation_panel(rgb, truth, predicted[:30], ["background", "5"])
-    confusion = segmentation.confusion_matrix(predicted, truth, 2)
+    confusion = semantic.confusion_matrix(predicted, truth, 2)
     picture = visualization.confusion_picture(confusion, ["background", "5"])
     assert picture.dtype == np.uint8 and picture.ndim == 3
     with pytest.raises(ValueError, match="square"):
@@ -312,30 +309,30 @@ def test_segmentation_pictures_and_their_shape_checks():
 
 
 def test_class_weights_balance_the_objects_and_replace_the_object_weight():
-    weights = segmentation.balanced_class_weights(np.array([1000, 30, 10, 0, 60]), object_weight=5.0)
+    weights = semantic.balanced_class_weights(np.array([1000, 30, 10, 0, 60]), object_weight=5.0)
     assert weights.dtype == np.float32 and weights[0] == 1.0 and weights[3] == 5.0  # absent: object_weight
     np.testing.assert_allclose(weights[[1, 2, 4]] * [30, 10, 60], [5.0 * 100 / 3] * 3, rtol=1e-6)  # equal totals
-    np.testing.assert_allclose(segmentation.balanced_class_weights(np.array([9, 4, 4]), 2.0), [1, 2, 2])
+    np.testing.assert_allclose(semantic.balanced_class_weights(np.array([9, 4, 4]), 2.0), [1, 2, 2])
     with pytest.raises(ValueError, match="non-negative counts"):
-        segmentation.balanced_class_weights(np.array([5, -1]))
+        semantic.balanced_class_weights(np.array([5, -1]))
     logits = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 4, 3))
     labels = jax.random.randint(jax.random.PRNGKey(1), (2, 4, 4), 0, 3)
     as_objects = jnp.array([1.0, 5.0, 5.0])
     np.testing.assert_allclose(
-        jax.jit(segmentation.segmentation_loss)(logits, labels, class_weights=as_objects),
-        segmentation.segmentation_loss(logits, labels, object_weight=5.0),
+        jax.jit(semantic.segmentation_loss)(logits, labels, class_weights=as_objects),
+        semantic.segmentation_loss(logits, labels, object_weight=5.0),
         rtol=1e-6,
     )
-    only_class_2 = float(segmentation.segmentation_loss(logits, labels, class_weights=jnp.array([0.0, 0.0, 1.0])))
+    only_class_2 = float(semantic.segmentation_loss(logits, labels, class_weights=jnp.array([0.0, 0.0, 1.0])))
     nll = -jax.nn.log_softmax(logits)[..., 2]
     np.testing.assert_allclose(only_class_2, float(nll[labels == 2].mean()), rtol=1e-5)
     with pytest.raises(ValueError, match="class_weights"):
-        segmentation.segmentation_loss(logits, labels, class_weights=jnp.ones(4))
+        semantic.segmentation_loss(logits, labels, class_weights=jnp.ones(4))
 
 
 def test_random_crop_cuts_colours_and_labels_together(tmp_path):
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import random_crop, train_and_evaluate_segmenter
+    from ctxpose_jax.training.train_segmenter import random_crop, train_and_evaluate_segmenter
 
     labels = np.arange(60 * 80, dtype=np.int32).reshape(60, 80)
     image = np.stack([labels, -labels], -1).astype(np.float32)
@@ -378,7 +375,7 @@ def _one_frame_dataset(seed: int):
 
 def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_path):
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+    from ctxpose_jax.training.train_segmenter import _batch, train_and_evaluate_segmenter
 
     one_frame, rgb, labels = _one_frame_dataset(0)
 
@@ -388,7 +385,7 @@ def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_
         return _batch(one_frame, [[0]], config, (48, 64), step=3)
 
     still, still_labels = images((0.0, 0.0, 0.0, 0.0))
-    np.testing.assert_allclose(still[0], segmentation.prepare_image(rgb, (48, 64)), atol=0.05)
+    np.testing.assert_allclose(still[0], semantic.prepare_image(rgb, (48, 64)), atol=0.05)
     mild, mild_labels = images((0.2, 0.2, 0.2, 0.05))
     strong, _ = images((0.6, 0.6, 0.9, 0.05))
     np.testing.assert_array_equal(mild_labels, still_labels)  # the labels never move
@@ -403,8 +400,8 @@ def test_segmenter_colour_jitter_reaches_the_training_frames_and_is_checked(tmp_
 
 def test_segmenter_greyscale_frames_keep_their_labels_and_are_checked(tmp_path):
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
-    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+    from ctxpose_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
+    from ctxpose_jax.training.train_segmenter import _batch, train_and_evaluate_segmenter
 
     one_frame, _, _ = _one_frame_dataset(1)
 
@@ -436,7 +433,7 @@ def test_segmenter_greyscale_frames_keep_their_labels_and_are_checked(tmp_path):
 def test_segmenter_background_and_photometric_levers_keep_labels_and_are_checked(tmp_path, lever):
     pytest.importorskip("skimage", reason="photograph backgrounds need the photos extra")
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import _batch, train_and_evaluate_segmenter
+    from ctxpose_jax.training.train_segmenter import _batch, train_and_evaluate_segmenter
 
     one_frame, _, _ = _one_frame_dataset(1)
 
@@ -461,7 +458,7 @@ def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_pat
     import optax
 
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.train_segmenter import learning_rate_schedule, train_and_evaluate_segmenter
+    from ctxpose_jax.training.train_segmenter import learning_rate_schedule, train_and_evaluate_segmenter
 
     segmenter = config_lib.SegmenterTrainConfig(steps=1000, learning_rate=2e-3)
     without = learning_rate_schedule(segmenter)
@@ -484,7 +481,7 @@ def test_appearance_swap_replaces_only_the_objects_or_only_their_surroundings(sy
 
     import cv2
 
-    from ctxpose_jax.datasets import bop
+    from ctxpose_jax.data import bop
 
     monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "scripts"))
     import appearance_swap
@@ -525,18 +522,19 @@ def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(sy
     import json
     import pathlib
 
-    from ctxpose_jax import checkpoints, evaluation
+    from ctxpose_jax.evaluation import segmentation_accuracy
+    from ctxpose_jax.io import checkpoints
 
     monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "scripts"))
     import segmenter_inference
 
-    from ctxpose_jax import evaluate
+    from ctxpose_jax.cli import evaluate
 
     object_ids = evaluate.open_dataset(synthetic_dataset, "train", None, 0.0, True).object_ids
-    config = segmentation.SegmenterConfig(num_objects=len(object_ids), scale=0.25, widths=(4, 4, 4, 4))
+    config = semantic.SegmenterConfig(num_objects=len(object_ids), scale=0.25, widths=(4, 4, 4, 4))
     members = []
     for seed in (0, 1):
-        params = segmentation.network(config).init(jax.random.PRNGKey(seed), jnp.zeros((1, 32, 48, 3)))
+        params = semantic.network(config).init(jax.random.PRNGKey(seed), jnp.zeros((1, 32, 48, 3)))
         checkpoints.export_segmenter(tmp_path / f"seg{seed}", config, params, {"object_ids": list(object_ids)})
         members.append((params, config))
     data = ["--synthetic", str(synthetic_dataset), "--synthetic-split", "train", "--real", str(synthetic_dataset)]
@@ -551,8 +549,8 @@ def test_segmenter_inference_scores_thresholds_and_ensembles_as_evaluate_does(sy
     dataset = evaluate.open_dataset(synthetic_dataset, "train", list(object_ids), 0.0, True)
     for name, labeller_members in (("seg0", members[:1]), ("pair", members)):
         for row, t in zip(results[name]["rows"], (0.0, 0.5), strict=True):
-            label = segmentation.ensemble_labeller(labeller_members, min_confidence=t)
-            expected = evaluation.evaluate_segmentation(label, dataset, progress=False)["mean"]
+            label = semantic.ensemble_labeller(labeller_members, min_confidence=t)
+            expected = segmentation_accuracy.evaluate_segmentation(label, dataset, progress=False)["mean"]
             for part in ("synthetic", "real"):
                 assert row["threshold"] == t
                 np.testing.assert_allclose(row[part]["iou"], expected["iou"])

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from ctxpose_jax import geometry, render
-from ctxpose_jax.datasets import bop
-from ctxpose_jax.synth import appearance, catalogue, photographs, scenes, writer
+from ctxpose_jax.data import bop, photographs
+from ctxpose_jax.lib3d import geometry, render, symmetry
+from ctxpose_jax.synth import appearance, catalogue, scenes, writer
 
 K = scenes.LINEMOD_K
 
@@ -32,12 +32,11 @@ def test_builtin_catalogue_matches_the_spec(builtin):
 
 
 def test_symmetric_objects_look_the_same_under_their_symmetry(builtin):
-    from ctxpose_jax import metrics
 
     for o in builtin:
         if "symmetries_discrete" not in o.info and "symmetries_continuous" not in o.info:
             continue
-        sym_R, sym_t = metrics.symmetry_transformations(o.info, max_sym_disc_step=0.2, unit_scale=1e-3)
+        sym_R, sym_t = symmetry.symmetry_transformations(o.info, max_sym_disc_step=0.2, unit_scale=1e-3)
         rng = np.random.default_rng(0)
         pick = rng.choice(len(o.mesh.vertices), 500, replace=False)
         v, colours = o.mesh.vertices[pick], o.mesh.visual.vertex_colors[pick, :3].astype(float)
@@ -283,7 +282,7 @@ def test_cli_with_two_workers(tmp_path):
         [
             sys.executable,
             "-m",
-            "ctxpose_jax.synth",
+            "ctxpose_jax.cli.synth",
             "--scenes",
             "2",
             "--frames-per-scene",
@@ -468,11 +467,11 @@ def test_objects_per_scene_reach_the_generator_and_are_checked(builtin, monkeypa
         with pytest.raises(ValueError, match="min_objects <= max_objects"):
             scenes.sample_scene(builtin, rng(), min_objects=low, max_objects=high)
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax import data
+    from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_objects=(6, 8)").data)
+    datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_objects=(6, 8)").data)
     assert [(g.min_objects, g.max_objects) for g in seen] == [(6, 8)] * 3
 
 
@@ -515,12 +514,12 @@ def test_clutter_saturation_bounds_the_clutter_colours_and_leaves_the_rest(built
     with pytest.raises(ValueError, match="clutter_saturation"):
         writer.generate(tmp_path / "a", config._replace(clutter_saturation=1.0), workers=1, progress=False)
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax import data
+    from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
     override = "data.synth_clutter_saturation=0.45"
-    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), override).data)
+    datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), override).data)
     assert [g.clutter_saturation for g in seen] == [0.45] * 3
 
 
@@ -560,11 +559,11 @@ def _generator_setting_reaches_the_generator_and_is_not_mixed(setting, field, mo
     with pytest.raises(ValueError, match=setting):
         writer.generate(tmp_path / "a", config._replace(**{setting: 0.0}), workers=1, progress=False)
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax import data
+    from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    data.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), f"data.{field}=0.5").data)
+    datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), f"data.{field}=0.5").data)
     assert [getattr(g, setting) for g in seen] == [0.5] * 3
 
 
@@ -677,7 +676,7 @@ def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(bui
 
 
 def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_config(monkeypatch, tmp_path):
-    from ctxpose_jax.synth import __main__ as cli
+    from ctxpose_jax.cli import synth as cli
 
     seen = []
     monkeypatch.setattr(
@@ -737,13 +736,13 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
     np.testing.assert_allclose(np.reshape(camera["cam_R_w2c"], (3, 3)), R_wc, atol=1e-9)
     np.testing.assert_allclose(camera["cam_t_w2c"], t_wc * 1000.0, atol=1e-6)
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax import data
-    from ctxpose_jax.synth import __main__ as cli
+    from ctxpose_jax.cli import synth as cli
+    from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
     train_config = config_lib.parse_override(config_lib.TrainConfig(), "data.synth_camera_elevation=(40.0, 85.0)")
-    data.generate_synthetic(config_lib.parse_override(train_config, "data.synth_camera_distance=(0.7, 1.4)").data)
+    datasets.generate_synthetic(config_lib.parse_override(train_config, "data.synth_camera_distance=(0.7, 1.4)").data)
     assert [(g.camera_distance, g.camera_elevation) for g in seen] == [((0.7, 1.4), (40.0, 85.0))] * 3
     monkeypatch.setattr(cli, "generate", lambda out, gen, workers=None: seen.append(gen) or {"rendered": 0, "kept": 0})
     cli.main(["--out", str(tmp_path), "--camera-distance", "0.7", "1.4", "--camera-elevation", "40", "85"])

@@ -21,15 +21,16 @@ from tiny_training import train_command
 from trees import assert_trees_close, trees_equal
 
 from ctxpose_jax import config as config_lib
-from ctxpose_jax import input_pipeline as ip
-from ctxpose_jax import steps
+from ctxpose_jax.data import input_pipeline as ip
+from ctxpose_jax.evaluation import pose_accuracy
 from ctxpose_jax.models import ModelConfig, PoseBatch, pose_model
+from ctxpose_jax.pose import training_step
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def final_params(workdir):
-    from ctxpose_jax import checkpoints
+    from ctxpose_jax.io import checkpoints
 
     _, params, _ = checkpoints.load_model(pathlib.Path(workdir) / "model")
     return params
@@ -113,15 +114,15 @@ def tiny_setup(batch_size=4, **model_options):
         jax.random.PRNGKey(0), PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
     )
     sym = (jnp.tile(jnp.eye(3), (3, 2, 1, 1)), jnp.zeros((3, 2, 3)))
-    phases = steps.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([True, True]))
+    phases = training_step.Phases(jnp.full(2, 0.015), jnp.array([True, True]), jnp.array([True, True]))
     return mc, model, params, batch, sym, phases
 
 
 @pytest.mark.slow
 def test_nonfinite_batch_changes_nothing():
     mc, model, params, batch, sym, phases = tiny_setup()
-    state = steps.init_state(params, mc.mode, 0)
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    state = training_step.init_state(params, mc.mode, 0)
+    step = jax.jit(functools.partial(training_step.train_step, model=model, config=mc, train_refiner=True))
     good_state, good = step(state, batch, phases, sym)
     assert bool(good.finite) and int(good_state.step) == 1
     points = batch.points.copy()
@@ -136,10 +137,10 @@ def test_nonfinite_batch_changes_nothing():
 @pytest.mark.slow
 def test_frozen_groups_keep_parameters_and_optimiser_state():
     mc, model, params, batch, sym, phases = tiny_setup()
-    state = steps.init_state(params, mc.mode, 0)
+    state = training_step.init_state(params, mc.mode, 0)
     # Symmetric type refining, non-symmetric type still in its estimator phase.
-    phases = steps.Phases(jnp.full(2, 0.015), jnp.array([False, True]), jnp.array([True, False]))
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    phases = training_step.Phases(jnp.full(2, 0.015), jnp.array([False, True]), jnp.array([True, False]))
+    step = jax.jit(functools.partial(training_step.train_step, model=model, config=mc, train_refiner=True))
     new_state, m = step(state, batch, phases, sym)
     same = trees_equal
     assert same(new_state.params["heads"]["symmetric"], params["heads"]["symmetric"])
@@ -156,11 +157,12 @@ def test_frozen_groups_keep_parameters_and_optimiser_state():
 @pytest.mark.slow
 def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
     mc, model, params, batch, sym, phases = tiny_setup(**options)
-    state = steps.init_state(params, mc.mode, 0)
-    state = steps.set_learning_rates(state, {g: 1e-3 for g in steps.param_groups(mc.mode)})
+    state = training_step.init_state(params, mc.mode, 0)
+    state = training_step.set_learning_rates(state, {g: 1e-3 for g in training_step.param_groups(mc.mode)})
     phases = phases._replace(refiner=jnp.array([False, False]))
     step = jax.jit(
-        functools.partial(steps.train_step, model=model, config=mc, symmetric_loss=symmetric_loss), donate_argnums=0
+        functools.partial(training_step.train_step, model=model, config=mc, symmetric_loss=symmetric_loss),
+        donate_argnums=0,
     )
     losses = []
     for _ in range(15):
@@ -171,21 +173,21 @@ def test_step_reduces_the_loss_on_a_fixed_batch(symmetric_loss, options):
 
 @pytest.mark.slow
 def test_eval_step_appends_icp_from_the_chosen_refinement_stage():
-    from ctxpose_jax import fitting
+    from ctxpose_jax.lib3d import icp
 
     mc, model, params, batch, sym, phases = tiny_setup()
-    plain = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2))(params, batch)
-    with_icp = jax.jit(functools.partial(steps.eval_step, model=model, iterations=2, icp_iterations=4, icp_from=1))(
-        params, batch
-    )
+    plain = jax.jit(functools.partial(pose_accuracy.eval_step, model=model, iterations=2))(params, batch)
+    with_icp = jax.jit(
+        functools.partial(pose_accuracy.eval_step, model=model, iterations=2, icp_iterations=4, icp_from=1)
+    )(params, batch)
     assert plain["add"].shape == (3, 4) and with_icp["add"].shape == (4, 4)
     np.testing.assert_allclose(with_icp["add"][:3], plain["add"], rtol=1e-5, atol=1e-6)
-    icp = jax.vmap(lambda R, t, c, m: fitting.icp(R, t, c, m, 4))
-    direct = icp(plain["R"][1], plain["t"][1], batch.points, batch.model_points)
+    batched_icp = jax.vmap(lambda R, t, c, m: icp.icp(R, t, c, m, 4))
+    direct = batched_icp(plain["R"][1], plain["t"][1], batch.points, batch.model_points)
     np.testing.assert_allclose(with_icp["R"][3], direct.rotation, atol=1e-5)
     np.testing.assert_allclose(with_icp["t"][3], direct.translation, atol=1e-6)
     with pytest.raises(ValueError, match="icp_from"):
-        steps.eval_step(params, batch, model=model, iterations=2, icp_iterations=4, icp_from=3)
+        pose_accuracy.eval_step(params, batch, model=model, iterations=2, icp_iterations=4, icp_from=3)
 
 
 DATA_PARALLEL = textwrap.dedent("""
@@ -213,10 +215,10 @@ def sgd_steps(mc, model, params, batch, sym, phases, placement=None, steps_count
         return jax.tree.map(lambda g: -lr * g, updates), state
 
     tx = optax.GradientTransformationExtraArgs(lambda p: optax.EmptyState(), sgd_update)
-    state = steps.init_state(params, mc.mode, 0).replace(tx=tx, opt_state=optax.EmptyState())
+    state = training_step.init_state(params, mc.mode, 0).replace(tx=tx, opt_state=optax.EmptyState())
     if placement is not None:
         state = jax.device_put(state, placement)
-    step = jax.jit(functools.partial(steps.train_step, model=model, config=mc, train_refiner=True))
+    step = jax.jit(functools.partial(training_step.train_step, model=model, config=mc, train_refiner=True))
     losses = []
     for _ in range(steps_count):
         state, metrics = step(state, batch, phases, sym)
@@ -272,7 +274,7 @@ def test_config_overrides():
 
 
 def test_training_states_of_another_format_are_refused_clearly(tmp_path):
-    from ctxpose_jax import checkpoints
+    from ctxpose_jax.io import checkpoints
 
     manager = checkpoints.training_manager(tmp_path / "latest")
     state = {"step": jnp.zeros((), jnp.int32), "params": {"w": jnp.ones(3)}}
@@ -337,7 +339,7 @@ def test_rerunning_a_finished_workdir_trains_nothing_and_keeps_the_model(tiny_po
 
 
 def test_the_exported_model_is_the_best_checkpoint(tiny_pose_run):
-    from ctxpose_jax import checkpoints
+    from ctxpose_jax.io import checkpoints
 
     records = [json.loads(line) for line in (tiny_pose_run / "metrics.jsonl").read_text().splitlines()]
     validated = {r["step"]: r["val_distance"] for r in records if "val_distance" in r}
@@ -349,9 +351,9 @@ def test_the_exported_model_is_the_best_checkpoint(tiny_pose_run):
 
 
 def poisoned_train_step(bad_step):
-    """``steps.train_step`` whose step ``bad_step`` (1-based) reports a non-finite loss and, as the real
+    """``training_step.train_step`` whose step ``bad_step`` (1-based) reports a non-finite loss and, as the real
     step does then, leaves the parameters and the optimiser state unchanged."""
-    real = steps.train_step
+    real = training_step.train_step
 
     def step(state, batch, phases, sym_arrays, **kwargs):
         new_state, metrics = real(state, batch, phases, sym_arrays, **kwargs)
@@ -376,20 +378,20 @@ def tiny_config(data_dir, *settings):
 @pytest.mark.slow
 def test_a_non_finite_step_stops_the_run_or_is_skipped_and_counted(tiny_pose_run, tiny_data_dir, tmp_path,
                                                                     monkeypatch):  # fmt: skip
-    from ctxpose_jax import train
+    from ctxpose_jax.training import train_pose
 
-    monkeypatch.setattr(steps, "train_step", poisoned_train_step(3))
+    monkeypatch.setattr(training_step, "train_step", poisoned_train_step(3))
     with pytest.raises(FloatingPointError, match="non-finite loss or gradients at step 3"):
-        train.train_and_evaluate(tiny_config(tiny_data_dir, "optim.steps=4"), tmp_path / "stop")
+        train_pose.train_and_evaluate(tiny_config(tiny_data_dir, "optim.steps=4"), tmp_path / "stop")
     assert steps_logged(tmp_path / "stop") == [1, 2]
-    results = train.train_and_evaluate(
+    results = train_pose.train_and_evaluate(
         tiny_config(tiny_data_dir, "optim.steps=4", "optim.on_nonfinite=skip"), tmp_path / "skip"
     )
     assert results["nonfinite_skipped"] == 1 and steps_logged(tmp_path / "skip") == [1, 2, 3, 4]
 
 
 def test_step_log_resumes_at_the_checkpoint_and_names_a_bad_line(tmp_path):
-    from ctxpose_jax import files
+    from ctxpose_jax.utils import files
 
     log = tmp_path / "metrics.jsonl"
     log.write_text("".join(json.dumps({"step": s, "loss": 0.1}) + "\n" for s in (1, 2, 3, 4, 5)))

@@ -16,7 +16,7 @@ evaluation, 79.9 % mean ADD(-S) < 0.1 d after 2 refinement iterations and ICP on
 held-out scenes (symmetric objects 97.2 %, non-symmetric 71.2 %, their median rotation
 error 5.4 degrees; 55.8 % without ICP); see README.md, "Results of the demo", and
 docs/learning.md. On scenes of the same objects drawn by the independent renderer
-(``python -m ctxpose_jax.synth.crosscheck``), a model trained by this config (80.0 %
+(``python -m ctxpose_jax.cli.crosscheck``), a model trained by this config (80.0 %
 held-out) reaches 79.9 % (non-symmetric 71.6 %). After the speed changes of
 docs/speed.md two runs (3,232 and 3,217 steps in 17.0 min) both reached 77.7 %
 (non-symmetric 67.3 %), before the light encoder's 128-channel convolution returned to
@@ -24,7 +24,7 @@ float32 (not re-run since).
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
-from ctxpose_jax.input_pipeline import PipelineConfig
+from ctxpose_jax.data.input_pipeline import PipelineConfig
 from ctxpose_jax.models import ModelConfig
 
 

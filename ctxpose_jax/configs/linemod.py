@@ -13,7 +13,7 @@ up to 500 epochs of 20 repeats on a GPU; ``steps`` here is one such epoch of the
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig
-from ctxpose_jax.input_pipeline import PipelineConfig
+from ctxpose_jax.data.input_pipeline import PipelineConfig
 from ctxpose_jax.models import ModelConfig
 
 

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 from flax import traverse_util
 
-from ctxpose_jax.geometry import ROTATION
+from ctxpose_jax.lib3d.geometry import ROTATION
 from ctxpose_jax.models import heads
 from ctxpose_jax.models.pose_model import ModelConfig, PoseBatch, pose_model
 

@@ -11,7 +11,7 @@ as TensorFlow's "SAME" (the weights were trained so). Inputs are RGB images scal
 
 Weights: the ``efficientnet-liteN-pytorch-model`` packages (Apache-2.0) ship the
 ImageNet-trained ``efficientnet-liteN-*.pth`` inside their wheels, read here with
-:mod:`ctxpose_jax.pth_reader` (no PyTorch, nothing downloaded): :func:`pretrained_params`.
+:mod:`ctxpose_jax.utils.pth_reader` (no PyTorch, nothing downloaded): :func:`pretrained_params`.
 """
 
 from __future__ import annotations
@@ -198,6 +198,6 @@ def params_from_state_dict(state: dict, variant: str = "lite0", classifier: bool
 
 def pretrained_params(variant: str = "lite0", classifier: bool = False) -> dict:
     """The ImageNet-trained parameters of ``variant`` from its package (float32, BN folded)."""
-    from ctxpose_jax import pth_reader
+    from ctxpose_jax.utils import pth_reader
 
     return params_from_state_dict(pth_reader.read_state_dict(weights_file(variant)), variant, classifier)

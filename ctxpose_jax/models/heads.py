@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ctxpose_jax.geometry import ROTATION
+from ctxpose_jax.lib3d.geometry import ROTATION
 from ctxpose_jax.models.fusion import FusedDense, FusedFeatures
 from ctxpose_jax.models.layers import dense
 

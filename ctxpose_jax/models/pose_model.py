@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ctxpose_jax import geometry
+from ctxpose_jax.lib3d import geometry
 from ctxpose_jax.models.estimator import EstimatorTrunk, apply_heads, check_mode, estimator_heads
 from ctxpose_jax.models.layers import check_compute_dtype
 from ctxpose_jax.models.refiner import apply_refiners, apply_refiners_to_context, refiner_contexts, refiners
@@ -106,7 +106,7 @@ def refinement_loop(refine_fn, R, t, points, colour, iterations: int):
 def coordinate_pose(coordinates, points, confidence):
     """The pose that maps predicted model-frame ``coordinates`` ``(B, N, 3)`` onto the
     observed ``points`` ``(B, N, 3)``, weighted by the per-point ``confidence`` ``(B, N)``
-    (:func:`ctxpose_jax.geometry.fit_rigid_transform`). No gradient flows through the
+    (:func:`ctxpose_jax.lib3d.geometry.fit_rigid_transform`). No gradient flows through the
     fit: the coordinates learn from their own loss."""
     args = jax.lax.stop_gradient((coordinates, points, confidence))
     return geometry.fit_rigid_transform(*args)

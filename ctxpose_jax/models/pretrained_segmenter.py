@@ -12,13 +12,13 @@ bilinearly to the image. Classes as :class:`~ctxpose_jax.models.segmenter.Segmen
 background 0, object ``k`` as ``k + 1``.
 
 The input is the segmenter's usual one (RGB with ImageNet's mean and standard deviation,
-:func:`ctxpose_jax.input_pipeline.normalise_image`); the network takes it back to the
+:func:`ctxpose_jax.data.input_pipeline.normalise_image`); the network takes it back to the
 backbone's own scale first. ``H`` and ``W`` must be multiples of 32.
 
 The backbone's parameters sit under ``params["backbone"]``: whether they learn is the
-optimiser's choice (:func:`ctxpose_jax.segmentation.trainable_mask`), and a saved segmenter
+optimiser's choice (:func:`ctxpose_jax.segmentation.semantic.trainable_mask`), and a saved segmenter
 stores only the backbone parameters that differ from the package's
-(:mod:`ctxpose_jax.checkpoints`).
+(:mod:`ctxpose_jax.io.checkpoints`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ctxpose_jax.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
+from ctxpose_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
 from ctxpose_jax.models.efficientnet import EfficientNetLite, block_specs
 
 __all__ = ["PretrainedSegmenter", "BACKBONES", "feature_blocks"]

@@ -23,7 +23,7 @@ training) between every 3x3 convolution and its ReLU; ``"none"`` is the plain
 network of the first releases.
 
 The network runs on a downscaled image (see
-:func:`ctxpose_jax.segmentation.prepare_image`); masks are taken back to full
+:func:`ctxpose_jax.segmentation.semantic.prepare_image`); masks are taken back to full
 resolution before the crops are cut.
 """
 

@@ -10,7 +10,7 @@ frame, as in Tobin et al. (2017) and the BOP challenge's PBR training images:
 * background: a dead-leaves picture (overlapping discs and rectangles with a
   power-law size distribution, whose statistics resemble natural images;
   Baradad et al., 2021, "Learning to see by looking at noise");
-* optionally real photographs (:mod:`ctxpose_jax.synth.photographs`) in place of a
+* optionally real photographs (:mod:`ctxpose_jax.data.photographs`) in place of a
   share of the procedural pictures: background, the table's sheets, distractors;
 * distractor textures: each distractor painted with its own picture (dead leaves,
   stripes, checks) wrapped around it; optionally in the colours of the annotated
@@ -31,8 +31,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ctxpose_jax import render
-from ctxpose_jax.synth import photographs as photographs_lib
+from ctxpose_jax.data import photographs as photographs_lib
+from ctxpose_jax.lib3d import render
 
 __all__ = [
     "TEXTURE_SIZE",
@@ -141,7 +141,7 @@ def random_picture(
 ) -> np.ndarray:
     """A dead-leaves picture (two times in three) or stripes, with some grain; with
     probability ``photographs`` a crop of a real photograph instead
-    (:func:`~ctxpose_jax.synth.photographs.photograph`; at 0 no random number is drawn
+    (:func:`~ctxpose_jax.data.photographs.photograph`; at 0 no random number is drawn
     for it). ``saturation``: the largest HSV saturation of the drawn colours
     (photographs keep theirs; at 1 the colours are drawn unscaled)."""
     if photographs > 0 and rng.uniform() < photographs:
@@ -352,7 +352,7 @@ def sample_light(rng: np.random.Generator) -> LightStyle:
 def shade(
     rendered: render.SceneRender, albedo: np.ndarray, style: LightStyle, lit: np.ndarray | None = None
 ) -> np.ndarray:
-    """:func:`ctxpose_jax.render.shade` of ``albedo`` (H, W, 3) under the light ``style``
+    """:func:`ctxpose_jax.lib3d.render.shade` of ``albedo`` (H, W, 3) under the light ``style``
     (:func:`sample_light`); ``lit``: the cast shadows' light fraction, as there."""
     return render.shade(
         rendered,

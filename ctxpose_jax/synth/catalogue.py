@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 import trimesh
 
-from ctxpose_jax.datasets import bop
+from ctxpose_jax.data import bop
 
 __all__ = ["CatalogueObject", "builtin_catalogue", "load_bop_catalogue", "load_catalogue", "write_bop_models"]
 

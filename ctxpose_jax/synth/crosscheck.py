@@ -23,11 +23,7 @@ vertex colours and resting poses) in scenes whose every other part is written an
 
 The frames are written as a BOP split with :func:`ctxpose_jax.synth.writer.write_frame`
 (same layout and ``scene_gt_info`` as the main generator), so ``evaluate.py`` reads
-them like any dataset::
-
-    python -m ctxpose_jax.synth.crosscheck --out data/synth_crosscheck [--objects builtin]
-        [--scenes 8] [--frames-per-scene 12] [--seed 0] [--workers 2]
-    python evaluate.py --checkpoint workdir/demo --dataset data/synth_crosscheck --masks gt
+them like any dataset (the command: :mod:`ctxpose_jax.cli.crosscheck`).
 
 Scene ``s`` is drawn from ``numpy.random.default_rng([seed, s])``, its frame ``f``
 from ``default_rng([seed, s, f])``; lengths are metres, poses map model to camera.
@@ -35,7 +31,6 @@ from ``default_rng([seed, s, f])``; lengths are metres, poses map model to camer
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -46,10 +41,9 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from ctxpose_jax import cli
-from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import rasteriser, scenes, writer
+from ctxpose_jax.utils.files import write_json_atomically
 
 __all__ = ["CrossScene", "sample_cross_scene", "shadow_map", "render_cross_frame", "generate_crosscheck"]
 
@@ -428,24 +422,3 @@ def generate_crosscheck(
                 bar.update()
     bar.close()
     return len(tasks)
-
-
-def main(argv=None):
-    parser = argparse.ArgumentParser(
-        prog="python -m ctxpose_jax.synth.crosscheck",
-        description=__doc__,
-        formatter_class=cli.HelpFormatter,
-    )
-    parser.add_argument("--out", required=True, help="output dataset directory (split test/)")
-    parser.add_argument("--objects", default="builtin", help="'builtin' or a BOP models directory")
-    parser.add_argument("--scenes", type=int, default=8)
-    parser.add_argument("--frames-per-scene", type=int, default=12)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    args = parser.parse_args(argv)
-    n = generate_crosscheck(args.out, args.objects, args.scenes, args.frames_per_scene, args.seed, args.workers)
-    print(f"{n} scenes in {args.out}/test")
-
-
-if __name__ == "__main__":
-    main()

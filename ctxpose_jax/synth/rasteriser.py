@@ -1,6 +1,6 @@
 """A z-buffer triangle rasteriser in NumPy, independent of the ray caster.
 
-:mod:`ctxpose_jax.render` finds each pixel's surface by casting a ray (Embree);
+:mod:`ctxpose_jax.lib3d.render` finds each pixel's surface by casting a ray (Embree);
 this module finds it the other way round, by projecting every triangle and
 filling the pixels it covers, nearest depth first, as OpenGL and the BOP toolkit's
 renderer do. It is the second renderer of :mod:`ctxpose_jax.synth.crosscheck`, so

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from ctxpose_jax import render
+from ctxpose_jax.lib3d import render
 from ctxpose_jax.synth import appearance as appearance_lib
 from ctxpose_jax.synth.catalogue import CatalogueObject
 
@@ -213,7 +213,7 @@ def sample_scene(
     colours.
     ``photographs``: randomised appearance only, the probability that a picture (the
     background, a sheet on the table, a distractor's paint) is a real photograph
-    (:mod:`~ctxpose_jax.synth.photographs`).
+    (:mod:`~ctxpose_jax.data.photographs`).
     ``saturation``: randomised appearance only, the largest HSV saturation of the
     clutter's drawn colours (table, distractors, background; the objects and
     photographs keep theirs), in [0, 1] (1: unscaled).
@@ -463,7 +463,7 @@ def render_frame(
 ) -> Frame:
     """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
 
-    ``intersectors`` caches the per-object :class:`~ctxpose_jax.render.RayTracer`
+    ``intersectors`` caches the per-object :class:`~ctxpose_jax.lib3d.render.RayTracer`
     used for the amodal masks (keyed by object id) between frames. ``shadows``: the
     light casts shadows (:func:`_cast_shadows`); without, no shadow ray is cast and the
     frame's random draws are unchanged.

@@ -28,11 +28,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ctxpose_jax.files import write_json_atomically
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import scenes
 from ctxpose_jax.synth.appearance import PLAIN_DISTRACTORS
 from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION
+from ctxpose_jax.utils.files import write_json_atomically
 
 #: Version of the annotations written (scene_gt_info.json), checked against a
 #: directory's settings: 2 follows BOP's calc_gt_info.py for objects cut by the

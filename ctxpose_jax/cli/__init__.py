@@ -1,0 +1,1 @@
+"""The command-line programs (ctxpose-train, -evaluate, -predict, -release, -synth, -convert)."""

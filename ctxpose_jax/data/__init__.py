@@ -1,0 +1,1 @@
+"""Frames, instances and crops; dataset readers (BOP, LineMOD); augmentation."""

@@ -1,0 +1,1 @@
+"""Metrics (ADD(-S), MSSD, MSPD, ...) and the evaluators of poses, the predictor and segmentation."""

@@ -1,0 +1,1 @@
+"""Poses of the known objects in an RGB-D frame: the Predictor."""

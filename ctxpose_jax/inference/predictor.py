@@ -1,0 +1,440 @@
+"""Poses of the known objects in an RGB-D frame: :class:`Predictor`, and the readers of
+the camera and mask files it is given.
+
+The pipeline per frame: segmentation (or given masks), then one sample per
+object (crop, cloud; :mod:`ctxpose_jax.data.input_pipeline`), then the frame's
+objects through the estimator and the refiner in one batched, jitted call (in
+context-aware mode one per object type, so that each type's head runs on a whole
+batch; the batch is padded to a power of two or three times one, so a handful
+of shapes compile). An object the segmenter does not find, or whose mask has too
+few valid depth points, is returned with ``lost`` set to the reason, never with a
+made-up pose.
+
+Conventions: metres, ``x_cam = R x_model + t``, OpenCV pinhole ``K``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import pathlib
+import time
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from ctxpose_jax.data import input_pipeline
+from ctxpose_jax.data.input_pipeline import largest_region_bbox
+from ctxpose_jax.io import checkpoints
+from ctxpose_jax.lib3d import icp
+from ctxpose_jax.models import PoseBatch, pose_model
+from ctxpose_jax.segmentation import semantic
+
+__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "read_masks", "sample_model_points"]
+
+
+class Detection(NamedTuple):
+    """One requested or detected object of a frame."""
+
+    obj_id: int
+    R: np.ndarray | None  #: (3, 3) model to camera, after the requested refinement (and ICP); None when lost
+    t: np.ndarray | None  #: (3,) metres; None when lost
+    confidence: float | None  #: the estimator's confidence of the chosen hypothesis
+    bbox: tuple | None  #: (x, y, w, h) box the crop came from
+    lost: str | None = None  #: why no pose could be estimated (None: estimated)
+    #: (stages, 3, 3): before and after each refinement step, then after ICP when the predictor runs it
+    rotations: np.ndarray | None = None
+    translations: np.ndarray | None = None  #: (stages, 3)
+
+    def to_json(self) -> dict:
+        out = {
+            "obj_id": self.obj_id,
+            "lost": self.lost,
+            "bbox": None if self.bbox is None else [int(v) for v in self.bbox],
+        }
+        if self.lost is None:
+            out.update(R=np.asarray(self.R).tolist(), t=np.asarray(self.t).tolist(), confidence=self.confidence)
+        return out
+
+
+class StageTimes(NamedTuple):
+    """Seconds spent per stage of one frame (a new batch size's first call includes compilation)."""
+
+    segmentation: float
+    preparation: float
+    estimation: float
+    refinement: float
+
+    @property
+    def total(self) -> float:
+        return self.segmentation + self.preparation + self.estimation + self.refinement
+
+
+def _bucket(n: int) -> int:
+    """The padded batch size: the smallest of 1, 2, 3, 4, 6, 8, 12, 16, ... (powers of
+    two and three times them) that holds ``n``, so padding wastes at most a third."""
+    power = 1 << max(n - 1, 0).bit_length()
+    return 3 * power // 4 if power >= 4 and 3 * power // 4 >= n else power
+
+
+class Predictor:
+    """Poses of known objects in RGB-D frames, from a trained checkpoint.
+
+    Build with :meth:`load`. ``predict`` is the one entry point; the networks are
+    jitted once per padded batch size and refinement count.
+
+    Args:
+      model_config, params, metadata: as :func:`ctxpose_jax.io.checkpoints.load_model` returns.
+      segmenter: ``(SegmenterConfig, params, metadata)`` or None (then masks must be given).
+      iterations: default refinement iterations.
+      min_pixels: smallest segmented region taken as a detection.
+      icp_iterations: ICP iterations (:func:`ctxpose_jax.lib3d.icp.icp`) after the
+        refinement, against the observed cloud (0: none).
+      model_points: ``{obj_id: (M, 3)}`` model points in metres, the same ``M``
+        for every object (needed for ICP; e.g. 1,000 vertices of each model).
+      one_region: keep only each object's most confident connected region of the
+        segmentation (:func:`ctxpose_jax.segmentation.semantic.one_region_per_object`; scenes
+        with at most one instance of each object); False: every pixel of its class.
+    """
+
+    def __init__(
+        self,
+        model_config,
+        params,
+        metadata: checkpoints.ModelMetadata,
+        segmenter=None,
+        iterations: int = 2,
+        min_pixels: int = 50,
+        seed: int = 0,
+        icp_iterations: int = 0,
+        model_points: dict | None = None,
+        one_region: bool = True,
+    ):
+        # On the device once: host (NumPy) parameters would be copied in at every call.
+        self.model_config, self.params, self.metadata = model_config, jax.device_put(params), metadata
+        if not metadata.object_ids or not metadata.crop_size or not metadata.num_points:
+            raise ValueError("the model's metadata must name its object ids, crop size and number of points")
+        self.object_ids = list(metadata.object_ids)
+        self.symmetric_ids = set(metadata.symmetric_ids)
+        self.diameters = dict(metadata.diameters)
+        self.extents = dict(metadata.extents)
+        self.iterations, self.min_pixels, self.seed = iterations, min_pixels, seed
+        self.pipeline = input_pipeline.PipelineConfig(
+            num_points=metadata.num_points,
+            num_model_points=1,
+            crop_size=metadata.crop_size,
+            reference_normalisation=metadata.image_normalisation == "reference",
+        )
+        self._model = pose_model(model_config)
+        self._initial = jax.jit(self._model.initial_pose)
+        self._refine = jax.jit(self._model.refine_pose, static_argnums=3)
+        self.icp_iterations = int(icp_iterations)
+        if self.icp_iterations:
+            missing = sorted(set(self.object_ids) - set(int(o) for o in (model_points or {})))
+            if missing:
+                raise ValueError(f"icp_iterations needs model_points of every object; missing: {missing}")
+            model_points = {int(o): v for o, v in model_points.items()}
+            shapes = {np.shape(model_points[o]) for o in self.object_ids}
+            if len(shapes) != 1 or len(next(iter(shapes))) != 2 or next(iter(shapes))[1] != 3:
+                raise ValueError(f"model_points must be (M, 3) arrays of one M for every object, got {sorted(shapes)}")
+            self._model_points = np.stack([np.asarray(model_points[o], np.float32) for o in self.object_ids])
+            self._icp = jax.jit(jax.vmap(functools.partial(icp.icp, iterations=self.icp_iterations)))
+        self._segmenter_source, self.one_region = segmenter, one_region
+        self.segmenter = None
+        if segmenter is not None:
+            seg_config, seg_params, seg_meta = segmenter
+            seg_params = jax.device_put(seg_params)
+            seg_ids = [int(o) for o in seg_meta["object_ids"]]
+            if seg_ids != self.object_ids:
+                raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
+            self.segmenter = (seg_config, seg_params)
+            self._label = semantic.labeller(seg_params, seg_config, one_region)
+
+    def _type_groups(self, samples) -> list[list[int]]:
+        """Indices of the samples that go through the networks as one batch: all of
+        them, or in context-aware mode one batch per object type (each type's head
+        and refiner then run on a whole batch instead of sample by sample)."""
+        if not samples:
+            return []
+        if self.model_config.mode != "context-aware":
+            return [list(range(len(samples)))]
+        by_type = {}
+        for i, sample in enumerate(samples):
+            by_type.setdefault(bool(sample.symmetric), []).append(i)
+        return list(by_type.values())
+
+    @classmethod
+    def load(cls, checkpoint, iterations: int = 2, **kwargs) -> Predictor:
+        """From a training workdir (``model/``, optional ``segmenter/``) or a model directory."""
+        model_dir, segmenter_dir = checkpoints.model_directories(checkpoint)
+        config, params, metadata = checkpoints.load_model(model_dir)
+        segmenter = checkpoints.load_segmenter(segmenter_dir) if segmenter_dir else None
+        return cls(config, params, metadata, segmenter, iterations, **kwargs)
+
+    def with_icp(self, icp_iterations: int, model_points: dict) -> Predictor:
+        """This predictor (same networks) with ICP after the refinement."""
+        return Predictor(
+            self.model_config,
+            self.params,
+            self.metadata,
+            self._segmenter_source,
+            self.iterations,
+            self.min_pixels,
+            self.seed,
+            icp_iterations,
+            model_points,
+            self.one_region,
+        )
+
+    def segment(self, rgb: np.ndarray) -> np.ndarray:
+        """``(H, W)`` int32 labels of an ``(H, W, 3)`` uint8 image (0: background,
+        ``k + 1``: the object of index ``k``)."""
+        if self.segmenter is None:
+            raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter)")
+        return self._label(rgb)
+
+    # -- input checks ------------------------------------------------------------------------
+    def _check(self, rgb, depth, K, object_ids, masks):
+        rgb, depth, K = np.asarray(rgb), np.asarray(depth), np.asarray(K, np.float64)
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise ValueError(
+                f"depth must be float metres, got {depth.dtype} "
+                "(multiply raw depth by its scale, e.g. depth_mm * 0.001)"
+            )
+        finite_depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        input_pipeline.check_frame(input_pipeline.Frame(rgb, finite_depth, K, "predict input"))
+        if object_ids is not None:
+            unknown = sorted(set(int(o) for o in object_ids) - set(self.object_ids))
+            if unknown:
+                raise ValueError(f"unknown object ids {unknown}; the model knows {self.object_ids}")
+        if masks is not None:
+            for o, m in masks.items():
+                if int(o) not in self.object_ids:
+                    raise ValueError(f"masks: unknown object id {o}; the model knows {self.object_ids}")
+                if np.shape(m) != depth.shape:
+                    raise ValueError(f"masks[{o}] must be {depth.shape} like depth, got {np.shape(m)}")
+            masks = {int(o): np.asarray(m, bool) for o, m in masks.items()}
+        elif self.segmenter is None:
+            raise ValueError("this checkpoint has no segmenter (train one with train.py --stage segmenter): pass masks")
+        return rgb, finite_depth, K, masks
+
+    # -- the pipeline ------------------------------------------------------------------------
+    def _regions(self, rgb, object_ids, masks):
+        """obj_id -> (mask, bbox) or a reason string."""
+        wanted = [int(o) for o in object_ids] if object_ids is not None else None
+        out = {}
+        if masks is not None:
+            for o in wanted if wanted is not None else sorted(masks):
+                m = masks.get(o)
+                out[o] = "no mask given" if m is None else (m, largest_region_bbox(m)) if m.any() else "empty mask"
+            return out
+        regions = semantic.masks_from_labels(self.segment(rgb), len(self.object_ids), self.min_pixels)
+        found = {self.object_ids[k]: (r.mask, r.bbox) for k, r in regions.items()}
+        for o in wanted if wanted is not None else sorted(found):
+            out[o] = found.get(o, "not found by the segmenter")
+        return out
+
+    def predict(
+        self,
+        rgb,
+        depth,
+        K,
+        object_ids: Sequence[int] | None = None,
+        masks: dict | None = None,
+        iterations: int | None = None,
+    ) -> list[Detection]:
+        """Poses of the objects in one frame.
+
+        Args:
+          rgb: ``(H, W, 3)`` uint8 colour image.
+          depth: ``(H, W)`` float depth in metres (0 or non-finite: no measurement).
+          K: ``(3, 3)`` camera matrix.
+          object_ids: objects to look for (default: every object the segmenter
+            finds, or every object of ``masks``).
+          masks: ``{obj_id: (H, W) bool}`` visible masks to use instead of the segmenter.
+          iterations: refinement iterations (default: the predictor's).
+
+        Returns:
+          one :class:`Detection` per object, in ``object_ids`` order (sorted ids otherwise).
+        """
+        return self.predict_with_times(rgb, depth, K, object_ids, masks, iterations)[0]
+
+    def predict_with_times(self, rgb, depth, K, object_ids=None, masks=None, iterations=None):
+        """:meth:`predict` and the frame's :class:`StageTimes`."""
+        iterations = self.iterations if iterations is None else int(iterations)
+        rgb, depth, K, masks = self._check(rgb, depth, K, object_ids, masks)
+        start = time.perf_counter()
+        regions = self._regions(rgb, object_ids, masks)
+        seg_time = time.perf_counter() - start if masks is None else 0.0
+
+        start = time.perf_counter()
+        frame = input_pipeline.Frame(rgb, depth, K, "predict")
+        samples, order = [], []
+        detections = {}
+        for o, region in regions.items():
+            if isinstance(region, str):
+                detections[o] = Detection(o, None, None, None, None, region)
+                continue
+            mask, bbox = region
+            inst = input_pipeline.Instance(o, mask, bbox, np.eye(3), np.zeros(3))
+            # One random stream per object: its points do not depend on the other objects of the frame.
+            sample = input_pipeline.prepare_sample(
+                frame,
+                inst,
+                None,
+                self.object_ids.index(o),
+                o in self.symmetric_ids,
+                self.pipeline,
+                np.random.default_rng([self.seed, o]),
+            )
+            if isinstance(sample, input_pipeline.Lost):
+                detections[o] = Detection(
+                    o, None, None, None, bbox, sample.kind + (f" ({sample.detail})" if sample.detail else "")
+                )
+                continue
+            samples.append(sample)
+            order.append((o, bbox))
+        groups = self._type_groups(samples)
+        batches = []
+        for group in groups:
+            members = [samples[i] for i in group]
+            padded = members + [input_pipeline.Lost(0, "padding")] * (_bucket(len(members)) - len(members))
+            batch = input_pipeline.stack_samples(padded, self.pipeline)
+            batches.append((group, PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)))
+        prep_time = time.perf_counter() - start
+        est_time = ref_time = 0.0
+        for group, pose_batch in batches:
+            start = time.perf_counter()
+            initial = jax.block_until_ready(self._initial(self.params, pose_batch))
+            est_time += time.perf_counter() - start
+            start = time.perf_counter()
+            Rs, ts = self._refine(self.params, pose_batch, initial, iterations)
+            if self.icp_iterations:
+                fit = self._icp(Rs[-1], ts[-1], pose_batch.points, self._model_points[np.asarray(pose_batch.obj)])
+                Rs = jax.numpy.concatenate([Rs, fit.rotation[None]])
+                ts = jax.numpy.concatenate([ts, fit.translation[None]])
+            Rs, ts = jax.device_get((Rs, ts))
+            ref_time += time.perf_counter() - start
+            conf = np.asarray(initial.confidence)
+            for b, i in enumerate(group):
+                o, bbox = order[i]
+                detections[o] = Detection(
+                    o,
+                    Rs[-1, b].astype(np.float64),
+                    ts[-1, b].astype(np.float64),
+                    float(conf[b]),
+                    bbox,
+                    None,
+                    Rs[:, b],
+                    ts[:, b],
+                )
+        ordered = [detections[o] for o in regions]
+        return ordered, StageTimes(seg_time, prep_time, est_time, ref_time)
+
+
+def sample_model_points(vertices: dict, count: int = 1000, seed: int = 0) -> dict:
+    """``{obj_id: (count, 3)}`` model points drawn from each object's ``(V, 3)``
+    vertices (without replacement where there are enough), for :class:`Predictor`'s ICP."""
+    rng = np.random.default_rng(seed)
+    return {o: np.asarray(v)[rng.choice(len(v), count, replace=len(v) < count)] for o, v in vertices.items()}
+
+
+def read_camera(path, image_id: int | None = None) -> tuple[np.ndarray, float]:
+    """``(K, depth_scale)`` from a camera JSON file (see the module docstring). A BOP
+    ``scene_camera.json`` (image id -> entry) of several images needs ``image_id``."""
+    path = pathlib.Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read camera JSON ({err})") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a camera file holds a JSON object, got {type(data).__name__}")
+    if data and all(isinstance(v, dict) for v in data.values()):  # BOP scene_camera.json: image id -> camera
+        if image_id is None:
+            if len(data) != 1:
+                raise ValueError(f"{path}: holds the cameras of {len(data)} images; give the image id (--image-id)")
+            data = next(iter(data.values()))
+        elif str(int(image_id)) in data:
+            data = data[str(int(image_id))]
+        else:
+            raise ValueError(f"{path}: no camera for image {image_id}")
+    if "cam_K" in data:
+        K = np.asarray(data["cam_K"], np.float64)
+    elif "K" in data:
+        K = np.asarray(data["K"], np.float64)
+    elif all(k in data for k in ("fx", "fy", "cx", "cy")):
+        K = np.array([[data["fx"], 0, data["cx"]], [0, data["fy"], data["cy"]], [0, 0, 1]], np.float64)
+    else:
+        raise ValueError(f"{path}: needs 'cam_K' (9 numbers), 'K' (3 x 3) or 'fx', 'fy', 'cx', 'cy'")
+    if K.size != 9:
+        raise ValueError(f"{path}: camera matrix must have 9 entries, got {K.size}")
+    return K.reshape(3, 3), float(data.get("depth_scale", 1.0))
+
+
+def read_masks(path, image_id: int | None = None) -> dict[int, np.ndarray]:
+    """``{obj_id: (H, W) bool}`` visible masks from ``path``: a label image (each non-zero
+    value an object id), or a BOP ``mask_visib`` directory (``{im_id:06d}_{k:06d}.png``, ``k``
+    the ``k``-th entry of the image in the ``scene_gt.json`` beside the directory, which gives
+    its object id; ``image_id`` may be left out when the directory holds one image)."""
+    import cv2
+
+    path = pathlib.Path(path)
+    if path.is_file():
+        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if labels is None or labels.ndim != 2:
+            raise ValueError(f"{path}: missing, unreadable or not a single-channel label image")
+        return {int(v): labels == v for v in np.unique(labels) if v != 0}
+    if not path.is_dir():
+        raise ValueError(f"{path}: masks must be a label image or a BOP mask_visib directory")
+    names = sorted(path.glob("*_*.png"))
+    images = sorted({int(n.stem.split("_")[0]) for n in names if n.stem.split("_")[0].isdigit()})
+    if image_id is None:
+        if len(images) != 1:
+            raise ValueError(f"{path}: holds the masks of {len(images)} images; give the image id (--image-id)")
+        image_id = images[0]
+    from ctxpose_jax.data import bop
+
+    entries = bop.load_scene_gt(path.parent).get(int(image_id))
+    if entries is None:
+        raise ValueError(f"{path.parent / 'scene_gt.json'}: no ground-truth entries for image {image_id}")
+    masks = {}
+    for k, entry in enumerate(entries):
+        name = path / f"{int(image_id):06d}_{k:06d}.png"
+        mask = cv2.imread(str(name), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise ValueError(f"{name}: missing or unreadable mask of object {entry['obj_id']}")
+        masks[int(entry["obj_id"])] = mask > 0
+    return masks
+
+
+def overlay(
+    rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict, ground_truth: Sequence[tuple] = ()
+) -> np.ndarray:
+    """The frame with each estimated pose's box and axes, ``ground_truth``
+    ``(obj_id, R, t)`` boxes in thin green, and lost objects listed."""
+    import cv2
+
+    from ctxpose_jax.utils import visualization
+
+    drawings = [visualization.PoseDrawing(R, t, (60, 255, 60), "", extents.get(o), 0.0, 1) for o, R, t in ground_truth]
+    for k, d in enumerate(detections):
+        if d.lost is None:
+            drawings.append(
+                visualization.PoseDrawing(
+                    d.R,
+                    d.t,
+                    visualization.PALETTE[k % len(visualization.PALETTE)],
+                    f"{d.obj_id}",
+                    extents.get(d.obj_id),
+                    0.5 * diameters.get(d.obj_id, 0.1),
+                )
+            )
+    image = visualization.draw_poses(rgb, K, drawings)
+    lost = [f"{d.obj_id}: {d.lost}" for d in detections if d.lost is not None]
+    for k, line in enumerate(lost):
+        cv2.putText(
+            image, "lost " + line, (8, 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
+        )
+    return image

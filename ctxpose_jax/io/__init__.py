@@ -1,0 +1,1 @@
+"""Model directories: checkpoints, releases, conversion of reference weights."""

@@ -1,0 +1,1 @@
+"""The segmentation stage: the segmenter as pure functions, its loss, labels and masks from its output."""

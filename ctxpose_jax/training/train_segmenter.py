@@ -1,0 +1,342 @@
+"""The segmentation stage: ``train_and_evaluate_segmenter(config, workdir)``.
+
+Trains :class:`~ctxpose_jax.models.segmenter.Segmenter` on the frames of the
+config's training split (every annotated object's visible mask; the synthetic
+data are generated first if missing), with per-pixel cross-entropy (object
+pixels weighted up), Adam and a
+cosine learning-rate decay (after an optional linear warm-up), then measures the IoU of every class on the
+held-out split at full image resolution
+(:func:`~ctxpose_jax.evaluation.segmentation_accuracy.evaluate_segmentation`: IoU, precision, recall,
+detection rate). Writes into ``WORKDIR``:
+``segmenter/`` (for :class:`~ctxpose_jax.inference.predictor.Predictor`),
+``segmenter_checkpoints/`` (orbax, atomic; rerunning resumes exactly: the batch
+of step ``k`` depends only on the seed and ``k``), ``segmenter_report.md``,
+``segmenter_results.json``, ``segmenter_pictures/`` (four held-out frames and
+the confusion matrix) and, with ``segmenter.snapshot_every``,
+``segmenter_snapshots/step_NNNNNN/`` (the segmenter at those steps).
+
+Needs frames in which every visible object is annotated (BOP datasets and the
+synthetic data); LineMOD's preprocessed frames annotate one object each.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import json
+import pathlib
+import time
+
+import cv2
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from ctxpose_jax.config import SegmenterTrainConfig, TrainConfig, to_dict
+from ctxpose_jax.data import augment
+from ctxpose_jax.evaluation import segmentation_accuracy
+from ctxpose_jax.io import checkpoints
+from ctxpose_jax.models.segmenter import STEMS
+from ctxpose_jax.segmentation import semantic
+from ctxpose_jax.training import datasets, reports
+from ctxpose_jax.utils import files
+
+__all__ = [
+    "train_and_evaluate_segmenter",
+    "segmenter_train_step",
+    "learning_rate_schedule",
+    "random_zoom",
+    "random_crop",
+]
+
+
+def _datasets(config: TrainConfig):
+    if config.data.kind == "linemod":
+        raise ValueError(
+            "the segmenter trains on fully annotated frames (synthetic or BOP data); LineMOD's "
+            "preprocessed frames annotate one object each (use its segnet_results: split 'eval')"
+        )
+    if config.data.kind == "synthetic":
+        datasets.generate_synthetic(config.data, config.progress)
+    # Every annotated instance labels its pixels, however little of it is visible.
+    every = config.data._replace(min_visib_fract=0.0)
+    return datasets.open_split(every, every.train_split), datasets.open_split(every, every.test_split)
+
+
+def random_zoom(rgb: np.ndarray, labels: np.ndarray, rng: np.random.Generator, zoom: float):
+    """``(rgb, labels)`` zoomed by a log-uniform factor in ``[1 / (1 + zoom), 1 + zoom]``
+    about a random pixel, which moves to a random place (the same map for both;
+    bilinear colour, nearest labels, edges reflected so that no blank border
+    appears). Objects then appear at the sizes and places of nearer and farther
+    views than the rendered ones."""
+    if rgb.shape[:2] != labels.shape:
+        raise ValueError(f"rgb {rgb.shape} and labels {labels.shape} differ in size")
+    if zoom <= 0:
+        return rgb, labels
+    h, w = labels.shape
+    factor = float(np.exp(rng.uniform(-np.log1p(zoom), np.log1p(zoom))))
+    centre, target = rng.uniform((0, 0), (w, h)), rng.uniform((0, 0), (w, h))
+    affine = np.array([[factor, 0, 0], [0, factor, 0]], np.float64)
+    affine[:, 2] = target - factor * centre
+    border = cv2.BORDER_REFLECT_101
+    return (
+        cv2.warpAffine(rgb, affine, (w, h), flags=cv2.INTER_LINEAR, borderMode=border),
+        # float32 carries the class numbers exactly (warpAffine takes no int32 image)
+        cv2.warpAffine(labels.astype(np.float32), affine, (w, h), flags=cv2.INTER_NEAREST, borderMode=border).astype(
+            labels.dtype
+        ),
+    )
+
+
+def random_crop(image: np.ndarray, labels: np.ndarray, rng: np.random.Generator, crop: tuple[int, int]):
+    """The same random ``crop = (h, w)`` window of ``image`` ``(H, W, C)`` and
+    ``labels`` ``(H, W)``, every position equally likely."""
+    if image.shape[:2] != labels.shape:
+        raise ValueError(f"image {image.shape} and labels {labels.shape} differ in size")
+    (h, w), (height, width) = crop, labels.shape
+    if h > height or w > width:
+        raise ValueError(f"crop {tuple(crop)} is larger than the image {labels.shape}")
+    y, x = int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1))
+    return image[y : y + h, x : x + w], labels[y : y + h, x : x + w]
+
+
+def _check_crop(crop, multiple: int, size: tuple[int, int] | None = None) -> None:
+    if not crop:
+        return
+    if len(crop) != 2 or any(not isinstance(c, int) or c <= 0 or c % multiple for c in crop):
+        raise ValueError(f"segmenter.crop must be () or (h, w) with positive multiples of {multiple}, got {crop!r}")
+    if size is not None and (crop[0] > size[0] or crop[1] > size[1]):
+        raise ValueError(f"segmenter.crop {tuple(crop)} is larger than the network's image {size} at this scale")
+
+
+def _check_colour_jitter(jitter) -> None:
+    values = tuple(jitter)
+    if len(values) != 4 or not all(0 <= v < 1 for v in values[:3]) or not 0 <= values[3] <= 0.5:
+        raise ValueError(
+            "segmenter.colour_jitter must be (brightness, contrast, saturation, hue) with the first three in "
+            f"[0, 1) and the hue in [0, 0.5], got {jitter}"
+        )
+
+
+def _batch(dataset, groups, config: TrainConfig, size, step: int):
+    rng = np.random.default_rng([config.seed, step])
+    images, labels = [], []
+    for g in rng.choice(len(groups), config.segmenter.batch_size, replace=len(groups) < config.segmenter.batch_size):
+        frame, _, full = dataset.frame_labels(groups[g])
+        rgb, full = random_zoom(frame.rgb, full, rng, config.segmenter.zoom)
+        seg = config.segmenter
+        if seg.photograph_background > 0 and rng.uniform() < seg.photograph_background:
+            rgb = augment.photograph_background(rgb, full, rng)
+        if config.pipeline.augment:
+            rgb = augment.colour_jitter(rgb, rng, config.segmenter.colour_jitter)
+            if seg.photometric > 0 and rng.uniform() < seg.photometric:
+                rgb = augment.photometric(rgb, rng)
+            if config.segmenter.greyscale > 0 and rng.uniform() < config.segmenter.greyscale:
+                rgb = np.repeat(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=-1)
+        image, label = semantic.prepare_image(rgb, size), semantic.resize_labels(full, size)
+        if config.segmenter.crop:
+            image, label = random_crop(image, label, rng, tuple(config.segmenter.crop))
+        images.append(image)
+        labels.append(label)
+    return np.stack(images), np.stack(labels)
+
+
+def _class_weights(dataset, groups, config: TrainConfig, size, num_classes: int) -> np.ndarray:
+    """The loss's class weights: background 1 and every object ``segmenter.object_weight``,
+    or with ``segmenter.balance`` :func:`~ctxpose_jax.segmentation.semantic.balanced_class_weights`
+    of the training frames' label pixels at the network's size."""
+    if not config.segmenter.balance:
+        return np.array([1.0] + [config.segmenter.object_weight] * (num_classes - 1), np.float32)
+    counts = np.zeros(num_classes, np.int64)
+    for group in groups:
+        labels = semantic.resize_labels(dataset.frame_labels(group)[2], size)
+        counts += np.bincount(labels.ravel(), minlength=num_classes)[:num_classes]
+    return semantic.balanced_class_weights(counts, config.segmenter.object_weight)
+
+
+def learning_rate_schedule(segmenter: SegmenterTrainConfig) -> optax.Schedule:
+    """The segmenter's step size at each step: a linear warm-up from 0 over
+    ``segmenter.warmup_steps``, then a cosine decay from ``segmenter.learning_rate``
+    to 0 at ``segmenter.steps`` (without warm-up the decay starts at step 0)."""
+    steps, warmup = max(segmenter.steps, 1), segmenter.warmup_steps
+    if not 0 <= warmup < steps:
+        raise ValueError(f"segmenter.warmup_steps must be in [0, segmenter.steps={steps}), got {warmup}")
+    if warmup == 0:
+        return optax.cosine_decay_schedule(segmenter.learning_rate, steps)
+    return optax.warmup_cosine_decay_schedule(0.0, segmenter.learning_rate, warmup, steps)
+
+
+def split_trainable(params: dict, finetune_blocks: int) -> tuple[dict, dict]:
+    """``(trainable, frozen)`` parts of a segmenter's parameters: everything but a pretrained
+    backbone learns, and of the backbone its last ``finetune_blocks`` layers' blocks (the stem
+    counts as a block before the first). :func:`merge_params` joins them again."""
+    flat = flax.traverse_util.flatten_dict(params)
+    block = {k: semantic.backbone_block(k[2]) for k in flat if k[:2] == ("params", "backbone")}
+    blocks = sorted(set(block.values()))
+    learning = set(blocks[len(blocks) - finetune_blocks :]) if finetune_blocks > 0 else set()
+    frozen = {k for k, b in block.items() if b not in learning}
+    unflatten = flax.traverse_util.unflatten_dict
+    return unflatten({k: v for k, v in flat.items() if k not in frozen}), unflatten({k: flat[k] for k in frozen})
+
+
+def merge_params(trainable: dict, frozen: dict) -> dict:
+    """The inverse of :func:`split_trainable`."""
+    flat = flax.traverse_util.flatten_dict
+    return flax.traverse_util.unflatten_dict({**flat(frozen), **flat(trainable)})
+
+
+def optimiser(segmenter: SegmenterTrainConfig) -> optax.GradientTransformation:
+    """Adam on :func:`learning_rate_schedule`; pretrained backbone layers that learn take
+    ``backbone_learning_rate`` times its step size."""
+    schedule = learning_rate_schedule(segmenter)
+    if segmenter.backbone == "none" or segmenter.finetune_blocks == 0:
+        return optax.adam(schedule)
+    labels = lambda params: jax.tree_util.tree_map_with_path(
+        lambda path, _: "backbone" if jax.tree_util.keystr(path).startswith("['params']['backbone']") else "decoder",
+        params,
+    )  # fmt: skip
+    backbone_schedule = lambda step: segmenter.backbone_learning_rate * schedule(step)
+    return optax.multi_transform({"decoder": optax.adam(schedule), "backbone": optax.adam(backbone_schedule)}, labels)
+
+
+def segmenter_train_step(state: dict, images, labels, frozen=None, *, net, tx, class_weights):
+    """One optimiser step of the segmenter: ``(state, loss)``, ``state`` a dict of
+    ``step``, ``params`` (the trainable ones) and ``opt_state``; ``images`` ``(B, h, w, 3)``
+    network-size, ``labels`` ``(B, h, w)``, ``frozen`` the parameters that do not learn
+    (:func:`split_trainable`; no gradient is computed for them), ``class_weights`` ``(C,)``
+    each class's pixel weight in :func:`~ctxpose_jax.segmentation.semantic.segmentation_loss`. Pure;
+    the caller jits it (the training loop donates ``state``)."""
+    frozen = {} if frozen is None else frozen
+    loss, grads = jax.value_and_grad(
+        lambda p: semantic.segmentation_loss(
+            net.apply(merge_params(p, frozen), images), labels, class_weights=class_weights
+        )
+    )(state["params"])
+    updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+    return {
+        "step": state["step"] + 1,
+        "params": optax.apply_updates(state["params"], updates),
+        "opt_state": opt_state,
+    }, loss
+
+
+def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
+    """Trains the segmenter (resuming from ``WORKDIR/segmenter_checkpoints``),
+    evaluates it on the test split and writes the report. Returns the results."""
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    if config.segmenter.stem not in STEMS:
+        raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
+    seg = config.segmenter
+    probe = semantic.SegmenterConfig(1, seg.scale, tuple(seg.widths), seg.norm, seg.stem, seg.backbone,
+                                         seg.decoder_width)  # fmt: skip
+    multiple = semantic.network(probe).size_multiple
+    _check_crop(config.segmenter.crop, multiple)
+    _check_colour_jitter(config.segmenter.colour_jitter)
+    if config.segmenter.finetune_blocks < 0 or not config.segmenter.backbone_learning_rate > 0:
+        raise ValueError(
+            f"segmenter.finetune_blocks must be >= 0 and segmenter.backbone_learning_rate > 0, got "
+            f"{config.segmenter.finetune_blocks} and {config.segmenter.backbone_learning_rate}"
+        )
+    for name in ("greyscale", "photograph_background", "photometric"):
+        if not 0.0 <= getattr(config.segmenter, name) <= 1.0:
+            raise ValueError(f"segmenter.{name} must be a probability in [0, 1], got {getattr(config.segmenter, name)}")
+    if config.segmenter.snapshot_every < 0:
+        raise ValueError(f"segmenter.snapshot_every must be >= 0 (0: none), got {config.segmenter.snapshot_every}")
+    learning_rate_schedule(config.segmenter)  # refuses a bad warm-up before any data is read
+    (workdir / "segmenter_config.json").write_text(json.dumps(to_dict(config), indent=2))
+    train_ds, test_ds = _datasets(config)
+    groups = train_ds.frame_groups()
+    first, _ = train_ds.frame_instances(groups[0])
+    size = semantic.network_size(*first.depth.shape, config.segmenter.scale, multiple)
+    _check_crop(config.segmenter.crop, multiple, size)
+    seg_config = probe._replace(num_objects=len(train_ds.object_ids))
+    net = semantic.network(seg_config)
+    params, frozen = split_trainable(
+        semantic.init_params(seg_config, jax.random.PRNGKey(config.seed), size), seg.finetune_blocks
+    )
+    tx = optimiser(seg)
+    state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
+    manager = checkpoints.training_manager(workdir / "segmenter_checkpoints")
+    meta = {"train_seconds": 0.0, "history": []}
+    restored = checkpoints.restore_state(manager, state)
+    if restored is not None:
+        state, meta = restored
+        print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
+
+    class_weights = _class_weights(train_ds, groups, config, size, seg_config.num_objects + 1)
+    train_step = jax.jit(
+        functools.partial(segmenter_train_step, net=net, tx=tx, class_weights=jnp.asarray(class_weights)),
+        donate_argnums=0,
+    )
+
+    def save(step):
+        checkpoints.save_state(manager, step, state, meta)
+
+    def export(directory):
+        checkpoints.export_segmenter(
+            directory,
+            seg_config,
+            jax.device_get(merge_params(state["params"], frozen)),
+            {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape), "step": step},
+        )
+
+    step = int(state["step"])
+    every = config.segmenter.snapshot_every
+    bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
+    started = time.perf_counter()
+    # The next batch is prepared in a thread while the step runs (a batch depends only on the seed and its step).
+    prefetch = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    next_batch = (
+        prefetch.submit(_batch, train_ds, groups, config, size, step) if step < config.segmenter.steps else None
+    )
+    with prefetch, files.open_step_log(workdir / "segmenter_metrics.jsonl", step) as log:
+        while step < config.segmenter.steps:
+            images, labels = next_batch.result()
+            if step + 1 < config.segmenter.steps:
+                next_batch = prefetch.submit(_batch, train_ds, groups, config, size, step + 1)
+            state, loss = train_step(state, images, labels, frozen)
+            step += 1
+            loss = float(loss)
+            if not np.isfinite(loss):
+                raise FloatingPointError(f"segmenter: non-finite loss at step {step}")
+            bar.set_postfix(loss=f"{loss:.4f}")
+            bar.update()
+            log.write(json.dumps({"step": step, "loss": loss}) + "\n")
+            # Before the checkpoint: a run resumed after a crash between the two exports the snapshot again.
+            if every and step % every == 0 and step < config.segmenter.steps:  # the last step's is segmenter/
+                export(workdir / "segmenter_snapshots" / f"step_{step:06d}")
+            if step % config.checkpoint_every == 0 or step == config.segmenter.steps:
+                meta["train_seconds"] += time.perf_counter() - started
+                started = time.perf_counter()
+                log.flush()
+                save(step)
+    bar.close()
+    meta["train_seconds"] += time.perf_counter() - started
+
+    eval_start = time.perf_counter()
+    results = segmentation_accuracy.evaluate_segmentation(
+        semantic.labeller(merge_params(state["params"], frozen), seg_config, one_region=True),
+        test_ds,
+        picture_dir=workdir / "segmenter_pictures",
+        pictures=4,
+        progress=config.progress,
+    )
+    results.update(
+        train_seconds=meta["train_seconds"],
+        eval_seconds=time.perf_counter() - eval_start,
+        steps=config.segmenter.steps,
+        split=config.data.test_split,
+        class_weights=class_weights.tolist(),
+        one_region=True,
+    )
+    text = reports.segmenter_report(results, config)
+    (workdir / "segmenter_report.md").write_text(text)
+    files.write_json_atomically(workdir / "segmenter_results.json", results)
+    export(workdir / "segmenter")
+    if config.progress:
+        print(text)
+    return results

@@ -1,0 +1,1 @@
+"""Helpers that import nothing of ctxpose-jax: atomic file writes, the PyTorch checkpoint reader, drawings."""
