@@ -3,42 +3,20 @@
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import platform
 import statistics
 import time
 
 import jax
 
+from ctxpose_jax.utils.machine import describe
+
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict:
-    """What the numbers were measured on."""
-    cpu = platform.processor()
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem_gib = None
-    try:
-        mem_gib = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
-    except (ValueError, OSError):
-        pass
-    return {
-        "cpu": cpu,
-        "cores_available": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "memory_gib": mem_gib,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "devices": [str(d) for d in jax.devices()],
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-    }
+    """What the numbers were measured on (:func:`ctxpose_jax.utils.machine.describe`)."""
+    return describe()
 
 
 def time_call(fn, *args, repeats: int = 15, warmup: int = 2) -> dict:

@@ -42,7 +42,7 @@ def synthetic_frame(objects: int = 6, seed: int = 3):
     objs = catalogue.builtin_catalogue()
     rng = np.random.default_rng(seed)
     while True:
-        scene = scenes.sample_scene(objs, rng, min_objects=objects, max_objects=objects)
+        scene = scenes.sample_scene(objs, rng, scenes.SceneConfig(min_objects=objects, max_objects=objects))
         rendered = scenes.render_frame(scene, scenes.sample_camera(scene, rng), rng)
         masks = {g["obj_id"]: m for g, m in zip(rendered.gt, rendered.masks_visib, strict=True) if m.sum() > 200}
         if len(masks) >= objects - 1:

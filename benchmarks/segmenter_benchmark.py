@@ -1,6 +1,6 @@
 """The segmenter's training step and forward pass for several architectures, in one run.
 
-What a sim-to-real experiment (``scripts/sim_to_real.py``) pays per step: the
+What a segmenter study (``ctxpose-study --stage segmenter``) pays per step: the
 ``lmo8_synth`` segmenter stage's step (group normalisation, Adam, the weighted
 cross-entropy, batch 4 of LM-O's 640 x 480 frames at the network's scale: 192 x
 256 at 0.4), jitted with the state donated as in ``train_segmenter``, and one frame's

@@ -28,7 +28,7 @@ import common
 def breakdown(n_frames: int = 10) -> dict:
     cat = catalogue.builtin_catalogue()
     rng = np.random.default_rng(0)
-    scene = scenes.sample_scene(cat, rng, min_objects=5, max_objects=5)
+    scene = scenes.sample_scene(cat, rng, scenes.SceneConfig(min_objects=5, max_objects=5))
     cache = {o.obj_id: render.RayTracer(o.mesh) for o in cat}
     stages = {k: [] for k in ("ray_casting", "amodal_masks", "shading", "noise", "writing")}
     K, w, h = scenes.LINEMOD_K, 640, 480
@@ -67,7 +67,9 @@ def throughput(frames: int = 40, workers: int = 2, frames_per_scene: int = 10) -
     """Steady-state rate of the writer's frame task (render + write PNGs + annotations)
     in ``workers`` processes, after each has loaded the catalogue."""
     config = writer.GenerationConfig(
-        scenes=frames // frames_per_scene, frames_per_scene=frames_per_scene, min_objects=5, max_objects=5
+        scenes=frames // frames_per_scene,
+        frames_per_scene=frames_per_scene,
+        scene=scenes.SceneConfig(min_objects=5, max_objects=5),
     )
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp, ctx.Pool(workers, writer._init_worker, (config.objects,)) as pool:

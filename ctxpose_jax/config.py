@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 from ctxpose_jax.data.input_pipeline import PipelineConfig
 from ctxpose_jax.models import ModelConfig
+from ctxpose_jax.synth.scenes import SceneConfig
 
 __all__ = [
     "DataConfig",
@@ -36,28 +37,7 @@ class DataConfig(NamedTuple):
     synth_val_scenes: int = 3  # synthetic only: validation scenes
     synth_test_scenes: int = 8  # synthetic only: held-out test scenes
     synth_frames_per_scene: int = 12  # synthetic only: views per scene
-    synth_objects: tuple = (3, 6)  # synthetic only: annotated objects per scene, at least and at most
-    #: synthetic only: "plain" or "randomised" (textures, light and camera randomised for sim-to-real)
-    synth_appearance: str = "plain"
-    #: synthetic, randomised only: probability that a distractor wears the objects' colours (docs/sim_to_real.md)
-    synth_object_coloured_distractors: float = 0.0
-    synth_shadows: bool = False  # synthetic only: the light casts shadows (docs/sim_to_real.md)
-    #: synthetic, randomised only: probability that a picture is a real photograph (the photos extra)
-    synth_photographs: float = 0.0
-    #: synthetic, randomised only: the largest HSV saturation of the clutter's colours, 0-1 (docs/sim_to_real.md)
-    synth_clutter_saturation: float = 1.0
-    #: synthetic only: probability that an object stands upright (model z up, as LineMOD's) (docs/sim_to_real.md)
-    synth_upright: float = 0.0
-    #: synthetic only: probability that a distractor is a shape of several parts (docs/sim_to_real.md)
-    synth_compound_distractors: float = 0.0
-    #: synthetic, randomised only: probability of a finite table on a floor inside walls (docs/sim_to_real.md)
-    synth_room: float = 0.0
-    #: synthetic only: cameras' distance from the scene's centre, metres, (min, max) (docs/sim_to_real.md)
-    synth_camera_distance: tuple = (0.4, 1.5)
-    #: synthetic only: cameras' elevation above the table, degrees, (min, max), below 90 (docs/sim_to_real.md)
-    synth_camera_elevation: tuple = (10.0, 70.0)
-    #: synthetic, randomised only: probability that a distractor wears one plain colour (docs/sim_to_real.md)
-    synth_plain_distractors: float = 0.25
+    scene: SceneConfig = SceneConfig()  # synthetic only: what the scenes look like (ctxpose_jax.synth.scenes)
     symmetric_ids: tuple | None = None  # objects trained as symmetric (None: those with symmetries in models_info)
     min_visib_fract: float = 0.1  # BOP: leave out instances less visible than this (all splits alike)
     linemod_test_stride: int = 10  # LineMOD: validate on every n-th test frame (the reference: 10)

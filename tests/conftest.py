@@ -152,11 +152,12 @@ def reference_weights():
 def synthetic_dataset(tmp_path_factory):
     """A small synthetic BOP dataset: 2 scenes x 3 frames of the built-in objects."""
     from ctxpose_jax.synth import writer
+    from ctxpose_jax.synth.scenes import SceneConfig
 
     out = tmp_path_factory.mktemp("synthetic")
     writer.generate(
         out,
-        writer.GenerationConfig(scenes=2, frames_per_scene=3, seed=11, min_objects=4, max_objects=5),
+        writer.GenerationConfig(scenes=2, frames_per_scene=3, seed=11, scene=SceneConfig(min_objects=4, max_objects=5)),
         workers=1,
         progress=False,
     )

@@ -563,11 +563,10 @@ def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test
 
 
 def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
-    from ctxpose_jax.cli import evaluate
-    from ctxpose_jax.data import linemod
+    from ctxpose_jax.data import linemod, readers
 
     counts = linemod.export_linemod(trained[1], tmp_path / "lm", split="test", test_every=2)
-    dataset = evaluate.open_dataset(tmp_path / "lm", "test", predictor.object_ids, 0.0)
+    dataset = readers.open_dataset(tmp_path / "lm", "test", object_ids=predictor.object_ids, min_visib_fract=0.0)
     assert isinstance(dataset, linemod.LinemodDataset) and len(dataset) > 0
     results = predictor_accuracy.evaluate_predictor(predictor, dataset, (0, 2), masks="gt", progress=False)
     # LineMOD annotates one object per frame: one frame per instance.

@@ -8,6 +8,7 @@ import trimesh
 from ctxpose_jax.data import bop, photographs
 from ctxpose_jax.lib3d import geometry, render, symmetry
 from ctxpose_jax.synth import appearance, catalogue, scenes, writer
+from ctxpose_jax.synth.scenes import SceneConfig
 
 K = scenes.LINEMOD_K
 
@@ -124,7 +125,7 @@ def test_cast_shadows_fall_where_the_geometry_puts_them():
 
 
 def test_frames_with_shadows_differ_only_in_their_shading(builtin):
-    scene = scenes.sample_scene(builtin, np.random.default_rng([0, 1]), appearance="randomised")
+    scene = scenes.sample_scene(builtin, np.random.default_rng([0, 1]), SceneConfig(appearance="randomised"))
     camera = scenes.sample_camera(scene, np.random.default_rng(5))
     small_K = K * np.array([[0.5], [0.5], [1.0]])
     draw = lambda shadows: scenes.render_frame(
@@ -180,9 +181,15 @@ def test_real_frame_depth_agrees_with_rendered_gt(lmo_path):
 
 
 def small_config(**kw):
-    base = dict(scenes=1, frames_per_scene=2, seed=3, split="train", min_objects=3, max_objects=4)
-    base.update(kw)
-    return writer.GenerationConfig(**base)
+    """A one-scene generation; ``kw`` sets fields of the generation or of its scenes."""
+    scene = dict(min_objects=3, max_objects=4, **{k: kw.pop(k) for k in list(kw) if k in SceneConfig._fields})
+    base = {"scenes": 1, "frames_per_scene": 2, "seed": 3, "split": "train", **kw}
+    return writer.GenerationConfig(**base, scene=SceneConfig(**scene))
+
+
+def with_scene(config, **scene):
+    """``config`` with the fields ``scene`` of its scenes replaced."""
+    return config._replace(scene=config.scene._replace(**scene))
 
 
 @pytest.fixture(scope="module")
@@ -238,7 +245,7 @@ def test_objects_cut_by_the_image_border_keep_their_whole_silhouette():
     times the image size, so a mostly truncated object gets a small visib_fract."""
     objects = catalogue.load_catalogue("builtin")
     rng = np.random.default_rng(5)
-    scene = scenes.sample_scene(objects, rng, 1, 1)
+    scene = scenes.sample_scene(objects, rng, SceneConfig(min_objects=1, max_objects=1))
     camera = scenes.sample_camera(scene, np.random.default_rng(6))
     K = scenes.LINEMOD_K
     centred = scenes.render_frame(scene, camera, np.random.default_rng(7), K=K, noise=False)
@@ -374,21 +381,23 @@ def test_object_coloured_distractors_wear_the_objects_colours():
 
 def test_object_coloured_distractors_are_a_randomised_setting_of_their_own(builtin, tmp_path):
     rng = lambda: np.random.default_rng([0, 3])
-    before = scenes.sample_scene(builtin, rng(), appearance="randomised")
-    zero = scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=0.0)
+    before = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised"))
+    zero = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", object_coloured_distractors=0.0))
     for a, b in zip(before.distractor_textures, zero.distractor_textures, strict=True):  # 0 draws the scenes of before
         np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(before.table.image, zero.table.image)
-    coloured = scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=1.0)
+    coloured = scenes.sample_scene(
+        builtin, rng(), SceneConfig(appearance="randomised", object_coloured_distractors=1.0)
+    )
     assert len(coloured.distractor_textures) == len(before.distractor_textures)
-    with pytest.raises(ValueError, match="need the randomised appearance"):
-        scenes.sample_scene(builtin, rng(), object_coloured=0.5)
+    with pytest.raises(ValueError, match="object_coloured_distractors needs the randomised appearance"):
+        scenes.sample_scene(builtin, rng(), SceneConfig(object_coloured_distractors=0.5))
     with pytest.raises(ValueError, match="probability"):
-        scenes.sample_scene(builtin, rng(), appearance="randomised", object_coloured=1.5)
+        scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", object_coloured_distractors=1.5))
     config = small_config(frames_per_scene=1, appearance="randomised", object_coloured_distractors=0.5)
     writer.generate(tmp_path / "a", config, workers=1, progress=False)
     with pytest.raises(ValueError, match="object_coloured_distractors"):
-        writer.generate(tmp_path / "a", config._replace(object_coloured_distractors=0.0), workers=1, progress=False)
+        writer.generate(tmp_path / "a", with_scene(config, object_coloured_distractors=0.0), workers=1, progress=False)
 
 
 def test_directories_written_before_the_appearance_setting_read_as_plain(generated):
@@ -435,44 +444,45 @@ def test_photographs_without_scikit_image_name_the_extra(monkeypatch):
 
 def test_photographs_are_a_randomised_setting_of_their_own(builtin, tmp_path):
     rng = lambda: np.random.default_rng([0, 3])
-    before = scenes.sample_scene(builtin, rng(), appearance="randomised")
-    zero = scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=0.0)
+    before = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised"))
+    zero = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", photographs=0.0))
     for a, b in zip(before.distractor_textures, zero.distractor_textures, strict=True):
         np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(before.table.image, zero.table.image)
-    photo = scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=1.0)
+    photo = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", photographs=1.0))
     assert photo.photographs == 1.0 and len(photo.distractor_textures) == len(before.distractor_textures)
     assert any(
         a.image.shape == b.image.shape and not np.array_equal(a.image, b.image)
         for a, b in zip(before.distractor_textures, photo.distractor_textures, strict=True)
     )
-    with pytest.raises(ValueError, match="need the randomised appearance"):
-        scenes.sample_scene(builtin, rng(), photographs=0.5)
+    with pytest.raises(ValueError, match="photographs needs the randomised appearance"):
+        scenes.sample_scene(builtin, rng(), SceneConfig(photographs=0.5))
     with pytest.raises(ValueError, match="probability"):
-        scenes.sample_scene(builtin, rng(), appearance="randomised", photographs=-0.1)
+        scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", photographs=-0.1))
     config = small_config(frames_per_scene=1, appearance="randomised", photographs=1.0)
     writer.generate(tmp_path / "a", config, workers=1, progress=False)
     rgb = cv2.imread(str(writer.frame_dir(tmp_path / "a", config, 0) / "rgb" / "000000.png"))
-    assert rgb.shape == (config.height, config.width, 3)
+    assert rgb.shape == (config.scene.height, config.scene.width, 3)
     with pytest.raises(ValueError, match="photographs"):
-        writer.generate(tmp_path / "a", config._replace(photographs=0.0), workers=1, progress=False)
+        writer.generate(tmp_path / "a", with_scene(config, photographs=0.0), workers=1, progress=False)
 
 
 def test_objects_per_scene_reach_the_generator_and_are_checked(builtin, monkeypatch):
     rng = lambda: np.random.default_rng([0, 5])
     every = len(builtin)
-    crowded = scenes.sample_scene(builtin, rng(), min_objects=every, max_objects=every)
+    crowded = scenes.sample_scene(builtin, rng(), SceneConfig(min_objects=every, max_objects=every))
     assert sorted(p.obj_id for p in crowded.objects) == sorted(o.obj_id for o in builtin)
     for low, high in [(0, 2), (4, 3)]:
         with pytest.raises(ValueError, match="min_objects <= max_objects"):
-            scenes.sample_scene(builtin, rng(), min_objects=low, max_objects=high)
+            scenes.sample_scene(builtin, rng(), SceneConfig(min_objects=low, max_objects=high))
     from ctxpose_jax import config as config_lib
     from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), "data.synth_objects=(6, 8)").data)
-    assert [(g.min_objects, g.max_objects) for g in seen] == [(6, 8)] * 3
+    config = config_lib.parse_override(config_lib.TrainConfig(), "data.scene.min_objects=6")
+    datasets.generate_synthetic(config_lib.parse_override(config, "data.scene.max_objects=8").data)
+    assert [(g.scene.min_objects, g.scene.max_objects) for g in seen] == [(6, 8)] * 3
 
 
 def _median_saturation(image: np.ndarray) -> float:
@@ -496,31 +506,31 @@ def test_clutter_saturation_bounds_the_clutter_colours_and_leaves_the_rest(built
         assert grey < 0.6 * full and grey <= 0.3 * 255 + 8  # grain and blending may add a little
         assert _median_saturation(draw(np.random.default_rng(0), 0.0)) <= 8
     rng = lambda: np.random.default_rng([0, 3])
-    before = scenes.sample_scene(builtin, rng(), appearance="randomised")
-    same = scenes.sample_scene(builtin, rng(), appearance="randomised", saturation=1.0)
+    before = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised"))
+    same = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", clutter_saturation=1.0))
     np.testing.assert_array_equal(before.table.image, same.table.image)
-    grey = scenes.sample_scene(builtin, rng(), appearance="randomised", saturation=0.2)
+    grey = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", clutter_saturation=0.2))
     assert grey.saturation == 0.2 and len(grey.distractor_textures) == len(before.distractor_textures)
     assert [(p.obj_id, p.t.tolist()) for p in grey.objects] == [(p.obj_id, p.t.tolist()) for p in before.objects]
     paint = lambda scene: np.mean([_median_saturation(t.image) for t in scene.distractor_textures])
     assert paint(grey) < 0.6 * paint(before)
     with pytest.raises(ValueError, match="needs the randomised appearance"):
-        scenes.sample_scene(builtin, rng(), saturation=0.5)
+        scenes.sample_scene(builtin, rng(), SceneConfig(clutter_saturation=0.5))
     for bad in [-0.1, 1.5]:
         with pytest.raises(ValueError, match="saturation must be in"):
-            scenes.sample_scene(builtin, rng(), appearance="randomised", saturation=bad)
+            scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", clutter_saturation=bad))
     config = small_config(frames_per_scene=1, appearance="randomised", clutter_saturation=0.3)
     writer.generate(tmp_path / "a", config, workers=1, progress=False)
     with pytest.raises(ValueError, match="clutter_saturation"):
-        writer.generate(tmp_path / "a", config._replace(clutter_saturation=1.0), workers=1, progress=False)
+        writer.generate(tmp_path / "a", with_scene(config, clutter_saturation=1.0), workers=1, progress=False)
     from ctxpose_jax import config as config_lib
     from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    override = "data.synth_clutter_saturation=0.45"
+    override = "data.scene.clutter_saturation=0.45"
     datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), override).data)
-    assert [g.clutter_saturation for g in seen] == [0.45] * 3
+    assert [g.scene.clutter_saturation for g in seen] == [0.45] * 3
 
 
 def test_upright_stands_objects_on_their_models_z_axis_and_zero_draws_the_scenes_of_before(
@@ -528,22 +538,26 @@ def test_upright_stands_objects_on_their_models_z_axis_and_zero_draws_the_scenes
 ):
     rng = lambda seed=3: np.random.default_rng([0, seed])
     poses = lambda scene: [(p.obj_id, p.R.tolist(), p.t.tolist()) for p in scene.objects]
-    assert poses(scenes.sample_scene(builtin, rng(), upright=0.0)) == poses(scenes.sample_scene(builtin, rng()))
+    assert poses(scenes.sample_scene(builtin, rng(), SceneConfig(upright=0.0))) == poses(
+        scenes.sample_scene(builtin, rng())
+    )
     for appearance_name in scenes.APPEARANCES:
-        standing = scenes.sample_scene(builtin, rng(), appearance=appearance_name, upright=1.0)
+        standing = scenes.sample_scene(builtin, rng(), SceneConfig(appearance=appearance_name, upright=1.0))
         for p in standing.objects:
             np.testing.assert_allclose(p.R[:, 2], [0.0, 0.0, 1.0], atol=1e-12)  # model z is world up
             assert abs((p.mesh.vertices @ p.R.T + p.t)[:, 2].min()) < 1e-9  # resting on the table
 
     def upright_share(probability):
-        objects = [p for s in range(12) for p in scenes.sample_scene(builtin, rng(s), upright=probability).objects]
+        objects = [
+            p for s in range(12) for p in scenes.sample_scene(builtin, rng(s), SceneConfig(upright=probability)).objects
+        ]
         return np.mean([np.allclose(p.R[:, 2], [0.0, 0.0, 1.0], atol=1e-6) for p in objects])
 
     assert upright_share(0.0) + 0.2 < upright_share(0.5) < upright_share(1.0) == 1.0
     for bad in [-0.1, 1.5]:
         with pytest.raises(ValueError, match="upright must be a probability"):
-            scenes.sample_scene(builtin, rng(), upright=bad)
-    _generator_setting_reaches_the_generator_and_is_not_mixed("upright", "synth_upright", monkeypatch, tmp_path)
+            scenes.sample_scene(builtin, rng(), SceneConfig(upright=bad))
+    _generator_setting_reaches_the_generator_and_is_not_mixed("upright", monkeypatch, tmp_path)
 
 
 def _layout(scene):
@@ -553,18 +567,18 @@ def _layout(scene):
     return placed, textures, scene.table_hues.tolist(), scene.background_seed
 
 
-def _generator_setting_reaches_the_generator_and_is_not_mixed(setting, field, monkeypatch, tmp_path):
+def _generator_setting_reaches_the_generator_and_is_not_mixed(setting, monkeypatch, tmp_path):
     config = small_config(frames_per_scene=1, appearance="randomised", **{setting: 0.5})
     writer.generate(tmp_path / "a", config, workers=1, progress=False)
     with pytest.raises(ValueError, match=setting):
-        writer.generate(tmp_path / "a", config._replace(**{setting: 0.0}), workers=1, progress=False)
+        writer.generate(tmp_path / "a", with_scene(config, **{setting: 0.0}), workers=1, progress=False)
     from ctxpose_jax import config as config_lib
     from ctxpose_jax.training import datasets
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), f"data.{field}=0.5").data)
-    assert [getattr(g, setting) for g in seen] == [0.5] * 3
+    datasets.generate_synthetic(config_lib.parse_override(config_lib.TrainConfig(), f"data.scene.{setting}=0.5").data)
+    assert [getattr(g.scene, setting) for g in seen] == [0.5] * 3
 
 
 def test_compound_distractors_are_shapes_of_several_parts_and_zero_draws_the_scenes_of_before(
@@ -572,13 +586,15 @@ def test_compound_distractors_are_shapes_of_several_parts_and_zero_draws_the_sce
 ):
     rng = lambda seed=3: np.random.default_rng([0, seed])
     for appearance_name in scenes.APPEARANCES:
-        default = scenes.sample_scene(builtin, rng(), appearance=appearance_name)
-        assert _layout(scenes.sample_scene(builtin, rng(), appearance=appearance_name, compound=0.0)) == _layout(
-            default
-        )
+        default = scenes.sample_scene(builtin, rng(), SceneConfig(appearance=appearance_name))
+        assert _layout(
+            scenes.sample_scene(builtin, rng(), SceneConfig(appearance=appearance_name, compound_distractors=0.0))
+        ) == _layout(default)
         parts = lambda scene: [p.mesh.body_count for p in scene.clutter if p.obj_id == 0]
         assert set(parts(default)) == {1}  # one primitive each
-        compound = scenes.sample_scene(builtin, rng(), appearance=appearance_name, compound=1.0)
+        compound = scenes.sample_scene(
+            builtin, rng(), SceneConfig(appearance=appearance_name, compound_distractors=1.0)
+        )
         assert min(parts(compound)) >= 2
         for p in compound.clutter[:-1]:
             low = (p.mesh.vertices @ p.R.T + p.t)[:, 2].min()
@@ -587,11 +603,9 @@ def test_compound_distractors_are_shapes_of_several_parts_and_zero_draws_the_sce
     kinds = {len(scenes._compound_distractor(np.random.default_rng(s)).vertices) for s in range(40)}
     assert len(kinds) >= 6  # the six shapes (their part counts and sections differ)
     for bad in [-0.1, 1.5]:
-        with pytest.raises(ValueError, match="compound must be a probability"):
-            scenes.sample_scene(builtin, rng(), compound=bad)
-    _generator_setting_reaches_the_generator_and_is_not_mixed(
-        "compound_distractors", "synth_compound_distractors", monkeypatch, tmp_path
-    )
+        with pytest.raises(ValueError, match="compound_distractors must be a probability"):
+            scenes.sample_scene(builtin, rng(), SceneConfig(compound_distractors=bad))
+    _generator_setting_reaches_the_generator_and_is_not_mixed("compound_distractors", monkeypatch, tmp_path)
 
 
 def test_plain_distractors_set_the_share_of_plain_paint_and_the_default_draws_the_scenes_of_before(
@@ -600,43 +614,49 @@ def test_plain_distractors_set_the_share_of_plain_paint_and_the_default_draws_th
     rng = lambda seed=3: np.random.default_rng([0, seed])
     is_plain = lambda texture: bool(np.all(texture.image == texture.image[0, 0]))
     for seed in range(3):
-        default = scenes.sample_scene(builtin, rng(seed), appearance="randomised")
-        same = scenes.sample_scene(builtin, rng(seed), appearance="randomised", plain_distractors=0.25)
+        default = scenes.sample_scene(builtin, rng(seed), SceneConfig(appearance="randomised"))
+        same = scenes.sample_scene(builtin, rng(seed), SceneConfig(appearance="randomised", plain_distractors=0.25))
         assert _layout(same) == _layout(default)
-        every = scenes.sample_scene(builtin, rng(seed), appearance="randomised", plain_distractors=1.0)
-        none = scenes.sample_scene(builtin, rng(seed), appearance="randomised", plain_distractors=0.0)
+        every = scenes.sample_scene(builtin, rng(seed), SceneConfig(appearance="randomised", plain_distractors=1.0))
+        none = scenes.sample_scene(builtin, rng(seed), SceneConfig(appearance="randomised", plain_distractors=0.0))
         assert all(map(is_plain, every.distractor_textures)) and not any(map(is_plain, none.distractor_textures))
         assert [(p.obj_id, p.t.tolist()) for p in every.objects] == [(p.obj_id, p.t.tolist()) for p in default.objects]
+    randomised = lambda plain: SceneConfig(appearance="randomised", plain_distractors=plain)
     share = lambda plain: np.mean(
-        [is_plain(t) for s in range(8) for t in scenes.sample_scene(
-            builtin, rng(s), appearance="randomised", plain_distractors=plain
-        ).distractor_textures]
-    )  # fmt: skip
+        [
+            is_plain(t)
+            for s in range(8)
+            for t in scenes.sample_scene(builtin, rng(s), randomised(plain)).distractor_textures
+        ]
+    )
     assert share(0.25) + 0.2 < share(0.75) < 1.0
     with pytest.raises(ValueError, match="plain_distractors needs the randomised appearance"):
-        scenes.sample_scene(builtin, rng(), plain_distractors=0.5)
+        scenes.sample_scene(builtin, rng(), SceneConfig(plain_distractors=0.5))
     for bad in [-0.1, 1.5]:
         with pytest.raises(ValueError, match="plain_distractors must be a probability"):
-            scenes.sample_scene(builtin, rng(), appearance="randomised", plain_distractors=bad)
+            scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", plain_distractors=bad))
         with pytest.raises(ValueError, match="plain must be a probability"):
             appearance.distractor_texture(rng(), plain=bad)
-    _generator_setting_reaches_the_generator_and_is_not_mixed(
-        "plain_distractors", "synth_plain_distractors", monkeypatch, tmp_path
-    )
+    _generator_setting_reaches_the_generator_and_is_not_mixed("plain_distractors", monkeypatch, tmp_path)
     from ctxpose_jax import config as config_lib
 
-    # The training config's default is the generator's, so a config that does not set it draws the old scenes.
-    assert config_lib.DataConfig().synth_plain_distractors == writer.GenerationConfig().plain_distractors
-    assert writer.GenerationConfig().plain_distractors == appearance.PLAIN_DISTRACTORS
+    assert config_lib.DataConfig().scene == writer.GenerationConfig().scene == SceneConfig()
+    assert SceneConfig().plain_distractors == appearance.PLAIN_DISTRACTORS
 
 
 def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(builtin, monkeypatch, tmp_path):
     rng = lambda seed=3: np.random.default_rng([0, seed])
-    default = scenes.sample_scene(builtin, rng(), appearance="randomised")
-    assert _layout(scenes.sample_scene(builtin, rng(), appearance="randomised", room=0.0)) == _layout(default)
+    default = scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised"))
+    assert _layout(scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", room=0.0))) == _layout(
+        default
+    )
     for seed in range(3):
-        without = scenes.sample_scene(builtin, rng(seed), appearance="randomised", compound=0.5)
-        scene = scenes.sample_scene(builtin, rng(seed), appearance="randomised", compound=0.5, room=1.0)
+        without = scenes.sample_scene(
+            builtin, rng(seed), SceneConfig(appearance="randomised", compound_distractors=0.5)
+        )
+        scene = scenes.sample_scene(
+            builtin, rng(seed), SceneConfig(appearance="randomised", compound_distractors=0.5, room=1.0)
+        )
         assert len(scene.room) == 5 and scene.table_edge is not None  # a floor and four walls
         assert len(scene.clutter) == len(without.clutter) + 5
         placed, textures, hues, background = _layout(without)
@@ -669,10 +689,10 @@ def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(bui
         np.testing.assert_allclose(table.bounds[:, :2], [[-1.13, -0.13], [1.13, 1.83]], atol=1e-9)
     for bad in [-0.1, 1.5]:
         with pytest.raises(ValueError, match="room must be a probability"):
-            scenes.sample_scene(builtin, rng(), appearance="randomised", room=bad)
+            scenes.sample_scene(builtin, rng(), SceneConfig(appearance="randomised", room=bad))
     with pytest.raises(ValueError, match="randomised appearance"):
-        scenes.sample_scene(builtin, rng(), room=0.5)
-    _generator_setting_reaches_the_generator_and_is_not_mixed("room", "synth_room", monkeypatch, tmp_path)
+        scenes.sample_scene(builtin, rng(), SceneConfig(room=0.5))
+    _generator_setting_reaches_the_generator_and_is_not_mixed("room", monkeypatch, tmp_path)
 
 
 def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_config(monkeypatch, tmp_path):
@@ -685,11 +705,15 @@ def test_generator_cli_passes_every_setting_and_defaults_to_the_generation_confi
     cli.main(["--out", str(tmp_path)])
     assert seen[-1] == writer.GenerationConfig()
     cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--upright", "0.5", "--clutter-saturation", "0.4"])
-    assert seen[-1] == writer.GenerationConfig(appearance="randomised", upright=0.5, clutter_saturation=0.4)
+    assert seen[-1] == writer.GenerationConfig(
+        scene=SceneConfig(appearance="randomised", upright=0.5, clutter_saturation=0.4)
+    )
     cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--compound-distractors", "0.3", "--room", "0.6"])
-    assert seen[-1] == writer.GenerationConfig(appearance="randomised", compound_distractors=0.3, room=0.6)
+    assert seen[-1] == writer.GenerationConfig(
+        scene=SceneConfig(appearance="randomised", compound_distractors=0.3, room=0.6)
+    )
     cli.main(["--out", str(tmp_path), "--appearance", "randomised", "--plain-distractors", "0.75"])
-    assert seen[-1] == writer.GenerationConfig(appearance="randomised", plain_distractors=0.75)
+    assert seen[-1] == writer.GenerationConfig(scene=SceneConfig(appearance="randomised", plain_distractors=0.75))
 
 
 def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches_the_generator(
@@ -726,7 +750,7 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
     config = small_config(frames_per_scene=1, camera_distance=(0.7, 1.4), camera_elevation=(40.0, 85.0))
     writer.generate(tmp_path / "a", config, workers=1, progress=False)
     with pytest.raises(ValueError, match="camera_elevation"):
-        writer.generate(tmp_path / "a", config._replace(camera_elevation=(10.0, 70.0)), workers=1, progress=False)
+        writer.generate(tmp_path / "a", with_scene(config, camera_elevation=(10.0, 70.0)), workers=1, progress=False)
     assert writer.generate(tmp_path / "a", config, workers=1, progress=False)["rendered"] == 0
     camera = json.loads((tmp_path / "a" / "train" / "000000" / "scene_camera.json").read_text())["0"]
     writer._init_worker(config.objects)  # the frame's camera is the range's draw of its own random stream
@@ -741,9 +765,11 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
 
     seen = []
     monkeypatch.setattr(writer, "generate", lambda out, gen, progress=True: seen.append(gen))
-    train_config = config_lib.parse_override(config_lib.TrainConfig(), "data.synth_camera_elevation=(40.0, 85.0)")
-    datasets.generate_synthetic(config_lib.parse_override(train_config, "data.synth_camera_distance=(0.7, 1.4)").data)
-    assert [(g.camera_distance, g.camera_elevation) for g in seen] == [((0.7, 1.4), (40.0, 85.0))] * 3
+    train_config = config_lib.parse_override(config_lib.TrainConfig(), "data.scene.camera_elevation=(40.0, 85.0)")
+    datasets.generate_synthetic(config_lib.parse_override(train_config, "data.scene.camera_distance=(0.7, 1.4)").data)
+    assert [(g.scene.camera_distance, g.scene.camera_elevation) for g in seen] == [((0.7, 1.4), (40.0, 85.0))] * 3
     monkeypatch.setattr(cli, "generate", lambda out, gen, workers=None: seen.append(gen) or {"rendered": 0, "kept": 0})
     cli.main(["--out", str(tmp_path), "--camera-distance", "0.7", "1.4", "--camera-elevation", "40", "85"])
-    assert seen[-1] == writer.GenerationConfig(camera_distance=(0.7, 1.4), camera_elevation=(40.0, 85.0))
+    assert seen[-1] == writer.GenerationConfig(
+        scene=SceneConfig(camera_distance=(0.7, 1.4), camera_elevation=(40.0, 85.0))
+    )

@@ -290,20 +290,16 @@ def test_training_states_of_another_format_are_refused_clearly(tmp_path):
         checkpoints.restore_state(manager, state)
 
 
-def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recipe(monkeypatch):
+def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recipe():
     from ctxpose_jax.configs import load_config, names
 
     shipped = names()
     assert {"demo", "lmo8_synth", "lmo8_synth_randomised"} <= set(shipped)
     configs = {name: load_config(name) for name in shipped}
     assert all(isinstance(c, config_lib.TrainConfig) for c in configs.values())
-    # The docs' claim that the config's segmenter stage reproduces the base recipe's row.
-    monkeypatch.syspath_prepend(str(ROOT / "scripts"))
-    import sim_to_real
-
-    base = sim_to_real.variant_config("randomised_groupnorm")
     randomised = configs["lmo8_synth_randomised"]
-    assert (randomised.data, randomised.segmenter, randomised.seed) == (base.data, base.segmenter, base.seed)
+    assert randomised.data.scene.appearance == "randomised" and randomised.segmenter.norm == "group"
+    assert configs["lmo8_synth"].data.objects == "data/lmo/models"  # not a path into a checkout's neighbours
 
 
 def steps_logged(workdir):

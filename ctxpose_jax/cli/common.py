@@ -4,8 +4,10 @@ option's default shown) and the one-line failure for input that cannot be used."
 from __future__ import annotations
 
 import argparse
+import inspect
+import re
 
-__all__ = ["HelpFormatter", "fail"]
+__all__ = ["HelpFormatter", "fail", "field_help", "add_field_options", "values_of"]
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -25,3 +27,46 @@ def fail(parser: argparse.ArgumentParser, error: Exception) -> None:
     """Ends the command with ``error: MESSAGE`` on one line and exit code 2 (argparse's code for
     bad usage): a file, directory or value the command cannot use, never a traceback."""
     parser.exit(2, f"error: {error}\n")
+
+
+def field_help(cls) -> dict[str, str]:
+    """Each field of the NamedTuple ``cls`` with its comment as the source declares it: the
+    ``#:`` lines above the field, or the comment after it (so that an option is declared,
+    and described, once: where its field is)."""
+    helps, pending = {}, []
+    for line in inspect.getsource(cls).splitlines():
+        text = line.strip()
+        if text.startswith("#:"):
+            pending.append(text[2:].strip())
+            continue
+        field = re.match(r"(\w+)\s*:[^=]*=[^#]*(?:#:?\s*(.*))?$", text)
+        if field and field.group(1) in cls._fields:
+            helps[field.group(1)] = " ".join(pending) or (field.group(2) or "").strip()
+        pending = []
+    return helps
+
+
+def add_field_options(parser: argparse.ArgumentParser, cls, choices: dict | None = None, skip=()) -> None:
+    """A ``--field-name`` option per field of the NamedTuple ``cls`` (but ``skip``), typed and
+    defaulted by the field's default and helped by its comment (:func:`field_help`): a bool
+    is a ``--x / --no-x`` flag, a tuple ``MIN MAX`` numbers. ``choices`` maps fields to
+    their allowed values."""
+    helps, choices = field_help(cls), choices or {}
+    for name, default in cls()._asdict().items():
+        if name in skip:
+            continue
+        flag, text = "--" + name.replace("_", "-"), helps.get(name, "")
+        if isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=text)
+        elif isinstance(default, tuple):
+            parser.add_argument(flag, type=float, nargs=len(default), default=default, metavar=("MIN", "MAX"),
+                                help=text)  # fmt: skip
+        else:
+            parser.add_argument(flag, type=type(default), default=default, choices=choices.get(name), help=text)
+
+
+def values_of(args: argparse.Namespace, cls, **given):
+    """The ``cls`` that :func:`add_field_options` options ``args`` describe (tuples as tuples),
+    with the fields of ``given`` set as given."""
+    values = {name: getattr(args, name) for name in cls._fields if name not in given}
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}, **given)

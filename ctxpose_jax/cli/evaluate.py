@@ -64,18 +64,10 @@ import pathlib
 
 import ctxpose_jax
 from ctxpose_jax.cli import common
-from ctxpose_jax.config import DataConfig
-from ctxpose_jax.data import bop, linemod
+from ctxpose_jax.data import bop, linemod, readers
 from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy
-from ctxpose_jax.training import datasets, reports
+from ctxpose_jax.training import reports
 from ctxpose_jax.utils import files
-
-
-def open_dataset(path, split: str, object_ids, min_visib_fract: float, depth_optional: bool = False):
-    """A BOP or ``Linemod_preprocessed`` dataset (told apart by its layout), with
-    masks rendered from the GT poses where a BOP split has none."""
-    config = DataConfig(kind=datasets.detect_kind(path), root=str(path), min_visib_fract=min_visib_fract)
-    return datasets.open_split(config, split, object_ids, render_missing_masks=True, depth_optional=depth_optional)
 
 
 def main(argv=None):
@@ -157,7 +149,13 @@ def _run(args, parser):
     from ctxpose_jax.inference.predictor import Predictor, sample_model_points
 
     predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations), one_region=not args.all_regions)
-    dataset = open_dataset(args.dataset, args.split, predictor.object_ids, args.min_visib)
+    dataset = readers.open_dataset(
+        args.dataset,
+        args.split,
+        object_ids=predictor.object_ids,
+        min_visib_fract=args.min_visib,
+        render_missing_masks=True,
+    )
     if args.icp:
         predictor = predictor.with_icp(args.icp, sample_model_points(dataset.model_vertices, args.icp_points))
     masks = "gt" if isinstance(dataset, linemod.LinemodDataset) and args.split == "eval" else args.masks
@@ -187,43 +185,14 @@ def _write(out: pathlib.Path, name: str, results: dict, table: str, pictures: st
     print(f"wrote {out / f'{name}.json'}, {out / f'{name}.md'} and {pictures}")
 
 
-def segmenter_directory(checkpoint) -> pathlib.Path:
-    """The segmenter directory of ``checkpoint``: itself, or a workdir's ``segmenter/``."""
-    root = pathlib.Path(checkpoint)
-    seg_dir = root if (root / "segmenter.json").is_file() else root / "segmenter"
-    if not (seg_dir / "segmenter.json").is_file():
-        raise ValueError(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
-    return seg_dir
-
-
 def evaluate_segmentation(
     checkpoint, dataset_path, split: str, out: pathlib.Path, min_visib: float = 0.1, pictures: int = 4,
     progress: bool = True, one_region: bool = True,
 ) -> dict:  # fmt: skip
-    """Scores the segmenter of ``checkpoint`` (a workdir with ``segmenter/``, or a
-    segmenter directory; no pose model needed) on a BOP split and writes
-    ``OUT/segmentation.json``, ``.md`` and pictures. Returns the results
-    (``one_region``: as :func:`ctxpose_jax.segmentation.semantic.labeller`; recorded in them)."""
-    from ctxpose_jax.io import checkpoints
-    from ctxpose_jax.segmentation import semantic
-
-    seg_config, params, metadata = checkpoints.load_segmenter(segmenter_directory(checkpoint))
-    object_ids = [int(o) for o in metadata["object_ids"]]
-    dataset = open_dataset(dataset_path, split, object_ids, 0.0, depth_optional=True)
-    if isinstance(dataset, linemod.LinemodDataset):
-        raise ValueError(f"{dataset_path}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
-    results = segmentation_accuracy.evaluate_segmentation(
-        semantic.labeller(params, seg_config, one_region, with_confidence=True),
-        dataset,
-        min_visib_fract=min_visib,
-        picture_dir=out / "segmentation",
-        pictures=pictures,
-        progress=progress,
+    """:func:`~ctxpose_jax.evaluation.segmentation_accuracy.score_segmenter`, written to
+    ``OUT/segmentation.json``, ``.md`` and ``OUT/segmentation/`` pictures. Returns the results."""
+    results = segmentation_accuracy.score_segmenter(
+        checkpoint, dataset_path, split, min_visib, out / "segmentation", pictures, progress, one_region
     )
-    results.update(checkpoint=str(checkpoint), dataset=str(dataset_path), split=split, one_region=one_region)
     _write(out, "segmentation", results, reports.segmentation_table(results), f"{len(results['pictures'])} pictures")
     return results
-
-
-if __name__ == "__main__":
-    main()

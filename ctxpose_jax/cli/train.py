@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pathlib
 
 from ctxpose_jax import __version__, configs
 from ctxpose_jax import config as config_lib
@@ -57,8 +56,7 @@ def main(argv=None):
         import jax
 
         jax.distributed.initialize()
-    name, _, variant = args.config.partition(":")
-    workdir = args.workdir or os.path.join("workdir", pathlib.Path(name).stem + (f"_{variant}" if variant else ""))
+    workdir = args.workdir or os.path.join("workdir", configs.workdir_name(args.config))
     if args.stage == "segmenter":
         from ctxpose_jax.training import train_segmenter
 

@@ -11,7 +11,7 @@ import pathlib
 
 from ctxpose_jax import config as config_lib
 
-__all__ = ["names", "load_config"]
+__all__ = ["names", "load_config", "apply_variants", "workdir_name"]
 
 
 def names() -> list[str]:
@@ -34,3 +34,19 @@ def load_config(name: str) -> config_lib.TrainConfig:
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     return module.get_config(arg) if arg else module.get_config()
+
+
+def apply_variants(config: config_lib.TrainConfig, variant: str, variants: dict, name: str) -> config_lib.TrainConfig:
+    """``config`` changed by each lever of ``variant`` (comma-separated names of ``variants``,
+    each a function of the config), in order; an unknown lever names ``name``'s known ones."""
+    for lever in filter(None, variant.split(",")):
+        if lever not in variants:
+            raise ValueError(f"unknown variant {lever!r} of {name}; known: {sorted(variants)}")
+        config = variants[lever](config)
+    return config
+
+
+def workdir_name(name: str) -> str:
+    """The workdir's name of ``NAME[:VARIANT]`` (``NAME_VARIANT``; a path's file stem as NAME)."""
+    stem, _, variant = name.partition(":")
+    return pathlib.Path(stem).stem + (f"_{variant}" if variant else "")

@@ -3,8 +3,9 @@
     python train.py --config lmo8_synth                       # pose networks
     python train.py --config lmo8_synth --stage segmenter     # segmenter, same workdir
 
-``objects`` may be any BOP models directory (PLY in mm with vertex colours;
-``--set data.objects=PATH``; the default is ``../shared/data/lmo/models``). The data (612
+The objects are LineMOD's models, read from ``data/lmo/models`` (put or link the
+``models`` directory of the BOP LM-O dataset there) or from any BOP models directory (PLY in
+mm with vertex colours) given with ``--set data.objects=PATH``. The data (612
 frames: 40 training scenes x 12 views, 3 validation and 8 held-out test scenes) are
 generated into data/lmo8_synth on the first run and cached. The demo's recipe
 (docs/learning.md: centred cloud, dense model coordinates with a rigid fit, bfloat16
@@ -23,15 +24,25 @@ drift).
 """
 
 from ctxpose_jax.config import TrainConfig
-from ctxpose_jax.configs import demo
+from ctxpose_jax.configs import apply_variants, demo
+
+#: the paper's comparison on the same data and budget: ``lmo8_synth`` itself is the context-aware
+#: networks (separate, deeper non-symmetric heads and refiners)
+VARIANTS = {
+    # one estimator head and one refiner for all objects: DenseFusion
+    "densefusion": lambda c: c._replace(model=c.model._replace(mode="densefusion")),
+    # the symmetric objects' loss the minimum over their symmetries of ADD instead of ADD-S
+    "symmetry_aware": lambda c: c._replace(optim=c.optim._replace(symmetric_loss="symmetry_aware")),
+}
 
 
-def get_config() -> TrainConfig:
+def get_config(variant: str = "") -> TrainConfig:
     config = demo.get_config()
-    return config._replace(
-        data=config.data._replace(objects="../shared/data/lmo/models", root="data/lmo8_synth"),
+    config = config._replace(
+        data=config.data._replace(objects="data/lmo/models", root="data/lmo8_synth"),
         optim=config.optim._replace(steps=9000),
         eval=config.eval._replace(every=500),
         checkpoint_every=500,
         max_train_minutes=60.0,
     )
+    return apply_variants(config, variant, VARIANTS, "lmo8_synth")

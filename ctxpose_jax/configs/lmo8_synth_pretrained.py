@@ -22,31 +22,29 @@ no variant 32.9 %, 38.0 %, 11.6 (30.9 training minutes); ``background`` 30.7 %, 
 """
 
 from ctxpose_jax.config import TrainConfig
-from ctxpose_jax.configs import lmo8_synth_randomised
+from ctxpose_jax.configs import apply_variants, lmo8_synth_randomised
 
 #: lever -> the segmenter fields it sets
-VARIANTS = {
+LEVERS = {
     "background": {"photograph_background": 0.8},  # real photographs behind the objects in 80 % of the frames
     "photometric": {"photometric": 0.8},  # the strong photometric chain on 80 % of the frames
     "finetune": {"finetune_blocks": 5},  # the backbone's last five blocks learn at a tenth of the step size
 }
+VARIANTS = {k: lambda c, fields=v: c._replace(segmenter=c.segmenter._replace(**fields)) for k, v in LEVERS.items()}
 
 
 def get_config(variant: str = "") -> TrainConfig:
     config = lmo8_synth_randomised.get_config()
-    segmenter = config.segmenter._replace(
-        backbone="efficientnet-lite0",
-        scale=1.0,
-        crop=(256, 320),
-        zoom=0.3,
-        steps=1200,
-        learning_rate=1e-3,
-        warmup_steps=50,
+    config = config._replace(
+        data=config.data._replace(scene=config.data.scene._replace(photographs=0.5), root="data/lmo8_synth_photos"),
+        segmenter=config.segmenter._replace(
+            backbone="efficientnet-lite0",
+            scale=1.0,
+            crop=(256, 320),
+            zoom=0.3,
+            steps=1200,
+            learning_rate=1e-3,
+            warmup_steps=50,
+        ),
     )
-    for lever in filter(None, variant.split(",")):
-        if lever not in VARIANTS:
-            raise ValueError(f"unknown variant {lever!r} of lmo8_synth_pretrained; known: {sorted(VARIANTS)}")
-        segmenter = segmenter._replace(**VARIANTS[lever])
-    return config._replace(
-        data=config.data._replace(synth_photographs=0.5, root="data/lmo8_synth_photos"), segmenter=segmenter
-    )
+    return apply_variants(config, variant, VARIANTS, "lmo8_synth_pretrained")

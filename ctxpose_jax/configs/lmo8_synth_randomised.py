@@ -18,8 +18,7 @@ alone on the machine): pose networks 5,400 steps in 44.4 min, **57.8 % mean ADD(
 99.3 %, non-symmetric 44.0 %), 35.7 % without ICP; on the real LM-O RGB-D frame 5 of 8
 objects within 0.1 d with GT masks (``lmo8_synth``: 6 of 8), 0 of 8 with this segmenter's
 masks. Segmenter 32.7 min, held-out IoU 23.9 %, detection 37.6 %; on the 40 real LM-O
-frames 16.9 % IoU and 22.7 % detection (``scripts/sim_to_real.py``'s
-``randomised_groupnorm``, reproduced to the digit).
+frames 16.9 % IoU and 22.7 % detection.
 """
 
 from ctxpose_jax.config import TrainConfig
@@ -29,7 +28,9 @@ from ctxpose_jax.configs import lmo8_synth
 def get_config() -> TrainConfig:
     config = lmo8_synth.get_config()
     return config._replace(
-        data=config.data._replace(synth_appearance="randomised", root="data/lmo8_synth_randomised"),
+        data=config.data._replace(
+            scene=config.data.scene._replace(appearance="randomised"), root="data/lmo8_synth_randomised"
+        ),
         optim=config.optim._replace(steps=5400),
         segmenter=config.segmenter._replace(norm="group"),
     )

@@ -8,7 +8,11 @@ from collections import defaultdict
 
 import numpy as np
 
-__all__ = ["evaluate_segmentation"]
+from ctxpose_jax.data import readers
+from ctxpose_jax.io import checkpoints
+from ctxpose_jax.segmentation import semantic
+
+__all__ = ["evaluate_segmentation", "score_segmenter"]
 
 
 class _CocoMasks:
@@ -189,3 +193,32 @@ def evaluate_segmentation(
         "mask_ap": coco.average_precision(),
         "pictures": written,
     }
+
+
+def score_segmenter(
+    checkpoint, dataset_root, split: str, min_visib_fract: float = 0.1, picture_dir=None, pictures: int = 4,
+    progress: bool = True, one_region: bool = True,
+) -> dict:  # fmt: skip
+    """:func:`evaluate_segmentation` of the segmenter of ``checkpoint`` (a training workdir with
+    ``segmenter/``, a model directory or a segmenter directory; no pose model needed) on the
+    split ``split`` of the BOP dataset at ``dataset_root`` (no depth needed; missing visible
+    masks are rendered from the GT poses). ``one_region`` as
+    :func:`~ctxpose_jax.segmentation.semantic.labeller`; the results record it, the
+    checkpoint, the dataset and the split."""
+    seg_config, params, metadata = checkpoints.load_segmenter(checkpoints.segmenter_directory(checkpoint))
+    object_ids = [int(o) for o in metadata["object_ids"]]
+    if readers.detect_kind(dataset_root) == "linemod":
+        raise ValueError(f"{dataset_root}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
+    dataset = readers.open_dataset(
+        dataset_root, split, object_ids=object_ids, min_visib_fract=0.0, render_missing_masks=True, depth_optional=True
+    )
+    results = evaluate_segmentation(
+        semantic.labeller(params, seg_config, one_region, with_confidence=True),
+        dataset,
+        min_visib_fract=min_visib_fract,
+        picture_dir=picture_dir,
+        pictures=pictures,
+        progress=progress,
+    )
+    results.update(checkpoint=str(checkpoint), dataset=str(dataset_root), split=split, one_region=one_region)
+    return results

@@ -32,6 +32,7 @@ from ctxpose_jax.utils.files import write_json_atomically
 __all__ = [
     "ModelMetadata",
     "model_directories",
+    "segmenter_directory",
     "replace_directory",
     "training_manager",
     "save_state",
@@ -130,6 +131,16 @@ def model_directories(checkpoint) -> tuple[pathlib.Path, pathlib.Path | None]:
         if (candidate / "segmenter.json").is_file():
             return model_dir, candidate
     return model_dir, None
+
+
+def segmenter_directory(checkpoint) -> pathlib.Path:
+    """The segmenter directory of ``checkpoint``: itself (``segmenter.json``), or a training
+    workdir's or model directory's ``segmenter/``."""
+    root = pathlib.Path(checkpoint)
+    seg_dir = root if (root / "segmenter.json").is_file() else root / "segmenter"
+    if not (seg_dir / "segmenter.json").is_file():
+        raise ValueError(f"{checkpoint}: no segmenter/ (train one with train.py --stage segmenter)")
+    return seg_dir
 
 
 def replace_directory(directory, save_fn, *args) -> pathlib.Path:

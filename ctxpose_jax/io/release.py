@@ -124,10 +124,11 @@ def _card(
         "",
     ]
     data, optim = train_config.get("data", {}), train_config.get("optim", {})
+    appearance = data.get("scene", {}).get("appearance", data.get("synth_appearance", "-"))
     if train_config:
         lines.append(
             f"Data `{data.get('kind', '?')}` at `{data.get('root', '?')}`"
-            f" (appearance `{data.get('synth_appearance', '-')}`), {optim.get('steps', '?')} steps of "
+            f" (appearance `{appearance}`), {optim.get('steps', '?')} steps of "
             f"{optim.get('batch_size', '?')}, seed {train_config.get('seed', '?')}; the full configuration "
             "is `training_config.json` beside this card."
         )

@@ -34,6 +34,8 @@ __all__ = [
     "RoomSurface",
     "Scene",
     "Frame",
+    "SceneConfig",
+    "check_scene_config",
     "sample_scene",
     "sample_camera",
     "check_camera_range",
@@ -46,6 +48,89 @@ __all__ = [
 
 APPEARANCES = ("plain", "randomised")
 LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+#: the cameras' distance from the scene's centre (metres) and elevation above the table (degrees), at least and at most
+CAMERA_DISTANCE = (0.4, 1.5)
+CAMERA_ELEVATION = (10.0, 70.0)
+
+
+class SceneConfig(NamedTuple):
+    """What a synthetic scene and its views look like: every option of the generator that
+    changes a frame. The training configuration nests it (``data.scene``), the generator
+    takes it (:class:`~ctxpose_jax.synth.writer.GenerationConfig`) and ``ctxpose-synth``
+    builds its options from its fields (each field's comment is the option's help).
+
+    Every probability draws no random number at 0 (``clutter_saturation`` at 1,
+    ``plain_distractors`` at its default), so that setting one option leaves the draws of
+    every scene made without it unchanged. Options marked "randomised only" need
+    ``appearance="randomised"`` (plain scenes have no textures).
+
+    ``upright`` gives the pose LineMOD's objects stand in (in LM-O's RGB-D frame every
+    object's z axis is within 2-19 degrees of the table's normal), which the convex hull's
+    stable poses give some objects rarely or never (the driller, the glue). With ``room``
+    the table is a board on legs (0.6-1.6 m a side, 2-5 cm thick, its edges painted apart)
+    on a floor 0.65-0.8 m below it, inside four walls 1.7-3 m from the scene's centre
+    (beyond the cameras' reach), floor and walls hung with pictures
+    (:func:`~ctxpose_jax.synth.appearance.room_texture`); else the table is a 3 m board
+    before a background picture. The room is drawn after everything else, so a scene with a
+    room has the objects, distractors and textures of the same scene without.
+    """
+
+    min_objects: int = 3  #: annotated objects per scene, at least
+    max_objects: int = 6  #: annotated objects per scene, at most
+    width: int = 640  #: image width, pixels
+    height: int = 480  #: image height, pixels
+    #: "plain" or "randomised" (domain randomisation of what a segmenter must not rely on: pictures on the
+    #: background, the table and 6 to 16 larger distractors, tinted light, camera blur, noise and JPEG)
+    appearance: str = "plain"
+    #: randomised only: probability that a distractor is painted in the colours of one of the objects
+    object_coloured_distractors: float = 0.0
+    shadows: bool = False  #: the light casts shadows (one shadow ray per pixel)
+    #: randomised only: probability that a picture (background, table sheet, distractor paint) is a real
+    #: photograph (needs the photos extra)
+    photographs: float = 0.0
+    #: randomised only: the largest HSV saturation (0-1) of the table's, distractors' and background's drawn
+    #: colours (the objects and photographs keep theirs; 1: unscaled)
+    clutter_saturation: float = 1.0
+    #: probability that an object stands upright (its model's z axis up, turned about it) instead of in a
+    #: stable pose of its convex hull
+    upright: float = 0.0
+    #: probability that a distractor is a shape of several parts (a mug, a bottle, a toy car, ...) instead of
+    #: one primitive
+    compound_distractors: float = 0.0
+    #: randomised only: probability that the table is a finite board on a floor inside four walls
+    room: float = 0.0
+    #: randomised only: probability that a distractor not painted in the objects' colours wears one plain
+    #: colour instead of a picture
+    plain_distractors: float = appearance_lib.PLAIN_DISTRACTORS
+    #: the cameras' distance from the scene's centre, metres, at least and at most
+    camera_distance: tuple = CAMERA_DISTANCE
+    #: the cameras' elevation above the table, degrees, at least and at most (below 90)
+    camera_elevation: tuple = CAMERA_ELEVATION
+
+
+def check_scene_config(config: SceneConfig) -> None:
+    """Raises ``ValueError`` naming the first field of ``config`` that cannot be used."""
+    if not 1 <= config.min_objects <= config.max_objects:
+        raise ValueError(
+            f"objects per scene: need 1 <= min_objects <= max_objects, got {config.min_objects}, {config.max_objects}"
+        )
+    if config.width < 1 or config.height < 1:
+        raise ValueError(f"image size must be positive, got {config.width} x {config.height}")
+    if config.appearance not in APPEARANCES:
+        raise ValueError(f"appearance must be one of {APPEARANCES}, got {config.appearance!r}")
+    randomised = config.appearance == "randomised"
+    defaults = SceneConfig()
+    for name in ("object_coloured_distractors", "photographs", "upright", "compound_distractors", "room",
+                 "plain_distractors"):  # fmt: skip
+        if not 0.0 <= getattr(config, name) <= 1.0:
+            raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(config, name)}")
+    appearance_lib.check_saturation(config.clutter_saturation)
+    for name in ("object_coloured_distractors", "photographs", "clutter_saturation", "room", "plain_distractors"):
+        if getattr(config, name) != getattr(defaults, name) and not randomised:
+            raise ValueError(f"{name} needs the randomised appearance (plain scenes have no textures)")
+    check_camera_range(config.camera_distance, config.camera_elevation)
 
 
 class Placement(NamedTuple):
@@ -191,100 +276,38 @@ def _footprint(mesh, R):
 def sample_scene(
     catalogue: list[CatalogueObject],
     rng: np.random.Generator,
-    min_objects: int = 3,
-    max_objects: int = 6,
+    config: SceneConfig = SceneConfig(),
     distractors: tuple[int, int] | None = None,
-    appearance: str = "plain",
-    object_coloured: float = 0.0,
-    photographs: float = 0.0,
-    saturation: float = 1.0,
-    upright: float = 0.0,
-    compound: float = 0.0,
-    room: float = 0.0,
-    plain_distractors: float = appearance_lib.PLAIN_DISTRACTORS,
 ) -> Scene:
-    """Chooses objects and distractors and places them on the table.
+    """Chooses objects and distractors as ``config`` says (checked first,
+    :func:`check_scene_config`) and places them on the table.
 
     ``distractors``: how many, at least and at most (default: 3 to 8 plain, 6 to 16
     randomised, those also up to 16 cm instead of 9 cm: LineMOD's object sizes).
-    ``object_coloured``: randomised appearance only, the probability that a distractor
-    is painted in the colours of one of the catalogue's objects
-    (:func:`~ctxpose_jax.synth.appearance.object_coloured_texture`) instead of any
-    colours.
-    ``photographs``: randomised appearance only, the probability that a picture (the
-    background, a sheet on the table, a distractor's paint) is a real photograph
-    (:mod:`~ctxpose_jax.data.photographs`).
-    ``saturation``: randomised appearance only, the largest HSV saturation of the
-    clutter's drawn colours (table, distractors, background; the objects and
-    photographs keep theirs), in [0, 1] (1: unscaled).
-    ``upright``: the probability that an object stands in its model frame's upright
-    pose (the model's z axis up, turned about it at random) instead of one of its
-    stable rest poses: the pose LineMOD's objects stand in (in LM-O's RGB-D frame
-    000002/000003 every object's z axis is within 2-19 degrees of the table's normal),
-    which the convex hull's stable poses give some objects rarely or never
-    (the driller, the glue).
-    ``compound``: the probability that a distractor is a shape of several parts
-    (:func:`_compound_distractor`: a mug, a bottle, a toy car, ...) instead of one
-    primitive.
-    ``room``: randomised appearance only, the probability that the table is a finite
-    board on legs (0.6-1.6 m a side, 2-5 cm thick, its edges painted apart) standing on
-    a floor 0.65-0.8 m below it, inside four walls 1.7-3 m from the scene's centre
-    (beyond the cameras' reach), floor and walls textured with pictures hung on them
-    (:func:`~ctxpose_jax.synth.appearance.room_texture`); else the table is a 3 m
-    board before a background picture. The room is drawn after everything else, so
-    a scene with a room has the objects, distractors and textures of the same scene
-    without.
-    ``plain_distractors``: randomised appearance only, the probability that a
-    distractor not painted in the objects' colours wears one plain colour instead of
-    a picture (:func:`~ctxpose_jax.synth.appearance.distractor_texture`); the default,
-    :data:`~ctxpose_jax.synth.appearance.PLAIN_DISTRACTORS`.
-
-    Each probability option draws no random number at 0 (at 1 for ``saturation``, and at
-    its default for ``plain_distractors``), so that setting one option leaves the draws of
-    every scene made without it unchanged (the tests compare them).
+    Object-coloured distractors wear :func:`~ctxpose_jax.synth.appearance.object_coloured_texture`,
+    the others :func:`~ctxpose_jax.synth.appearance.distractor_texture`; compound ones are
+    :func:`_compound_distractor`'s shapes.
     """
-    if not 1 <= min_objects <= max_objects:
-        raise ValueError(f"objects per scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
-    if appearance not in APPEARANCES:
-        raise ValueError(f"appearance must be one of {APPEARANCES}, got {appearance!r}")
-    randomised = appearance == "randomised"
-    if not 0.0 <= object_coloured <= 1.0:
-        raise ValueError(f"object_coloured must be a probability in [0, 1], got {object_coloured}")
-    if object_coloured > 0 and not randomised:
-        raise ValueError("object_coloured distractors need the randomised appearance (plain ones have no textures)")
-    if not 0.0 <= photographs <= 1.0:
-        raise ValueError(f"photographs must be a probability in [0, 1], got {photographs}")
-    if photographs > 0 and not randomised:
-        raise ValueError("photograph textures need the randomised appearance (plain scenes have no textures)")
-    appearance_lib.check_saturation(saturation)
-    if saturation != 1.0 and not randomised:
-        raise ValueError("clutter saturation needs the randomised appearance (plain scenes have no textures)")
-    if not 0.0 <= upright <= 1.0:
-        raise ValueError(f"upright must be a probability in [0, 1], got {upright}")
-    if not 0.0 <= compound <= 1.0:
-        raise ValueError(f"compound must be a probability in [0, 1], got {compound}")
-    if not 0.0 <= room <= 1.0:
-        raise ValueError(f"room must be a probability in [0, 1], got {room}")
-    if room > 0 and not randomised:
-        raise ValueError("a room around the table needs the randomised appearance (plain scenes have no textures)")
-    if not 0.0 <= plain_distractors <= 1.0:
-        raise ValueError(f"plain_distractors must be a probability in [0, 1], got {plain_distractors}")
-    if plain_distractors != appearance_lib.PLAIN_DISTRACTORS and not randomised:
-        raise ValueError("plain_distractors needs the randomised appearance (plain scenes' distractors are all plain)")
+    check_scene_config(config)
+    randomised = config.appearance == "randomised"
     if distractors is None:
         distractors = (6, 16) if randomised else (3, 8)
     sizes = (0.03, 0.16) if randomised else (0.03, 0.09)
-    n = int(rng.integers(min(min_objects, len(catalogue)), min(max_objects, len(catalogue)) + 1))
+    n = int(rng.integers(min(config.min_objects, len(catalogue)), min(config.max_objects, len(catalogue)) + 1))
     chosen = [catalogue[i] for i in rng.choice(len(catalogue), n, replace=False)]
     items = []
     for o in chosen:
-        if upright > 0 and rng.uniform() < upright:
+        if config.upright > 0 and rng.uniform() < config.upright:
             rest = np.eye(4)
         else:
             rest = o.rest_poses[rng.choice(len(o.rest_poses), p=o.rest_probabilities)]
         items.append((o.mesh, rest, o.obj_id))
     for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
-        shape = _compound_distractor if compound > 0 and rng.uniform() < compound else _distractor
+        shape = (
+            _compound_distractor
+            if config.compound_distractors > 0 and rng.uniform() < config.compound_distractors
+            else _distractor
+        )
         items.append((shape(rng, sizes), np.eye(4), 0))
     placed, circles, radius = [], [], 0.06
     for mesh, rest, obj_id in items:
@@ -306,21 +329,29 @@ def sample_scene(
     look = {}
     if randomised:
         textures = tuple(
-            _distractor_texture(catalogue, rng, object_coloured, photographs, saturation, plain_distractors)
+            _distractor_texture(
+                catalogue,
+                rng,
+                config.object_coloured_distractors,
+                config.photographs,
+                config.clutter_saturation,
+                config.plain_distractors,
+            )
             for _ in distractor_placements
         )
         look = dict(
-            table=appearance_lib.table_texture(rng, photographs, saturation),
+            table=appearance_lib.table_texture(rng, config.photographs, config.clutter_saturation),
             distractor_textures=textures,
-            photographs=photographs,
-            saturation=saturation,
+            photographs=config.photographs,
+            saturation=config.clutter_saturation,
         )
     table = trimesh.creation.box((3.0, 3.0, 0.02)).apply_translation((0, 0, -0.01))
     surfaces = []
-    if room > 0 and rng.uniform() < room:
-        table, surfaces = _room(rng, circles, centre, photographs, saturation)
+    if config.room > 0 and rng.uniform() < config.room:
+        table, surfaces = _room(rng, circles, centre, config.photographs, config.clutter_saturation)
         look.update(
-            room=tuple(surface for surface, _ in surfaces), table_edge=appearance_lib.plain_texture(rng, saturation)
+            room=tuple(surface for surface, _ in surfaces),
+            table_edge=appearance_lib.plain_texture(rng, config.clutter_saturation),
         )
     table.visual.vertex_colors = np.tile([255, 255, 255, 255], (len(table.vertices), 1)).astype(np.uint8)
     clutter = distractor_placements + [Placement(table, np.eye(3), np.zeros(3), -1)]
@@ -390,11 +421,6 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0):
     c, s = np.cos(roll), np.sin(roll)
     R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ R
     return R, -R @ eye
-
-
-#: the cameras' distance from the scene's centre (metres) and elevation above the table (degrees), at least and at most
-CAMERA_DISTANCE = (0.4, 1.5)
-CAMERA_ELEVATION = (10.0, 70.0)
 
 
 def check_camera_range(distance, elevation_deg) -> None:

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import scenes
 from ctxpose_jax.synth.appearance import PLAIN_DISTRACTORS
-from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION
+from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION, SceneConfig
 from ctxpose_jax.utils.files import write_json_atomically
 
 #: Version of the annotations written (scene_gt_info.json), checked against a
@@ -49,31 +49,7 @@ class GenerationConfig(NamedTuple):
     seed: int = 0  #: base seed of scenes and frames
     split: str = "train"  #: split directory name
     first_scene: int = 0  #: id of the first scene (to add scenes to a split)
-    width: int = 640
-    height: int = 480
-    min_objects: int = 3  #: annotated objects per scene, at least
-    max_objects: int = 6  #: and at most
-    #: "plain" or "randomised" (domain randomisation: :mod:`ctxpose_jax.synth.appearance`)
-    appearance: str = "plain"
-    #: randomised only: probability of a distractor painted in the objects' colours
-    object_coloured_distractors: float = 0.0
-    shadows: bool = False  #: the light casts shadows (one shadow ray per pixel)
-    #: randomised only: probability that a picture is a real photograph (needs the ``photos`` extra)
-    photographs: float = 0.0
-    #: randomised only: the largest HSV saturation of the clutter's drawn colours (1: any colour)
-    clutter_saturation: float = 1.0
-    #: probability that an object stands upright (its model's z axis up) instead of in a stable pose
-    upright: float = 0.0
-    #: probability that a distractor is a shape of several parts (a mug, a toy car, ...) instead of one primitive
-    compound_distractors: float = 0.0
-    #: randomised only: probability that the table is a finite board on a floor inside four walls
-    room: float = 0.0
-    #: randomised only: probability that a distractor wears one plain colour instead of a picture
-    plain_distractors: float = PLAIN_DISTRACTORS
-    #: the cameras' distance from the scene's centre in metres, at least and at most
-    camera_distance: tuple = CAMERA_DISTANCE
-    #: the cameras' elevation above the table in degrees, at least and at most (below 90)
-    camera_elevation: tuple = CAMERA_ELEVATION
+    scene: SceneConfig = SceneConfig()  #: what the scenes and their views look like
 
 
 def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
@@ -94,20 +70,7 @@ def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
     if scene_id not in cache:
         cache.clear()
         rng = np.random.default_rng([config.seed, scene_id])
-        cache[scene_id] = scenes.sample_scene(
-            _WORKER["catalogue"],
-            rng,
-            config.min_objects,
-            config.max_objects,
-            appearance=config.appearance,
-            object_coloured=config.object_coloured_distractors,
-            photographs=config.photographs,
-            saturation=config.clutter_saturation,
-            upright=config.upright,
-            compound=config.compound_distractors,
-            room=config.room,
-            plain_distractors=config.plain_distractors,
-        )
+        cache[scene_id] = scenes.sample_scene(_WORKER["catalogue"], rng, config.scene)
     return cache[scene_id]
 
 
@@ -123,15 +86,15 @@ def _render_task(task) -> tuple[int, int]:
     out, config, scene_id, im_id = task
     scene = _scene(config, scene_id)
     rng = np.random.default_rng([config.seed, scene_id, im_id])
-    camera = scenes.sample_camera(scene, rng, config.camera_distance, config.camera_elevation)
+    camera = scenes.sample_camera(scene, rng, config.scene.camera_distance, config.scene.camera_elevation)
     frame = scenes.render_frame(
         scene,
         camera,
         rng,
-        width=config.width,
-        height=config.height,
+        width=config.scene.width,
+        height=config.scene.height,
         intersectors=_WORKER["intersectors"],
-        shadows=config.shadows,
+        shadows=config.scene.shadows,
     )
     write_frame(frame_dir(out, config, scene_id), im_id, frame, camera)
     return scene_id, im_id
@@ -191,31 +154,21 @@ _ADDED_SETTINGS = {
 }
 
 
+def _objects(objects) -> str:
+    """``"builtin"``, or the models directory as an absolute path with links resolved (the
+    same directory however it is named)."""
+    return str(objects) if str(objects) == "builtin" else str(pathlib.Path(objects).resolve())
+
+
 def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
     """Refuses to mix frames of different generator settings in one directory."""
     path = out / ".synth_settings.json"
-    settings = {
-        "objects": str(config.objects),
-        "seed": config.seed,
-        "width": config.width,
-        "height": config.height,
-        "min_objects": config.min_objects,
-        "max_objects": config.max_objects,
-        "annotation_version": ANNOTATION_VERSION,
-        "appearance": config.appearance,
-        "object_coloured_distractors": config.object_coloured_distractors,
-        "shadows": config.shadows,
-        "photographs": config.photographs,
-        "clutter_saturation": config.clutter_saturation,
-        "upright": config.upright,
-        "compound_distractors": config.compound_distractors,
-        "room": config.room,
-        "camera_distance": [float(x) for x in config.camera_distance],
-        "camera_elevation": [float(x) for x in config.camera_elevation],
-        "plain_distractors": config.plain_distractors,
-    }
+    scene = {k: [float(x) for x in v] if isinstance(v, tuple) else v for k, v in config.scene._asdict().items()}
+    settings = {"objects": _objects(config.objects), "seed": config.seed, "annotation_version": ANNOTATION_VERSION,
+                **scene}  # fmt: skip
     if path.is_file():
         old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
+        old["objects"] = _objects(old["objects"])
         changed = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if changed:
             raise ValueError(
@@ -238,9 +191,7 @@ def generate(
     Returns:
       ``{"rendered": frames rendered now, "kept": frames found complete}``.
     """
-    if config.appearance not in scenes.APPEARANCES:
-        raise ValueError(f"appearance must be one of {scenes.APPEARANCES}, got {config.appearance!r}")
-    scenes.check_camera_range(config.camera_distance, config.camera_elevation)
+    scenes.check_scene_config(config.scene)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_same_generator(out, config)

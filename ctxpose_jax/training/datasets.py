@@ -5,27 +5,18 @@
 ``kind`` ``"synthetic"`` generates the built-in (or given) objects' scenes into
 ``root`` on first use (:mod:`ctxpose_jax.synth`) and reads them as BOP data;
 ``"bop"`` reads a BOP dataset; ``"linemod"`` DenseFusion's ``Linemod_preprocessed``
-layout. :func:`detect_kind` tells the last two apart by their layout.
+layout. :func:`ctxpose_jax.data.readers.detect_kind` tells the last two apart by their layout.
 """
 
 from __future__ import annotations
 
-import pathlib
-
 from ctxpose_jax.config import DataConfig
-from ctxpose_jax.data import bop, linemod
+from ctxpose_jax.data import readers
 from ctxpose_jax.data.dataset import PoseDataset
 
-__all__ = ["KINDS", "detect_kind", "generate_synthetic", "open_split", "open_splits"]
+__all__ = ["KINDS", "generate_synthetic", "open_split", "open_splits"]
 
 KINDS = ("synthetic", "bop", "linemod")
-
-
-def detect_kind(root) -> str:
-    """``"linemod"`` for a ``Linemod_preprocessed`` copy (``data/`` and
-    ``models/models_info.yml``), else ``"bop"``."""
-    root = pathlib.Path(root)
-    return "linemod" if (root / "data").is_dir() and (root / "models" / "models_info.yml").is_file() else "bop"
 
 
 def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
@@ -47,19 +38,7 @@ def generate_synthetic(data: DataConfig, progress: bool = False) -> None:
             seed=data.synth_seed,
             split=split,
             first_scene=offset * 100000,
-            min_objects=data.synth_objects[0],
-            max_objects=data.synth_objects[1],
-            appearance=data.synth_appearance,
-            object_coloured_distractors=data.synth_object_coloured_distractors,
-            shadows=data.synth_shadows,
-            photographs=data.synth_photographs,
-            clutter_saturation=data.synth_clutter_saturation,
-            upright=data.synth_upright,
-            compound_distractors=data.synth_compound_distractors,
-            room=data.synth_room,
-            camera_distance=data.synth_camera_distance,
-            camera_elevation=data.synth_camera_elevation,
-            plain_distractors=data.synth_plain_distractors,
+            scene=data.scene,
         )
         writer.generate(data.root, gen, progress=progress)
 
@@ -81,25 +60,14 @@ def open_split(
     """
     if data.kind not in KINDS:
         raise ValueError(f"data.kind must be one of {KINDS}, got {data.kind!r}")
-    if data.kind == "linemod":
-        if split not in ("train", "test", "eval"):
-            raise ValueError(f"{data.root} is a Linemod_preprocessed copy: the split must be train, test or eval")
-        symmetric = linemod.LINEMOD_SYMMETRIC if data.symmetric_ids is None else data.symmetric_ids
-        if object_ids is not None:
-            object_ids = [o for o in object_ids if (pathlib.Path(data.root) / "data" / f"{o:02d}").is_dir()]
-        return linemod.LinemodDataset(
-            data.root,
-            split,
-            object_ids=object_ids,
-            symmetric_ids=symmetric,
-            test_stride=data.linemod_test_stride if split == data.val_split else 1,
-        )
-    return bop.BopDataset(
+    return readers.open_dataset(
         data.root,
         split,
+        kind="bop" if data.kind == "synthetic" else data.kind,
         object_ids=object_ids,
         symmetric_ids=data.symmetric_ids,
         min_visib_fract=data.min_visib_fract,
+        linemod_test_stride=data.linemod_test_stride if split == data.val_split else 1,
         render_missing_masks=render_missing_masks,
         depth_optional=depth_optional,
     )
