@@ -79,7 +79,9 @@ def _setup(config):
         ),
         donate_argnums=0,
     )
-    phases = training_step.Phases(jnp.full(2, config.optim.w), jnp.array([True, True]), jnp.array([False, False]))
+    phases = training_step.Phases(
+        jnp.full(2, config.optim.confidence_weight), jnp.array([True, True]), jnp.array([False, False])
+    )
     sym = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(config.optim.sym_disc_step))
     return train_ds, mc, params, fn, phases, sym, held, batches
 

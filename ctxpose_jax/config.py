@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 from ctxpose_jax.data.input_pipeline import PipelineConfig
 from ctxpose_jax.models import ModelConfig
+from ctxpose_jax.segmentation.semantic import SegmenterConfig
 from ctxpose_jax.synth.scenes import SceneConfig
 
 __all__ = [
@@ -51,8 +52,8 @@ class OptimConfig(NamedTuple):
     learning_rate: float = 1e-4  # Adam's step size (the reference: 1e-4 with 8 summed gradients; see steps.py)
     lr_schedule: str = "constant"  # "constant" or "cosine" (decays to 0 over the steps left in each phase)
     lr_decay_rate: float = 0.3  # factor on the learning rate once the decay margin is reached
-    w: float = 0.015  # confidence regulariser weight of the objective
-    w_decay_rate: float = 0.3  # factor on w once the decay margin is reached
+    confidence_weight: float = 0.015  # the objective's w: confidence regulariser weight of the objective
+    confidence_weight_decay_rate: float = 0.3  # factor on confidence_weight once the decay margin is reached
     decay_margin: float = 0.016  # metres: validation distance that triggers the decay
     refine_margin: float = 0.013  # metres: validation distance that starts the refiner
     # start the refiner after this fraction of the steps at the latest (1: margin only)
@@ -71,18 +72,11 @@ class SegmenterTrainConfig(NamedTuple):
     #: Adam's step size rises linearly from 0 to learning_rate over these first steps, then the cosine decay
     #: runs over the rest (0: no warm-up, the decay from the first step)
     warmup_steps: int = 0
-    scale: float = 0.4  # the segmenter sees the image downscaled by this factor
+    network: SegmenterConfig = SegmenterConfig(num_objects=0)  # the network (its num_objects set from the data)
     object_weight: float = 5.0  # cross-entropy weight of object pixels relative to background ones
     #: True: the objects' weight shared so that every object class weighs the same in total (rare objects'
     #: pixels more), from the training labels' pixel counts (segmentation.balanced_class_weights)
     balance: bool = False
-    #: channels of the encoder stages, one stage per entry (the network's capacity; each further stage
-    #: doubles the receptive field and the multiple the image's sides must have)
-    widths: tuple = (12, 24, 48, 96)
-    norm: str = "none"  # "group": group normalisation after each 3x3 convolution (docs/sim_to_real.md)
-    #: 2: the image's 2 x 2 pixel blocks folded into channels, every stage at half resolution and the
-    #: logits upsampled (the full-resolution stages are the step's slowest); 1: the original network
-    stem: int = 1
     #: training frames zoomed by a random factor in [1 / (1 + zoom), 1 + zoom] (log-uniform) about a
     #: random point and shifted, edges reflected (0: the frames as rendered)
     zoom: float = 0.0
@@ -102,11 +96,6 @@ class SegmenterTrainConfig(NamedTuple):
     #: probability that a training frame (with pipeline.augment) then goes through the strong photometric
     #: chain (augment.photometric: blur, sharpness, contrast, brightness, colour, hue, noise)
     photometric: float = 0.0
-    #: "none": the encoder-decoder above, trained from scratch; "efficientnet-lite0" (or -lite1, -lite2): an
-    #: ImageNet-pretrained backbone (weights from its PyPI package) under a trained decoder; widths, norm and
-    #: stem then do not apply
-    backbone: str = "none"
-    decoder_width: int = 96  # channels of the pretrained backbone's decoder (a multiple of 16)
     #: the pretrained backbone's last this many blocks learn too (0: frozen; the stem and all 16 blocks of
     #: lite0: 17), at backbone_learning_rate times the decoder's step size
     finetune_blocks: int = 0

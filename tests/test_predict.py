@@ -20,7 +20,7 @@ from ctxpose_jax.inference.predictor import Detection, Predictor, _bucket, read_
 from ctxpose_jax.training import reports
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SEGMENTER = ["segmenter.batch_size=2", "segmenter.scale=0.25"]
+SEGMENTER = ["segmenter.batch_size=2", "segmenter.network.scale=0.25"]
 
 
 def train(workdir, data_dir, *extra):

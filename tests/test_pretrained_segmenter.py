@@ -70,8 +70,8 @@ def test_a_directory_stores_only_what_training_changed(params, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("finetune_blocks", [0, 1])
 def test_training_steps_lower_the_loss_and_leave_frozen_layers(params, finetune_blocks):
-    seg = SegmenterTrainConfig(steps=20, learning_rate=3e-3, backbone="efficientnet-lite0",
-                               finetune_blocks=finetune_blocks)  # fmt: skip
+    seg = SegmenterTrainConfig(steps=20, learning_rate=3e-3, finetune_blocks=finetune_blocks,
+                               network=semantic.SegmenterConfig(0, backbone="efficientnet-lite0"))  # fmt: skip
     trainable, frozen = split_trainable(params, finetune_blocks)
     tx = optimiser(seg)
     state = {"step": jnp.zeros((), jnp.int32), "params": trainable, "opt_state": tx.init(trainable)}

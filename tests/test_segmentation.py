@@ -176,8 +176,9 @@ def test_half_resolution_stem_keeps_the_output_size_and_checks_it(tmp_path):
     from ctxpose_jax.training.train_segmenter import train_and_evaluate_segmenter
 
     train_config = config_lib.TrainConfig()
-    for segmenter in (train_config.segmenter._replace(stem=3), train_config.segmenter._replace(stem=2, crop=(48, 64))):
-        with pytest.raises(ValueError, match="segmenter.stem must be one of|positive multiples of 32"):
+    stem = lambda k, **fields: train_config.segmenter._replace(network=semantic.SegmenterConfig(0, stem=k), **fields)
+    for segmenter in (stem(3), stem(2, crop=(48, 64))):
+        with pytest.raises(ValueError, match="segmenter.network.stem must be one of|positive multiples of 32"):
             train_and_evaluate_segmenter(train_config._replace(segmenter=segmenter), tmp_path / "work")
     assert not (tmp_path / "work" / "segmenter_config.json").exists()  # refused before any data is rendered
 

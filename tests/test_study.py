@@ -11,14 +11,22 @@ CONFIG = """
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.configs import apply_variants
 
-VARIANTS = {"wide": lambda c: c._replace(segmenter=c.segmenter._replace(widths=(8, 8, 8, 8)))}
+
+
+def wide(c):
+    return c._replace(segmenter=c.segmenter._replace(network=c.segmenter.network._replace(widths=(8, 8, 8, 8))))
+
+
+VARIANTS = {"wide": wide}
 
 
 def get_config(variant=""):
     c = TrainConfig()
     c = c._replace(
         data=c.data._replace(kind="bop", root=ROOT, train_split="train", test_split="train"),
-        segmenter=c.segmenter._replace(steps=2, batch_size=2, widths=(4, 4, 4, 4), scale=0.25),
+        segmenter=c.segmenter._replace(
+            steps=2, batch_size=2, network=c.segmenter.network._replace(widths=(4, 4, 4, 4), scale=0.25)
+        ),
         checkpoint_every=2,
     )
     return apply_variants(c, variant, VARIANTS, "tiny")
@@ -64,7 +72,7 @@ def test_a_study_trains_each_variant_once_and_scores_it_on_the_given_data(synthe
     rows = study.run_study(names, "segmenter", tmp_path / "work", synthetic_dataset, "train", progress=False)
     assert [r.workdir for r in rows] == [str(tmp_path / "work" / "tiny"), str(tmp_path / "work" / "tiny_wide")]
     seen = json.loads((tmp_path / "work" / "tiny_wide" / "segmenter_config.json").read_text())
-    assert seen["segmenter"]["widths"] == [8, 8, 8, 8]
+    assert seen["segmenter"]["network"]["widths"] == [8, 8, 8, 8]
     direct = segmentation_accuracy.score_segmenter(rows[1].workdir, synthetic_dataset, "train", progress=False)
     assert rows[1].real["iou"] == pytest.approx(direct["mean"]["iou"])
     assert set(rows[0].held_out) == {"iou", "detection_rate", "mask_ap"} and rows[0].train_minutes >= 0

@@ -298,7 +298,7 @@ def test_every_config_loads_and_the_randomised_one_is_the_sim_to_real_base_recip
     configs = {name: load_config(name) for name in shipped}
     assert all(isinstance(c, config_lib.TrainConfig) for c in configs.values())
     randomised = configs["lmo8_synth_randomised"]
-    assert randomised.data.scene.appearance == "randomised" and randomised.segmenter.norm == "group"
+    assert randomised.data.scene.appearance == "randomised" and randomised.segmenter.network.norm == "group"
     assert configs["lmo8_synth"].data.objects == "data/lmo/models"  # not a path into a checkout's neighbours
 
 

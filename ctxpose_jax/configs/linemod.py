@@ -40,7 +40,7 @@ def get_config() -> TrainConfig:
             steps=6000,
             batch_size=8,
             learning_rate=1e-4,
-            w=0.015,
+            confidence_weight=0.015,
             decay_margin=0.016,
             refine_margin=0.013,
             refine_iterations=2,

@@ -38,8 +38,7 @@ def get_config(variant: str = "") -> TrainConfig:
     config = config._replace(
         data=config.data._replace(scene=config.data.scene._replace(photographs=0.5), root="data/lmo8_synth_photos"),
         segmenter=config.segmenter._replace(
-            backbone="efficientnet-lite0",
-            scale=1.0,
+            network=config.segmenter.network._replace(backbone="efficientnet-lite0", scale=1.0),
             crop=(256, 320),
             zoom=0.3,
             steps=1200,

@@ -32,5 +32,5 @@ def get_config() -> TrainConfig:
             scene=config.data.scene._replace(appearance="randomised"), root="data/lmo8_synth_randomised"
         ),
         optim=config.optim._replace(steps=5400),
-        segmenter=config.segmenter._replace(norm="group"),
+        segmenter=config.segmenter._replace(network=config.segmenter.network._replace(norm="group")),
     )

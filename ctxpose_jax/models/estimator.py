@@ -22,7 +22,7 @@ from ctxpose_jax.models import colour_encoder, fusion, heads
 
 MODES = ("context-aware", "densefusion")
 #: Network names per mode; "shared" serves every object in densefusion mode.
-TYPES = {"context-aware": ("symmetric", "nonsymmetric"), "densefusion": ("shared",)}
+OBJECT_TYPES = {"context-aware": ("symmetric", "nonsymmetric"), "densefusion": ("shared",)}
 
 
 def check_mode(mode: str) -> None:
@@ -93,7 +93,9 @@ def estimator_heads(
     check_mode(mode)
     deep = heads.ESTIMATOR_HIDDEN + heads.EXTRA_LAYERS
     hidden = {"symmetric": heads.ESTIMATOR_HIDDEN, "shared": heads.ESTIMATOR_HIDDEN, "nonsymmetric": deep}
-    return {name: heads.EstimatorHead(num_objects, hidden[name], branches, compute_dtype) for name in TYPES[mode]}
+    return {
+        name: heads.EstimatorHead(num_objects, hidden[name], branches, compute_dtype) for name in OBJECT_TYPES[mode]
+    }
 
 
 def apply_heads(mode, head_modules, head_params, features, obj, symmetric):

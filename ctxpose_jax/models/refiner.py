@@ -11,7 +11,7 @@ from __future__ import annotations
 import flax.linen as nn
 
 from ctxpose_jax.models import fusion, heads
-from ctxpose_jax.models.estimator import TYPES, check_mode, route_by_type
+from ctxpose_jax.models.estimator import OBJECT_TYPES, check_mode, route_by_type
 
 
 class Refiner(nn.Module):
@@ -54,7 +54,7 @@ def refiners(num_objects: int, mode: str, compute_dtype: str = "float32") -> dic
         "shared": heads.REFINER_HIDDEN,
         "nonsymmetric": heads.REFINER_HIDDEN + heads.EXTRA_LAYERS,
     }
-    return {name: Refiner(num_objects, hidden[name], compute_dtype) for name in TYPES[mode]}
+    return {name: Refiner(num_objects, hidden[name], compute_dtype) for name in OBJECT_TYPES[mode]}
 
 
 def _by_type(mode, modules, params, method, symmetric, *args):

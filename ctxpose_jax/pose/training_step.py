@@ -35,7 +35,7 @@ import optax
 
 from ctxpose_jax.data.input_pipeline import Batch
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel
-from ctxpose_jax.models.estimator import TYPES
+from ctxpose_jax.models.estimator import OBJECT_TYPES
 from ctxpose_jax.models.pose_model import coordinate_pose
 from ctxpose_jax.pose import losses
 
@@ -66,9 +66,10 @@ class TrainState:
 
 
 class Phases(NamedTuple):
-    """Per object type (in :data:`TYPES` order), traced so phase changes do not recompile."""
+    """Per object type (in :data:`~ctxpose_jax.models.estimator.OBJECT_TYPES` order), traced so that
+    phase changes do not recompile."""
 
-    w: jax.Array  #: (T,) confidence regulariser weight
+    confidence_weight: jax.Array  #: (T,) the objective's w, the confidence regulariser's weight
     estimator: jax.Array  #: (T,) bool: estimator phase on
     refiner: jax.Array  #: (T,) bool: refiner phase on
 
@@ -83,7 +84,7 @@ class StepMetrics(NamedTuple):
 
 def param_groups(mode: str) -> list[str]:
     """The optimiser groups of a model of ``mode``: ``trunk``, ``heads/TYPE``, ``refiners/TYPE``."""
-    return ["trunk"] + [f"heads/{t}" for t in TYPES[mode]] + [f"refiners/{t}" for t in TYPES[mode]]
+    return ["trunk"] + [f"heads/{t}" for t in OBJECT_TYPES[mode]] + [f"refiners/{t}" for t in OBJECT_TYPES[mode]]
 
 
 def param_labels(params) -> dict:
@@ -148,7 +149,7 @@ def set_learning_rates(
 
 
 def type_index(symmetric: jax.Array, mode: str) -> jax.Array:
-    """Index into :data:`TYPES` of each sample's type."""
+    """Index into :data:`OBJECT_TYPES` of each sample's type."""
     if mode == "densefusion":
         return jnp.zeros(symmetric.shape, jnp.int32)
     return jnp.where(symmetric, 0, 1).astype(jnp.int32)
@@ -184,7 +185,7 @@ def _objective(
     kind = type_index(batch.symmetric, config.mode)
     out = model.estimate(params, pose_batch(batch), train=train_estimator, rng=rng if train_estimator else None)
     targets = _sym_targets(batch, *sym_arrays) if symmetric_loss == "symmetry_aware" else None
-    w = phases.w[kind]
+    w = phases.confidence_weight[kind]
 
     def estimator_one(pred_r, pred_t, pred_c, points, model_points, target, w, symmetric, sym_targets=None):
         return losses.estimator_loss(
@@ -278,7 +279,7 @@ def train_step(
     )
     finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
     active = {"trunk": jnp.any(phases.estimator) & train_estimator & finite}
-    for k, t in enumerate(TYPES[config.mode]):
+    for k, t in enumerate(OBJECT_TYPES[config.mode]):
         active[f"heads/{t}"] = phases.estimator[k] & train_estimator & finite
         active[f"refiners/{t}"] = phases.refiner[k] & train_refiner & finite
     updates, opt_state = state.tx.update(grads, state.opt_state, state.params, active=active)

@@ -57,15 +57,22 @@ __all__ = [
 
 
 class SegmenterConfig(NamedTuple):
-    num_objects: int  #: N; the network has N + 1 classes
-    scale: float = 0.4  #: image downscaling before the network
-    widths: tuple = (12, 24, 48, 96)  #: encoder stage widths (backbone "none")
-    norm: str = "none"  #: normalisation layers (:data:`ctxpose_jax.models.segmenter.NORMS`)
-    stem: int = 1  #: space-to-depth factor of the input (:data:`ctxpose_jax.models.segmenter.STEMS`)
-    #: "none": the encoder-decoder trained from scratch; or a pretrained backbone of
-    #: :data:`ctxpose_jax.models.pretrained_segmenter.BACKBONES` under a trained decoder
+    num_objects: int  #: N; the network has N + 1 classes (in a training configuration: 0, set from the data)
+    scale: float = 0.4  #: the segmenter sees the image downscaled by this factor
+    #: channels of the encoder stages, one stage per entry (the network's capacity; each further stage
+    #: doubles the receptive field and the multiple the image's sides must have); backbone "none" only
+    widths: tuple = (12, 24, 48, 96)
+    #: "group": group normalisation after each 3x3 convolution (:data:`ctxpose_jax.models.segmenter.NORMS`)
+    norm: str = "none"
+    #: 2: the image's 2 x 2 pixel blocks folded into channels, every stage at half resolution and the
+    #: logits upsampled (the full-resolution stages are the step's slowest); 1: the original network
+    #: (:data:`ctxpose_jax.models.segmenter.STEMS`)
+    stem: int = 1
+    #: "none": the encoder-decoder above, trained from scratch; "efficientnet-lite0" (or -lite1, -lite2): an
+    #: ImageNet-pretrained backbone (:data:`ctxpose_jax.models.pretrained_segmenter.BACKBONES`, weights from
+    #: its PyPI package) under a trained decoder; widths, norm and stem then do not apply
     backbone: str = "none"
-    decoder_width: int = 96  #: channels of the pretrained backbone's decoder
+    decoder_width: int = 96  #: channels of the pretrained backbone's decoder (a multiple of 16)
 
 
 def network(config: SegmenterConfig):

@@ -6,7 +6,8 @@ densefusion mode):
 
 1. the estimator learns (trunk and the type's head);
 2. when the type's validation distance falls below ``decay_margin``, its learning
-   rate and ``w`` are multiplied by ``lr_decay_rate`` / ``w_decay_rate`` and its
+   rate and ``confidence_weight`` are multiplied by ``lr_decay_rate`` /
+   ``confidence_weight_decay_rate`` and its
    head's Adam restarts;
 3. below ``refine_margin`` (or at ``refine_start_fraction`` of the steps, our
    addition for short budgets) its head is frozen and its refiner learns, with a
@@ -29,7 +30,7 @@ from ctxpose_jax.config import OptimConfig
 from ctxpose_jax.pose.training_step import Phases
 
 __all__ = [
-    "TypeProgress",
+    "TypeState",
     "Curriculum",
     "init_curriculum",
     "update",
@@ -40,8 +41,8 @@ __all__ = [
 ]
 
 
-class TypeProgress(NamedTuple):
-    w: float  #: the confidence regulariser's weight
+class TypeState(NamedTuple):
+    confidence_weight: float  #: the objective's w, the confidence regulariser's weight
     decayed: bool = False  #: the decay margin was reached
     refining: bool = False  #: the refiner phase is on (the estimator head is frozen)
     best: float = math.inf  #: lowest validation distance so far (metres)
@@ -50,40 +51,40 @@ class TypeProgress(NamedTuple):
 
 class Curriculum(NamedTuple):
     types: tuple[str, ...]  #: object types, in the order of the networks' type index
-    progress: tuple[TypeProgress, ...]  #: per type
+    per_type: tuple[TypeState, ...]  #: per type
     best_overall: float = math.inf  #: lowest mean validation distance (the best checkpoint's)
 
 
 def init_curriculum(types, optim: OptimConfig) -> Curriculum:
     """Every type in its estimator phase."""
-    return Curriculum(tuple(types), tuple(TypeProgress(w=optim.w) for _ in types))
+    return Curriculum(tuple(types), tuple(TypeState(confidence_weight=optim.confidence_weight) for _ in types))
 
 
 def update(curriculum: Curriculum, optim: OptimConfig, distances: dict[str, float], step: int):
     """Applies the margins to the validation ``distances`` (per type) measured at
     ``step``. Returns ``(curriculum, groups)``: the new curriculum and the
     optimiser groups whose Adam restarts."""
-    progress, restart = list(curriculum.progress), []
+    per_type, restart = list(curriculum.per_type), []
     forced = optim.refine_start_fraction < 1.0 and step >= optim.refine_start_fraction * optim.steps
     for k, t in enumerate(curriculum.types):
         if t not in distances:
             continue
-        p = progress[k]._replace(best=min(progress[k].best, distances[t]))
+        p = per_type[k]._replace(best=min(per_type[k].best, distances[t]))
         if p.best < optim.decay_margin and not p.decayed:
-            p = p._replace(decayed=True, w=optim.w * optim.w_decay_rate)
+            p = p._replace(decayed=True, confidence_weight=optim.confidence_weight * optim.confidence_weight_decay_rate)
             restart.append(f"heads/{t}")
         if (p.best < optim.refine_margin or forced) and not p.refining:
             p = p._replace(refining=True, refine_step=step)
             restart.append(f"refiners/{t}")
-        progress[k] = p
-    return curriculum._replace(progress=tuple(progress)), restart
+        per_type[k] = p
+    return curriculum._replace(per_type=tuple(per_type)), restart
 
 
 def phases(curriculum: Curriculum) -> Phases:
     """The traced per-type switches and ``w`` of a training step."""
-    p = curriculum.progress
+    p = curriculum.per_type
     return Phases(
-        jnp.array([x.w for x in p], jnp.float32),
+        jnp.array([x.confidence_weight for x in p], jnp.float32),
         jnp.array([not x.refining for x in p]),
         jnp.array([x.refining for x in p]),
     )
@@ -99,8 +100,8 @@ def learning_rates(curriculum: Curriculum, optim: OptimConfig, step: int) -> dic
             lr *= 0.5 * (1 + math.cos(math.pi * min(max(step - start, 0) / span, 1.0)))
         return lr
 
-    rates = {"trunk": rate(all(p.decayed for p in curriculum.progress), 0)}
-    for t, p in zip(curriculum.types, curriculum.progress, strict=True):
+    rates = {"trunk": rate(all(p.decayed for p in curriculum.per_type), 0)}
+    for t, p in zip(curriculum.types, curriculum.per_type, strict=True):
         rates[f"heads/{t}"] = rate(p.decayed, 0)
         rates[f"refiners/{t}"] = rate(True, p.refine_step)
     return rates
@@ -109,12 +110,16 @@ def learning_rates(curriculum: Curriculum, optim: OptimConfig, step: int) -> dic
 def to_json(curriculum: Curriculum) -> dict:
     return {
         "types": list(curriculum.types),
-        "progress": [p._asdict() for p in curriculum.progress],
+        "per_type": [p._asdict() for p in curriculum.per_type],
         "best_overall": curriculum.best_overall,
     }
 
 
 def from_json(data: dict) -> Curriculum:
+    """The inverse of :func:`to_json`; also reads the earlier layout of checkpoints (``"progress"``
+    and ``"w"`` for ``"per_type"`` and ``"confidence_weight"``), so that they resume."""
+    per_type = data["per_type"] if "per_type" in data else data["progress"]
+    rename = lambda p: {("confidence_weight" if k == "w" else k): v for k, v in p.items()}
     return Curriculum(
-        tuple(data["types"]), tuple(TypeProgress(**p) for p in data["progress"]), float(data["best_overall"])
+        tuple(data["types"]), tuple(TypeState(**rename(p)) for p in per_type), float(data["best_overall"])
     )

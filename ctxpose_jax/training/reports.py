@@ -202,7 +202,7 @@ def segmenter_report(results: dict, config: TrainConfig) -> str:
             "# ctxpose-jax segmenter report",
             "",
             f"{config.segmenter.steps} steps of {config.segmenter.batch_size} frames "
-            f"at scale {config.segmenter.scale}"
+            f"at scale {config.segmenter.network.scale}"
             + (f" (crops of {config.segmenter.crop[0]} x {config.segmenter.crop[1]})" if config.segmenter.crop else "")
             + ", "
             f"data `{config.data.kind}` ({config.data.root}); "

@@ -29,16 +29,16 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
-from tqdm import tqdm
 
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.evaluation import pose_accuracy
 from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel, layers, pose_model
-from ctxpose_jax.models.estimator import TYPES
+from ctxpose_jax.models.estimator import OBJECT_TYPES
 from ctxpose_jax.pose import training_step
 from ctxpose_jax.training import curriculum, datasets, reports
-from ctxpose_jax.utils import files, visualization
+from ctxpose_jax.training.loop import TrainingLoop
+from ctxpose_jax.utils import visualization
 
 __all__ = ["train_and_evaluate", "create_train_state", "model_config_for"]
 
@@ -71,7 +71,7 @@ def _from_tree(state: training_step.TrainState, tree: dict) -> training_step.Tra
     return state.replace(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"], rng=tree["rng"])
 
 
-def _validation_distances(model, params, dataset, config: TrainConfig, progress: curriculum.Curriculum):
+def _validation_distances(model, params, dataset, config: TrainConfig, schedule: curriculum.Curriculum):
     """The curriculum's measure per type: mean validation distance of the estimate
     (after refinement for types in their refiner phase)."""
     iterations = config.optim.refine_iterations
@@ -80,7 +80,7 @@ def _validation_distances(model, params, dataset, config: TrainConfig, progress:
                                     config.seed + 7)  # fmt: skip
     symmetric = np.array([o in dataset.symmetric_ids for o in res["obj_id"]], bool)
     out = {}
-    for t, p in zip(progress.types, progress.progress, strict=True):
+    for t, p in zip(schedule.types, schedule.per_type, strict=True):
         sel = ~res["lost"] if t == "shared" else ~res["lost"] & (symmetric if t == "symmetric" else ~symmetric)
         if sel.any():
             out[t] = float(np.mean(res["train_distance"][iterations if p.refining else 0][sel]))
@@ -124,14 +124,15 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         raise ValueError(f"train objects {train_ds.object_ids} and test objects {test_ds.object_ids} differ")
     optim = config.optim
     model_config, model, state = create_train_state(config, train_ds)
-    progress = curriculum.init_curriculum(TYPES[model_config.mode], optim)
-    latest = checkpoints.training_manager(workdir / "checkpoints" / "latest")
+    schedule = curriculum.init_curriculum(OBJECT_TYPES[model_config.mode], optim)
+    loop = TrainingLoop(workdir / "checkpoints" / "latest", workdir / "metrics.jsonl", optim.steps,
+                        config.checkpoint_every, config.max_train_minutes, config.progress, "training")  # fmt: skip
     best = checkpoints.training_manager(workdir / "checkpoints" / "best")
-    meta = {"loader_position": 0, "history": [], "nonfinite_skipped": 0, "train_seconds": 0.0}
-    restored = checkpoints.restore_state(latest, _state_tree(state))
+    meta = {"loader_position": 0, "history": [], "nonfinite_skipped": 0}
+    restored = loop.restore(_state_tree(state))
     if restored is not None:
         tree, meta = restored
-        state, progress = _from_tree(state, tree), curriculum.from_json(meta["curriculum"])
+        state, schedule = _from_tree(state, tree), curriculum.from_json(meta["curriculum"])
         print(f"resumed from step {int(state.step)} of {workdir}", flush=True)
     devices = jax.local_devices()
     if optim.batch_size % len(devices):
@@ -140,11 +141,11 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
 
     replicated = NamedSharding(mesh, P())
 
-    def with_rates(state, progress, step, reset=()):
-        rates = curriculum.learning_rates(progress, optim, step)
+    def with_rates(state, schedule, step, reset=()):
+        rates = curriculum.learning_rates(schedule, optim, step)
         return training_step.set_learning_rates(state, rates, reset, placement=replicated)
 
-    state = jax.device_put(with_rates(state, progress, int(state.step)), replicated)
+    state = jax.device_put(with_rates(state, schedule, int(state.step)), replicated)
     sym_arrays = tuple(jnp.asarray(a) for a in train_ds.symmetry_arrays(optim.sym_disc_step))
 
     traces = {"train_step": 0}
@@ -170,28 +171,17 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
         )
 
     def save(manager, step):
-        checkpoints.save_state(manager, step, _state_tree(state), dict(meta, curriculum=curriculum.to_json(progress)))
+        state_meta = dict(meta, train_seconds=loop.train_seconds, curriculum=curriculum.to_json(schedule))
+        checkpoints.save_state(manager, step, _state_tree(state), state_meta)
 
     loader = train_ds.loader(config.pipeline, optim.batch_size, seed=config.seed, position=meta["loader_position"],
                              workers=config.loader_workers, by_type=optim.batches_by_type)  # fmt: skip
-    start_step = step = int(state.step)
-    metrics_file = files.open_step_log(workdir / "metrics.jsonl", start_step)
-    bar = tqdm(total=optim.steps, initial=start_step, desc="training", unit="step", disable=not config.progress)
-    started, batches = time.perf_counter(), iter(loader)
-    run_started = started  # ``started`` restarts at each checkpoint (the training-time bookkeeping); the rate does not
-    elapsed = lambda: meta["train_seconds"] + time.perf_counter() - started
-    while step < optim.steps:
-        if config.max_train_minutes and elapsed() > 60 * config.max_train_minutes:
-            print(f"stopping at step {step}: max_train_minutes {config.max_train_minutes} reached")
-            if step > start_step and latest.latest_step() != step:  # a rerun with a larger limit continues here
-                meta["train_seconds"], started = elapsed(), time.perf_counter()
-                save(latest, step)
-            break
-        phases = curriculum.phases(progress)
+    batches = iter(loader)
+    for step in loop.steps(int(state.step), lambda step: save(loop.manager, step)):
+        phases = curriculum.phases(schedule)
         batch = jax.device_put(next(batches), NamedSharding(mesh, P("data")))
         step_function = step_fn(bool(np.any(phases.estimator)), bool(np.any(phases.refiner)))
         state, m = step_function(state, batch, phases, sym_arrays)
-        step += 1
         meta["loader_position"] = loader.position
         if not bool(m.finite):
             if optim.on_nonfinite == "stop":
@@ -200,15 +190,6 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
                     f"unchanged (latest checkpoint: {workdir / 'checkpoints' / 'latest'})"
                 )
             meta["nonfinite_skipped"] += 1
-        postfix = {"loss": f"{float(m.loss):.4f}", "dist": f"{float(m.estimator_distance):.4f}"}
-        if config.max_train_minutes:
-            # The bar's total is the step the time limit will stop at, at the rate so far (the planned steps at most).
-            left = 60 * config.max_train_minutes - elapsed()
-            rate = (step - start_step) / max(time.perf_counter() - run_started, 1e-9)
-            bar.total = min(optim.steps, step + max(int(rate * left), 0))
-            postfix["left"] = f"{max(left, 0) / 60:.1f} min"
-        bar.set_postfix(postfix)
-        bar.update()
         record = {
             "step": step,
             "loss": float(m.loss),
@@ -217,37 +198,33 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
             "lost_total": int(sum(loader.lost.values())),
         }
         if step % config.eval.every == 0 or step == optim.steps:
-            distances = _validation_distances(model, state.params, val_ds, config, progress)
-            progress, restart = curriculum.update(progress, optim, distances, step)
-            state = with_rates(state, progress, step, tuple(restart))
+            distances = _validation_distances(model, state.params, val_ds, config, schedule)
+            schedule, restart = curriculum.update(schedule, optim, distances, step)
+            state = with_rates(state, schedule, step, tuple(restart))
             val = float(np.mean(list(distances.values()))) if distances else math.inf
             record.update(
                 val_distance=val,
                 val_by_type=distances,
-                phases={t: p.refining for t, p in zip(progress.types, progress.progress, strict=True)},
+                phases={t: p.refining for t, p in zip(schedule.types, schedule.per_type, strict=True)},
             )
-            if val < progress.best_overall:
-                progress = progress._replace(best_overall=val)
+            if val < schedule.best_overall:
+                schedule = schedule._replace(best_overall=val)
                 save(best, step)
-            if config.progress:
-                by_type = ", ".join(f"{t} {100 * d:.2f} cm" for t, d in distances.items())
-                tqdm.write(
-                    f"step {step}: validation distance {100 * val:.2f} cm ({by_type})"
-                    + (" best" if val <= progress.best_overall else "")
-                )
+            by_type = ", ".join(f"{t} {100 * d:.2f} cm" for t, d in distances.items())
+            loop.write(
+                f"step {step}: validation distance {100 * val:.2f} cm ({by_type})"
+                + (" best" if val <= schedule.best_overall else "")
+            )
         elif optim.lr_schedule != "constant":
-            state = with_rates(state, progress, step)
+            state = with_rates(state, schedule, step)
         meta["history"].append(record)
         if "val_distance" in record:
             reports.plot_curves(meta["history"], workdir / "curves.png")  # the picture follows the run
-        metrics_file.write(json.dumps(record) + "\n")
-        metrics_file.flush()
-        if step % config.checkpoint_every == 0 or step == optim.steps:
-            meta["train_seconds"], started = elapsed(), time.perf_counter()
-            save(latest, step)
-    bar.close()
-    metrics_file.close()
-    meta["train_seconds"] = elapsed()
+        loop.record(step, {k: v for k, v in record.items() if k != "step"},
+                    {"loss": f"{float(m.loss):.4f}", "dist": f"{float(m.estimator_distance):.4f}"})  # fmt: skip
+        if loop.checkpoint_due(step):
+            save(loop.manager, step)
+    meta["train_seconds"] = loop.close()
     reports.plot_curves(meta["history"], workdir / "curves.png")
 
     eval_start = time.perf_counter()

@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm import tqdm
 
 from ctxpose_jax.config import SegmenterTrainConfig, TrainConfig, to_dict
 from ctxpose_jax.data import augment
@@ -42,6 +41,7 @@ from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models.segmenter import STEMS
 from ctxpose_jax.segmentation import semantic
 from ctxpose_jax.training import datasets, reports
+from ctxpose_jax.training.loop import TrainingLoop
 from ctxpose_jax.utils import files
 
 __all__ = [
@@ -192,7 +192,7 @@ def optimiser(segmenter: SegmenterTrainConfig) -> optax.GradientTransformation:
     """Adam on :func:`learning_rate_schedule`; pretrained backbone layers that learn take
     ``backbone_learning_rate`` times its step size."""
     schedule = learning_rate_schedule(segmenter)
-    if segmenter.backbone == "none" or segmenter.finetune_blocks == 0:
+    if segmenter.network.backbone == "none" or segmenter.finetune_blocks == 0:
         return optax.adam(schedule)
     labels = lambda params: jax.tree_util.tree_map_with_path(
         lambda path, _: "backbone" if jax.tree_util.keystr(path).startswith("['params']['backbone']") else "decoder",
@@ -228,11 +228,10 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     evaluates it on the test split and writes the report. Returns the results."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    if config.segmenter.stem not in STEMS:
-        raise ValueError(f"segmenter.stem must be one of {STEMS}, got {config.segmenter.stem!r}")
+    if config.segmenter.network.stem not in STEMS:
+        raise ValueError(f"segmenter.network.stem must be one of {STEMS}, got {config.segmenter.network.stem!r}")
     seg = config.segmenter
-    probe = semantic.SegmenterConfig(1, seg.scale, tuple(seg.widths), seg.norm, seg.stem, seg.backbone,
-                                         seg.decoder_width)  # fmt: skip
+    probe = seg.network._replace(num_objects=1, widths=tuple(seg.network.widths))
     multiple = semantic.network(probe).size_multiple
     _check_crop(config.segmenter.crop, multiple)
     _check_colour_jitter(config.segmenter.colour_jitter)
@@ -251,7 +250,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     train_ds, test_ds = _datasets(config)
     groups = train_ds.frame_groups()
     first, _ = train_ds.frame_instances(groups[0])
-    size = semantic.network_size(*first.depth.shape, config.segmenter.scale, multiple)
+    size = semantic.network_size(*first.depth.shape, seg.network.scale, multiple)
     _check_crop(config.segmenter.crop, multiple, size)
     seg_config = probe._replace(num_objects=len(train_ds.object_ids))
     net = semantic.network(seg_config)
@@ -260,9 +259,10 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     )
     tx = optimiser(seg)
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
-    manager = checkpoints.training_manager(workdir / "segmenter_checkpoints")
-    meta = {"train_seconds": 0.0, "history": []}
-    restored = checkpoints.restore_state(manager, state)
+    loop = TrainingLoop(workdir / "segmenter_checkpoints", workdir / "segmenter_metrics.jsonl", seg.steps,
+                        config.checkpoint_every, config.max_train_minutes, config.progress, "segmenter")  # fmt: skip
+    meta = {"history": []}
+    restored = loop.restore(state)
     if restored is not None:
         state, meta = restored
         print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
@@ -274,9 +274,9 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     )
 
     def save(step):
-        checkpoints.save_state(manager, step, state, meta)
+        checkpoints.save_state(loop.manager, step, state, dict(meta, train_seconds=loop.train_seconds))
 
-    def export(directory):
+    def export(directory, step):
         checkpoints.export_segmenter(
             directory,
             seg_config,
@@ -284,38 +284,27 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape), "step": step},
         )
 
-    step = int(state["step"])
-    every = config.segmenter.snapshot_every
-    bar = tqdm(total=config.segmenter.steps, initial=step, desc="segmenter", unit="step", disable=not config.progress)
-    started = time.perf_counter()
+    start = int(state["step"])
+    every = seg.snapshot_every
     # The next batch is prepared in a thread while the step runs (a batch depends only on the seed and its step).
-    prefetch = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    next_batch = (
-        prefetch.submit(_batch, train_ds, groups, config, size, step) if step < config.segmenter.steps else None
-    )
-    with prefetch, files.open_step_log(workdir / "segmenter_metrics.jsonl", step) as log:
-        while step < config.segmenter.steps:
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as prefetch:
+        next_batch = prefetch.submit(_batch, train_ds, groups, config, size, start) if start < seg.steps else None
+        for step in loop.steps(start, save):
             images, labels = next_batch.result()
-            if step + 1 < config.segmenter.steps:
-                next_batch = prefetch.submit(_batch, train_ds, groups, config, size, step + 1)
+            if step < seg.steps:
+                next_batch = prefetch.submit(_batch, train_ds, groups, config, size, step)
             state, loss = train_step(state, images, labels, frozen)
-            step += 1
             loss = float(loss)
             if not np.isfinite(loss):
                 raise FloatingPointError(f"segmenter: non-finite loss at step {step}")
-            bar.set_postfix(loss=f"{loss:.4f}")
-            bar.update()
-            log.write(json.dumps({"step": step, "loss": loss}) + "\n")
+            loop.record(step, {"loss": loss}, {"loss": f"{loss:.4f}"})
             # Before the checkpoint: a run resumed after a crash between the two exports the snapshot again.
-            if every and step % every == 0 and step < config.segmenter.steps:  # the last step's is segmenter/
-                export(workdir / "segmenter_snapshots" / f"step_{step:06d}")
-            if step % config.checkpoint_every == 0 or step == config.segmenter.steps:
-                meta["train_seconds"] += time.perf_counter() - started
-                started = time.perf_counter()
-                log.flush()
+            if every and step % every == 0 and step < seg.steps:  # the last step's is segmenter/
+                export(workdir / "segmenter_snapshots" / f"step_{step:06d}", step)
+            if loop.checkpoint_due(step):
                 save(step)
-    bar.close()
-    meta["train_seconds"] += time.perf_counter() - started
+    meta["train_seconds"] = loop.close()
+    step = int(state["step"])
 
     eval_start = time.perf_counter()
     results = segmentation_accuracy.evaluate_segmentation(
@@ -329,6 +318,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
         train_seconds=meta["train_seconds"],
         eval_seconds=time.perf_counter() - eval_start,
         steps=config.segmenter.steps,
+        steps_trained=step,
         split=config.data.test_split,
         class_weights=class_weights.tolist(),
         one_region=True,
@@ -336,7 +326,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     text = reports.segmenter_report(results, config)
     (workdir / "segmenter_report.md").write_text(text)
     files.write_json_atomically(workdir / "segmenter_results.json", results)
-    export(workdir / "segmenter")
+    export(workdir / "segmenter", step)
     if config.progress:
         print(text)
     return results
