@@ -129,6 +129,9 @@ class TrainConfig(NamedTuple):
     loader_workers: int = 2  # threads preparing batches ahead of the step
     max_train_minutes: float = 0.0  # stop training after this long (0: no limit); evaluation still runs
     progress: bool = True  # progress bar
+    #: also write the metrics as TensorBoard event files to WORKDIR/tensorboard/{pose,segmenter}
+    #: (needs tensorboardX: pip install 'ctxpose-jax[tensorboard]')
+    tensorboard: bool = False
 
 
 def _is_part(value) -> bool:

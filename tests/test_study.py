@@ -28,6 +28,7 @@ def get_config(variant=""):
             steps=2, batch_size=2, network=c.segmenter.network._replace(widths=(4, 4, 4, 4), scale=0.25)
         ),
         checkpoint_every=2,
+        tensorboard=True,
     )
     return apply_variants(c, variant, VARIANTS, "tiny")
 """
@@ -73,6 +74,7 @@ def test_a_study_trains_each_variant_once_and_scores_it_on_the_given_data(synthe
     assert [r.workdir for r in rows] == [str(tmp_path / "work" / "tiny"), str(tmp_path / "work" / "tiny_wide")]
     seen = json.loads((tmp_path / "work" / "tiny_wide" / "segmenter_config.json").read_text())
     assert seen["segmenter"]["network"]["widths"] == [8, 8, 8, 8]
+    assert list((tmp_path / "work" / "tiny_wide" / "tensorboard" / "segmenter").glob("events.out.tfevents.*"))
     direct = segmentation_accuracy.score_segmenter(rows[1].workdir, synthetic_dataset, "train", progress=False)
     assert rows[1].real["iou"] == pytest.approx(direct["mean"]["iou"])
     assert set(rows[0].held_out) == {"iou", "detection_rate", "mask_ap"} and rows[0].train_minutes >= 0

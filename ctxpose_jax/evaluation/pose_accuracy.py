@@ -110,7 +110,7 @@ def evaluate_split(model, params, dataset, pipeline: input_pipeline.PipelineConf
                    batch_size: int = 8, seed: int = 0, icp_iterations: int = 0, icp_from: int = 0) -> dict:  # fmt: skip
     """Errors of a pose model on every instance of ``dataset`` after 0..``iterations``
     refinement steps and, with ``icp_iterations``, after ICP from ``icp_from``
-    refinements (:func:`ctxpose_jax.pose.eval_step`, jitted once per stage list).
+    refinements (:func:`eval_step`, jitted once per stage list).
 
     ``pipeline`` prepares the samples (``augment`` off; its ``num_model_points`` are
     the points ICP and the errors use), ``seed`` their point choices.

@@ -16,7 +16,7 @@ The input is the segmenter's usual one (RGB with ImageNet's mean and standard de
 backbone's own scale first. ``H`` and ``W`` must be multiples of 32.
 
 The backbone's parameters sit under ``params["backbone"]``: whether they learn is the
-optimiser's choice (:func:`ctxpose_jax.segmentation.semantic.trainable_mask`), and a saved segmenter
+optimiser's choice (:func:`ctxpose_jax.training.train_segmenter.split_trainable`), and a saved segmenter
 stores only the backbone parameters that differ from the package's
 (:mod:`ctxpose_jax.io.checkpoints`).
 """

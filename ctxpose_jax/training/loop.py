@@ -15,7 +15,9 @@ checkpoint's, plus this run's since it began): what the time budget ``max_train_
 limits, and what the reports quote. A run stopped by the budget saves a checkpoint at
 its last step first (unless that step has one), so that a rerun with a larger budget
 continues from there. The metrics log is truncated to the resumed step on resume
-(:func:`ctxpose_jax.utils.files.open_step_log`), so that it never holds a step twice.
+(:func:`ctxpose_jax.utils.files.open_step_log`), so that it never holds a step twice; with
+``events_dir`` the records' numbers also go to TensorBoard event files (tensorboardX, the
+``tensorboard`` extra), whose steps after the resumed one are dropped alike (``purge_step``).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class TrainingLoop:
       max_train_minutes: the time budget over every run of the workdir (0: none).
       progress: show a progress bar (its total follows the budget) and the loop's lines.
       desc: the progress bar's label.
+      events_dir: where to write TensorBoard event files of the records (None: none).
     """
 
     def __init__(
@@ -55,6 +58,7 @@ class TrainingLoop:
         max_train_minutes: float = 0.0,
         progress: bool = True,
         desc: str = "training",
+        events_dir=None,
     ):
         if checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
@@ -66,7 +70,15 @@ class TrainingLoop:
         self.max_train_minutes, self.progress, self.desc = max_train_minutes, progress, desc
         self.resumed_seconds = 0.0
         self.stopped_by_budget = False
-        self._log = self._bar = self._started = None
+        self._log = self._bar = self._started = self._events = None
+        self.events_dir = events_dir
+        if events_dir is not None:
+            try:
+                import tensorboardX  # noqa: F401
+            except ImportError as err:
+                raise ImportError(
+                    "TensorBoard event files need tensorboardX: pip install 'ctxpose-jax[tensorboard]'"
+                ) from err
         self._start_step = self._step = 0
 
     def restore(self, like) -> tuple | None:
@@ -94,6 +106,10 @@ class TrainingLoop:
         self._log = files.open_step_log(self.metrics_path, start_step)
         self._bar = tqdm(total=self.total_steps, initial=start_step, desc=self.desc, unit="step",
                          disable=not self.progress)  # fmt: skip
+        if self.events_dir is not None:
+            from tensorboardX import SummaryWriter
+
+            self._events = SummaryWriter(str(self.events_dir), purge_step=start_step + 1)
         self._started = time.perf_counter()
         while self._step < self.total_steps:
             if self._out_of_time():
@@ -111,6 +127,12 @@ class TrainingLoop:
         step the budget will stop at, at this run's rate so far (the planned steps at most)."""
         self._log.write(json.dumps({"step": step, **record}) + "\n")
         self._log.flush()
+        if self._events is not None:
+            for name, value in record.items():
+                values = value.items() if isinstance(value, dict) else [(None, value)]
+                for part, number in values:
+                    if isinstance(number, (int, float)) and not isinstance(number, bool):
+                        self._events.add_scalar(name if part is None else f"{name}/{part}", number, step)
         postfix = dict(postfix or {})
         if self.max_train_minutes:
             left = 60 * self.max_train_minutes - self.train_seconds
@@ -135,6 +157,9 @@ class TrainingLoop:
         if self._bar is not None:
             self._bar.close()
             self._log.close()
+        if self._events is not None:
+            self._events.close()
+            self._events = None
         self._started = None
         self.resumed_seconds = seconds
         return seconds

@@ -126,7 +126,8 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     model_config, model, state = create_train_state(config, train_ds)
     schedule = curriculum.init_curriculum(OBJECT_TYPES[model_config.mode], optim)
     loop = TrainingLoop(workdir / "checkpoints" / "latest", workdir / "metrics.jsonl", optim.steps,
-                        config.checkpoint_every, config.max_train_minutes, config.progress, "training")  # fmt: skip
+                        config.checkpoint_every, config.max_train_minutes, config.progress, "training",
+                        workdir / "tensorboard" / "pose" if config.tensorboard else None)  # fmt: skip
     best = checkpoints.training_manager(workdir / "checkpoints" / "best")
     meta = {"loader_position": 0, "history": [], "nonfinite_skipped": 0}
     restored = loop.restore(_state_tree(state))

@@ -260,7 +260,8 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     tx = optimiser(seg)
     state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
     loop = TrainingLoop(workdir / "segmenter_checkpoints", workdir / "segmenter_metrics.jsonl", seg.steps,
-                        config.checkpoint_every, config.max_train_minutes, config.progress, "segmenter")  # fmt: skip
+                        config.checkpoint_every, config.max_train_minutes, config.progress, "segmenter",
+                        workdir / "tensorboard" / "segmenter" if config.tensorboard else None)  # fmt: skip
     meta = {"history": []}
     restored = loop.restore(state)
     if restored is not None:
