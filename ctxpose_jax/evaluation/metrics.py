@@ -116,16 +116,8 @@ def mssd(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t) -> jax.Array:
       sym_R, sym_t: ``(S, 3, 3)`` and ``(S, 3)`` symmetry transformations of the
         model, identity included (:func:`ctxpose_jax.lib3d.symmetry.symmetry_transformations`).
     """
-    return _over_symmetries(
-        R_est,
-        t_est,
-        R_gt,
-        t_gt,
-        pts,
-        sym_R,
-        sym_t,
-        lambda est, gt: geometry.safe_norm(est - gt),
-    )
+    distance = lambda est, gt: geometry.safe_norm(est - gt)
+    return _over_symmetries(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t, distance)
 
 
 def mspd(R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t) -> jax.Array:
@@ -136,16 +128,8 @@ def mspd(R_est, t_est, R_gt, t_gt, K, pts, sym_R, sym_t) -> jax.Array:
       sym_R, sym_t: symmetry transformations as for :func:`mssd`.
     """
     K = jnp.asarray(K)
-    return _over_symmetries(
-        R_est,
-        t_est,
-        R_gt,
-        t_gt,
-        pts,
-        sym_R,
-        sym_t,
-        lambda est, gt: geometry.safe_norm(geometry.project_points(est, K) - geometry.project_points(gt, K)),
-    )
+    distance = lambda est, gt: geometry.safe_norm(geometry.project_points(est, K) - geometry.project_points(gt, K))
+    return _over_symmetries(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t, distance)
 
 
 def rotation_error(R_est, R_gt) -> jax.Array:

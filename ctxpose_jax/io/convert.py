@@ -1,11 +1,7 @@
-"""Reading reference DenseFusion checkpoints (the command that converts them into a
-ctxpose-jax model directory: ``ctxpose-convert``, :mod:`ctxpose_jax.cli.convert`).
-
-``.pth`` files are read with PyTorch (the optional extra ``pip install
-'ctxpose-jax[torch]'``); ``.npz`` files holding the same state dict (parameter
-name -> array) need nothing more. The model expects the reference's image
-normalisation (mean/std on 0..255 values); this is recorded in ``model.json``.
-"""
+"""Reading the reference DenseFusion's state dicts: :func:`read_state_dict` reads ``.pth``
+files with PyTorch (the ``torch`` extra) and ``.npz`` files of the same arrays without it
+(the command that converts them into a model directory: ``ctxpose-convert``,
+:mod:`ctxpose_jax.cli.convert`)."""
 
 from __future__ import annotations
 

@@ -1,18 +1,7 @@
-"""Releasing a trained model: one self-contained directory for users (the command:
-``ctxpose-release``, :mod:`ctxpose_jax.cli.release`).
-
-``OUT`` gets ``model/`` (the pose model of ``WORKDIR``), ``segmenter/`` (``WORKDIR``'s
-or ``--segmenter``'s, where there is one), their parameters stored in
-``--storage`` (float16 by default: half the size, float32 again once loaded), and
-``MODEL_CARD.md``: what the networks are, how they were trained (``WORKDIR``'s
-``config.json``), what they reached on their held-out data (``results.json``,
-``segmenter_results.json``; these were measured with the float32 parameters), what
-the storage precision changed, the commands that use the model, and ``--notes``
-(Markdown the releaser writes: limits, results measured outside the workdir)
-under "Limits and notes".
-``Predictor.load(OUT)`` and ``ctxpose-predict --checkpoint OUT`` read
-it as they read a training workdir.
-"""
+"""Releasing a trained model: :func:`release` writes one self-contained directory for users
+from a training workdir: the pose model and the segmenter, their parameters in a storage
+precision, and a model card (what goes into it: :mod:`ctxpose_jax.cli.release`, the
+command ``ctxpose-release``)."""
 
 from __future__ import annotations
 
