@@ -49,7 +49,8 @@ class OptimConfig(NamedTuple):
     batch_size: int = 8  # samples per step
     # each batch only symmetric or only non-symmetric objects (faster: one head per batch)
     batches_by_type: bool = False
-    learning_rate: float = 1e-4  # Adam's step size (the reference: 1e-4 with 8 summed gradients; see steps.py)
+    #: Adam's step size (the reference: 1e-4 with 8 summed gradients; see pose/training_step.py)
+    learning_rate: float = 1e-4
     lr_schedule: str = "constant"  # "constant" or "cosine" (decays to 0 over the steps left in each phase)
     lr_decay_rate: float = 0.3  # factor on the learning rate once the decay margin is reached
     confidence_weight: float = 0.015  # the objective's w: confidence regulariser weight of the objective

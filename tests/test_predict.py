@@ -777,5 +777,5 @@ def test_release_options_storage_segmenter_and_real_scores(trained, predictor, t
     assert_trees_close(params, predictor.params)
     _, seg_params, seg_meta = checkpoints.load_segmenter(out / "segmenter")
     _, snapshot_params, _ = checkpoints.load_segmenter(segmenter)
-    assert seg_meta["step"] == 4
+    assert seg_meta.step == 4
     assert_trees_close(seg_params, snapshot_params)

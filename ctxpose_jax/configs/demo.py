@@ -10,17 +10,13 @@ The recipe of docs/learning.md on top of the paper's networks: the centred cloud
 dense model coordinates with a rigid fit for the non-symmetric objects, bfloat16
 products where the CPU has AMX-BF16 units, batches of one object type, 128 points, and 60
 ICP iterations on 2,000 model points after the refinement at test time.
-Result on a 2-core CPU (Intel Xeon, AMX-BF16; fresh clone,
-2026-12-15): 2,813 steps in 17.0 min of training (the time limit), 0.8 min of
-evaluation, 79.9 % mean ADD(-S) < 0.1 d after 2 refinement iterations and ICP on the
-held-out scenes (symmetric objects 97.2 %, non-symmetric 71.2 %, their median rotation
-error 5.4 degrees; 55.8 % without ICP); see README.md, "Results of the demo", and
-docs/learning.md. On scenes of the same objects drawn by the independent renderer
-(``python -m ctxpose_jax.cli.crosscheck``), a model trained by this config (80.0 %
-held-out) reaches 79.9 % (non-symmetric 71.6 %). After the speed changes of
-docs/speed.md two runs (3,232 and 3,217 steps in 17.0 min) both reached 77.7 %
-(non-symmetric 67.3 %), before the light encoder's 128-channel convolution returned to
-float32 (not re-run since).
+Result on a 2-core CPU (AMD EPYC, no AMX-BF16, so float32 products; fresh clone and
+virtual environment, ``python -m pip install . && python train.py``, 2026-12-22): 2,608 steps
+in 17.0 min of training (the time limit), 1.1 min of evaluation, **77.4 % mean ADD(-S) < 0.1
+d** after 2 refinement iterations and ICP on the held-out scenes (symmetric objects 97.5 %,
+non-symmetric 67.3 %, their median rotation error 5.9 degrees, translation 0.39 cm); 56.6 %
+without ICP; 22.8 min for the whole command (install, 612 frames rendered, training,
+evaluation). Earlier measurements, on other code and machines, are in docs/learning.md.
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig

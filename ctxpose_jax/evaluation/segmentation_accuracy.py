@@ -206,7 +206,7 @@ def score_segmenter(
     :func:`~ctxpose_jax.segmentation.semantic.labeller`; the results record it, the
     checkpoint, the dataset and the split."""
     seg_config, params, metadata = checkpoints.load_segmenter(checkpoints.segmenter_directory(checkpoint))
-    object_ids = [int(o) for o in metadata["object_ids"]]
+    object_ids = list(metadata.object_ids)
     if readers.detect_kind(dataset_root) == "linemod":
         raise ValueError(f"{dataset_root}: LineMOD's preprocessed frames annotate one object each; use a BOP split")
     dataset = readers.open_dataset(

@@ -146,7 +146,7 @@ class Predictor:
         if segmenter is not None:
             seg_config, seg_params, seg_meta = segmenter
             seg_params = jax.device_put(seg_params)
-            seg_ids = [int(o) for o in seg_meta["object_ids"]]
+            seg_ids = list(seg_meta.object_ids)
             if seg_ids != self.object_ids:
                 raise ValueError(f"segmenter objects {seg_ids} differ from the pose model's {self.object_ids}")
             self.segmenter = (seg_config, seg_params)

@@ -27,10 +27,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from ctxpose_jax.models import ModelConfig
+from ctxpose_jax.segmentation.semantic import SegmenterConfig, loaded_params, stored_params
 from ctxpose_jax.utils.files import write_json_atomically
 
 __all__ = [
     "ModelMetadata",
+    "SegmenterMetadata",
     "model_directories",
     "segmenter_directory",
     "replace_directory",
@@ -201,6 +203,32 @@ class ModelMetadata(NamedTuple):
             raise ValueError(f"{where}: field 'metadata' is malformed ({err})") from err
 
 
+class SegmenterMetadata(NamedTuple):
+    """What a segmenter directory records besides its network (``segmenter.json``'s
+    ``metadata``)."""
+
+    object_ids: tuple = ()  #: the training data's object ids: class k + 1 is object_ids[k]
+    image_size: tuple = ()  #: (H, W) of the training frames (): not recorded)
+    step: int = 0  #: the training step it was exported at (0: not recorded)
+
+    def to_json(self) -> dict:
+        return {"object_ids": [int(o) for o in self.object_ids], "image_size": [int(v) for v in self.image_size],
+                "step": int(self.step)}  # fmt: skip
+
+    @classmethod
+    def from_json(cls, data: dict, where="segmenter.json") -> SegmenterMetadata:
+        """The inverse of :meth:`to_json`; a malformed field raises ``ValueError`` naming
+        ``where`` and the field."""
+        try:
+            return cls(
+                object_ids=tuple(int(o) for o in data.get("object_ids", ())),
+                image_size=tuple(int(v) for v in data.get("image_size", ())),
+                step=int(data.get("step", 0)),
+            )
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{where}: field 'metadata' is malformed ({err})") from err
+
+
 def _save(directory, info_name: str, config, params, metadata, storage_dtype: str = "float32") -> pathlib.Path:
     stored = _stored(params, storage_dtype)
     directory = pathlib.Path(directory).resolve()
@@ -216,7 +244,7 @@ def _save(directory, info_name: str, config, params, metadata, storage_dtype: st
             "format_version": FORMAT_VERSION,
             "storage_dtype": storage_dtype,
             "config": config._asdict(),
-            "metadata": metadata.to_json() if isinstance(metadata, ModelMetadata) else metadata or {},
+            "metadata": metadata.to_json(),
         },
     )
     return directory
@@ -239,7 +267,7 @@ def _load(directory, info_name: str, config_type):
 
 
 def save_model(
-    directory, config: ModelConfig, params, metadata: ModelMetadata | None = None, storage_dtype: str = "float32"
+    directory, config: ModelConfig, params, metadata: ModelMetadata = ModelMetadata(), storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """Writes pose-model ``params`` and ``config`` to ``directory`` (created; must not
     hold a model), the parameters stored in ``storage_dtype`` (:data:`STORAGE_DTYPES`)."""
@@ -247,7 +275,7 @@ def save_model(
 
 
 def export_model(
-    directory, config: ModelConfig, params, metadata: ModelMetadata | None = None, storage_dtype: str = "float32"
+    directory, config: ModelConfig, params, metadata: ModelMetadata = ModelMetadata(), storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """:func:`save_model` to ``directory``, replacing the model it may hold."""
     return replace_directory(directory, save_model, config, params, metadata, storage_dtype)
@@ -260,27 +288,24 @@ def load_model(directory) -> tuple[ModelConfig, Any, ModelMetadata]:
 
 
 def save_segmenter(
-    directory, config, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+    directory, config, params, metadata: SegmenterMetadata = SegmenterMetadata(), storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """Writes a segmenter (:class:`~ctxpose_jax.segmentation.semantic.SegmenterConfig`) to
     ``directory``, the parameters stored in ``storage_dtype``; a pretrained backbone's
     parameters only where training changed them (the rest come from its package)."""
-    from ctxpose_jax.segmentation.semantic import stored_params
-
     return _save(directory, "segmenter.json", config, stored_params(config, params), metadata, storage_dtype)
 
 
 def export_segmenter(
-    directory, config, params, metadata: dict[str, Any] | None = None, storage_dtype: str = "float32"
+    directory, config, params, metadata: SegmenterMetadata = SegmenterMetadata(), storage_dtype: str = "float32"
 ) -> pathlib.Path:
     """:func:`save_segmenter` to ``directory``, replacing the segmenter it may hold."""
     return replace_directory(directory, save_segmenter, config, params, metadata, storage_dtype)
 
 
-def load_segmenter(directory):
-    """Reads a segmenter directory: ``(SegmenterConfig, params, metadata)``."""
-    from ctxpose_jax.segmentation.semantic import SegmenterConfig, loaded_params
-
+def load_segmenter(directory) -> tuple[SegmenterConfig, Any, SegmenterMetadata]:
+    """Reads a segmenter directory: ``(config, params, metadata)``."""
     config, params, metadata = _load(directory, "segmenter.json", SegmenterConfig)
     config = config._replace(widths=tuple(config.widths))
-    return config, loaded_params(config, params), metadata
+    where = pathlib.Path(directory) / "segmenter.json"
+    return config, loaded_params(config, params), SegmenterMetadata.from_json(metadata, where)

@@ -367,7 +367,7 @@ def render_cross_frame(
         canvas[height : 2 * height, width : 2 * width] |= visib[-1]
         full.append(canvas[height : 2 * height, width : 2 * width].copy())
         px_all.append(int(canvas.sum()))
-        bbox_obj.append(scenes._bbox(canvas, offset=(width, height)))
+        bbox_obj.append(scenes.bop_bbox(canvas, offset=(width, height)))
     return scenes.Frame(rgb, depth, raster.depth, gt, visib, full, px_all, bbox_obj)
 
 

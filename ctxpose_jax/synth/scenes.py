@@ -43,6 +43,7 @@ __all__ = [
     "CAMERA_ELEVATION",
     "look_at",
     "render_frame",
+    "bop_bbox",
     "gt_info",
 ]
 
@@ -564,7 +565,7 @@ def render_frame(
         canvas[inside] |= visib[-1]
         full.append(canvas[inside].copy())
         px_all.append(int(canvas.sum()))
-        bbox_obj.append(_bbox(canvas, offset=(width, height)))
+        bbox_obj.append(bop_bbox(canvas, offset=(width, height)))
     return Frame(rgb8, depth, rendered.depth, gt, visib, full, px_all, bbox_obj)
 
 
@@ -580,7 +581,7 @@ def _cast_shadows(scene: Scene, rendered: render.SceneRender, camera, light: np.
     return cv2.GaussianBlur(lit, (0, 0), blur)
 
 
-def _bbox(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
+def bop_bbox(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
     """BOP ``[x, y, width, height]`` of a mask (``misc.calc_2d_bbox``: the width is
     ``x_max - x_min``), minus ``offset`` ``(x, y)``; ``[-1, -1, -1, -1]`` when empty."""
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
@@ -601,7 +602,7 @@ def gt_info(frame: Frame) -> list[dict]:
         info.append(
             {
                 "bbox_obj": bbox_obj if visib_px else [-1, -1, -1, -1],
-                "bbox_visib": _bbox(visib),
+                "bbox_visib": bop_bbox(visib),
                 "px_count_all": all_px,
                 "px_count_valid": int((full & valid).sum()),
                 "px_count_visib": visib_px,

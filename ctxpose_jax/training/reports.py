@@ -137,7 +137,8 @@ def pose_report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tupl
             "",
             f"Mode `{config.model.mode}`, encoder `{config.model.encoder}`, "
             f"data `{config.data.kind}` ({config.data.root}), "
-            f"{config.optim.steps} steps of {config.optim.batch_size}. Lost detections count as failures. "
+            f"{_steps(seconds.get('steps_trained'), config.optim.steps)} of {config.optim.batch_size}. "
+            "Lost detections count as failures. "
             f"Errors on {points} model points per instance{icp}.",
             "",
             *rows,
@@ -158,6 +159,13 @@ def pose_report(test: dict, dataset, config: TrainConfig, seconds: dict) -> tupl
         ]
     )
     return text, results
+
+
+def _steps(trained, planned: int) -> str:
+    """``"N steps"``, or ``"N of M planned steps (the time limit)"`` when the run stopped early."""
+    if trained is None or trained >= planned:
+        return f"{planned} steps"
+    return f"{trained} of {planned} planned steps (the time limit)"
 
 
 def _pct(value) -> str:
@@ -201,7 +209,7 @@ def segmenter_report(results: dict, config: TrainConfig) -> str:
         [
             "# ctxpose-jax segmenter report",
             "",
-            f"{config.segmenter.steps} steps of {config.segmenter.batch_size} frames "
+            f"{_steps(results.get('steps_trained'), config.segmenter.steps)} of {config.segmenter.batch_size} frames "
             f"at scale {config.segmenter.network.scale}"
             + (f" (crops of {config.segmenter.crop[0]} x {config.segmenter.crop[1]})" if config.segmenter.crop else "")
             + ", "

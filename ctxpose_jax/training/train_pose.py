@@ -234,6 +234,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     test = _test(model, final_params, test_ds, config)
     seconds = {
         "train_seconds": meta["train_seconds"],
+        "steps_trained": int(state.step),
         "eval_seconds": time.perf_counter() - eval_start,
         "inference_seconds_per_instance": test["seconds_per_instance"],
         "nonfinite_skipped": meta["nonfinite_skipped"],

@@ -282,7 +282,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             directory,
             seg_config,
             jax.device_get(merge_params(state["params"], frozen)),
-            {"object_ids": train_ds.object_ids, "image_size": list(first.depth.shape), "step": step},
+            checkpoints.SegmenterMetadata(tuple(train_ds.object_ids), tuple(first.depth.shape), step),
         )
 
     start = int(state["step"])
