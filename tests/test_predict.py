@@ -73,7 +73,7 @@ def test_segmenter_snapshots_are_the_segmenter_at_their_steps(trained):
     _, early, early_meta = checkpoints.load_segmenter(workdir / "segmenter_snapshots" / "step_000004")
     _, late, late_meta = checkpoints.load_segmenter(workdir / "segmenter_snapshots" / "step_000008")
     _, final, final_meta = checkpoints.load_segmenter(workdir / "segmenter")
-    assert (early_meta["step"], late_meta["step"]) == (4, 8) and final_meta["step"] >= 12
+    assert (early_meta.step, late_meta.step) == (4, 8) and final_meta.step >= 12
     changes = [
         max(
             float(np.abs(np.asarray(a) - np.asarray(b)).max())

@@ -109,7 +109,10 @@ class TrainingLoop:
         if self.events_dir is not None:
             from tensorboardX import SummaryWriter
 
-            self._events = SummaryWriter(str(self.events_dir), purge_step=start_step + 1)
+            # A file of its own per resumed run: event files are named by the second they open in.
+            self._events = SummaryWriter(
+                str(self.events_dir), purge_step=start_step + 1, filename_suffix=f".from_step_{start_step}"
+            )
         self._started = time.perf_counter()
         while self._step < self.total_steps:
             if self._out_of_time():
