@@ -400,3 +400,15 @@ def test_step_log_resumes_at_the_checkpoint_and_names_a_bad_line(tmp_path):
     log.write_text('{"step": 1}\nnot json\n')
     with pytest.raises(ValueError, match="metrics.jsonl: line 2 is not a step record"):
         files.open_step_log(log, 1)
+
+
+def test_files_written_atomically_get_the_mode_of_any_new_file(tmp_path):
+    from ctxpose_jax.utils import files
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    files.write_json_atomically(tmp_path / "a.json", {"a": 1})
+    files.write_text_atomically(tmp_path / "b.csv", "b\n")
+    modes = {p.name: p.stat().st_mode & 0o777 for p in (plain, tmp_path / "a.json", tmp_path / "b.csv")}
+    assert modes["a.json"] == modes["b.csv"] == modes["plain.txt"], modes  # not mkstemp's private 0600
+    assert json.loads((tmp_path / "a.json").read_text()) == {"a": 1}

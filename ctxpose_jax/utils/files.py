@@ -11,10 +11,22 @@ import tempfile
 __all__ = ["write_json_atomically", "write_text_atomically", "open_step_log"]
 
 
+def _new_file_mode() -> int:
+    """The mode ``open()`` gives a new file: read-write for all, less the process's umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+#: mkstemp makes its files private (0600); the files written here get the mode of any other new file
+_FILE_MODE = _new_file_mode()
+
+
 def _replace_atomically(path: pathlib.Path, write) -> None:
     """``write(f)`` into a temporary file beside ``path``, flushed to disk, then renamed over ``path``."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "w") as f:
             write(f)
             f.flush()
