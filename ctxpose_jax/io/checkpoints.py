@@ -208,7 +208,7 @@ class SegmenterMetadata(NamedTuple):
     ``metadata``)."""
 
     object_ids: tuple = ()  #: the training data's object ids: class k + 1 is object_ids[k]
-    image_size: tuple = ()  #: (H, W) of the training frames (): not recorded)
+    image_size: tuple = ()  #: (H, W) of the training frames (empty: not recorded)
     step: int = 0  #: the training step it was exported at (0: not recorded)
 
     def to_json(self) -> dict:

@@ -192,7 +192,6 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
                 )
             meta["nonfinite_skipped"] += 1
         record = {
-            "step": step,
             "loss": float(m.loss),
             "estimator_distance": float(m.estimator_distance),
             "refiner_distance": float(m.refiner_distance),
@@ -218,11 +217,10 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
             )
         elif optim.lr_schedule != "constant":
             state = with_rates(state, schedule, step)
-        meta["history"].append(record)
+        meta["history"].append({"step": step, **record})
         if "val_distance" in record:
             reports.plot_curves(meta["history"], workdir / "curves.png")  # the picture follows the run
-        loop.record(step, {k: v for k, v in record.items() if k != "step"},
-                    {"loss": f"{float(m.loss):.4f}", "dist": f"{float(m.estimator_distance):.4f}"})  # fmt: skip
+        loop.record(step, record, {"loss": f"{float(m.loss):.4f}", "dist": f"{float(m.estimator_distance):.4f}"})
         if loop.checkpoint_due(step):
             save(loop.manager, step)
     meta["train_seconds"] = loop.close()

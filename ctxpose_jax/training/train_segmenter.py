@@ -262,7 +262,7 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     loop = TrainingLoop(workdir / "segmenter_checkpoints", workdir / "segmenter_metrics.jsonl", seg.steps,
                         config.checkpoint_every, config.max_train_minutes, config.progress, "segmenter",
                         workdir / "tensorboard" / "segmenter" if config.tensorboard else None)  # fmt: skip
-    meta = {"history": []}
+    meta = {}
     restored = loop.restore(state)
     if restored is not None:
         state, meta = restored
