@@ -17,8 +17,9 @@ import time
 import cv2
 
 from ctxpose_jax.data import dataset
-from ctxpose_jax.inference.predictor import Predictor, read_camera
+from ctxpose_jax.inference.predictor import Predictor
 from ctxpose_jax.io import checkpoints
+from ctxpose_jax.io.frames import read_camera
 from ctxpose_jax.pose.verification import VerificationConfig
 
 import common

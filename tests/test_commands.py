@@ -78,3 +78,27 @@ def test_help_shows_defaults_of_options_with_values_only(capsys):
     assert "refinement iterations (default: 2)" in text and "sampled from --models (default: 2000)" in text
     assert "(default: 0.2)" in text  # --min-score
     assert "(default: None)" not in text and "(default: False)" not in text
+
+
+@pytest.mark.parametrize("command", sorted(_scripts()))
+def test_each_command_help_is_plain_text_under_its_own_name(command, capsys):
+    """A terminal shows help as written: no reST roles or double backquotes, no line glued to the next
+    by a backslash continuation in the docstring, and the usage line names the installed command."""
+    module_name, function = _scripts()[command].split(":")
+    main = getattr(importlib.import_module(module_name), function)
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: {command} "), text[:80]
+    for markup in ("``", ":class:", ":func:", ":meth:", ":mod:", ":attr:", ":data:"):
+        assert markup not in text, (command, markup)
+    assert "README.md" not in text  # the docs live in docs/, and a pointer names the page
+
+
+def test_plain_drops_the_markup_and_keeps_the_names():
+    from ctxpose_jax.cli.common import plain
+
+    assert plain("the :class:`~ctxpose_jax.inference.predictor.Predictor` of ``DIR``") == "the Predictor of DIR"
+    assert plain(":func:`ctxpose_jax.io.frames.read_frame`") == "ctxpose_jax.io.frames.read_frame"
+    assert plain("no markup: a`b` c") == "no markup: a`b` c"

@@ -16,8 +16,9 @@ from trees import assert_trees_close
 
 from ctxpose_jax.data import bop
 from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy
-from ctxpose_jax.inference.predictor import Detection, Predictor, _bucket, read_camera
+from ctxpose_jax.inference.predictor import Detection, Predictor, _bucket
 from ctxpose_jax.io import checkpoints
+from ctxpose_jax.io.frames import read_camera
 from ctxpose_jax.training import reports
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -239,7 +240,7 @@ def test_predict_cli_writes_json_and_overlay(trained, predictor, test_frame, tmp
         cwd=ROOT,
     )
     assert run.returncode == 0, run.stdout + run.stderr
-    out = json.loads((tmp_path / "out" / "predictions.json").read_text())
+    out = json.loads((tmp_path / "out" / "predictions.json").read_text())["frames"][0]
     assert [o["obj_id"] for o in out["objects"]] == [i.obj_id for i in instances]
     for o in out["objects"]:
         assert ("R" in o) == (o["lost"] is None)
@@ -261,43 +262,6 @@ def test_predict_cli_writes_json_and_overlay(trained, predictor, test_frame, tmp
         assert (r.scene_id, r.im_id) == (0, 0) and r.score == pytest.approx(d.confidence, rel=1e-5) and r.time > 0
         np.testing.assert_allclose(r.R, d.R, atol=1e-6)
         np.testing.assert_allclose(r.t, d.t, atol=1e-6)
-
-
-def test_read_camera_picks_the_image_of_a_scene_camera_file(tmp_path):
-    cameras = {str(i): {"cam_K": [500 + i, 0, 320, 0, 510, 240, 0, 0, 1], "depth_scale": 0.1 * i} for i in (3, 7)}
-    (tmp_path / "scene_camera.json").write_text(json.dumps(cameras))
-    K, scale = read_camera(tmp_path / "scene_camera.json", image_id=7)
-    assert K[0, 0] == 507 and scale == pytest.approx(0.7)
-    with pytest.raises(ValueError, match=r"scene_camera.json: holds the cameras of 2 images; give the image id"):
-        read_camera(tmp_path / "scene_camera.json")
-    with pytest.raises(ValueError, match=r"scene_camera.json: no camera for image 5"):
-        read_camera(tmp_path / "scene_camera.json", image_id=5)
-
-
-def test_read_masks_from_a_label_image_and_a_bop_mask_visib_directory(tmp_path):
-    from ctxpose_jax.inference.predictor import read_masks
-
-    labels = np.zeros((12, 16), np.uint8)
-    labels[2:5, 3:9], labels[7:11, 10:15] = 5, 9
-    cv2.imwrite(str(tmp_path / "labels.png"), labels)
-    masks = read_masks(tmp_path / "labels.png")
-    assert sorted(masks) == [5, 9] and masks[5].sum() == 18 and masks[9].sum() == 20
-    scene = tmp_path / "000002"
-    (scene / "mask_visib").mkdir(parents=True)
-    gt = {"4": [{"obj_id": 9, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 500]},
-                {"obj_id": 5, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 600]}]}  # fmt: skip
-    (scene / "scene_gt.json").write_text(json.dumps(gt))
-    cv2.imwrite(str(scene / "mask_visib" / "000004_000000.png"), (labels == 9).astype(np.uint8) * 255)
-    cv2.imwrite(str(scene / "mask_visib" / "000004_000001.png"), (labels == 5).astype(np.uint8) * 255)
-    for image_id in (None, 4):
-        bop_masks = read_masks(scene / "mask_visib", image_id)
-        assert sorted(bop_masks) == [5, 9]
-        np.testing.assert_array_equal(bop_masks[9], labels == 9)
-        np.testing.assert_array_equal(bop_masks[5], labels == 5)
-    with pytest.raises(ValueError, match="no ground-truth entries for image 8"):
-        read_masks(scene / "mask_visib", 8)
-    with pytest.raises(ValueError, match="label image or a BOP mask_visib directory"):
-        read_masks(tmp_path / "nothing")
 
 
 def test_predict_cli_bad_files_end_in_one_line_and_exit_code_2(tmp_path, capsys):
@@ -329,46 +293,6 @@ def test_predict_cli_bad_files_end_in_one_line_and_exit_code_2(tmp_path, capsys)
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize(
-    "payload,K,scale",
-    [
-        (
-            {"cam_K": [500, 0, 320, 0, 510, 240, 0, 0, 1], "depth_scale": 0.1},
-            [[500, 0, 320], [0, 510, 240], [0, 0, 1]],
-            0.1,
-        ),
-        ({"K": [[500, 0, 320], [0, 510, 240], [0, 0, 1]]}, [[500, 0, 320], [0, 510, 240], [0, 0, 1]], 1.0),
-        (
-            {"fx": 500, "fy": 510, "cx": 320, "cy": 240, "depth_scale": 2},
-            [[500, 0, 320], [0, 510, 240], [0, 0, 1]],
-            2.0,
-        ),
-        (
-            {"3": {"cam_K": [500, 0, 320, 0, 510, 240, 0, 0, 1], "depth_scale": 1.0}},
-            [[500, 0, 320], [0, 510, 240], [0, 0, 1]],
-            1.0,
-        ),
-    ],
-    ids=["cam_K", "K", "fx_fy_cx_cy", "one_image_scene_camera"],
-)
-def test_read_camera_formats(tmp_path, payload, K, scale):
-    (tmp_path / "camera.json").write_text(json.dumps(payload))
-    got_K, got_scale = read_camera(tmp_path / "camera.json")
-    np.testing.assert_array_equal(got_K, K)
-    assert got_scale == scale
-
-
-def test_read_camera_names_the_problem(tmp_path):
-    bad = tmp_path / "bad.json"
-    for payload, message in (({"focal": 500}, "needs 'cam_K'"), ({"cam_K": [1, 2, 3]}, "must have 9 entries")):
-        bad.write_text(json.dumps(payload))
-        with pytest.raises(ValueError, match=f"{bad}: .*{message}"):
-            read_camera(bad)
-    bad.write_text("{not json")
-    with pytest.raises(ValueError, match="cannot read camera JSON"):
-        read_camera(bad)
-
-
 def test_predict_cli_with_icp_against_the_models(trained, test_frame, tmp_path):
     workdir, data_dir = trained
     frame, instances = test_frame
@@ -390,7 +314,7 @@ def test_predict_cli_with_icp_against_the_models(trained, test_frame, tmp_path):
     run = subprocess.run([*command, "--out", str(tmp_path / "icp"), "--icp", "5", "--models", str(data_dir / "models")],
                          capture_output=True, text=True, timeout=600, cwd=ROOT)  # fmt: skip
     assert run.returncode == 0, run.stdout + run.stderr
-    with_icp = json.loads((tmp_path / "icp" / "predictions.json").read_text())["objects"]
+    with_icp = json.loads((tmp_path / "icp" / "predictions.json").read_text())["frames"][0]["objects"]
     # The command's ICP is the in-process Predictor's with the models' points drawn the same way.
     from ctxpose_jax.inference.predictor import sample_model_points
 

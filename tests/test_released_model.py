@@ -21,8 +21,9 @@ import pytest
 
 from ctxpose_jax.data import dataset
 from ctxpose_jax.evaluation import metrics
-from ctxpose_jax.inference.predictor import Predictor, read_camera
+from ctxpose_jax.inference.predictor import Predictor
 from ctxpose_jax.io import checkpoints
+from ctxpose_jax.io.frames import read_camera
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RELEASE = ROOT / "models" / "lmo8_synth"
@@ -143,13 +144,13 @@ def test_predict_command_runs_on_the_release(tmp_path, predictor):
     subprocess.run(command, check=True, cwd=ROOT, capture_output=True, timeout=600)
     predictions = json.loads((out / "predictions.json").read_text())
     assert (out / "overlay.png").is_file()
-    found = [o for o in predictions["objects"] if o["lost"] is None]
+    found = [o for o in predictions["frames"][0]["objects"] if o["lost"] is None]
     assert found and all(np.shape(o["R"]) == (3, 3) and len(o["t"]) == 3 for o in found)
     # The command's poses are the in-process Predictor's on the same frame.
     rgb, depth, K, _, _ = read_frame()
     expected = predictor.predict(rgb, depth, K)
-    assert [o["obj_id"] for o in predictions["objects"]] == [d.obj_id for d in expected]
-    for o, d in zip(predictions["objects"], expected, strict=True):
+    assert [o["obj_id"] for o in predictions["frames"][0]["objects"]] == [d.obj_id for d in expected]
+    for o, d in zip(predictions["frames"][0]["objects"], expected, strict=True):
         assert o["lost"] == d.lost
         if d.lost is None:
             np.testing.assert_allclose(o["R"], d.R, atol=1e-4)
@@ -186,11 +187,11 @@ def test_predict_command_reads_a_bop_scene_with_its_masks(tmp_path, predictor, c
     capsys.readouterr()
     predictions = json.loads((out / "predictions.json").read_text())
     expected = predictor.predict(rgb, depth, K, masks=masks)
-    assert (predictions["scene_id"], predictions["im_id"]) == (42, 7)
-    assert [o["obj_id"] for o in predictions["objects"]] == [d.obj_id for d in expected] == sorted(masks)
+    assert (predictions["frames"][0]["scene_id"], predictions["frames"][0]["im_id"]) == (42, 7)
+    assert [o["obj_id"] for o in predictions["frames"][0]["objects"]] == [d.obj_id for d in expected] == sorted(masks)
     found = [d for d in expected if d.lost is None]
     assert len(found) >= 4
-    for o, d in zip(predictions["objects"], expected, strict=True):
+    for o, d in zip(predictions["frames"][0]["objects"], expected, strict=True):
         assert o["lost"] == d.lost
         if d.lost is None:
             np.testing.assert_allclose(o["R"], d.R, atol=1e-4)
@@ -199,3 +200,52 @@ def test_predict_command_reads_a_bop_scene_with_its_masks(tmp_path, predictor, c
     assert [(r.scene_id, r.im_id, r.obj_id) for r in rows] == [(42, 7, d.obj_id) for d in found]
     for r, d in zip(rows, found, strict=True):
         np.testing.assert_allclose(r.t, d.t, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_predict_command_writes_one_bop_results_file_for_a_scene_without_ground_truth(tmp_path, predictor, capsys):
+    """``--scene DIR --targets test_targets_bop19.json``: a BOP scene of only ``rgb/``, ``depth/`` and
+    ``scene_camera.json`` (images 7 and 9 the shipped frame, image 11 without its depth), the images and
+    objects the targets name through networks compiled once, one results file for all of them with the
+    in-process Predictor's poses, and the unusable image reported and counted (exit code 1)."""
+    import shutil
+
+    from ctxpose_jax.cli import predict
+    from ctxpose_jax.data import bop
+
+    rgb, depth, K, gt, _ = read_frame()
+    present = sorted(g["obj_id"] for g in gt)
+    scene = tmp_path / "000042"
+    for sub in ("rgb", "depth"):
+        (scene / sub).mkdir(parents=True)
+    camera = json.loads((FRAME / "camera.json").read_text())
+    for image_id in (7, 9, 11):
+        shutil.copy(FRAME / "rgb.png", scene / "rgb" / f"{image_id:06d}.png")
+        if image_id != 11:
+            shutil.copy(FRAME / "depth.png", scene / "depth" / f"{image_id:06d}.png")
+    (scene / "scene_camera.json").write_text(json.dumps({str(i): camera for i in (7, 9, 11, 13)}))
+    wanted = {7: [5, 8], 9: present, 11: [5]}  # image 13 is not a target
+    targets = [{"scene_id": 42, "im_id": i, "obj_id": o, "inst_count": 1} for i, objs in wanted.items() for o in objs]
+    (tmp_path / "test_targets_bop19.json").write_text(json.dumps(targets))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as stop:
+        predict.main(["--checkpoint", str(RELEASE), "--scene", str(scene), "--out", str(out),
+                      "--targets", str(tmp_path / "test_targets_bop19.json")])  # fmt: skip
+    assert stop.value.code == 1
+    assert "1 of 3 frames could not be used" in capsys.readouterr().out
+    predictions = json.loads((out / "predictions.json").read_text())
+    assert [(f["scene_id"], f["im_id"]) for f in predictions["frames"]] == [(42, 7), (42, 9)]
+    [failed] = predictions["failed_frames"]
+    assert failed["im_id"] == 11 and "depth/000011.png" in failed["error"]
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["000042_000007.png", "000042_000009.png"]
+    rows = bop.load_results_csv(out / "results_bop.csv")
+    for image_id in (7, 9):
+        expected = [d for d in predictor.predict(rgb, depth, K, wanted[image_id]) if d.lost is None]
+        got = [r for r in rows if r.im_id == image_id]
+        assert [r.obj_id for r in got] == [d.obj_id for d in expected]
+        for r, d in zip(got, expected, strict=True):
+            assert r.scene_id == 42 and r.score == pytest.approx(d.score, abs=1e-6) and r.time > 0
+            np.testing.assert_allclose(r.R, d.R, atol=1e-4)
+            np.testing.assert_allclose(r.t, d.t, atol=1e-5)
+    assert {r.im_id for r in rows} <= {7, 9} and any(r.im_id == 9 for r in rows)
+    assert all(f["seconds"] > 0 for f in predictions["frames"])

@@ -7,15 +7,29 @@ import argparse
 import inspect
 import re
 
-__all__ = ["HelpFormatter", "fail", "field_help", "add_field_options", "values_of"]
+__all__ = ["HelpFormatter", "plain", "fail", "field_help", "add_field_options", "values_of"]
+
+_ROLE = re.compile(r":(?:class|func|meth|mod|attr|data|obj):`(~?)([\w.]+)`")
+
+
+def plain(text: str) -> str:
+    """``text`` without reStructuredText markup, as a terminal shows help: roles such as
+    ``:class:`~a.b.C``` become their name (``C``; the full path without ``~``), double
+    backquotes go."""
+    text = _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), text)
+    return text.replace("``", "")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """The description verbatim and ``(default: ...)`` after every option whose default is a value
-    (not after flags, required options and options without a default)."""
+    """The description as written but for its reST markup (:func:`plain`), and ``(default: ...)``
+    after every option whose default is a value (not after flags, required options and options
+    without a default)."""
+
+    def _fill_text(self, text, width, indent):
+        return super()._fill_text(plain(text), width, indent)
 
     def _get_help_string(self, action):
-        text = action.help or ""
+        text = plain(action.help or "")
         hidden = action.default is None or action.default is False or action.default in (argparse.SUPPRESS, [])
         shown = not hidden and not action.required
         if shown and "%(default)" not in text and action.option_strings:

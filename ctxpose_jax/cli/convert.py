@@ -1,4 +1,4 @@
-"""Converts reference DenseFusion checkpoints into a ctxpose-jax model directory.
+r"""Converts reference DenseFusion checkpoints into a ctxpose-jax model directory.
 
     ctxpose-convert --estimator pose_model.pth --refiner pose_refine_model.pth \
         --out DIR [--mode densefusion|context-aware]

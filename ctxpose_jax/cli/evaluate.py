@@ -80,9 +80,7 @@ from ctxpose_jax.utils import files
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        prog="python evaluate.py", description=__doc__, formatter_class=common.HelpFormatter
-    )
+    parser = argparse.ArgumentParser(prog="ctxpose-evaluate", description=__doc__, formatter_class=common.HelpFormatter)
     parser.add_argument("--version", action="version", version=f"ctxpose-jax {ctxpose_jax.__version__}")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="training workdir or model directory to evaluate")

@@ -13,7 +13,7 @@ instead (WORKDIR/segmenter/, used by ctxpose-predict and ctxpose-evaluate next t
 WORKDIR/model/; fields segmenter.*).
 
 Multi-host: call with the same arguments on every host after setting
-JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID (see README.md).
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID (see docs/training.md, "Devices and hosts").
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
-"""Poses of the known objects in an RGB-D frame: :class:`Predictor`, and the readers of
-the camera and mask files it is given.
+"""Poses of the known objects in an RGB-D frame: :class:`Predictor` (files are read by
+:mod:`ctxpose_jax.io.frames`, results drawn by :func:`ctxpose_jax.utils.visualization.pose_overlay`).
 
 The pipeline per frame: segmentation (or given masks), then one sample per
 object (crop, cloud; :mod:`ctxpose_jax.data.input_pipeline`), then the frame's
 objects through the estimator and the refiner in one batched, jitted call (in
 context-aware mode one per object type, so that each type's head runs on a whole
-batch; the batch is padded to a power of two or three times one, so a handful
+batch; the batch is padded to the next of 1, 2, 3, 4, 6, 8, 12, 16, ... so that a handful
 of shapes compile). An object the segmenter does not find, or whose mask has too
 few valid depth points, is returned with ``lost`` set to the reason, never with a
 made-up pose.
@@ -16,8 +16,6 @@ Conventions: metres, ``x_cam = R x_model + t``, OpenCV pinhole ``K``.
 from __future__ import annotations
 
 import functools
-import json
-import pathlib
 import time
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -33,7 +31,7 @@ from ctxpose_jax.models import PoseBatch, pose_model
 from ctxpose_jax.pose import verification as verification_lib
 from ctxpose_jax.segmentation import semantic
 
-__all__ = ["Detection", "StageTimes", "Predictor", "read_camera", "read_masks", "sample_model_points"]
+__all__ = ["Detection", "StageTimes", "Predictor", "sample_model_points"]
 
 
 class Detection(NamedTuple):
@@ -141,7 +139,11 @@ class Predictor:
         self.symmetric_ids = set(metadata.symmetric_ids)
         self.diameters = dict(metadata.diameters)
         self.extents = dict(metadata.extents)
+        self.names = dict(metadata.object_names)
         self.iterations, self.min_pixels, self.seed = iterations, min_pixels, seed
+        #: the input shapes (and settings) the jitted networks have been called with: a call that
+        #: adds one compiled, so its times include compilation
+        self.shapes_seen: set = set()
         self.pipeline = input_pipeline.PipelineConfig(
             num_points=metadata.num_points,
             num_model_points=1,
@@ -310,9 +312,12 @@ class Predictor:
         return self.predict_with_times(rgb, depth, K, object_ids, masks, iterations)[0]
 
     def predict_with_times(self, rgb, depth, K, object_ids=None, masks=None, iterations=None):
-        """:meth:`predict` and the frame's :class:`StageTimes`."""
+        """:meth:`predict` and the frame's :class:`StageTimes` (which include compilation where the
+        call grew :attr:`shapes_seen`: call again for the run time alone)."""
         iterations = self.iterations if iterations is None else int(iterations)
         rgb, depth, K, masks = self._check(rgb, depth, K, object_ids, masks)
+        if masks is None:
+            self.shapes_seen.add(("segmenter", rgb.shape))
         start = time.perf_counter()
         regions = self._regions(rgb, object_ids, masks)
         seg_time = time.perf_counter() - start if masks is None else 0.0
@@ -349,6 +354,7 @@ class Predictor:
             members = [samples[i] for i in group]
             padded = members + [input_pipeline.Lost(0, "padding")] * (_bucket(len(members)) - len(members))
             batch = input_pipeline.stack_samples(padded, self.pipeline)
+            self.shapes_seen.add(("pose", bool(members[0].symmetric), len(padded), iterations))
             pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
             batches.append((group, pose_batch, batch.depth_window))
         prep_time = time.perf_counter() - start
@@ -407,102 +413,3 @@ def sample_model_points(vertices: dict, count: int = 1000, seed: int = 0) -> dic
     vertices (without replacement where there are enough), for :class:`Predictor`'s ICP."""
     rng = np.random.default_rng(seed)
     return {o: np.asarray(v)[rng.choice(len(v), count, replace=len(v) < count)] for o, v in vertices.items()}
-
-
-def read_camera(path, image_id: int | None = None) -> tuple[np.ndarray, float]:
-    """``(K, depth_scale)`` from a camera JSON file (see the module docstring). A BOP
-    ``scene_camera.json`` (image id -> entry) of several images needs ``image_id``."""
-    path = pathlib.Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: cannot read camera JSON ({err})") from err
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: a camera file holds a JSON object, got {type(data).__name__}")
-    if data and all(isinstance(v, dict) for v in data.values()):  # BOP scene_camera.json: image id -> camera
-        if image_id is None:
-            if len(data) != 1:
-                raise ValueError(f"{path}: holds the cameras of {len(data)} images; give the image id (--image-id)")
-            data = next(iter(data.values()))
-        elif str(int(image_id)) in data:
-            data = data[str(int(image_id))]
-        else:
-            raise ValueError(f"{path}: no camera for image {image_id}")
-    if "cam_K" in data:
-        K = np.asarray(data["cam_K"], np.float64)
-    elif "K" in data:
-        K = np.asarray(data["K"], np.float64)
-    elif all(k in data for k in ("fx", "fy", "cx", "cy")):
-        K = np.array([[data["fx"], 0, data["cx"]], [0, data["fy"], data["cy"]], [0, 0, 1]], np.float64)
-    else:
-        raise ValueError(f"{path}: needs 'cam_K' (9 numbers), 'K' (3 x 3) or 'fx', 'fy', 'cx', 'cy'")
-    if K.size != 9:
-        raise ValueError(f"{path}: camera matrix must have 9 entries, got {K.size}")
-    return K.reshape(3, 3), float(data.get("depth_scale", 1.0))
-
-
-def read_masks(path, image_id: int | None = None) -> dict[int, np.ndarray]:
-    """``{obj_id: (H, W) bool}`` visible masks from ``path``: a label image (each non-zero
-    value an object id), or a BOP ``mask_visib`` directory (``{im_id:06d}_{k:06d}.png``, ``k``
-    the ``k``-th entry of the image in the ``scene_gt.json`` beside the directory, which gives
-    its object id; ``image_id`` may be left out when the directory holds one image)."""
-    import cv2
-
-    path = pathlib.Path(path)
-    if path.is_file():
-        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if labels is None or labels.ndim != 2:
-            raise ValueError(f"{path}: missing, unreadable or not a single-channel label image")
-        return {int(v): labels == v for v in np.unique(labels) if v != 0}
-    if not path.is_dir():
-        raise ValueError(f"{path}: masks must be a label image or a BOP mask_visib directory")
-    names = sorted(path.glob("*_*.png"))
-    images = sorted({int(n.stem.split("_")[0]) for n in names if n.stem.split("_")[0].isdigit()})
-    if image_id is None:
-        if len(images) != 1:
-            raise ValueError(f"{path}: holds the masks of {len(images)} images; give the image id (--image-id)")
-        image_id = images[0]
-    from ctxpose_jax.data import bop
-
-    entries = bop.load_scene_gt(path.parent).get(int(image_id))
-    if entries is None:
-        raise ValueError(f"{path.parent / 'scene_gt.json'}: no ground-truth entries for image {image_id}")
-    masks = {}
-    for k, entry in enumerate(entries):
-        name = path / f"{int(image_id):06d}_{k:06d}.png"
-        mask = cv2.imread(str(name), cv2.IMREAD_GRAYSCALE)
-        if mask is None:
-            raise ValueError(f"{name}: missing or unreadable mask of object {entry['obj_id']}")
-        masks[int(entry["obj_id"])] = mask > 0
-    return masks
-
-
-def overlay(
-    rgb, K, detections: Sequence[Detection], extents: dict, diameters: dict, ground_truth: Sequence[tuple] = ()
-) -> np.ndarray:
-    """The frame with each estimated pose's box and axes, ``ground_truth``
-    ``(obj_id, R, t)`` boxes in thin green, and lost objects listed."""
-    import cv2
-
-    from ctxpose_jax.utils import visualization
-
-    drawings = [visualization.PoseDrawing(R, t, (60, 255, 60), "", extents.get(o), 0.0, 1) for o, R, t in ground_truth]
-    for k, d in enumerate(detections):
-        if d.lost is None:
-            drawings.append(
-                visualization.PoseDrawing(
-                    d.R,
-                    d.t,
-                    visualization.PALETTE[k % len(visualization.PALETTE)],
-                    f"{d.obj_id}" + ("" if d.score is None else f" {d.score:.2f}"),
-                    extents.get(d.obj_id),
-                    0.5 * diameters.get(d.obj_id, 0.1),
-                )
-            )
-    image = visualization.draw_poses(rgb, K, drawings)
-    lost = [f"{d.obj_id}: {d.lost}" for d in detections if d.lost is not None]
-    for k, line in enumerate(lost):
-        cv2.putText(
-            image, "lost " + line, (8, 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
-        )
-    return image

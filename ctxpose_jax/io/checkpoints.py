@@ -171,6 +171,7 @@ class ModelMetadata(NamedTuple):
     crop_size: int = 0  #: the square colour crop's side in pixels (0: not recorded)
     num_points: int = 0  #: observed points per object (0: not recorded)
     image_normalisation: str = "imagenet"  #: "imagenet" (0..1 values) or "reference" (DenseFusion's 0..255)
+    object_names: dict = {}  #: obj id -> name, for overlays and messages (empty: not recorded)
     source: dict = {}  #: provenance, e.g. the files of a converted reference checkpoint
 
     def to_json(self) -> dict:
@@ -183,6 +184,7 @@ class ModelMetadata(NamedTuple):
             "crop_size": int(self.crop_size),
             "num_points": int(self.num_points),
             "image_normalisation": self.image_normalisation,
+            **({"object_names": {str(k): str(v) for k, v in self.object_names.items()}} if self.object_names else {}),
             **self.source,
         }
 
@@ -200,6 +202,7 @@ class ModelMetadata(NamedTuple):
                 crop_size=int(data.get("crop_size", 0)),
                 num_points=int(data.get("num_points", 0)),
                 image_normalisation=str(data.get("image_normalisation", "imagenet")),
+                object_names={int(k): str(v) for k, v in data.get("object_names", {}).items()},
                 source={k: v for k, v in data.items() if k not in known},
             )
         except (TypeError, ValueError, AttributeError) as err:

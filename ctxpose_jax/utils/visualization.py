@@ -19,6 +19,7 @@ __all__ = [
     "box_extents",
     "box_corners",
     "draw_poses",
+    "pose_overlay",
     "mask_tint",
     "segmentation_panel",
     "confusion_picture",
@@ -100,6 +101,60 @@ def draw_poses(rgb: np.ndarray, K: np.ndarray, drawings: Sequence[PoseDrawing]) 
                 1,
                 cv2.LINE_AA,
             )
+    return image
+
+
+def _text(image, text, origin, colour, scale=0.42):
+    """``text`` on a dark box, readable on any background."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = origin
+    cv2.rectangle(image, (x - 2, y - h - 3), (x + w + 2, y + base), (0, 0, 0), cv2.FILLED)
+    cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+#: RGB colour of the ground-truth boxes of :func:`pose_overlay`
+GROUND_TRUTH_COLOUR = (255, 255, 255)
+
+
+def pose_overlay(rgb, K, detections, extents: dict, diameters: dict, names: dict | None = None,
+                 ground_truth: Sequence[tuple] = ()) -> np.ndarray:  # fmt: skip
+    """The frame with each estimated pose's box and axes in its own colour, the outline of the
+    mask it came from in the same colour and a label ``name score``; ``ground_truth``
+    ``(obj_id, R, t)`` boxes in thin white; the lost objects and a legend in the corners.
+
+    ``detections`` are :class:`ctxpose_jax.inference.predictor.Detection` (any object with
+    ``obj_id``, ``R``, ``t``, ``score``, ``lost``, ``mask``); ``extents`` and ``diameters`` map
+    object ids to the model's box (:func:`box_extents`, metres) and diameter; ``names`` to the
+    objects' names (default: ``object N``)."""
+    names = names or {}
+
+    def name(o):
+        return names.get(o, f"object {o}")
+
+    image = np.ascontiguousarray(np.asarray(rgb, np.uint8).copy())
+    for k, d in enumerate(detections):
+        if d.lost is None and d.mask is not None:
+            contours, _ = cv2.findContours(np.asarray(d.mask, np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(image, contours, -1, PALETTE[k % len(PALETTE)], 1, cv2.LINE_AA)
+    drawings = [PoseDrawing(R, t, GROUND_TRUTH_COLOUR, "", extents.get(o), 0.0, 1) for o, R, t in ground_truth]
+    for k, d in enumerate(detections):
+        if d.lost is None:
+            drawings.append(PoseDrawing(d.R, d.t, PALETTE[k % len(PALETTE)], "", extents.get(d.obj_id),
+                                        0.5 * diameters.get(d.obj_id, 0.1)))  # fmt: skip
+    image = draw_poses(image, K, drawings)
+    for k, d in enumerate(detections):
+        if d.lost is None and d.t[2] > 0:
+            u, v = _project(np.asarray(K, np.float64), np.asarray(d.t, np.float64)[None])[0]
+            label = name(d.obj_id) + ("" if d.score is None else f" {d.score:.2f}")
+            _text(image, label, (int(u) + 4, int(v) - 4), PALETTE[k % len(PALETTE)])
+    lost = [f"lost {name(d.obj_id)}: {d.lost}" for d in detections if d.lost is not None]
+    for k, line in enumerate(lost):
+        _text(image, line, (8, 18 + 18 * k), (255, 255, 255))
+    legend = ["thick box, axes, outline: estimate and its mask (name, fit score)"]
+    if len(ground_truth):
+        legend.append("thin white box: ground truth")
+    for k, line in enumerate(reversed(legend)):
+        _text(image, line, (8, image.shape[0] - 10 - 18 * k), (255, 255, 255), 0.4)
     return image
 
 
