@@ -34,6 +34,7 @@ def test_a_scene_frame_is_rgb_in_metres_with_its_own_camera(tmp_path):
     assert (frame.rgb[..., 0] == 10).all() and (frame.rgb[..., 1:] == 0).all()  # red first, not OpenCV's BGR
     np.testing.assert_allclose(frame.depth, 1100 * 0.1e-3, rtol=1e-6)  # 1100 units of 0.1 mm
     assert frame.K[0, 0] == 510
+    cv2.imwrite(str(scene / "rgb" / "000004.png"), np.zeros((12, 16, 3), np.uint8))
     with pytest.raises(ValueError, match=r"scene_camera.json: no camera for image 4"):
         frames.read_scene_frame(scene, 4)
     (scene / "rgb" / "000003.png").unlink()

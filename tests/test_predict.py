@@ -275,9 +275,9 @@ def test_predict_cli_bad_files_end_in_one_line_and_exit_code_2(tmp_path, capsys)
         (["--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
           str(tmp_path / "cam.json")], "cam.json: cannot read camera JSON"),
         (["--rgb", str(tmp_path / "missing.png"), "--depth", str(tmp_path / "depth.png"), "--camera",
-          str(tmp_path / "cam.json")], "missing.png: missing or unreadable image"),
+          str(tmp_path / "cam.json")], "missing.png: missing image"),
         (["--rgb", str(tmp_path / "rgb.png")], "give --depth, --camera"),
-        (["--scene", str(tmp_path)], "--scene needs --image-id"),
+        (["--scene", str(tmp_path)], "neither a BOP scene (scene_camera.json) nor a split of scenes"),
     ]  # fmt: skip
     for arguments, message in cases:
         with pytest.raises(SystemExit) as stop:

@@ -135,18 +135,23 @@ def _frame_refs(args) -> list[_FrameRef]:
     return refs
 
 
-def _predict(predictor, ref: _FrameRef):
-    """``(frame, detections, times)`` of one frame, timed without compilation: a frame whose
-    call compiled a new input shape is run again for its times (the poses are the same)."""
+def _read(ref: _FrameRef):
+    """``(frame, masks or None, ground truth)`` of one frame named on the command line."""
     frame = ref.read()
     masks = frames.read_masks(ref.masks, ref.im_id) if ref.masks else None
     if masks is not None and any(m.shape != frame.depth.shape for m in masks.values()):
         raise ValueError(f"{ref.masks}: masks are not of the frame's size {frame.depth.shape}")
+    return frame, masks, ref.ground_truth()
+
+
+def _predict(predictor, ref: _FrameRef, frame, masks):
+    """``(detections, times)`` of one frame, timed without compilation: a frame whose call
+    compiled a new input shape is run again for its times (the poses are the same)."""
     seen = len(predictor.shapes_seen)
     detections, times = predictor.predict_with_times(frame.rgb, frame.depth, frame.K, ref.objects, masks)
     if len(predictor.shapes_seen) != seen:
         detections, times = predictor.predict_with_times(frame.rgb, frame.depth, frame.K, ref.objects, masks)
-    return frame, detections, times
+    return detections, times
 
 
 def _summary(ref, detections, seconds) -> str:
@@ -211,6 +216,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         refs = _frame_refs(args)
+        first = _read(refs[0]) if len(refs) == 1 else None  # a bad file ends the command before the model loads
         model_points = None
         if args.models:
             info = bop.load_models_info(args.models)
@@ -230,7 +236,7 @@ def main(argv=None):
             verification=verification,
         )
         extents = _model_extents(args.models) if args.models else predictor.extents
-        results = [(*_predict(predictor, refs[0]), refs[0].ground_truth())] if len(refs) == 1 else None
+        predicted = _predict(predictor, refs[0], *first[:2]) if first else None
     except (ValueError, OSError) as err:
         common.fail(parser, err)
     out = pathlib.Path(args.out)
@@ -240,8 +246,8 @@ def main(argv=None):
     records, estimates, failed = [], [], []
     for k, ref in enumerate(refs):
         try:
-            frame, detections, times, ground_truth = results[0] if results else (*_predict(predictor, ref),
-                                                                                 ref.ground_truth())  # fmt: skip
+            frame, masks, ground_truth = first or _read(ref)
+            detections, times = predicted or _predict(predictor, ref, frame, masks)
         except (ValueError, OSError) as err:
             failed.append({"scene_id": ref.scene_id, "im_id": ref.im_id, "error": str(err)})
             print(f"scene {ref.scene_id} image {ref.im_id}: cannot be used: {err}", file=sys.stderr)
@@ -270,7 +276,6 @@ def main(argv=None):
                     + (f"score {d.score:.2f}, " if d.score is not None else "") + f"confidence {d.confidence:.3f}"
                 ))  # fmt: skip
         print(_summary(ref, detections, seconds) + (f" ({k + 1} of {len(refs)})" if len(refs) > 1 else ""))
-        results = None
     files.write_json_atomically(out / "predictions.json", {
         "units": "metres; x_cam = R x_model + t", "checkpoint": str(args.checkpoint), "iterations": args.iterations,
         "icp_iterations": predictor.icp_iterations, "verified": predictor.verification is not None,

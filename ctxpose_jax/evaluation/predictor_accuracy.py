@@ -203,9 +203,10 @@ def evaluate_predictor(
         if g in picked and overlay_dir is not None:
             overlay_dir.mkdir(parents=True, exist_ok=True)
             at_shown = [d if d.lost else d._replace(R=d.rotations[shown], t=d.translations[shown]) for d in detections]
-            image = predict_lib.overlay(
-                frame.rgb, frame.K, at_shown, extents, dataset.diameters, [(i.obj_id, i.R, i.t) for i in instances]
-            )
+            image = visualization.pose_overlay(
+                frame.rgb, frame.K, at_shown, extents, dataset.diameters, getattr(predictor, "names", {}),
+                [(i.obj_id, i.R, i.t) for i in instances],
+            )  # fmt: skip
             path = overlay_dir / f"{g:05d}_{'_'.join(pathlib.Path(frame.source).parts[-2:])}.png"
             cv2.imwrite(str(path), image[..., ::-1])
             written.append(str(path))

@@ -76,8 +76,8 @@ def read_frame(rgb_path, depth_path, camera_path, image_id: int | None = None) -
     """The frame of a colour image, a depth image (16-bit PNG or float TIFF in units of the
     camera's ``depth_scale`` mm; :func:`ctxpose_jax.data.dataset.read_depth`) and a camera file
     (``image_id``: the entry of a ``scene_camera.json`` holding several images)."""
-    K, depth_scale = read_camera(camera_path, image_id)
     rgb = read_rgb(rgb_path)
+    K, depth_scale = read_camera(camera_path, image_id)
     return RGBDFrame(rgb, dataset.read_depth(depth_path, depth_scale, rgb.shape[:2]), K)
 
 
