@@ -1,5 +1,5 @@
 """One 640 x 480 frame through a segmenter, as ``Predictor.segment`` runs it: the segmenter
-trained from scratch (``models/lmo8_synth``'s architecture: widths 12-24-48-96, group
+trained from scratch (``models/lmo8_renders``'s architecture: widths 12-24-48-96, group
 normalisation, scale 0.4) against the one on the pretrained EfficientNet-Lite0 (scale 1,
 decoder width 96), from the uint8 image to the final labels (resize, network, softmax at
 full size, one region per object). Alternating rounds, medians over rounds.

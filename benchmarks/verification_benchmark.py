@@ -1,5 +1,5 @@
 """One object's pose with verified hypotheses against the network's single pose, as the
-``Predictor`` runs it: the shipped model (``models/lmo8_synth``) on the shipped frame
+``Predictor`` runs it: the shipped model (``models/lmo8_renders``) on the shipped frame
 (``tests/data/lmo8_synth_frame``, the driller with its visible mask), 2 refinement iterations
 and 60 ICP iterations on 2,000 model points. Timed from the prepared sample to the pose (the
 networks, ICP and, with verification, the fit scores), alternating rounds, medians.
@@ -38,7 +38,7 @@ def main():
     K, scale = read_camera(FRAME / "camera.json")
     depth = dataset.read_depth(FRAME / "depth.png", scale, rgb.shape[:2])
     mask = dataset.read_image(FRAME / f"mask_visib_obj_{OBJECT:06d}.png", 0) > 0
-    release = ROOT / "models" / "lmo8_synth"
+    release = ROOT / "models" / "lmo8_renders"
     points = checkpoints.load_model_points(release / "model")
     base = Predictor.load(release, icp_iterations=60, model_points=points)
     settings = [VerificationConfig(hypotheses=k, turns=turns) for k, turns in ((1, False), (5, False), (2, True),

@@ -105,3 +105,37 @@ def test_the_check_finds_a_name_that_does_not_exist(tmp_path):
     assert not _resolves("ctxpose_jax.evaluation.metrics.add_s_typo") and _resolves(
         "ctxpose_jax.evaluation.metrics.add"
     )
+
+
+def _records_tool():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("records_render", ROOT / "docs" / "records" / "render.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_figure_agrees_with_its_record():
+    """The tables rendered from docs/records/ are what the texts hold, and every text that cites a
+    record holds its figures (``python docs/records/render.py`` rebuilds the tables)."""
+    tool = _records_tool()
+    assert tool.disagreements(tool.load_records()) == []
+
+
+def test_a_figure_changed_in_a_table_or_a_citing_text_is_found(tmp_path):
+    import shutil
+
+    tool = _records_tool()
+    records = tool.load_records()
+    (tmp_path / "docs").mkdir()
+    shutil.copytree(ROOT / "models", tmp_path / "models", ignore=shutil.ignore_patterns("model", "segmenter"))
+    readme = (ROOT / "README.md").read_text()
+    assert "77.4 % mean ADD(-S)" in readme
+    (tmp_path / "README.md").write_text(readme.replace("77.4 % mean ADD(-S)", "78.4 % mean ADD(-S)"))
+    config = tmp_path / "ctxpose_jax" / "configs" / "demo.py"
+    config.parent.mkdir(parents=True)
+    config.write_text((ROOT / "ctxpose_jax" / "configs" / "demo.py").read_text().replace("77.4 %", "78.4 %"))
+    found = tool.disagreements(records, tmp_path)
+    assert "README.md: a records table differs from its records" in found
+    assert any(line.startswith("ctxpose_jax/configs/demo.py: cites record demo but lacks ['77.4 %']") for line in found)

@@ -645,12 +645,17 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     assert (out / "segmenter_training_config.json").is_file() and "Segmenter: data `synthetic` at" in card
     # The symmetric and non-symmetric means are filled in (the tiny data has both types).
     assert all(row.count(" %") == 3 for row in card.splitlines() if row.startswith("| 2 |"))
-    assert f"--checkpoint {out} " in card and f"from `{workdir}`" in card
-    assert "## Limits and notes\n\nTrained on **tiny** scenes only.\n\n## Licences" in card
+    assert f"--checkpoint {out} " in card and str(workdir) not in card  # no path of the releaser's machine
+    # The card's sections in order, the notes' text (no heading: the limitations) under its section.
+    from ctxpose_jax.io.model_cards import CARD_SECTIONS
+
+    headings = [line[3:] for line in card.splitlines() if line.startswith("## ")]
+    assert headings == list(CARD_SECTIONS)
+    assert "## Limitations\n\nTrained on **tiny** scenes only.\n\n## Use" in card
     for o in predictor.object_ids:
         kind = "symmetric" if o in predictor.symmetric_ids else "non-symmetric"
         assert f"- object {o}: {kind}, diameter " in card
-    assert "## Inputs" in card and "MIT" in card
+    assert "## Inputs and outputs" in card and "MIT" in card
     source_bytes = sum(p.stat().st_size for p in (workdir / "model").rglob("*") if p.is_file())
     assert report["sizes"]["model_bytes"] < 0.7 * source_bytes
     # Loaded back as float32, equal to the source parameters rounded to float16.

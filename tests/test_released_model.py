@@ -1,4 +1,4 @@
-"""The released model ``models/lmo8_synth`` on a fresh clone: it loads, is small, and
+"""The released model ``models/lmo8_renders`` on a fresh clone: it loads, is small, and
 estimates the poses of a synthetic frame it never saw.
 
 The frame (``tests/data/lmo8_synth_frame``, its README says where it comes from) is
@@ -26,7 +26,7 @@ from ctxpose_jax.io import checkpoints
 from ctxpose_jax.io.frames import read_camera
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-RELEASE = ROOT / "models" / "lmo8_synth"
+RELEASE = ROOT / "models" / "lmo8_renders"
 FRAME = ROOT / "tests" / "data" / "lmo8_synth_frame"
 SYMMETRIC = {10, 11}  # eggbox and glue, as the release's metadata says (checked below)
 # What the release reaches on the frame (2026-12-24, 2 iterations, verified hypotheses, ICP 60 on
@@ -63,8 +63,9 @@ def test_release_is_small_float16_and_says_how_it_was_made():
     for part, info in (("model", "model.json"), ("segmenter", "segmenter.json")):
         assert json.loads((RELEASE / part / info).read_text())["storage_dtype"] == "float16"
     card = (RELEASE / "MODEL_CARD.md").read_text()
-    for section in ("## Training", "## What it reaches", "## Limits and notes"):
+    for section in ("## Training data", "## Evaluation", "## Limitations", "## Licences"):
         assert section in card
+    assert "(ape)" in card and "(holepuncher)" in card  # the objects by name
     assert json.loads((RELEASE / "training_config.json").read_text())["data"]["synth_appearance"] == "randomised"
 
 

@@ -1,5 +1,5 @@
 """The scene-2 segmenter ``models/lmo8_scene2`` on a fresh clone: it is small, says which
-real frames it was trained on, loads beside the pose networks of ``models/lmo8_synth`` and
+real frames it was trained on, loads beside the pose networks of ``models/lmo8_renders`` and
 segments the real frame it never saw (``tests/data/lmo_scene2_frame``, its README says
 where it comes from) far better than the renders-only segmenter.
 
@@ -22,12 +22,12 @@ from ctxpose_jax.inference.predictor import Predictor
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENE = ROOT / "models" / "lmo8_scene2"
-POSE = ROOT / "models" / "lmo8_synth"
+POSE = ROOT / "models" / "lmo8_renders"
 FRAME = ROOT / "tests" / "data" / "lmo_scene2_frame"
 # What the segmenters reach on the frame (2026-12-24, the float16 release and its float32 workdir alike):
 # the scene's mean IoU 0.61 over the 8 objects, 7 found (can 0.78, cat 0.71, driller 0.70, duck 0.80,
 # eggbox 0.66, glue 0.52, holepuncher 0.71; the ape, 20 % visible, missed); the renders-only
-# segmenter of models/lmo8_synth 0.43, 5 found.
+# segmenter of models/lmo8_renders 0.43, 5 found.
 MIN_MEAN_IOU = 0.55
 MIN_FOUND = 6  # objects with IoU >= 0.5
 MARGIN = 0.1  # the scene segmenter's mean IoU above the renders-only one's
@@ -58,7 +58,7 @@ def scene_predictor():
 def test_the_scene_segmenter_is_small_and_its_card_names_its_frames():
     total = sum(p.stat().st_size for p in SCENE.rglob("*") if p.is_file())
     assert total <= 5e6, f"{SCENE} is {total / 1e6:.1f} MB"
-    assert not (SCENE / "model").exists()  # the pose networks are models/lmo8_synth's
+    assert not (SCENE / "model").exists()  # the pose networks are models/lmo8_renders's
     assert json.loads((SCENE / "segmenter" / "segmenter.json").read_text())["storage_dtype"] == "float16"
     card = (SCENE / "MODEL_CARD.md").read_text()
     results = json.loads((SCENE / "segmenter_results.json").read_text())

@@ -16,7 +16,7 @@ in 17.0 min of training (the time limit), 1.1 min of evaluation, **77.4 % mean A
 d** after 2 refinement iterations and ICP on the held-out scenes (symmetric objects 97.5 %,
 non-symmetric 67.3 %, their median rotation error 5.9 degrees, translation 0.39 cm); 56.6 %
 without ICP; 22.8 min for the whole command (install, 612 frames rendered, training,
-evaluation). Earlier measurements, on other code and machines, are in docs/learning.md.
+evaluation). The measurements that chose this recipe are in docs/learning.md.
 """
 
 from ctxpose_jax.config import DataConfig, EvalConfig, OptimConfig, TrainConfig

@@ -18,7 +18,7 @@ and the frames are used as rendered (with the colour jitter).
 Results on the 40 real LM-O frames (2-core AMD EPYC, 2026-12-22; real IoU, detection, mask AP):
 no variant 32.9 %, 38.0 %, 11.6 (30.9 training minutes); ``background`` 30.7 %, 34.4 %, 10.6;
 ``background,photometric`` 34.1 %, 40.5 %, 15.3 (26.8 minutes; the segmenter of
-``models/lmo8_synth``); ``background,photometric,finetune`` 30.2 %, 41.8 %, 13.8.
+``models/lmo8_renders``); ``background,photometric,finetune`` 30.2 %, 41.8 %, 13.8.
 """
 
 from ctxpose_jax.config import TrainConfig

@@ -12,13 +12,13 @@ AMX-BF16 units (its 9,000 steps took 42 minutes with them; at this run's 2.2 est
 per second, 9,000 steps would reach the refiner's start after about 55 minutes and the hour
 would cut the schedule near 7,900 steps: an estimate, not run).
 
-Result on a 2-core CPU (AMD EPYC, no AMX-BF16; 2026-12-20; each stage
-alone on the machine): pose networks 5,400 steps in 44.4 min, **57.8 % mean ADD(-S) <
-0.1 d** after 2 refinement iterations and ICP on the held-out randomised scenes (symmetric
-99.3 %, non-symmetric 44.0 %), 35.7 % without ICP; on the real LM-O RGB-D frame 5 of 8
-objects within 0.1 d with GT masks (``lmo8_synth``: 6 of 8), 0 of 8 with this segmenter's
-masks. Segmenter 32.7 min, held-out IoU 23.9 %, detection 37.6 %; on the 40 real LM-O
-frames 16.9 % IoU and 22.7 % detection.
+Result (AMD EPYC, 2 cores, no AMX-BF16; the record ``docs/records/lmo8_renders_pose_randomised.json``):
+the pose networks of ``models/lmo8_renders``, 5,400 steps in 36.4 min of training (2026-12-22,
+alone on the machine); on the 438 held-out randomised instances (``evaluate.py --masks gt``,
+2026-12-24) **60.7 % ADD(-S) < 0.1 d verified** (the best of 8 hypotheses by the fit to the
+depth), 57.1 % for the single pose. This config's own segmenter (from scratch, group
+normalisation; ``docs/records/scratch_segmenter_real.json``): 32.2 min of training, on the 40
+real LM-O frames 16.9 % IoU and 22.7 % detection.
 """
 
 from ctxpose_jax.config import TrainConfig
