@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from ctxpose_jax import config as config_lib
 from ctxpose_jax.configs import load_config
-from ctxpose_jax.models import PoseBatch, layers, pose_model
+from ctxpose_jax.models import PoseBatch, pose_model, precision
 from ctxpose_jax.pose import training_step
 from ctxpose_jax.training import datasets, train_pose
 
@@ -52,7 +52,7 @@ VARIANTS = {
 def matmul_rates(n: int = 2048) -> dict:
     a = jnp.ones((n, n), jnp.float32)
     f32 = jax.jit(lambda x, y: x @ y)
-    bf16 = jax.jit(lambda x, y: layers.bfloat16_matmul(x, y))
+    bf16 = jax.jit(lambda x, y: precision.bfloat16_matmul(x, y))
     out = {}
     for name, fn in (("float32", f32), ("bfloat16_operands_float32_accumulation", bf16)):
         t = common.time_call(fn, a, a, repeats=10)
@@ -141,7 +141,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=12)
     args = parser.parse_args()
     base = load_config("demo")
-    results = {"matmul": matmul_rates(), "bfloat16_is_fast": layers.bfloat16_is_fast(), "steps": {}}
+    results = {"matmul": matmul_rates(), "bfloat16_is_fast": precision.bfloat16_is_fast(), "steps": {}}
     print(results["matmul"], flush=True)
     for name, overrides in VARIANTS.items():
         config = base

@@ -37,13 +37,13 @@ SETTINGS = {"pspnet": {"crop_size": 120, "num_points": 500}, "light": {"crop_siz
 def synthetic_frame(objects: int = 6, seed: int = 3):
     """``(Frame, {obj_id: visible mask}, object ids)`` of a rendered scene."""
     from ctxpose_jax.data.input_pipeline import Frame
-    from ctxpose_jax.synth import catalogue, scenes
+    from ctxpose_jax.synth import catalogue, scenes, views
 
     objs = catalogue.builtin_catalogue()
     rng = np.random.default_rng(seed)
     while True:
         scene = scenes.sample_scene(objs, rng, scenes.SceneConfig(min_objects=objects, max_objects=objects))
-        rendered = scenes.render_frame(scene, scenes.sample_camera(scene, rng), rng)
+        rendered = views.render_frame(scene, views.sample_camera(scene, rng), rng)
         masks = {g["obj_id"]: m for g, m in zip(rendered.gt, rendered.masks_visib, strict=True) if m.sum() > 200}
         if len(masks) >= objects - 1:
             frame = Frame(rendered.rgb, rendered.depth.astype(np.float32) * 1e-3, scenes.LINEMOD_K, "benchmark")

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from ctxpose_jax.lib3d import render
-from ctxpose_jax.synth import catalogue, scenes, writer
+from ctxpose_jax.synth import catalogue, scenes, views, writer
 
 import common
 
@@ -34,7 +34,7 @@ def breakdown(n_frames: int = 10) -> dict:
     K, w, h = scenes.LINEMOD_K, 640, 480
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(n_frames):
-            R_wc, t_wc = scenes.sample_camera(scene, rng)
+            R_wc, t_wc = views.sample_camera(scene, rng)
             t0 = time.perf_counter()
             out = scene.world.render(R_wc, t_wc, K, w, h)
             t1 = time.perf_counter()
@@ -43,9 +43,9 @@ def breakdown(n_frames: int = 10) -> dict:
             t2 = time.perf_counter()
             albedo = out.colour.copy()
             table = out.instance == len(scene.objects) + len(scene.clutter) - 1
-            albedo[table] = scenes.table_albedo(((out.point - t_wc) @ R_wc)[table], scene.table_hues)
+            albedo[table] = views.table_albedo(((out.point - t_wc) @ R_wc)[table], scene.table_hues)
             rgb = render.shade(out, albedo, np.array([0.2, -0.5, -1.0]), 0.8, 0.3)
-            rgb = np.where((out.instance >= 0)[..., None], rgb, scenes._background(scene.background_seed, h, w))
+            rgb = np.where((out.instance >= 0)[..., None], rgb, views._background(scene.background_seed, h, w))
             t3 = time.perf_counter()
             depth = render.sensor_depth(out, rng)
             rgb8 = np.clip((rgb + rng.normal(0, 0.01, rgb.shape)) * 255, 0, 255).astype(np.uint8)

@@ -33,7 +33,7 @@ import with :func:`ctxpose_jax.models.densefusion_import.from_densefusion`):
    batch of 8.
 
 Our bfloat16 contestants run by default only where the CPU has AMX-BF16 units
-(:func:`ctxpose_jax.models.layers.bfloat16_is_fast`; elsewhere bfloat16 products
+(:func:`ctxpose_jax.models.precision.bfloat16_is_fast`; elsewhere bfloat16 products
 are slower than float32 and the library's ``"auto"`` picks float32); ``--dtypes``
 chooses.
 
@@ -247,7 +247,7 @@ def main(argv=None):
         help="our compute dtypes to time (default: float32, and bfloat16 where the CPU has BF16 units)",
     )
     args = parser.parse_args(argv)
-    from ctxpose_jax.models.layers import bfloat16_is_fast
+    from ctxpose_jax.models.precision import bfloat16_is_fast
 
     dtypes = args.dtypes or ["float32", *(["bfloat16"] if bfloat16_is_fast() else [])]
     import torch

@@ -102,3 +102,13 @@ def test_plain_drops_the_markup_and_keeps_the_names():
     assert plain("the :class:`~ctxpose_jax.inference.predictor.Predictor` of ``DIR``") == "the Predictor of DIR"
     assert plain(":func:`ctxpose_jax.io.frames.read_frame`") == "ctxpose_jax.io.frames.read_frame"
     assert plain("no markup: a`b` c") == "no markup: a`b` c"
+
+
+def test_the_evaluate_command_needs_nothing_of_the_training_package():
+    code = (
+        "import sys, ctxpose_jax.cli.evaluate, ctxpose_jax.cli.predict; "
+        "print(sorted(m for m in sys.modules if m.startswith('ctxpose_jax.training')))"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"

@@ -7,6 +7,7 @@ import pytest
 
 from ctxpose_jax.data import bop, linemod
 from ctxpose_jax.data import input_pipeline as ip
+from ctxpose_jax.data.loader import Loader
 from ctxpose_jax.lib3d import geometry
 
 K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
@@ -203,7 +204,7 @@ def test_loader_is_deterministic_resumable_and_counts_lost(synthetic_dataset):
         next(iter(strict))
     assert strict.lost["too few points"] >= len(ds)
     with pytest.raises(ValueError, match="no instances"):
-        ip.Loader(lambda i, rng: None, 0, 2, cfg)
+        Loader(lambda i, rng: None, 0, 2, cfg)
 
 
 def test_grouped_loader_gives_one_type_per_batch_and_resumes():
@@ -226,7 +227,7 @@ def test_grouped_loader_gives_one_type_per_batch_and_resumes():
             bool(groups[i]),
         )
 
-    loader = ip.Loader(load, 23, 4, cfg, seed=1, workers=2, groups=groups)
+    loader = Loader(load, 23, 4, cfg, seed=1, workers=2, groups=groups)
     batches = list(itertools.islice(loader, 12))
     seen = set()
     for b in batches:
@@ -240,12 +241,12 @@ def test_grouped_loader_gives_one_type_per_batch_and_resumes():
     for b in batches[:6]:
         first_epoch.update(b.points[b.valid, 0, 0].astype(int).tolist())
     assert first_epoch == {i for i in range(23) if i % 7 != 6}
-    resumed = ip.Loader(load, 23, 4, cfg, seed=1, position=4 * 5, workers=1, groups=groups)
+    resumed = Loader(load, 23, 4, cfg, seed=1, position=4 * 5, workers=1, groups=groups)
     np.testing.assert_array_equal(next(iter(resumed)).points, batches[5].points)
     with pytest.raises(ValueError, match="one entry per instance"):
-        ip.Loader(load, 23, 4, cfg, groups=groups[:5])
+        Loader(load, 23, 4, cfg, groups=groups[:5])
     with pytest.raises(ValueError, match="multiple of the batch size"):
-        ip.Loader(load, 23, 4, cfg, position=3, groups=groups)
+        Loader(load, 23, 4, cfg, position=3, groups=groups)
 
 
 def test_stack_marks_lost_samples():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from xla_cost import flops
 
-from ctxpose_jax.models import colour_encoder, layers
+from ctxpose_jax.models import colour_encoder, layers, precision
 
 
 def rel(a, b):
@@ -76,7 +76,7 @@ def test_bfloat16_convolution_matches_float32(cin, kernel, stride, dilation, pad
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.standard_normal((2, 9, 11, cin)), jnp.float32)
     kwargs = dict(strides=(stride, stride), padding=padding, kernel_dilation=(dilation, dilation))
-    f32, bf16 = nn.Conv(16, (kernel, kernel), **kwargs), layers.conv(16, (kernel, kernel), "bfloat16", **kwargs)
+    f32, bf16 = nn.Conv(16, (kernel, kernel), **kwargs), precision.conv(16, (kernel, kernel), "bfloat16", **kwargs)
     params = f32.init(jax.random.key(0), x)
     assert jax.tree.map(jnp.shape, bf16.init(jax.random.key(0), x)) == jax.tree.map(jnp.shape, params)
     a, b = f32.apply(params, x), jax.jit(bf16.apply)(params, x)
@@ -93,23 +93,23 @@ def test_bfloat16_convolution_matches_float32(cin, kernel, stride, dilation, pad
 
 
 def test_bfloat16_convolution_keeps_few_channels_in_float32():
-    x = jnp.asarray(np.random.default_rng(4).standard_normal((1, 8, 8, layers.BFLOAT16_CONV_MIN_CHANNELS - 1)))
-    f32, bf16 = nn.Conv(4, (3, 3)), layers.conv(4, (3, 3), "bfloat16")
+    x = jnp.asarray(np.random.default_rng(4).standard_normal((1, 8, 8, precision.BFLOAT16_CONV_MIN_CHANNELS - 1)))
+    f32, bf16 = nn.Conv(4, (3, 3)), precision.conv(4, (3, 3), "bfloat16")
     params = f32.init(jax.random.key(0), x)
     np.testing.assert_array_equal(bf16.apply(params, x), f32.apply(params, x))
     with pytest.raises(ValueError, match="ungrouped"):
-        layers.conv(4, (3, 3), "bfloat16", feature_group_count=3).init(jax.random.key(0), x[..., :126])
+        precision.conv(4, (3, 3), "bfloat16", feature_group_count=3).init(jax.random.key(0), x[..., :126])
     with pytest.raises(ValueError, match="compute_dtype must be"):
-        layers.conv(4, (3, 3), "float16")
+        precision.conv(4, (3, 3), "float16")
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU's flags decide on CPUs only")
 def test_bfloat16_is_fast_needs_amx_not_avx512_bf16():
     # AVX-512-BF16 without AMX runs XLA's bfloat16 products slower than float32 ones.
-    assert layers.bfloat16_is_fast(frozenset({"avx2", "avx512f", "amx_tile", "amx_bf16"}))
-    assert not layers.bfloat16_is_fast(frozenset({"avx2", "avx512f", "avx512_bf16", "avx512_fp16"}))
-    assert not layers.bfloat16_is_fast(frozenset())
-    assert layers.resolve_compute_dtype("auto") == ("bfloat16" if layers.bfloat16_is_fast() else "float32")
+    assert precision.bfloat16_is_fast(frozenset({"avx2", "avx512f", "amx_tile", "amx_bf16"}))
+    assert not precision.bfloat16_is_fast(frozenset({"avx2", "avx512f", "avx512_bf16", "avx512_fp16"}))
+    assert not precision.bfloat16_is_fast(frozenset())
+    assert precision.resolve_compute_dtype("auto") == ("bfloat16" if precision.bfloat16_is_fast() else "float32")
 
 
 @pytest.mark.parametrize(
@@ -120,7 +120,7 @@ def test_float32_convolution_with_tap_kernel_gradient_matches_xla(cin, kernel, s
     rng = np.random.default_rng(7)
     x = jnp.asarray(rng.standard_normal((2, 9, 11, cin)), jnp.float32)
     kwargs = dict(strides=(stride, stride), padding=padding, kernel_dilation=(dilation, dilation))
-    xla, ours = nn.Conv(8, (kernel, kernel), **kwargs), layers.conv(8, (kernel, kernel), **kwargs)
+    xla, ours = nn.Conv(8, (kernel, kernel), **kwargs), precision.conv(8, (kernel, kernel), **kwargs)
     params = xla.init(jax.random.key(0), x)
     np.testing.assert_array_equal(jax.jit(ours.apply)(params, x), xla.apply(params, x))  # XLA's forward
     loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))
@@ -139,8 +139,10 @@ def test_float32_convolution_with_tap_kernel_gradient_matches_xla(cin, kernel, s
 
 
 def test_float32_convolution_below_the_threshold_is_xla_s_and_checks_its_input():
-    x = jnp.asarray(np.random.default_rng(8).standard_normal((1, 8, 8, layers.FLOAT32_TAP_GRADIENT_MIN_CHANNELS - 1)))
-    xla, ours = nn.Conv(4, (3, 3)), layers.conv(4, (3, 3))
+    x = jnp.asarray(
+        np.random.default_rng(8).standard_normal((1, 8, 8, precision.FLOAT32_TAP_GRADIENT_MIN_CHANNELS - 1))
+    )
+    xla, ours = nn.Conv(4, (3, 3)), precision.conv(4, (3, 3))
     params = xla.init(jax.random.key(0), x)
     loss = lambda m: lambda p: jnp.sum(m.apply(p, x) ** 2)
     # forward and kernel gradient both XLA's convolutions
@@ -149,9 +151,9 @@ def test_float32_convolution_below_the_threshold_is_xla_s_and_checks_its_input()
         jax.grad(loss(ours))(params)["params"]["kernel"], jax.grad(loss(xla))(params)["params"]["kernel"]
     )
     with pytest.raises(ValueError, match="float32 convolution handles ungrouped"):
-        layers.conv(4, (3, 3), feature_group_count=3).init(jax.random.key(0), x[..., :6])
+        precision.conv(4, (3, 3), feature_group_count=3).init(jax.random.key(0), x[..., :6])
     with pytest.raises(ValueError, match="NHWC images"):
-        layers.float32_conv_general_dilated(x[0], jnp.zeros((3, 3, 63, 4)), (1, 1), "SAME")
+        precision.float32_conv_general_dilated(x[0], jnp.zeros((3, 3, 63, 4)), (1, 1), "SAME")
 
 
 @pytest.mark.parametrize("name", sorted(colour_encoder.ENCODERS))
@@ -186,7 +188,7 @@ def test_upsample_block_at_pixels_has_the_full_maps_gradients():
 def test_bfloat16_kernel_gradient_is_a_bfloat16_product_not_contracting_rows_of_both():
     x = jnp.asarray(np.random.default_rng(0).standard_normal((4, 8, 24)), jnp.float32)
     k = jnp.asarray(np.random.default_rng(1).standard_normal((24, 16)), jnp.float32)
-    grad = jax.jit(jax.grad(lambda k, x: jnp.sum(jnp.cos(layers.bfloat16_matmul(x, k))), argnums=0))
+    grad = jax.jit(jax.grad(lambda k, x: jnp.sum(jnp.cos(precision.bfloat16_matmul(x, k))), argnums=0))
     # The rounding is the forward's (bfloat16 operands), the sum float32: to accumulation order.
     xb, kb = (a.astype(jnp.bfloat16).astype(jnp.float32) for a in (x, k))
     g = -jnp.sin(xb @ kb).astype(jnp.bfloat16).astype(jnp.float32)
@@ -211,7 +213,7 @@ def test_fused_dense_is_a_dense_layer_on_the_concatenated_features(compute_dtype
         jnp.asarray(rng.standard_normal((2, 5, 6)), jnp.float32), jnp.asarray(rng.standard_normal((2, 4)), jnp.float32)
     )
     assert features.size == 10 and features.concatenated().shape == (2, 5, 10)
-    fused, plain = fusion.FusedDense(7, compute_dtype), layers.dense(7, compute_dtype)
+    fused, plain = fusion.FusedDense(7, compute_dtype), precision.dense(7, compute_dtype)
     params = fused.init(jax.random.key(0), features)
     # The same parameter tree and initial values as the dense layer it replaces.
     reference = plain.init(jax.random.key(0), features.concatenated())
@@ -283,16 +285,20 @@ def test_conv_of_resize_in_bfloat16_is_close_and_uses_bfloat16_products():
 
 def test_channel_product_checks_shapes_and_keeps_few_channels_in_float32():
     x = jnp.ones((2, 3, 64), jnp.float32)
-    assert "bf16" not in jax.jit(lambda x: layers.channel_product(x, jnp.ones((64, 4)), "bfloat16")).lower(x).as_text()
-    assert "bf16" in jax.jit(lambda x: layers.channel_product(x, jnp.ones((64, 4)), "bfloat16", 128)).lower(x).as_text()
+    assert (
+        "bf16" not in jax.jit(lambda x: precision.channel_product(x, jnp.ones((64, 4)), "bfloat16")).lower(x).as_text()
+    )
+    assert (
+        "bf16" in jax.jit(lambda x: precision.channel_product(x, jnp.ones((64, 4)), "bfloat16", 128)).lower(x).as_text()
+    )
     with pytest.raises(ValueError, match="do not match"):
-        layers.channel_product(x, jnp.ones((63, 4)))
+        precision.channel_product(x, jnp.ones((63, 4)))
 
 
 def test_conv_weights_are_nn_conv_parameters():
     x = jnp.ones((1, 6, 6, 5), jnp.float32)
     conv = nn.Conv(7, (3, 3)).init(jax.random.key(4), x)
-    weights = layers.ConvWeights(7, (3, 3)).init(jax.random.key(4), 5)
+    weights = precision.ConvWeights(7, (3, 3)).init(jax.random.key(4), 5)
     assert jax.tree.map(jnp.shape, conv) == jax.tree.map(jnp.shape, weights)
     for a, b in zip(jax.tree.leaves(conv), jax.tree.leaves(weights), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -7,7 +7,16 @@ from xla_cost import flops
 
 from ctxpose_jax.evaluation import metrics
 from ctxpose_jax.lib3d import geometry
-from ctxpose_jax.models import ModelConfig, PoseBatch, colour_encoder, densefusion_import, fusion, layers, pose_model
+from ctxpose_jax.models import (
+    ModelConfig,
+    PoseBatch,
+    colour_encoder,
+    densefusion_import,
+    fusion,
+    layers,
+    pose_model,
+    precision,
+)
 
 
 def random_batch(b=3, h=40, w=48, n=64, num_objects=5, seed=0):
@@ -334,9 +343,9 @@ def test_centred_cloud_makes_the_estimate_follow_a_shift(coordinate_model):
 def test_bfloat16_products_match_float32_closely():
     x = jnp.asarray(np.random.default_rng(7).standard_normal((2, 16, 24)), jnp.float32)
     k = jnp.asarray(np.random.default_rng(8).standard_normal((24, 8)), jnp.float32)
-    np.testing.assert_allclose(jax.jit(layers.bfloat16_matmul)(x, k), x @ k, rtol=3e-2, atol=5e-2)
+    np.testing.assert_allclose(jax.jit(precision.bfloat16_matmul)(x, k), x @ k, rtol=3e-2, atol=5e-2)
     f32 = jax.grad(lambda a, b: jnp.sum(jnp.sin(a @ b)), argnums=(0, 1))(x, k)
-    bf16 = jax.grad(lambda a, b: jnp.sum(jnp.sin(layers.bfloat16_matmul(a, b))), argnums=(0, 1))(x, k)
+    bf16 = jax.grad(lambda a, b: jnp.sum(jnp.sin(precision.bfloat16_matmul(a, b))), argnums=(0, 1))(x, k)
     for a, b in zip(f32, bf16, strict=True):
         assert a.dtype == b.dtype == jnp.float32
         assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a)) < 2e-2

@@ -15,11 +15,10 @@ import tiny_training
 from trees import assert_trees_close
 
 from ctxpose_jax.data import bop
-from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy
+from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy, tables
 from ctxpose_jax.inference.predictor import Detection, Predictor, _bucket
 from ctxpose_jax.io import checkpoints
 from ctxpose_jax.io.frames import read_camera
-from ctxpose_jax.training import reports
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SEGMENTER = ["segmenter.batch_size=2", "segmenter.network.scale=0.25"]
@@ -513,7 +512,7 @@ def test_evaluate_reads_the_linemod_layout(trained, predictor, tmp_path):
     results = predictor_accuracy.evaluate_predictor(predictor, dataset, (0, 2), masks="gt", progress=False)
     # LineMOD annotates one object per frame: one frame per instance.
     assert results["frames"] == results["instances"] == len(dataset) <= sum(counts.values())
-    table = reports.results_table(results)
+    table = tables.results_table(results)
     types = {v["symmetric"] for v in results["objects"].values()}
     # A row per object, one per object type present, then the mean.
     assert table.count("\n| ") == len(results["objects"]) + len(types) + 1
@@ -565,7 +564,7 @@ def test_segmentation_scores_perfect_empty_and_swapped_labels(trained, tmp_path)
     assert swapped["objects"][second]["precision"] < 1.0 and swapped["objects"][second]["recall"] == 1.0
     assert swapped["confusion"][a][b] > 0 and swapped["confusion"][a][a] == 0
     assert swapped["mask_ap"]["ap"] < 1.0
-    table = reports.segmentation_table(swapped)
+    table = tables.segmentation_table(swapped)
     assert table.count("| mean |") == 1 and f"| {first} |" in table and "Mask AP (COCO, IoU 0.5:0.95)" in table
 
     # (labels, confidence) pairs are taken too.

@@ -7,7 +7,7 @@ import trimesh
 
 from ctxpose_jax.data import bop, photographs
 from ctxpose_jax.lib3d import geometry, render, symmetry
-from ctxpose_jax.synth import appearance, catalogue, scenes, writer
+from ctxpose_jax.synth import appearance, catalogue, scenes, views, writer
 from ctxpose_jax.synth.scenes import SceneConfig
 
 K = scenes.LINEMOD_K
@@ -126,9 +126,9 @@ def test_cast_shadows_fall_where_the_geometry_puts_them():
 
 def test_frames_with_shadows_differ_only_in_their_shading(builtin):
     scene = scenes.sample_scene(builtin, np.random.default_rng([0, 1]), SceneConfig(appearance="randomised"))
-    camera = scenes.sample_camera(scene, np.random.default_rng(5))
+    camera = views.sample_camera(scene, np.random.default_rng(5))
     small_K = K * np.array([[0.5], [0.5], [1.0]])
-    draw = lambda shadows: scenes.render_frame(
+    draw = lambda shadows: views.render_frame(
         scene, camera, np.random.default_rng(7), K=small_K, width=320, height=240, noise=False, shadows=shadows
     )
     plain, shadowed = draw(False), draw(True)
@@ -264,10 +264,10 @@ def test_objects_cut_by_the_image_border_keep_their_whole_silhouette():
     objects = catalogue.load_catalogue("builtin")
     rng = np.random.default_rng(5)
     scene = scenes.sample_scene(objects, rng, SceneConfig(min_objects=1, max_objects=1))
-    camera = scenes.sample_camera(scene, np.random.default_rng(6))
+    camera = views.sample_camera(scene, np.random.default_rng(6))
     K = scenes.LINEMOD_K
-    centred = scenes.render_frame(scene, camera, np.random.default_rng(7), K=K, noise=False)
-    entry = scenes.gt_info(centred)[0]
+    centred = views.render_frame(scene, camera, np.random.default_rng(7), K=K, noise=False)
+    entry = views.gt_info(centred)[0]
     x, y, w, h = entry["bbox_obj"]
     assert entry["visib_fract"] > 0 and 0 <= x and x + w < 640
     # Shift the principal point by a whole number of pixels so that all but the
@@ -275,8 +275,8 @@ def test_objects_cut_by_the_image_border_keep_their_whole_silhouette():
     shift = x + w - 3
     K_shifted = K.copy()
     K_shifted[0, 2] -= shift
-    cut = scenes.render_frame(scene, camera, np.random.default_rng(7), K=K_shifted, noise=False)
-    cut_entry = scenes.gt_info(cut)[0]
+    cut = views.render_frame(scene, camera, np.random.default_rng(7), K=K_shifted, noise=False)
+    cut_entry = views.gt_info(cut)[0]
     assert cut_entry["px_count_all"] == entry["px_count_all"]
     assert cut_entry["bbox_obj"] == [x - shift, y, w, h] and cut_entry["bbox_obj"][0] < 0
     assert 0 < cut_entry["px_count_visib"] < 0.1 * entry["px_count_visib"]
@@ -693,12 +693,12 @@ def test_room_puts_a_finite_table_on_a_floor_inside_walls_beyond_the_cameras(bui
         inner_x, inner_y = walls[0, 1, 0], walls[2, 1, 1]  # the -x and -y walls' inner faces
         camera_rng = np.random.default_rng(seed)
         for _ in range(6):
-            R_wc, t_wc = scenes.sample_camera(scene, camera_rng)
+            R_wc, t_wc = views.sample_camera(scene, camera_rng)
             eye = -R_wc.T @ t_wc
             assert inner_x < eye[0] < walls[1, 0, 0] and inner_y < eye[1] < walls[3, 0, 1]  # inside the room
             rendered = scene.world.render(R_wc, t_wc, K, 160, 120)
             assert np.all(rendered.instance >= 0)  # the room closes every view: no background picture
-        frame = scenes.render_frame(scene, scenes.sample_camera(scene, camera_rng), camera_rng)
+        frame = views.render_frame(scene, views.sample_camera(scene, camera_rng), camera_rng)
         assert frame.rgb.shape == (480, 640, 3) and len(frame.masks_visib) == len(scene.objects)
     # objects spread wider than any table drawn: the table is their extent, exactly
     spread = [(np.array([-1.0, 0.0]), 0.1), (np.array([1.0, 1.7]), 0.1)]
@@ -741,7 +741,7 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
     for distance, elevation in [(scenes.CAMERA_DISTANCE, scenes.CAMERA_ELEVATION), ((0.7, 1.4), (40.0, 85.0))]:
         rng = np.random.default_rng(3)
         for _ in range(50):
-            R_wc, t_wc = scenes.sample_camera(scene, rng, distance, elevation)
+            R_wc, t_wc = views.sample_camera(scene, rng, distance, elevation)
             offset = -R_wc.T @ t_wc - scene.centre
             d = np.linalg.norm(offset)
             assert distance[0] - 1e-9 <= d <= distance[1] + 1e-9
@@ -749,8 +749,8 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
             np.testing.assert_allclose(R_wc @ R_wc.T, np.eye(3), atol=1e-9)
     default, explicit = np.random.default_rng(4), np.random.default_rng(4)
     for _ in range(3):  # the defaults are the ranges of before
-        a = scenes.sample_camera(scene, default)
-        b = scenes.sample_camera(scene, explicit, (0.4, 1.5), (10.0, 70.0))
+        a = views.sample_camera(scene, default)
+        b = views.sample_camera(scene, explicit, (0.4, 1.5), (10.0, 70.0))
         np.testing.assert_array_equal(a[0], b[0])
     for distance, elevation, message in [
         ((0.0, 1.0), (10.0, 70.0), "camera distance"),
@@ -760,7 +760,7 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
         ((0.4, 1.5, 2.0), (10.0, 70.0), "camera distance must be \\(min, max\\)"),
     ]:
         with pytest.raises(ValueError, match=message):
-            scenes.sample_camera(scene, np.random.default_rng(0), distance, elevation)
+            views.sample_camera(scene, np.random.default_rng(0), distance, elevation)
         with pytest.raises(ValueError, match=message):
             writer.generate(
                 tmp_path / "bad", small_config(camera_distance=distance, camera_elevation=elevation), workers=1
@@ -772,7 +772,7 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
     assert writer.generate(tmp_path / "a", config, workers=1, progress=False)["rendered"] == 0
     camera = json.loads((tmp_path / "a" / "train" / "000000" / "scene_camera.json").read_text())["0"]
     writer._init_worker(config.objects)  # the frame's camera is the range's draw of its own random stream
-    R_wc, t_wc = scenes.sample_camera(
+    R_wc, t_wc = views.sample_camera(
         writer._scene(config, 0), np.random.default_rng([3, 0, 0]), (0.7, 1.4), (40.0, 85.0)
     )
     np.testing.assert_allclose(np.reshape(camera["cam_R_w2c"], (3, 3)), R_wc, atol=1e-9)

@@ -73,9 +73,8 @@ import pathlib
 import ctxpose_jax
 from ctxpose_jax.cli import common
 from ctxpose_jax.data import bop, linemod, readers
-from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy
+from ctxpose_jax.evaluation import bop_results, predictor_accuracy, segmentation_accuracy, tables
 from ctxpose_jax.pose.verification import VerificationConfig
-from ctxpose_jax.training import reports
 from ctxpose_jax.utils import files
 
 
@@ -137,7 +136,7 @@ def _run(args, parser):
 
     if args.results:
         scores = bop_results.score_estimates(args.dataset, bop.load_results_csv(args.results), split=args.split)
-        table = reports.scores_table(scores)
+        table = tables.scores_table(scores)
         print(table)
         if args.out:
             out = pathlib.Path(args.out)
@@ -188,7 +187,7 @@ def _run(args, parser):
     results.update(
         checkpoint=str(args.checkpoint), dataset=str(args.dataset), split=args.split, one_region=predictor.one_region
     )
-    _write(out, "results", results, reports.results_table(results), f"{len(results['overlays'])} overlays")
+    _write(out, "results", results, tables.results_table(results), f"{len(results['overlays'])} overlays")
     return results
 
 
@@ -209,5 +208,5 @@ def evaluate_segmentation(
     results = segmentation_accuracy.score_segmenter(
         checkpoint, dataset_path, split, min_visib, out / "segmentation", pictures, progress, one_region
     )
-    _write(out, "segmentation", results, reports.segmentation_table(results), f"{len(results['pictures'])} pictures")
+    _write(out, "segmentation", results, tables.segmentation_table(results), f"{len(results['pictures'])} pictures")
     return results

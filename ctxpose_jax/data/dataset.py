@@ -9,6 +9,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ctxpose_jax.data import input_pipeline
+from ctxpose_jax.data.loader import Loader
 from ctxpose_jax.lib3d import symmetry
 
 __all__ = ["PoseDataset"]
@@ -114,13 +115,13 @@ class PoseDataset:
         position: int = 0,
         workers: int = 2,
         by_type: bool = False,
-    ) -> input_pipeline.Loader:
-        """Training batches (see :class:`~ctxpose_jax.data.input_pipeline.Loader`); with
+    ) -> Loader:
+        """Training batches (see :class:`~ctxpose_jax.data.loader.Loader`); with
         ``by_type`` each batch holds only symmetric or only non-symmetric objects."""
         groups = None
         if by_type:
             groups = np.array([self.obj_id(i) in self.symmetric_ids for i in range(len(self))], np.int32)
-        return input_pipeline.Loader(
+        return Loader(
             lambda i, rng: self.sample(i, config, rng),
             len(self),
             batch_size,

@@ -14,7 +14,7 @@ or ``(B, N, 32)`` at ``N`` chosen pixels.
 
 ``H`` and ``W`` must be multiples of 8. ``compute_dtype`` ``"bfloat16"`` runs the PSPNet's
 convolutions of 128 or more input channels as bfloat16 products with float32
-accumulation (:func:`~ctxpose_jax.models.layers.conv`); parameters and the
+accumulation (:func:`~ctxpose_jax.models.precision.conv`); parameters and the
 embedding stay float32. Dropout (channel-wise, as PyTorch's
 ``Dropout2d``) needs a ``'dropout'`` rng when ``train`` is True.
 """
@@ -25,7 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ctxpose_jax.models import layers
+from ctxpose_jax.models import layers, precision
 
 EMBEDDING_CHANNELS = 32
 # The reference initialises backbone convolutions with He (fan-out) normals.
@@ -61,7 +61,7 @@ class BasicBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         d = self.dilation
-        conv = lambda s, name: layers.conv(
+        conv = lambda s, name: precision.conv(
             self.features,
             (3, 3),
             self.compute_dtype,
@@ -75,7 +75,7 @@ class BasicBlock(nn.Module):
         y = nn.relu(conv(self.stride, "conv1")(x))
         y = conv(1, "conv2")(y)
         if self.downsample:
-            x = layers.conv(
+            x = precision.conv(
                 self.features,
                 (1, 1),
                 self.compute_dtype,
@@ -129,14 +129,14 @@ class PyramidPooling(nn.Module):
     @nn.compact
     def __call__(self, x):
         _, h, w, c = x.shape
-        kernel, bias = layers.ConvWeights(self.features, (1, 1), name="bottleneck")(c * (len(self.sizes) + 1))
+        kernel, bias = precision.ConvWeights(self.features, (1, 1), name="bottleneck")(c * (len(self.sizes) + 1))
         blocks = kernel.reshape(len(self.sizes) + 1, c, self.features)
-        y = layers.channel_product(x, blocks[-1], self.compute_dtype) + bias
+        y = precision.channel_product(x, blocks[-1], self.compute_dtype) + bias
         for i, s in enumerate(self.sizes):
-            p = layers.conv(c, (1, 1), self.compute_dtype, use_bias=False, name=f"stage{i}")(
+            p = precision.conv(c, (1, 1), self.compute_dtype, use_bias=False, name=f"stage{i}")(
                 layers.adaptive_avg_pool(x, s)
             )
-            p = layers.channel_product(p, blocks[i], self.compute_dtype)
+            p = precision.channel_product(p, blocks[i], self.compute_dtype)
             y = y + layers.resize_bilinear(p, h, w, align_corners=False)
         return nn.relu(y)
 
@@ -160,13 +160,13 @@ class UpsampleBlock(nn.Module):
     @nn.compact
     def __call__(self, x, pixels=None):
         b, h, w, c = x.shape
-        kernel, bias = layers.ConvWeights(self.features, (3, 3), name="conv")(c)
+        kernel, bias = precision.ConvWeights(self.features, (3, 3), name="conv")(c)
         if pixels is None:
             x = layers.conv_of_resize(x, kernel, bias, 2 * h, 2 * w, True, self.compute_dtype)
         else:
             n = pixels.shape[1]
             x = layers.bilinear_neighbourhoods(x, pixels, 2 * h, 2 * w, align_corners=True)
-            x = layers.channel_product(
+            x = precision.channel_product(
                 x.reshape(b, n, 9 * c), kernel.reshape(9 * c, self.features), self.compute_dtype, c
             )
             x = x + bias
@@ -200,7 +200,7 @@ class PSPNetEncoder(nn.Module):
         x = UpsampleBlock(64, dtype, name="up3")(x, pixels)
         if pixels is not None:
             x = x[:, :, None]  # (B, N, 1, 64): the points as an N x 1 image for the 1 x 1 conv
-        x = layers.conv(EMBEDDING_CHANNELS, (1, 1), dtype, name="final")(x)
+        x = precision.conv(EMBEDDING_CHANNELS, (1, 1), dtype, name="final")(x)
         if pixels is not None:
             x = x[:, :, 0]
         return jax.nn.log_softmax(x, axis=-1)

@@ -28,9 +28,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ctxpose_jax.models import layers
+from ctxpose_jax.models import precision
 from ctxpose_jax.models.geometry_encoder import PointEncoder
-from ctxpose_jax.models.layers import dense
+from ctxpose_jax.models.precision import dense
 
 GLOBAL_FEATURES = 1024
 
@@ -70,12 +70,12 @@ class FusedDense(nn.Module):
 
     @nn.compact
     def __call__(self, x: FusedFeatures) -> jax.Array:
-        layers.check_compute_dtype(self.compute_dtype)
+        precision.check_compute_dtype(self.compute_dtype)
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.size, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         split, dtype = x.local.shape[-1], self.compute_dtype
-        local = layers.dense_product(x.local, kernel[:split], dtype)
-        return local + layers.dense_product(x.pooled, kernel[split:], dtype)[:, None, :] + bias
+        local = precision.dense_product(x.local, kernel[:split], dtype)
+        return local + precision.dense_product(x.pooled, kernel[split:], dtype)[:, None, :] + bias
 
 
 def _check_per_point(what: str, features: jax.Array, points: jax.Array) -> None:
@@ -137,7 +137,7 @@ class RowBlockDense(nn.Module):
         features ``start ... start + F - 1`` (no bias)."""
         if not 0 <= start <= self.in_features - block.shape[-1]:
             raise ValueError(f"features {start}..{start + block.shape[-1]} exceed the layer's {self.in_features}")
-        return layers.dense_product(block, self.kernel[start : start + block.shape[-1]], self.compute_dtype)
+        return precision.dense_product(block, self.kernel[start : start + block.shape[-1]], self.compute_dtype)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         return self.rows(x, 0) + self.bias

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 
-from ctxpose_jax.models.layers import dense
+from ctxpose_jax.models.precision import dense
 
 
 class PointEncoder(nn.Module):

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from ctxpose_jax.lib3d.geometry import ROTATION
 from ctxpose_jax.models.fusion import FusedDense, FusedFeatures
-from ctxpose_jax.models.layers import dense
+from ctxpose_jax.models.precision import dense
 
 ESTIMATOR_HIDDEN = (640, 256, 128)
 REFINER_HIDDEN = (512, 128)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from ctxpose_jax.lib3d import geometry
 from ctxpose_jax.models.estimator import EstimatorTrunk, apply_heads, check_mode, estimator_heads
-from ctxpose_jax.models.layers import check_compute_dtype
+from ctxpose_jax.models.precision import check_compute_dtype
 from ctxpose_jax.models.refiner import apply_refiners, apply_refiners_to_context, refiner_contexts, refiners
 
 

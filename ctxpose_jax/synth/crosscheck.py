@@ -42,7 +42,7 @@ import trimesh
 from tqdm import tqdm
 
 from ctxpose_jax.synth import catalogue as catalogue_lib
-from ctxpose_jax.synth import rasteriser, scenes, writer
+from ctxpose_jax.synth import rasteriser, scenes, views, writer
 from ctxpose_jax.utils.files import write_json_atomically
 
 __all__ = ["CrossScene", "sample_cross_scene", "shadow_map", "render_cross_frame", "generate_crosscheck"]
@@ -225,7 +225,7 @@ def _sample_view(scene: CrossScene, rng: np.random.Generator):
     elevation, azimuth = np.radians(rng.uniform(15, 65)), rng.uniform(0, 2 * np.pi)
     direction = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
     target = scene.centre + rng.uniform(-0.04, 0.04, 3)
-    return scenes.look_at(scene.centre + distance * direction, target, roll=rng.uniform(-0.2, 0.2))
+    return views.look_at(scene.centre + distance * direction, target, roll=rng.uniform(-0.2, 0.2))
 
 
 _SHADOW_K = np.array([[400.0, 0, 512], [0, 400.0, 512], [0, 0, 1]])
@@ -234,13 +234,13 @@ _SHADOW_K = np.array([[400.0, 0, 512], [0, 400.0, 512], [0, 0, 1]])
 def shadow_map(scene: CrossScene) -> np.ndarray:
     """Depth seen from the light towards the scene's centre, 1024 x 1024 pixels
     (the same for every frame of a scene)."""
-    R, t = scenes.look_at(scene.light, scene.centre)
+    R, t = views.look_at(scene.light, scene.centre)
     return rasteriser.rasterise(_to_camera(scene.vertices, R, t), scene.faces, _SHADOW_K, 1024, 1024).depth
 
 
 def _lit(scene: CrossScene, shadow: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Whether world ``points`` (N, 3) see the light (points outside the shadow map count as lit)."""
-    R, t = scenes.look_at(scene.light, scene.centre)
+    R, t = views.look_at(scene.light, scene.centre)
     K = _SHADOW_K
     p = _to_camera(points, R, t)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -302,10 +302,10 @@ def render_cross_frame(
     width: int = 640,
     height: int = 480,
     shadow: np.ndarray | None = None,
-) -> scenes.Frame:
+) -> views.Frame:
     """One RGB-D frame of ``scene`` from the world-to-camera pose ``camera``, with
     visible and amodal masks of its annotated objects (the main generator's
-    :class:`~ctxpose_jax.synth.scenes.Frame`; the amodal masks on a canvas three
+    :class:`~ctxpose_jax.synth.views.Frame`; the amodal masks on a canvas three
     times the image, as BOP's ``calc_gt_info.py``). ``shadow``: the scene's
     :func:`shadow_map`, computed when not given."""
     R, t = camera
@@ -367,8 +367,8 @@ def render_cross_frame(
         canvas[height : 2 * height, width : 2 * width] |= visib[-1]
         full.append(canvas[height : 2 * height, width : 2 * width].copy())
         px_all.append(int(canvas.sum()))
-        bbox_obj.append(scenes.bop_bbox(canvas, offset=(width, height)))
-    return scenes.Frame(rgb, depth, raster.depth, gt, visib, full, px_all, bbox_obj)
+        bbox_obj.append(views.bop_bbox(canvas, offset=(width, height)))
+    return views.Frame(rgb, depth, raster.depth, gt, visib, full, px_all, bbox_obj)
 
 
 _WORKER: dict = {}

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ctxpose_jax.synth import catalogue as catalogue_lib
-from ctxpose_jax.synth import scenes
+from ctxpose_jax.synth import scenes, views
 from ctxpose_jax.synth.appearance import PLAIN_DISTRACTORS
 from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION, SceneConfig
 from ctxpose_jax.utils.files import write_json_atomically
@@ -86,8 +86,8 @@ def _render_task(task) -> tuple[int, int]:
     out, config, scene_id, im_id = task
     scene = _scene(config, scene_id)
     rng = np.random.default_rng([config.seed, scene_id, im_id])
-    camera = scenes.sample_camera(scene, rng, config.scene.camera_distance, config.scene.camera_elevation)
-    frame = scenes.render_frame(
+    camera = views.sample_camera(scene, rng, config.scene.camera_distance, config.scene.camera_elevation)
+    frame = views.render_frame(
         scene,
         camera,
         rng,
@@ -100,7 +100,7 @@ def _render_task(task) -> tuple[int, int]:
     return scene_id, im_id
 
 
-def write_frame(d: pathlib.Path, im_id: int, frame: scenes.Frame, camera, K: np.ndarray = scenes.LINEMOD_K) -> None:
+def write_frame(d: pathlib.Path, im_id: int, frame: views.Frame, camera, K: np.ndarray = scenes.LINEMOD_K) -> None:
     """Writes one frame's images and masks into the scene directory ``d`` and its
     annotations (camera ``(R_w2c, t_w2c)`` in metres, GT poses, ``gt_info``) into
     ``d/.frames/<im>.json``, last and atomically: a frame with that file is complete.
@@ -124,7 +124,7 @@ def write_frame(d: pathlib.Path, im_id: int, frame: scenes.Frame, camera, K: np.
             {"cam_R_m2c": g["R"].ravel().tolist(), "cam_t_m2c": (g["t"] * 1000.0).tolist(), "obj_id": g["obj_id"]}
             for g in frame.gt
         ],
-        "gt_info": scenes.gt_info(frame),
+        "gt_info": views.gt_info(frame),
     }
     write_json_atomically(d / ".frames" / f"{im_id:06d}.json", record)
 

@@ -33,7 +33,7 @@ from jax.sharding import PartitionSpec as P
 from ctxpose_jax.config import TrainConfig, to_dict
 from ctxpose_jax.evaluation import pose_accuracy
 from ctxpose_jax.io import checkpoints
-from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel, layers, pose_model
+from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel, pose_model, precision
 from ctxpose_jax.models.estimator import OBJECT_TYPES
 from ctxpose_jax.pose import training_step
 from ctxpose_jax.pose import verification as verification_lib
@@ -47,7 +47,7 @@ __all__ = ["train_and_evaluate", "create_train_state", "model_config_for"]
 def model_config_for(config: TrainConfig, dataset) -> ModelConfig:
     """``config.model`` for ``dataset``'s objects, its compute dtype resolved for this machine."""
     return config.model._replace(
-        num_objects=len(dataset.object_ids), compute_dtype=layers.resolve_compute_dtype(config.model.compute_dtype)
+        num_objects=len(dataset.object_ids), compute_dtype=precision.resolve_compute_dtype(config.model.compute_dtype)
     )
 
 

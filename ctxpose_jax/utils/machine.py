@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
 import platform
@@ -9,7 +10,7 @@ import time
 
 import jax
 
-__all__ = ["describe"]
+__all__ = ["describe", "cpu_flags"]
 
 
 def describe() -> dict:
@@ -38,3 +39,14 @@ def describe() -> dict:
         "devices": [str(d) for d in jax.devices()],
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
     }
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``'s ``flags``, read once); empty where they
+    cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return frozenset(next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), []))
+    except OSError:
+        return frozenset()
