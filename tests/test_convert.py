@@ -119,5 +119,9 @@ def test_model_metadata_round_trips_through_a_model_directory(tmp_path):
     assert loaded.object_ids == (1, 5) and loaded.symmetric_ids == (5,) and loaded.diameters == {1: 0.1, 5: 0.2}
     np.testing.assert_array_equal(loaded.extents[5], extents[5])
     assert (loaded.crop_size, loaded.num_points, loaded.source) == (64, 128, {"note": "x"})
+    assert loaded.object_names == {}
+    named = metadata._replace(object_names={1: "ape", 5: "can"})
+    assert ModelMetadata.from_json(named.to_json()).object_names == {1: "ape", 5: "can"}
+    assert "object_names" not in ModelMetadata.from_json(named.to_json()).source
     with pytest.raises(ValueError, match=r"model.json: field 'metadata' is malformed"):
         ModelMetadata.from_json({"object_ids": ["a"]}, "model.json")

@@ -67,7 +67,6 @@ pixel of its class (the reference's masks).
 """
 
 import argparse
-import json
 import pathlib
 
 import ctxpose_jax
@@ -141,8 +140,8 @@ def _run(args, parser):
         if args.out:
             out = pathlib.Path(args.out)
             out.mkdir(parents=True, exist_ok=True)
-            (out / "results.json").write_text(json.dumps(scores, indent=2))
-            (out / "results.md").write_text(table)
+            files.write_json_atomically(out / "results.json", scores)
+            files.write_text_atomically(out / "results.md", table)
         return scores
 
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.checkpoint) / f"eval_{args.split}"

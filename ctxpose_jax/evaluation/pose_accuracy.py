@@ -21,8 +21,8 @@ import numpy as np
 from ctxpose_jax.data import input_pipeline
 from ctxpose_jax.evaluation import metrics
 from ctxpose_jax.lib3d import icp
-from ctxpose_jax.models import PoseModel
-from ctxpose_jax.pose import losses, training_step
+from ctxpose_jax.models import PoseBatch, PoseModel
+from ctxpose_jax.pose import losses
 from ctxpose_jax.pose import verification as verification_lib
 
 __all__ = [
@@ -203,7 +203,7 @@ def eval_step(
     (:func:`ctxpose_jax.pose.verification.verified_poses`; needs ``batch.depth_window``), and
     ``score`` ``(B,)`` its fit score.
     """
-    poses = model.estimate_pose(params, training_step.pose_batch(batch), iterations)
+    poses = model.estimate_pose(params, PoseBatch.from_batch(batch), iterations)
     R, t = poses.rotations, poses.translations
     mp = batch.model_points
     if icp_iterations > 0:
@@ -218,7 +218,7 @@ def eval_step(
         if batch.depth_window is None:
             raise ValueError("verification needs the batch's depth windows (PipelineConfig.fit_window)")
         verified = verification_lib.verified_poses(
-            model, params, training_step.pose_batch(batch), batch.depth_window, mp, verification, min(icp_from,
+            model, params, PoseBatch.from_batch(batch), batch.depth_window, mp, verification, min(icp_from,
             iterations), icp_iterations,
         )  # fmt: skip
         R = jnp.concatenate([R, verified.rotations[-1][None]])

@@ -355,7 +355,7 @@ class Predictor:
             padded = members + [input_pipeline.Lost(0, "padding")] * (_bucket(len(members)) - len(members))
             batch = input_pipeline.stack_samples(padded, self.pipeline)
             self.shapes_seen.add(("pose", bool(members[0].symmetric), len(padded), iterations))
-            pose_batch = PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+            pose_batch = PoseBatch.from_batch(batch)
             batches.append((group, pose_batch, batch.depth_window))
         prep_time = time.perf_counter() - start
         est_time = ref_time = 0.0

@@ -171,8 +171,8 @@ class ModelMetadata(NamedTuple):
     crop_size: int = 0  #: the square colour crop's side in pixels (0: not recorded)
     num_points: int = 0  #: observed points per object (0: not recorded)
     image_normalisation: str = "imagenet"  #: "imagenet" (0..1 values) or "reference" (DenseFusion's 0..255)
-    object_names: dict = {}  #: obj id -> name, for overlays and messages (empty: not recorded)
     source: dict = {}  #: provenance, e.g. the files of a converted reference checkpoint
+    object_names: dict = {}  #: obj id -> name, for overlays and messages (empty: not recorded)
 
     def to_json(self) -> dict:
         """The JSON object ``model.json`` stores (object ids as keys become strings)."""

@@ -38,6 +38,12 @@ class PoseBatch(NamedTuple):
     obj: jax.Array  #: (B,) object indices
     symmetric: jax.Array  #: (B,) whether each object is symmetric
 
+    @classmethod
+    def from_batch(cls, batch) -> PoseBatch:
+        """The networks' inputs of a data batch (:class:`ctxpose_jax.data.input_pipeline.Batch`, or
+        anything with its ``image``, ``points``, ``choose``, ``obj`` and ``symmetric``)."""
+        return cls(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
+
 
 class ModelConfig(NamedTuple):
     num_objects: int  #: objects the heads predict for

@@ -48,7 +48,6 @@ __all__ = [
     "make_optimiser",
     "init_state",
     "type_index",
-    "pose_batch",
     "train_step",
     "set_learning_rates",
 ]
@@ -155,10 +154,6 @@ def type_index(symmetric: jax.Array, mode: str) -> jax.Array:
     return jnp.where(symmetric, 0, 1).astype(jnp.int32)
 
 
-def pose_batch(batch: Batch) -> PoseBatch:
-    return PoseBatch(batch.image, batch.points, batch.choose, batch.obj, batch.symmetric)
-
-
 def _sym_targets(batch: Batch, sym_R, sym_t):
     return losses.symmetric_targets(batch.R_gt, batch.t_gt, batch.model_points, sym_R[batch.obj], sym_t[batch.obj])
 
@@ -183,7 +178,8 @@ def _objective(
     coordinate_weight: float,
 ):
     kind = type_index(batch.symmetric, config.mode)
-    out = model.estimate(params, pose_batch(batch), train=train_estimator, rng=rng if train_estimator else None)
+    inputs = PoseBatch.from_batch(batch)
+    out = model.estimate(params, inputs, train=train_estimator, rng=rng if train_estimator else None)
     targets = _sym_targets(batch, *sym_arrays) if symmetric_loss == "symmetry_aware" else None
     w = phases.confidence_weight[kind]
 

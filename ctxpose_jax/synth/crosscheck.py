@@ -302,10 +302,10 @@ def render_cross_frame(
     width: int = 640,
     height: int = 480,
     shadow: np.ndarray | None = None,
-) -> views.Frame:
+) -> views.RenderedFrame:
     """One RGB-D frame of ``scene`` from the world-to-camera pose ``camera``, with
     visible and amodal masks of its annotated objects (the main generator's
-    :class:`~ctxpose_jax.synth.views.Frame`; the amodal masks on a canvas three
+    :class:`~ctxpose_jax.synth.views.RenderedFrame`; the amodal masks on a canvas three
     times the image, as BOP's ``calc_gt_info.py``). ``shadow``: the scene's
     :func:`shadow_map`, computed when not given."""
     R, t = camera
@@ -368,7 +368,7 @@ def render_cross_frame(
         full.append(canvas[height : 2 * height, width : 2 * width].copy())
         px_all.append(int(canvas.sum()))
         bbox_obj.append(views.bop_bbox(canvas, offset=(width, height)))
-    return views.Frame(rgb, depth, raster.depth, gt, visib, full, px_all, bbox_obj)
+    return views.RenderedFrame(rgb, depth, raster.depth, gt, visib, full, px_all, bbox_obj)
 
 
 _WORKER: dict = {}

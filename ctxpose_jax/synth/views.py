@@ -17,10 +17,12 @@ from ctxpose_jax.lib3d import render
 from ctxpose_jax.synth import appearance as appearance_lib
 from ctxpose_jax.synth.scenes import CAMERA_DISTANCE, CAMERA_ELEVATION, LINEMOD_K, Scene, check_camera_range
 
-__all__ = ["Frame", "look_at", "sample_camera", "table_albedo", "render_frame", "bop_bbox", "gt_info"]
+__all__ = ["RenderedFrame", "look_at", "sample_camera", "table_albedo", "render_frame", "bop_bbox", "gt_info"]
 
 
-class Frame(NamedTuple):
+class RenderedFrame(NamedTuple):
+    """One rendered view of a scene with its ground truth (:func:`render_frame`)."""
+
     rgb: np.ndarray  #: (H, W, 3) uint8
     depth: np.ndarray  #: (H, W) uint16 millimetres, 0 = no measurement
     clean_depth: np.ndarray  #: (H, W) float metres before the sensor model
@@ -97,7 +99,7 @@ def render_frame(
     noise: bool = True,
     intersectors: dict | None = None,
     shadows: bool = False,
-) -> Frame:
+) -> RenderedFrame:
     """Renders one RGB-D frame of ``scene`` seen by the world-to-camera pose ``camera``.
 
     ``intersectors`` caches the per-object :class:`~ctxpose_jax.lib3d.render.RayTracer`
@@ -176,7 +178,7 @@ def render_frame(
         full.append(canvas[inside].copy())
         px_all.append(int(canvas.sum()))
         bbox_obj.append(bop_bbox(canvas, offset=(width, height)))
-    return Frame(rgb8, depth, rendered.depth, gt, visib, full, px_all, bbox_obj)
+    return RenderedFrame(rgb8, depth, rendered.depth, gt, visib, full, px_all, bbox_obj)
 
 
 def _cast_shadows(scene: Scene, rendered: render.SceneRender, camera, light: np.ndarray, rng) -> np.ndarray:
@@ -200,7 +202,7 @@ def bop_bbox(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
     return [int(cols[0] - offset[0]), int(rows[0] - offset[1]), int(cols[-1] - cols[0]), int(rows[-1] - rows[0])]
 
 
-def gt_info(frame: Frame) -> list[dict]:
+def gt_info(frame: RenderedFrame) -> list[dict]:
     """``scene_gt_info.json`` entries of a frame, as the BOP toolkit's
     ``calc_gt_info.py`` computes them (boxes only for objects with visible pixels)."""
     valid = frame.depth > 0

@@ -100,7 +100,9 @@ def _render_task(task) -> tuple[int, int]:
     return scene_id, im_id
 
 
-def write_frame(d: pathlib.Path, im_id: int, frame: views.Frame, camera, K: np.ndarray = scenes.LINEMOD_K) -> None:
+def write_frame(
+    d: pathlib.Path, im_id: int, frame: views.RenderedFrame, camera, K: np.ndarray = scenes.LINEMOD_K
+) -> None:
     """Writes one frame's images and masks into the scene directory ``d`` and its
     annotations (camera ``(R_w2c, t_w2c)`` in metres, GT poses, ``gt_info``) into
     ``d/.frames/<im>.json``, last and atomically: a frame with that file is complete.

@@ -19,7 +19,6 @@ validation distance), ``model/`` (the best parameters, for inference),
 from __future__ import annotations
 
 import functools
-import json
 import math
 import pathlib
 import time
@@ -31,6 +30,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ctxpose_jax.config import TrainConfig, to_dict
+from ctxpose_jax.data import input_pipeline
 from ctxpose_jax.evaluation import pose_accuracy
 from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models import ModelConfig, PoseBatch, PoseModel, pose_model, precision
@@ -56,11 +56,12 @@ def create_train_state(config: TrainConfig, dataset) -> tuple[ModelConfig, PoseM
     model_config = model_config_for(config, dataset)
     model = pose_model(model_config)
     pipeline = config.pipeline._replace(augment=False)
-    _, example = next(pose_accuracy.evaluation_batches(dataset, pipeline, config.optim.batch_size, 0))
-    params = jax.jit(model.init)(
-        jax.random.PRNGKey(config.seed),
-        PoseBatch(example.image, example.points, example.choose, example.obj, example.symmetric),
-    )
+    # The first instances, unaugmented, padded to a batch: the shapes the networks are built for.
+    count = min(config.optim.batch_size, len(dataset))
+    samples = [dataset.sample(i, pipeline, np.random.default_rng([0, i])) for i in range(count)]
+    samples += [input_pipeline.Lost(0, "padding")] * (config.optim.batch_size - count)
+    example = input_pipeline.stack_samples(samples, pipeline)
+    params = jax.jit(model.init)(jax.random.PRNGKey(config.seed), PoseBatch.from_batch(example))
     return model_config, model, training_step.init_state(params, model_config.mode, config.seed + 1)
 
 
@@ -133,7 +134,7 @@ def train_and_evaluate(config: TrainConfig, workdir) -> dict:
     test split and writes the report. Returns the results dictionary."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "config.json").write_text(json.dumps(to_dict(config), indent=2))
+    files.write_json_atomically(workdir / "config.json", to_dict(config))
     train_ds, val_ds, test_ds = datasets.open_splits(config.data, config.progress)
     if config.progress:
         print(train_ds.describe())
