@@ -124,6 +124,28 @@ def test_symmetry_transformations_match_bop(bop_vectors, lmo_models_info):
     np.testing.assert_allclose(R[0], np.eye(3))
 
 
+def test_continuous_symmetry_about_any_axis_is_scipys_rotation_and_fixes_its_axis():
+    """A tilted axis of any length: each sample is the rotation by its angle about the unit axis (scipy's
+    rotation vector), keeps points on the axis (through ``offset``) in place, and the default step is 0.01."""
+    from scipy.spatial.transform import Rotation
+
+    axis, offset = np.array([1.0, -2.0, 2.0]), np.array([10.0, 0.0, -5.0])  # |axis| = 3
+    info = {"symmetries_continuous": [{"axis": axis.tolist(), "offset": offset.tolist()}]}
+    R, t = symmetry.symmetry_transformations(info, max_sym_disc_step=0.5)
+    angles = 2 * np.pi * np.arange(7) / 7  # ceil(pi / 0.5) samples
+    expected = Rotation.from_rotvec(angles[:, None] * (axis / 3.0)).as_matrix()
+    np.testing.assert_allclose(R, expected, atol=1e-12)
+    on_axis = offset + 0.7 * axis
+    np.testing.assert_allclose(R @ on_axis + t, np.broadcast_to(on_axis, (7, 3)), atol=1e-9)
+    default, _ = symmetry.symmetry_transformations(info)
+    assert len(default) == int(np.ceil(np.pi / 0.01))
+    integer_info = {"symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 10, 0, 0, 0, 1]]}
+    assert symmetry.symmetry_transformations(integer_info)[0].dtype == np.float64
+    for broken in ({"axis": [0, 0, 1]}, {"offset": [0, 0, 0]}):
+        with pytest.raises(ValueError, match=r"symmetries_continuous\[0\] needs 'axis' and 'offset'"):
+            symmetry.symmetry_transformations({"symmetries_continuous": [broken]})
+
+
 def test_symmetry_transformations_combine_and_scale():
     info = {
         "symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 10, 0, 0, 0, 1]],
