@@ -143,3 +143,18 @@ def test_read_masks_from_a_label_image_per_object_files_and_a_bop_mask_visib_dir
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match=r"empty: no masks: neither BOP mask_visib files"):
         frames.read_masks(tmp_path / "empty")
+
+
+def test_ground_truth_from_a_scene_gt_file_or_one_images_list_in_metres(tmp_path):
+    entry = {"obj_id": 5, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [10.0, -20.0, 800.0]}
+    (tmp_path / "scene_gt.json").write_text(json.dumps({"3": [entry], "4": []}))
+    (tmp_path / "gt.json").write_text(json.dumps([entry]))
+    for path in (tmp_path / "scene_gt.json", tmp_path / "gt.json"):
+        [gt] = frames.read_ground_truth(path, 3)
+        assert gt["obj_id"] == 5 and gt["R"].shape == (3, 3)
+        np.testing.assert_allclose(gt["t"], [0.01, -0.02, 0.8])
+    with pytest.raises(ValueError, match=r"scene_gt.json: no ground truth for image 7"):
+        frames.read_ground_truth(tmp_path / "scene_gt.json", 7)
+    (tmp_path / "gt.json").write_text(json.dumps([{"obj_id": 5, "cam_R_m2c": [1, 0, 0]}]))
+    with pytest.raises(ValueError, match=r"gt.json: image 3 instance 0 field 'cam_R_m2c' must be 9"):
+        frames.read_ground_truth(tmp_path / "gt.json", 3)

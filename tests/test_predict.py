@@ -338,6 +338,7 @@ class _GroundTruthPredictor:
 
     icp_iterations = 0
     verification = None
+    names = {}
 
     def __init__(self, dataset, lose):
         self.lose, self.gt = set(lose), {}

@@ -61,37 +61,9 @@ class _FrameRef(NamedTuple):
     ground_truth: object  #: () -> [(obj_id, R, t)]
 
 
-def _model_extents(models_dir) -> dict:
-    from ctxpose_jax.data import bop
-    from ctxpose_jax.utils import visualization
-
-    return {
-        o: visualization.box_extents(bop.load_model_points(models_dir, o)) for o in bop.load_models_info(models_dir)
-    }
-
-
 def _ground_truth(path, im_id):
-    """``() -> [(obj_id, R, t)]`` from a ``scene_gt.json`` (image ``im_id``) or a list of its entries."""
-    import json
-
-    from ctxpose_jax.data import bop
-
-    def read():
-        path_ = pathlib.Path(path)
-        try:
-            data = json.loads(path_.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"{path_}: cannot read the ground truth ({err})") from err
-        entries = data.get(str(im_id)) if isinstance(data, dict) else data
-        if entries is None:
-            raise ValueError(f"{path_}: no ground truth for image {im_id}")
-        try:
-            return [(int(e["obj_id"]), np.reshape(e["cam_R_m2c"], (3, 3)), np.asarray(e["cam_t_m2c"]) * bop.MM)
-                    for e in entries]  # fmt: skip
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{path_}: entries need obj_id, cam_R_m2c and cam_t_m2c ({err})") from err
-
-    return read
+    """``() -> [(obj_id, R, t)]``: image ``im_id``'s ground truth in ``path``, for the overlay."""
+    return lambda: [(g["obj_id"], g["R"], g["t"]) for g in frames.read_ground_truth(path, im_id)]
 
 
 def _frame_refs(args) -> list[_FrameRef]:
@@ -217,15 +189,16 @@ def main(argv=None):
     try:
         refs = _frame_refs(args)
         first = _read(refs[0]) if len(refs) == 1 else None  # a bad file ends the command before the model loads
-        model_points = None
+        model_points = extents = None
         if args.models:
             info = bop.load_models_info(args.models)
             vertices = {o: bop.load_model_points(args.models, o) for o in info}
             model_points = sample_model_points(vertices, args.icp_points)
+            extents = {o: visualization.box_extents(v) for o, v in vertices.items()}
         verification = (
             VerificationConfig(hypotheses=args.hypotheses, min_score=args.min_score) if args.hypotheses > 0 else None
         )
-        print(f"loading {args.checkpoint}; the first frame compiles the networks (about 15 s)", file=sys.stderr)
+        print(f"loading {args.checkpoint}; the first frame compiles the networks", file=sys.stderr)
         predictor = Predictor.load(
             args.checkpoint,
             iterations=args.iterations,
@@ -235,7 +208,7 @@ def main(argv=None):
             one_region=not args.all_regions,
             verification=verification,
         )
-        extents = _model_extents(args.models) if args.models else predictor.extents
+        extents = extents or predictor.extents
         predicted = _predict(predictor, refs[0], *first[:2]) if first else None
     except (ValueError, OSError) as err:
         common.fail(parser, err)

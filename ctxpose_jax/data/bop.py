@@ -26,6 +26,7 @@ __all__ = [
     "load_models_info",
     "load_model_points",
     "load_scene_camera",
+    "gt_entries",
     "load_scene_gt",
     "Estimate",
     "load_results_csv",
@@ -116,20 +117,26 @@ def load_scene_camera(scene_dir) -> dict[int, dict]:
 def load_scene_gt(scene_dir) -> dict[int, list[dict]]:
     """``scene_gt.json``: per image a list of ``{obj_id, R (3, 3), t (3,) metres}``."""
     path = pathlib.Path(scene_dir) / "scene_gt.json"
-    gt = {}
-    for key, entries in _read_json(path).items():
-        items = []
-        for k, entry in enumerate(entries):
-            where = f"image {key} instance {k}"
-            items.append(
-                {
-                    "obj_id": _field(entry, "obj_id", path, where, integer=True),
-                    "R": _field(entry, "cam_R_m2c", path, where, size=9).reshape(3, 3),
-                    "t": _field(entry, "cam_t_m2c", path, where, size=3) * MM,
-                }
-            )
-        gt[int(key)] = items
-    return gt
+    return {int(key): gt_entries(entries, path, key) for key, entries in _read_json(path).items()}
+
+
+def gt_entries(entries, path, image) -> list[dict]:
+    """One image's ``scene_gt.json`` entries as ``{obj_id, R (3, 3), t (3,) metres}``; ``path`` and
+    ``image`` name them in a ``BopFormatError``."""
+    path = pathlib.Path(path)
+    if not isinstance(entries, list):
+        raise BopFormatError(f"{path}: image {image} must hold a list of ground-truth entries")
+    items = []
+    for k, entry in enumerate(entries):
+        where = f"image {image} instance {k}"
+        items.append(
+            {
+                "obj_id": _field(entry, "obj_id", path, where, integer=True),
+                "R": _field(entry, "cam_R_m2c", path, where, size=9).reshape(3, 3),
+                "t": _field(entry, "cam_t_m2c", path, where, size=3) * MM,
+            }
+        )
+    return items
 
 
 class Estimate(NamedTuple):

@@ -204,7 +204,7 @@ def evaluate_predictor(
             overlay_dir.mkdir(parents=True, exist_ok=True)
             at_shown = [d if d.lost else d._replace(R=d.rotations[shown], t=d.translations[shown]) for d in detections]
             image = visualization.pose_overlay(
-                frame.rgb, frame.K, at_shown, extents, dataset.diameters, getattr(predictor, "names", {}),
+                frame.rgb, frame.K, at_shown, extents, dataset.diameters, predictor.names,
                 [(i.obj_id, i.R, i.t) for i in instances],
             )  # fmt: skip
             path = overlay_dir / f"{g:05d}_{'_'.join(pathlib.Path(frame.source).parts[-2:])}.png"

@@ -22,7 +22,7 @@ import numpy as np
 from ctxpose_jax.data import dataset
 
 __all__ = ["RGBDFrame", "read_camera", "read_rgb", "read_frame", "read_masks", "read_scene_frame",
-           "scene_image_ids", "scene_directories", "read_targets"]  # fmt: skip
+           "scene_image_ids", "scene_directories", "read_targets", "read_ground_truth"]  # fmt: skip
 
 
 class RGBDFrame(NamedTuple):
@@ -135,6 +135,23 @@ def read_targets(path) -> dict[tuple[int, int], list[int]]:
     return targets
 
 
+def read_ground_truth(path, image_id: int) -> list[dict]:
+    """Image ``image_id``'s ground truth, ``[{obj_id, R (3, 3), t (3,) metres}]``, from a BOP
+    ``scene_gt.json`` (image id -> entries) or a JSON list of one image's entries (as the frames in
+    ``tests/data`` store them in ``gt.json``); :func:`ctxpose_jax.data.bop.gt_entries` reads them."""
+    from ctxpose_jax.data import bop
+
+    path = pathlib.Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read the ground truth ({err})") from err
+    entries = data.get(str(int(image_id))) if isinstance(data, dict) else data
+    if entries is None:
+        raise ValueError(f"{path}: no ground truth for image {image_id}")
+    return bop.gt_entries(entries, path, image_id)
+
+
 def read_masks(path, image_id: int | None = None) -> dict[int, np.ndarray]:
     """``{obj_id: (H, W) bool}`` visible masks from ``path``: a label image (each non-zero
     value an object id); a directory of one PNG per object named ``..._obj_NNNNNN.png`` (the
@@ -155,13 +172,7 @@ def read_masks(path, image_id: int | None = None) -> dict[int, np.ndarray]:
     per_object = {int(m.group(1)): n for n in sorted(path.glob("*obj_*.png"))
                   if (m := re.fullmatch(r".*obj_(\d+)\.png", n.name))}  # fmt: skip
     if per_object:
-        masks = {}
-        for o, name in per_object.items():
-            mask = cv2.imread(str(name), cv2.IMREAD_GRAYSCALE)
-            if mask is None:
-                raise ValueError(f"{name}: unreadable mask of object {o}")
-            masks[o] = mask > 0
-        return masks
+        return {o: _read_mask(name, o) for o, name in per_object.items()}
     names = [n for n in sorted(path.glob("*_*.png")) if re.fullmatch(r"\d+_\d+", n.stem)]
     images = sorted({int(n.stem.split("_")[0]) for n in names})
     if not images:
@@ -178,11 +189,14 @@ def read_masks(path, image_id: int | None = None) -> dict[int, np.ndarray]:
     entries = bop.load_scene_gt(path.parent).get(int(image_id))
     if entries is None:
         raise ValueError(f"{path.parent / 'scene_gt.json'}: no ground-truth entries for image {image_id}")
-    masks = {}
-    for k, entry in enumerate(entries):
-        name = path / f"{int(image_id):06d}_{k:06d}.png"
-        mask = cv2.imread(str(name), cv2.IMREAD_GRAYSCALE)
-        if mask is None:
-            raise ValueError(f"{name}: missing or unreadable mask of object {entry['obj_id']}")
-        masks[int(entry["obj_id"])] = mask > 0
-    return masks
+    return {int(e["obj_id"]): _read_mask(path / f"{int(image_id):06d}_{k:06d}.png", e["obj_id"])
+            for k, e in enumerate(entries)}  # fmt: skip
+
+
+def _read_mask(name: pathlib.Path, obj_id) -> np.ndarray:
+    import cv2
+
+    mask = cv2.imread(str(name), cv2.IMREAD_GRAYSCALE)
+    if mask is None:
+        raise ValueError(f"{name}: missing or unreadable mask of object {obj_id}")
+    return mask > 0

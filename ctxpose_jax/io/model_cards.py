@@ -131,6 +131,14 @@ def _operating_lines(metadata, train_config) -> list:
     return lines
 
 
+def _segmenter_line(frames: str, result: dict, scores) -> str:
+    """``Segmenter, N FRAMES: mean IoU ..., detection rate ...`` of a segmentation result."""
+    names = {"iou": "mean IoU", "precision": "precision", "recall": "recall", "detection_rate": "detection rate"}
+    count = f"{result['frames']} " if "frames" in result else ""
+    values = [f"{names[s]} {_percent(result['mean'].get(s))}" for s in (*scores, "detection_rate")]
+    return f"Segmenter, {count}{frames}: {', '.join(values)}."
+
+
 def pose_model_card(name, workdir, location, config, seg_config, sizes, rounding, storage_dtype, real_segmentation,
                     notes, metadata=None, where="notes") -> str:  # fmt: skip
     """The card of a pose-model release (:func:`ctxpose_jax.io.release.release`): ``workdir``
@@ -196,20 +204,10 @@ def pose_model_card(name, workdir, location, config, seg_config, sizes, rounding
             evaluation.append(f"| {stage} | {_percent(results['mean'].get(stage))} | {kinds[0]} | {kinds[1]} |")
         evaluation.append("")
     if seg_results:
-        m = seg_results["mean"]
-        count = f"{seg_results['frames']} " if "frames" in seg_results else ""
-        evaluation.append(
-            f"Segmenter, {count}held-out synthetic frames: mean IoU {_percent(m.get('iou'))}, precision "
-            f"{_percent(m.get('precision'))}, recall {_percent(m.get('recall'))}, detection rate "
-            f"{_percent(m.get('detection_rate'))}."
-        )
+        evaluation.append(_segmenter_line("held-out synthetic frames", seg_results, ("iou", "precision", "recall")))
     if real_segmentation:
-        m = real_segmentation["mean"]
-        count = f"{real_segmentation['frames']} " if "frames" in real_segmentation else ""
-        evaluation.append(
-            f"Segmenter, {count}real frames (`{real_segmentation.get('split', '?')}`): mean IoU "
-            f"{_percent(m.get('iou'))}, detection rate {_percent(m.get('detection_rate'))}."
-        )
+        frames = f"real frames (`{real_segmentation.get('split', '?')}`)"
+        evaluation.append(_segmenter_line(frames, real_segmentation, ("iou",)))
     generated = {
         "Model details": details,
         "Intended use": [

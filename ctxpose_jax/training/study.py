@@ -33,6 +33,7 @@ from ctxpose_jax import configs
 from ctxpose_jax.config import TrainConfig
 from ctxpose_jax.data import readers
 from ctxpose_jax.evaluation import predictor_accuracy, segmentation_accuracy
+from ctxpose_jax.evaluation.tables import percent
 from ctxpose_jax.training import train_pose, train_segmenter
 from ctxpose_jax.utils import files, machine
 
@@ -133,10 +134,6 @@ def run_study(
     return rows
 
 
-def _pct(value) -> str:
-    return "-" if value is None else f"{100 * value:.1f}"
-
-
 def study_table(rows: Sequence[StudyRow], stage: str, real_name: str | None = None) -> str:
     """The rows as a Markdown table (scores in %)."""
     scores = ("add_accuracy",) if stage == "pose" else ("iou", "detection_rate", "mask_ap")
@@ -148,7 +145,7 @@ def study_table(rows: Sequence[StudyRow], stage: str, real_name: str | None = No
         cells = [f"`{row.name}`", f"{row.train_minutes:.1f}"]
         for part, _ in parts:
             values = getattr(row, part) or {}
-            cells += [_pct(values.get(s)) for s in scores]
+            cells += [percent(values.get(s)) for s in scores]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
