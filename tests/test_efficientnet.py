@@ -186,3 +186,67 @@ def test_depthwise_conv_is_the_grouped_convolution(shape, kernel, stride):
     assert np.all(np.abs(got - exact) <= bound), np.max(np.abs(got - exact) / bound)
     with pytest.raises(ValueError, match="kernel"):
         efficientnet.depthwise_conv(jnp.float32(x), jnp.float32(k[:, :, :, :-1]), stride)
+
+
+@pytest.mark.parametrize("channels", [3, 16, 17, 40])
+def test_pointwise_conv_is_the_one_by_one_convolution_under_jit_and_batches(channels):
+    # 16 channels or fewer take the multiply-add path, more the matrix product: both checked.
+    rng = np.random.default_rng(channels)
+    x, k = rng.standard_normal((2, 5, 7, channels)), rng.standard_normal((1, 1, channels, 6))
+    got = np.asarray(jax.jit(efficientnet.pointwise_conv)(jnp.float32(x), jnp.float32(k)))
+    exact, magnitude = np.einsum("bhwc,cf->bhwf", x, k[0, 0]), np.einsum("bhwc,cf->bhwf", np.abs(x), np.abs(k[0, 0]))
+    # float32 operands and a sum of C rounded products, as in the depthwise bound.
+    assert got.shape == (2, 5, 7, 6)
+    assert np.all(np.abs(got - exact) <= (channels + 2) * 2.0**-24 * magnitude)
+    one = np.asarray(efficientnet.pointwise_conv(jnp.float32(x[1:]), jnp.float32(k)))
+    np.testing.assert_allclose(one, got[1:], rtol=0, atol=(channels + 2) * 2.0**-23 * magnitude[1:].max())
+    with pytest.raises(ValueError, match=rf"kernel must be \(1, 1, {channels}, F\)"):
+        efficientnet.pointwise_conv(jnp.float32(x), jnp.float32(k[:, :, :-1]))
+    with pytest.raises(ValueError, match="kernel must be"):
+        efficientnet.pointwise_conv(jnp.float32(x), jnp.zeros((3, 3, channels, 6)))
+
+
+@pytest.mark.parametrize("size,kernel,stride,expected", [(240, 3, 2, (0, 1)), (11, 5, 2, (2, 2)), (9, 3, 1, (1, 1)),
+                                                         (7, 1, 2, (0, 0)), (8, 5, 2, (1, 2))])  # fmt: skip
+def test_same_padding_is_tensorflows(size, kernel, stride, expected):
+    assert efficientnet.same_padding(size, kernel, stride) == expected
+    before, after = expected
+    assert (size + before + after - kernel) // stride + 1 == -(-size // stride)
+
+
+def test_valid_depthwise_conv_of_the_padded_input_is_the_same_one():
+    rng = np.random.default_rng(4)
+    x, k = jnp.float32(rng.standard_normal((2, 11, 8, 4))), jnp.float32(rng.standard_normal((5, 5, 1, 4)))
+    pads = [efficientnet.same_padding(size, 5, 2) for size in x.shape[1:3]]
+    padded = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+    np.testing.assert_array_equal(
+        efficientnet.depthwise_conv(padded, k, 2, "VALID"), efficientnet.depthwise_conv(x, k, 2, "SAME")
+    )
+    with pytest.raises(ValueError, match="padding must be"):
+        efficientnet.depthwise_conv(x, k, 2, "same")
+    with pytest.raises(ValueError, match="does not fit"):
+        efficientnet.depthwise_conv(x[:, :3], k, 1, "VALID")
+
+
+def test_the_padded_border_is_zero_however_large_the_expansion_bias():
+    # The blocks pad their input and zero the border after the expansion; a positive bias would
+    # otherwise put relu6(bias) there. Against the same network with the expanded map padded.
+    params = efficientnet.pretrained_params("lite0")
+    params["params"]["block1_expand"]["bias"] = params["params"]["block1_expand"]["bias"] + 3.0
+    net = efficientnet.EfficientNetLite("lite0", outputs=(1,))
+    x = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (1, 32, 48, 3)), jnp.float32)
+    got = np.asarray(net.apply(params, x)[0])
+    p = params["params"]
+
+    def conv(x, name, stride=1, groups=1):
+        k = p[name]["kernel"]
+        numbers = ("NHWC", "HWIO", "NHWC")
+        y = jax.lax.conv_general_dilated(x, k, (stride,) * 2, "SAME", dimension_numbers=numbers,
+                                         feature_group_count=groups)  # fmt: skip
+        return y + p[name]["bias"]
+
+    y = jax.nn.relu6(conv(x, "stem", 2))
+    y = conv(jax.nn.relu6(conv(y, "block0_depthwise", groups=32)), "block0_project")
+    y = jax.nn.relu6(conv(y, "block1_expand"))
+    y = conv(jax.nn.relu6(conv(y, "block1_depthwise", 2, groups=96)), "block1_project")
+    np.testing.assert_allclose(got, np.asarray(y), atol=1e-4 * float(np.abs(y).max()))

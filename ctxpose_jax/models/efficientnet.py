@@ -32,7 +32,10 @@ __all__ = [
     "block_specs",
     "EfficientNetLite",
     "DepthwiseConv",
+    "PointwiseConv",
     "depthwise_conv",
+    "pointwise_conv",
+    "same_padding",
     "normalise",
     "weights_file",
     "pretrained_params",
@@ -83,38 +86,85 @@ def block_specs(variant: str) -> tuple[BlockSpec, ...]:
     return tuple(specs)
 
 
-def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int = 1) -> jax.Array:
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow's "SAME" padding ``(before, after)`` of one axis of ``size``: the output has
+    ``ceil(size / stride)`` entries, the extra row or column goes after."""
+    total = max((-(-size // stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: str = "SAME") -> jax.Array:
     """A depthwise convolution of ``x`` ``(B, H, W, C)`` with ``kernel`` ``(k, k, 1, C)`` (HWIO,
-    one filter per channel), padded as TensorFlow's "SAME" (as ``lax.conv_general_dilated``
-    with ``feature_group_count=C`` and ``padding="SAME"``): the sum over the ``k * k`` taps of
-    the shifted, strided input times the tap's per-channel weights.
+    one filter per channel), as ``lax.conv_general_dilated`` with ``feature_group_count=C``:
+    the sum over the ``k * k`` taps of the shifted, strided input times the tap's per-channel
+    weights. ``padding`` "SAME" pads ``x`` as TensorFlow does (:func:`same_padding`); "VALID"
+    takes ``x`` as already padded.
 
     XLA's CPU backend runs grouped convolutions slowly; these multiply-adds it fuses into one
-    loop over the output (docs/speed.md has both timings). The sum runs over the taps in row-major
-    order, so the result equals the convolution's to float32 rounding, not bit for bit."""
+    loop over the output. The sum runs over the taps in row-major order, so the result equals
+    the convolution's to float32 rounding, not bit for bit."""
     if x.ndim != 4 or kernel.ndim != 4 or kernel.shape[2] != 1 or kernel.shape[3] != x.shape[3]:
         raise ValueError(f"x must be (B, H, W, C) and kernel (k, k, 1, C), got {x.shape} and {kernel.shape}")
+    if padding not in ("SAME", "VALID"):
+        raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
     kh, kw = kernel.shape[:2]
-    (height, width), taps = x.shape[1:3], kernel[:, :, 0].astype(x.dtype)
-    out_h, out_w = -(-height // stride), -(-width // stride)
-    pad_h, pad_w = max((out_h - 1) * stride + kh - height, 0), max((out_w - 1) * stride + kw - width, 0)
-    padded = jnp.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)))
+    taps = kernel[:, :, 0].astype(x.dtype)
+    if padding == "SAME":
+        x = jnp.pad(x, ((0, 0), same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride), (0, 0)))
+    out_h, out_w = (x.shape[1] - kh) // stride + 1, (x.shape[2] - kw) // stride + 1
+    if out_h < 1 or out_w < 1:
+        raise ValueError(f"a {kh} x {kw} kernel does not fit the padded input {x.shape[1:3]}")
     rows, cols = (out_h - 1) * stride + 1, (out_w - 1) * stride + 1
     out = None
     for i in range(kh):
         for j in range(kw):
-            term = padded[:, i : i + rows : stride, j : j + cols : stride] * taps[i, j]
+            term = x[:, i : i + rows : stride, j : j + cols : stride] * taps[i, j]
             out = term if out is None else out + term
     return out
 
 
+#: Inputs of at most this many channels are expanded by per-channel multiply-adds, which XLA
+#: fuses with the activation and the padding, rather than by a matrix product whose
+#: few-term dot products run slowly on its CPU backend (block 1 of lite0: 16 channels).
+_FUSED_PRODUCT_CHANNELS = 16
+
+
+def pointwise_conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """A 1 x 1 convolution of ``x`` ``(..., C)`` with ``kernel`` ``(1, 1, C, F)`` (no bias): a
+    matrix product over the channels (on XLA's CPU backend faster than the convolution)."""
+    if kernel.ndim != 4 or kernel.shape[:2] != (1, 1) or kernel.shape[2] != x.shape[-1]:
+        raise ValueError(f"kernel must be (1, 1, {x.shape[-1]}, F) for x {x.shape}, got {kernel.shape}")
+    weights = kernel[0, 0].astype(x.dtype)
+    if x.shape[-1] <= _FUSED_PRODUCT_CHANNELS:
+        return sum(x[..., c : c + 1] * weights[c] for c in range(x.shape[-1]))
+    return x @ weights
+
+
+class PointwiseConv(nn.Module):
+    """``nn.Conv(F, (1, 1))``'s parameters (``kernel`` ``(1, 1, C, F)``, ``bias`` ``(F,)``)
+    computed by :func:`pointwise_conv`."""
+
+    features: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        shape = (1, 1, x.shape[-1], self.features)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        x = x.astype(self.dtype)
+        return pointwise_conv(x, kernel) + bias.astype(self.dtype)
+
+
 class DepthwiseConv(nn.Module):
     """``nn.Conv(C, (k, k), stride, padding="SAME", feature_group_count=C)``'s parameters
-    (``kernel`` ``(k, k, 1, C)``, ``bias`` ``(C,)``) computed by :func:`depthwise_conv`."""
+    (``kernel`` ``(k, k, 1, C)``, ``bias`` ``(C,)``) computed by :func:`depthwise_conv`
+    (``padding`` "VALID": the input comes padded)."""
 
     kernel_size: int
     stride: int = 1
     dtype: jnp.dtype = jnp.float32
+    padding: str = "SAME"
 
     @nn.compact
     def __call__(self, x):
@@ -123,7 +173,7 @@ class DepthwiseConv(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, channels), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (channels,), jnp.float32)
         x = x.astype(self.dtype)
-        return depthwise_conv(x, kernel, self.stride) + bias.astype(self.dtype)
+        return depthwise_conv(x, kernel, self.stride, self.padding) + bias.astype(self.dtype)
 
 
 def normalise(rgb: jax.Array) -> jax.Array:
@@ -160,16 +210,23 @@ class EfficientNetLite(nn.Module):
         last = max(self.outputs) if self.outputs and not self.classify else len(specs) - 1
         for i, spec in enumerate(specs[: last + 1]):
             inputs, hidden = x, spec.in_channels * spec.expansion
+            pads = [same_padding(size, spec.kernel, spec.stride) for size in x.shape[1:3]]
+            # Padding the block's input rather than the expanded map (up to six times larger)
+            # lets XLA fuse the padding into the expansion; the padded border is then zeroed,
+            # as padding the expanded map would have it.
+            x = jnp.pad(x, ((0, 0), *pads, (0, 0)))
             if spec.expansion != 1:
-                x = nn.relu6(conv(hidden, 1, f"block{i}_expand")(x))
-            x = nn.relu6(DepthwiseConv(spec.kernel, spec.stride, self.dtype, name=f"block{i}_depthwise")(x))
-            x = conv(spec.out_channels, 1, f"block{i}_project")(x)
+                inside = jnp.pad(jnp.ones((1, *inputs.shape[1:3], 1), self.dtype), ((0, 0), *pads, (0, 0)))
+                x = nn.relu6(PointwiseConv(hidden, self.dtype, name=f"block{i}_expand")(x)) * inside
+            depthwise = DepthwiseConv(spec.kernel, spec.stride, self.dtype, "VALID", name=f"block{i}_depthwise")
+            x = nn.relu6(depthwise(x))
+            x = PointwiseConv(spec.out_channels, self.dtype, name=f"block{i}_project")(x)
             if spec.stride == 1 and spec.in_channels == spec.out_channels:
                 x = x + inputs
             if i in self.outputs:
                 features.append(x)
         if self.classify:
-            x = nn.relu6(conv(1280, 1, "head")(x))
+            x = nn.relu6(PointwiseConv(1280, self.dtype, name="head")(x))
             x = jnp.mean(x.astype(jnp.float32), axis=(1, 2))
             features.append(nn.Dense(1000, name="classifier")(x))
         return tuple(features)

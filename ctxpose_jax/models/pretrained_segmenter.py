@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from ctxpose_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
-from ctxpose_jax.models.efficientnet import EfficientNetLite, block_specs
+from ctxpose_jax.models.efficientnet import EfficientNetLite, PointwiseConv, block_specs
 
 __all__ = ["PretrainedSegmenter", "BACKBONES", "feature_blocks"]
 
@@ -79,11 +79,11 @@ class PretrainedSegmenter(nn.Module):
             x = nn.Conv(features, (3, 3), padding="SAME", use_bias=False, name=name)(x)
             return nn.relu(nn.GroupNorm(num_groups=None, group_size=8, name=f"{name}_norm")(x))
 
-        top = nn.Conv(self.width, (1, 1), name="lateral32")(s32)
-        x = nn.Conv(self.width, (1, 1), name="lateral8")(s8)
-        x = x + up(nn.Conv(self.width, (1, 1), name="lateral16")(s16), x) + up(top, x)
+        top = PointwiseConv(self.width, name="lateral32")(s32)
+        x = PointwiseConv(self.width, name="lateral8")(s8)
+        x = x + up(PointwiseConv(self.width, name="lateral16")(s16), x) + up(top, x)
         x = conv3(conv3(x, self.width, "refine8_a"), self.width, "refine8_b")
-        fine = nn.Conv(self.width // 2, (1, 1), name="lateral4")(s4)
+        fine = PointwiseConv(self.width // 2, name="lateral4")(s4)
         x = conv3(jnp.concatenate([up(x, fine), fine], axis=-1), self.width // 2, "refine4")
-        logits = nn.Conv(self.num_classes, (1, 1), name="classifier")(x)
+        logits = PointwiseConv(self.num_classes, name="classifier")(x)
         return jax.image.resize(logits, (batch, height, width, self.num_classes), "bilinear")
