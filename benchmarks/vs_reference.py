@@ -50,6 +50,9 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib
+import importlib.machinery
+import importlib.util
 import os
 import pathlib
 import statistics
@@ -121,10 +124,12 @@ def import_reference(path: pathlib.Path):
     knn = types.ModuleType("lib.knn.__init__")
     knn.KNearestNeighbor = NearestNeighbour
     sys.modules["lib.knn.__init__"] = knn
-    sys.path.insert(0, str(path))
-    from lib import loss, network, transformations
-
-    return network, loss, transformations
+    # The checkout's lib/ (a directory without __init__.py) as the package "lib", found from
+    # its own folder rather than by putting the checkout on the import path.
+    spec = importlib.machinery.ModuleSpec("lib", None, is_package=True)
+    spec.submodule_search_locations = [str(path / "lib")]
+    sys.modules["lib"] = importlib.util.module_from_spec(spec)
+    return tuple(importlib.import_module(f"lib.{name}") for name in ("network", "loss", "transformations"))
 
 
 def reference_inputs(seed: int, symmetric: bool):
