@@ -75,3 +75,32 @@ def test_icp_rejects_batched_inputs_with_a_clear_error():
         icp.icp(R0[0], t0[0], clouds, model)
     with pytest.raises(ValueError, match="model_points must be"):
         icp.icp(R0[0], t0[0], clouds[0], model[:, :2])
+
+
+def every_iteration_icp(R0, t0, cloud, model, iterations, inlier_distance=None):
+    """Point-to-point ICP that runs all its iterations: what the early stop must reproduce."""
+
+    def step(pose, _):
+        posed = geometry.transform_points(*pose, model)
+        nearest = geometry.nearest_neighbor_indices(cloud, posed)
+        distance = geometry.safe_norm(posed[nearest] - cloud)
+        keep = jnp.ones_like(distance) if inlier_distance is None else (distance < inlier_distance).astype(cloud.dtype)
+        return geometry.fit_rigid_transform(model[nearest], cloud, keep), jnp.mean(distance)
+
+    (R, t), losses = jax.lax.scan(step, (R0, t0), None, length=iterations)
+    return R, t, losses
+
+
+@pytest.mark.parametrize("inlier_distance", [None, 0.01])
+def test_icp_stopped_at_its_fixed_point_returns_what_every_iteration_would(inlier_distance):
+    model, R, t, clouds, R0, t0 = make_cases(4, np.random.default_rng(5))
+    run = lambda fit: jax.jit(jax.vmap(lambda a, b, c: fit(a, b, c, model, 80, inlier_distance=inlier_distance)))
+    got = run(icp.icp)(R0, t0, clouds)
+    R_all, t_all, losses_all = run(every_iteration_icp)(R0, t0, clouds)
+    # The same operations on the same pairs; the two loops may be compiled with different
+    # fusions, so float32 rounding (about 1e-7 of a metre-sized pose) may differ, not more.
+    np.testing.assert_allclose(got.rotation, R_all, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got.translation, t_all, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got.losses, losses_all, rtol=1e-4)
+    # The cases converge well before 80 iterations: the last ones repeat the fixed point.
+    assert np.all(np.asarray(losses_all[:, -10:]) == np.asarray(losses_all[:, -1:]))

@@ -94,7 +94,7 @@ def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: floa
     (:func:`ctxpose_jax.lib3d.geometry.fit_rigid_transform`, in model coordinates, so
     the result is a pose, not a correction). Observed points, not model points,
     are matched: the cloud sees one side of the object, and every observed point
-    has a model point, not the other way round. Runs in one ``lax.scan``; jit it
+    has a model point, not the other way round. Runs in one ``lax.while_loop``; jit it
     (``iterations`` static) and ``vmap`` it over objects. No gradient is meant to
     flow through it (the matching is discrete).
 
@@ -106,6 +106,10 @@ def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: floa
       inlier_distance: pairs farther apart than this (metres) are left out of the
         fit (None: all pairs; on the demo's held-out scenes trimming lost accuracy).
 
+    The loop ends early, with the same result, once an iteration pairs the points as the
+    one before it (and keeps the same inliers): the fit would return the pose it started
+    from at every further iteration.
+
     Returns:
       :class:`FitResult` with ``losses`` the mean pair distance before each iteration.
     """
@@ -116,15 +120,23 @@ def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: floa
         if x.ndim != 2 or x.shape[-1] != 3:
             raise ValueError(f"{name} must be (points, 3) (vmap icp over objects), got {x.shape}")
 
-    def step(pose, _):
-        R, t = pose
+    def step(state):
+        k, R, t, previous, was_inlier, losses = state
         posed = geometry.transform_points(R, t, model_points)
         nearest = geometry.nearest_neighbor_indices(cloud, posed)
         distance = geometry.safe_norm(posed[nearest] - cloud)
-        weights = (
-            jnp.ones_like(distance) if inlier_distance is None else (distance < inlier_distance).astype(cloud.dtype)
-        )
-        return geometry.fit_rigid_transform(model_points[nearest], cloud, weights), jnp.mean(distance)
+        inlier = jnp.ones(distance.shape, bool) if inlier_distance is None else distance < inlier_distance
+        losses = jnp.where(jnp.arange(iterations) >= k, jnp.mean(distance), losses)
+        R, t = geometry.fit_rigid_transform(model_points[nearest], cloud, inlier.astype(cloud.dtype))
+        changed = (k == 0) | jnp.any(nearest != previous) | jnp.any(inlier != was_inlier)
+        return k + 1, R, t, nearest, inlier, losses, changed
 
-    (R, t), history = jax.lax.scan(step, (R0, t0), None, length=iterations)
+    # Pairs (and inliers) equal to the last iteration's give the same fit, the pose it came
+    # from: a fixed point, so the loop stops there with exactly the pose (and losses) that
+    # the remaining iterations would return.
+    pairs = jnp.full(cloud.shape[0], -1, jnp.int32)
+    start = (0, R0, t0, pairs, jnp.ones(cloud.shape[0], bool), jnp.zeros(iterations, cloud.dtype), True)
+    _, R, t, _, _, history, _ = jax.lax.while_loop(
+        lambda state: (state[0] < iterations) & state[-1], lambda state: step(state[:-1]), start
+    )
     return FitResult(rotation=R, translation=t, losses=history)
