@@ -475,3 +475,17 @@ def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_pat
         with pytest.raises(ValueError, match=r"segmenter.warmup_steps must be in \[0, segmenter.steps="):
             train_and_evaluate_segmenter(bad, tmp_path)  # refused before any data is rendered
     assert not (tmp_path / "segmenter_config.json").exists()
+
+
+@pytest.mark.parametrize("out_size", [(28, 36), (17, 23), (7, 9), (4, 5), (10, 5)])
+def test_resize_logits_is_jax_image_resize_under_jit_and_batches(out_size):
+    # Upsampling (x4, x2.5-ish, identity) gathers two neighbours per axis; downsampling, or
+    # one axis each way, is jax.image.resize itself.
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((2, 7, 9, 3)) * 10, jnp.float32)
+    got = jax.jit(semantic.resize_logits, static_argnums=1)(x, out_size)
+    expected = jax.image.resize(x, (2, *out_size, 3), "bilinear")
+    assert got.shape == (2, *out_size, 3)
+    # Two weights per axis summing to one: each output within a few roundings of max |x|.
+    np.testing.assert_allclose(got, expected, rtol=0, atol=8 * 2.0**-24 * float(jnp.abs(x).max()))
+    np.testing.assert_allclose(semantic.resize_logits(x[1:], out_size), got[1:], rtol=0,
+                               atol=8 * 2.0**-24 * float(jnp.abs(x).max()))  # fmt: skip

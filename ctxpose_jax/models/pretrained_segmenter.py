@@ -24,10 +24,10 @@ stores only the backbone parameters that differ from the package's
 from __future__ import annotations
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from ctxpose_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
+from ctxpose_jax.models import layers
 from ctxpose_jax.models.efficientnet import EfficientNetLite, PointwiseConv, block_specs
 
 __all__ = ["PretrainedSegmenter", "BACKBONES", "feature_blocks"]
@@ -72,8 +72,8 @@ class PretrainedSegmenter(nn.Module):
         s4, s8, s16, s32 = (f.astype(jnp.float32) for f in (s4, s8, s16, s32))
         batch, height, width, _ = image.shape
 
-        def up(x, like):
-            return jax.image.resize(x, (*like.shape[:3], x.shape[-1]), "bilinear")
+        def up(x, like):  # bilinear, as jax.image.resize upsamples, by gathering two neighbours
+            return layers.resize_bilinear(x, *like.shape[1:3], align_corners=False)
 
         def conv3(x, features, name):
             x = nn.Conv(features, (3, 3), padding="SAME", use_bias=False, name=name)(x)
@@ -86,4 +86,4 @@ class PretrainedSegmenter(nn.Module):
         fine = PointwiseConv(self.width // 2, name="lateral4")(s4)
         x = conv3(jnp.concatenate([up(x, fine), fine], axis=-1), self.width // 2, "refine4")
         logits = PointwiseConv(self.num_classes, name="classifier")(x)
-        return jax.image.resize(logits, (batch, height, width, self.num_classes), "bilinear")
+        return layers.resize_bilinear(logits, height, width, align_corners=False)

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ctxpose_jax.data.input_pipeline import largest_region_bbox, normalise_image
+from ctxpose_jax.models import layers
 from ctxpose_jax.models.segmenter import Segmenter
 
 __all__ = [
@@ -44,6 +45,7 @@ __all__ = [
     "segmentation_loss",
     "balanced_class_weights",
     "probabilities",
+    "resize_logits",
     "segment",
     "one_region_per_object",
     "final_labels",
@@ -213,11 +215,22 @@ class ObjectRegion(NamedTuple):
     pixels: int  #: pixels of the class
 
 
+def resize_logits(logits: jax.Array, out_size: tuple[int, int]) -> jax.Array:
+    """``(B, h, w, C)`` logits resized bilinearly to ``out_size`` (as ``jax.image.resize``);
+    an upsampling by gathering each output's two neighbours per axis
+    (:func:`ctxpose_jax.models.layers.resize_bilinear`, which XLA's CPU backend runs several
+    times faster than the resize's dense products; the same values to float32 rounding)."""
+    if tuple(out_size) == logits.shape[1:3]:
+        return logits
+    if out_size[0] >= logits.shape[1] and out_size[1] >= logits.shape[2]:
+        return layers.resize_bilinear(logits, *out_size, align_corners=False)
+    return jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
+
+
 def probabilities(params, images: jax.Array, config: SegmenterConfig, out_size: tuple[int, int]) -> jax.Array:
     """``(B, H, W, N + 1)`` float32 class probabilities at ``out_size``: the softmax of the
     segmenter's logits on the network-size ``images``, resized bilinearly to ``out_size``."""
-    logits = network(config).apply(params, images)
-    logits = jax.image.resize(logits, (logits.shape[0], *out_size, logits.shape[-1]), "bilinear")
+    logits = resize_logits(network(config).apply(params, images), out_size)
     return jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
 
 
@@ -244,18 +257,20 @@ def one_region_per_object(labels: np.ndarray, num_objects: int, confidence: np.n
     if confidence is not None and np.shape(confidence) != labels.shape:
         raise ValueError(f"confidence {np.shape(confidence)} does not match labels {labels.shape}")
     out = labels.copy()
-    for k in range(1, num_objects + 1):
-        mask = labels == k
-        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-        if rows.size == 0:
-            continue
-        window = np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]  # the class's box: a small part of the frame
-        count, regions = cv2.connectedComponents(mask[window].astype(np.uint8), connectivity=8)
+    # One pass finds the object pixels; each class's box (a small part of the frame) comes from them.
+    rows, cols = np.nonzero((labels >= 1) & (labels <= num_objects))
+    classes = labels[rows, cols]
+    for k in np.unique(classes):
+        inside = classes == k
+        r, c = rows[inside], cols[inside]
+        window = np.s_[r.min() : r.max() + 1, c.min() : c.max() + 1]
+        mask = labels[window] == k
+        count, regions = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
         if count <= 2:
             continue
-        weights = None if confidence is None else np.asarray(confidence)[window].astype(np.float64).ravel()
-        score = np.bincount(regions.ravel(), weights=weights, minlength=count)[1:]
-        out[window][mask[window] & (regions != 1 + int(np.argmax(score)))] = 0
+        weights = None if confidence is None else np.asarray(confidence)[window][mask]
+        score = np.bincount(regions[mask], weights=weights, minlength=count)[1:]
+        out[window][mask & (regions != 1 + int(np.argmax(score)))] = 0
     return out
 
 
