@@ -316,9 +316,11 @@ def _nearest_indices_one(query: jax.Array, ref: jax.Array) -> jax.Array:
     """Nearest ``ref`` index for each ``query`` point; query (Q,3), ref (R,3)."""
     centre = jnp.mean(ref, axis=0)
     query, ref = query - centre, ref - centre
-    # (R, Q) squared distances in matrix-multiply form; reducing over the leading
-    # axis keeps the reduction vectorised across queries.
-    d2 = jnp.sum(ref * ref, -1)[:, None] - 2.0 * ref @ query.T + jnp.sum(query * query, -1)[None, :]
+    # (R, Q) squared distances as |r|^2 - 2 r.q + |q|^2, the three-term dot products written
+    # out so that XLA fuses them into the reduction (a K = 3 matrix product runs slowly on its
+    # CPU backend); reducing over the leading axis keeps it vectorised across queries.
+    cross = ref[:, 0:1] * query[None, :, 0] + ref[:, 1:2] * query[None, :, 1] + ref[:, 2:3] * query[None, :, 2]
+    d2 = jnp.sum(ref * ref, -1)[:, None] - 2.0 * cross + jnp.sum(query * query, -1)[None, :]
     n_ref = ref.shape[0]
     bits = max(1, (n_ref - 1).bit_length())
     if bits > _MAX_PACKED_INDEX_BITS:
