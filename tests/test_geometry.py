@@ -126,6 +126,37 @@ def test_nearest_neighbors_broadcast_and_gradient():
     np.testing.assert_allclose(geometry.nearest_neighbor_distances(ref[:5], ref), 0.0, atol=1e-6)
 
 
+@pytest.mark.parametrize("batched", ["both", "query", "ref", "nested", "ref with more axes"])
+def test_nearest_neighbors_under_vmap_are_the_batched_search(batched):
+    # vmap hands the search the whole batch (its own rule), which must give what the
+    # broadcasting call gives, for either set batched, nested vmaps, and gradients through it.
+    rng = np.random.default_rng(7)
+    q = jnp.asarray(rng.standard_normal((4, 3, 20, 3)), jnp.float32)
+    r = jnp.asarray(rng.standard_normal((4, 3, 30, 3)), jnp.float32)
+    nn = geometry.nearest_neighbor_indices
+    if batched == "both":
+        got, expected = jax.jit(jax.vmap(nn))(q[:, 0], r[:, 0]), nn(q[:, 0], r[:, 0])
+    elif batched == "query":
+        got, expected = jax.vmap(nn, in_axes=(0, None))(q[:, 0], r[0, 0]), nn(q[:, 0], r[0, 0])
+    elif batched == "ref":
+        got = jax.vmap(nn, in_axes=(None, 0))(q[0, 0], r[:, 0])
+        expected = nn(jnp.broadcast_to(q[0, 0], (4, 20, 3)), r[:, 0])
+    elif batched == "nested":
+        got, expected = jax.vmap(jax.vmap(nn))(q, r), nn(q, r)
+    else:
+        got = jax.vmap(nn, in_axes=(None, 0))(q[0, 0], r)
+        expected = nn(jnp.broadcast_to(q[0, 0], (4, 3, 20, 3)), r)
+    np.testing.assert_array_equal(got, expected)
+    brute, _ = brute_force_nearest(np.asarray(q, np.float64), np.asarray(r, np.float64))
+    if batched == "nested":
+        assert np.mean(np.asarray(got) == brute) > 0.98
+    loss = lambda q, r: geometry.nearest_neighbor_distances(q, r).sum()
+    grads = jax.vmap(jax.grad(loss, argnums=(0, 1)))(q[:, 0], r[:, 0])
+    expected_grads = jax.grad(loss, argnums=(0, 1))(q[:, 0], r[:, 0])
+    for a, b in zip(grads, expected_grads, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_fit_rigid_transform_recovers_poses_batched_and_jitted():
     rng = np.random.default_rng(3)
     R = geometry.quaternion_to_matrix(random_quaternions(6, seed=3)).reshape(2, 3, 3, 3)

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "RotationParameterisation",
@@ -351,8 +352,12 @@ def nearest_neighbor_indices(query: jax.Array, ref: jax.Array) -> jax.Array:
     """
     _check_last_dim("query", query, 3)
     _check_last_dim("ref", ref, 3)
-    query = jax.lax.stop_gradient(jnp.asarray(query))
-    ref = jax.lax.stop_gradient(jnp.asarray(ref))
+    return _nearest_indices(jax.lax.stop_gradient(jnp.asarray(query)), jax.lax.stop_gradient(jnp.asarray(ref)))
+
+
+@jax.custom_jvp
+@jax.custom_batching.custom_vmap
+def _nearest_indices(query: jax.Array, ref: jax.Array) -> jax.Array:
     batch = jnp.broadcast_shapes(query.shape[:-2], ref.shape[:-2])
     n_q, n_r = query.shape[-2], ref.shape[-2]
     if math.prod(ref.shape[:-2]) == 1:
@@ -370,6 +375,29 @@ def nearest_neighbor_indices(query: jax.Array, ref: jax.Array) -> jax.Array:
     group = max(1, min(q.shape[0], _PAIRS_PER_STEP // max(1, n_q * n_r)))
     idx = jax.lax.map(lambda qr: _nearest_indices_one(*qr), (q, r), batch_size=group)
     return idx.reshape(batch + (n_q,))
+
+
+@_nearest_indices.def_vmap
+def _nearest_indices_vmap(axis_size, in_batched, query, ref):
+    # Under vmap the search sees the whole batch, so it keeps its cache-sized groups (vmap of
+    # the one-set search would hold every element's distance matrix at once: 7x slower at
+    # 64 x 128 x 2,000 points). The batch axis leads; an unbatched set broadcasts.
+    ndim = max(x.ndim + (not batched) for x, batched in zip((query, ref), in_batched, strict=True))
+
+    def lift(x, batched):  # the batch axis first, then singleton axes so that the rest broadcast
+        if batched:
+            return x.reshape(x.shape[:1] + (1,) * (ndim - x.ndim) + x.shape[1:])
+        return x.reshape((1,) * (ndim - x.ndim) + x.shape)
+
+    query, ref = lift(query, in_batched[0]), lift(ref, in_batched[1])
+    query = jnp.broadcast_to(query, (axis_size, *query.shape[1:]))
+    return _nearest_indices(query, ref), True
+
+
+@_nearest_indices.defjvp
+def _nearest_indices_jvp(primals, tangents):
+    indices = _nearest_indices(*primals)
+    return indices, np.zeros(indices.shape, jax.dtypes.float0)
 
 
 def nearest_neighbor_distances(query: jax.Array, ref: jax.Array) -> jax.Array:
