@@ -448,3 +448,16 @@ def test_depth_is_read_in_units_of_its_depth_scale(broken_copy, tmp_path):
     assert len(first) == len(second) == 6 and all(f.depth.max() > 0.1 for f in first)
     for a, b in zip(first, second, strict=True):
         np.testing.assert_allclose(b.depth, a.depth, rtol=1e-6)
+
+
+def test_largest_region_bbox_is_the_biggest_8_connected_region_in_frame_coordinates():
+    mask = np.zeros((48, 64), bool)
+    mask[30:40, 50:60] = True  # 100 pixels
+    mask[5:9, 10:14] = True  # 16 pixels, first in raster order
+    mask[20, 20] = mask[21, 21] = True  # diagonal neighbours: one 8-connected region of 2
+    assert ip.largest_region_bbox(mask) == (50, 30, 10, 10)
+    assert ip.largest_region_bbox(np.zeros((48, 64), bool)) == (0, 0, 0, 0)
+    tie = np.zeros((48, 64), bool)
+    tie[40:42, 3:5] = tie[10:12, 60:62] = True  # equal areas: the one met first row by row
+    assert ip.largest_region_bbox(tie) == (60, 10, 2, 2)
+    assert ip.largest_region_bbox(mask[20:22, 20:22]) == (0, 0, 2, 2)
