@@ -3,6 +3,7 @@ end to end on tiny synthetic data."""
 
 import json
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -686,7 +687,10 @@ def test_release_stores_float16_and_predicts_like_the_workdir(trained, predictor
     assert stop.value.code == 2 and "exists; pass --force" in capsys.readouterr().err
     assert (out / "MODEL_CARD.md").read_text() == "edited"
     release.main([str(workdir), str(out), "--name", "tiny", "--notes", str(notes), "--force"])
-    assert (out / "MODEL_CARD.md").read_text() == card
+    # The same card, but for the size on disk: orbax lays out its OCDBT files differently on each
+    # write (a few KB in 25 MB), which can move the figure by its last digit.
+    on_disk = lambda text: re.sub(r"[\d.]+ MB on disk", "MB on disk", text)
+    assert on_disk((out / "MODEL_CARD.md").read_text()) == on_disk(card) and "MB on disk" in card
 
 
 def test_parameters_float16_cannot_hold_are_refused_by_name(tmp_path):
