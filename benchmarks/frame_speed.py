@@ -26,14 +26,13 @@ import pathlib
 import statistics
 import time
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctxpose_jax.data import dataset
 from ctxpose_jax.inference.predictor import Predictor
-from ctxpose_jax.io.frames import read_camera
+from ctxpose_jax.io.frames import read_frame as read_rgbd_frame
+from ctxpose_jax.io.frames import read_masks
 from ctxpose_jax.models import efficientnet
 from ctxpose_jax.models.pretrained_segmenter import feature_blocks
 from ctxpose_jax.segmentation import semantic
@@ -81,11 +80,8 @@ def torch_backbone():
 
 
 def read_frame():
-    rgb = dataset.read_image(FRAME / "rgb.png", cv2.IMREAD_COLOR)[..., ::-1].copy()
-    K, scale = read_camera(FRAME / "camera.json")
-    depth = dataset.read_depth(FRAME / "depth.png", scale, rgb.shape[:2])
-    masks = {int(p.stem[-6:]): dataset.read_image(p, 0) > 0 for p in sorted(FRAME.glob("mask_visib_obj_*.png"))}
-    return rgb, depth, K, masks
+    frame = read_rgbd_frame(FRAME / "rgb.png", FRAME / "depth.png", FRAME / "camera.json")
+    return frame.rgb, frame.depth, frame.K, read_masks(FRAME)
 
 
 def segmenter_step(config, params):

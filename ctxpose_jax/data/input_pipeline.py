@@ -170,15 +170,15 @@ def largest_region_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     """``(x, y, w, h)`` of the largest connected region of a mask (the reference's
     ``mask_to_bbox`` on its largest contour); zeros for an empty mask."""
     mask = np.asarray(mask)
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
+    x0, y0, width, height = bbox_of(mask)
+    if width == 0:
         return (0, 0, 0, 0)
     # Labelled inside the mask's box (a small part of the frame): the same regions, in the same order.
-    window = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+    window = mask[y0 : y0 + height, x0 : x0 + width]
     count, labels, stats, _ = cv2.connectedComponentsWithStats(window.astype(np.uint8), connectivity=8)
     best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     x, y, w, h = (int(v) for v in stats[best, :4])
-    return (x + int(cols[0]), y + int(rows[0]), w, h)
+    return (x + x0, y + y0, w, h)
 
 
 def crop_window(bbox, height: int = 480, width: int = 640) -> tuple[int, int, int, int]:

@@ -128,13 +128,13 @@ def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: floa
         inlier = jnp.ones(distance.shape, bool) if inlier_distance is None else distance < inlier_distance
         losses = jnp.where(jnp.arange(iterations) >= k, jnp.mean(distance), losses)
         R, t = geometry.fit_rigid_transform(model_points[nearest], cloud, inlier.astype(cloud.dtype))
-        changed = (k == 0) | jnp.any(nearest != previous) | jnp.any(inlier != was_inlier)
+        changed = jnp.any(nearest != previous) | jnp.any(inlier != was_inlier)
         return k + 1, R, t, nearest, inlier, losses, changed
 
     # Pairs (and inliers) equal to the last iteration's give the same fit, the pose it came
     # from: a fixed point, so the loop stops there with exactly the pose (and losses) that
     # the remaining iterations would return.
-    pairs = jnp.full(cloud.shape[0], -1, jnp.int32)
+    pairs = jnp.full(cloud.shape[0], -1, jnp.int32)  # no index: the first iteration always changes them
     start = (0, R0, t0, pairs, jnp.ones(cloud.shape[0], bool), jnp.zeros(iterations, cloud.dtype), True)
     _, R, t, _, _, history, _ = jax.lax.while_loop(
         lambda state: (state[0] < iterations) & state[-1], lambda state: step(state[:-1]), start
