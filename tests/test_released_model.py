@@ -24,6 +24,7 @@ from ctxpose_jax.evaluation import metrics
 from ctxpose_jax.inference.predictor import Predictor
 from ctxpose_jax.io import checkpoints
 from ctxpose_jax.io.frames import read_camera
+from ctxpose_jax.segmentation import depth_parts
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RELEASE = ROOT / "models" / "lmo8_renders"
@@ -122,6 +123,50 @@ def test_release_estimates_poses_with_gt_and_predicted_masks(predictor):
                 R, t = truth[d.obj_id]
                 distance = float(error(kept.R, kept.t, R, t, points[d.obj_id]))
                 assert distance > 0.1 * predictor.diameters[d.obj_id], (d.obj_id, d.score, distance)
+
+
+def _spilled(mask, depth, width=8, behind=0.05):
+    """``mask`` grown by ``width`` pixels over what lies at least ``behind`` metres behind it: the
+    spill of a segmenter's mask onto the background."""
+    import cv2
+
+    ring = cv2.dilate(mask.astype(np.uint8), np.ones((2 * width + 1,) * 2, np.uint8)) > 0
+    surface = np.median(depth[mask & (depth > 0)])
+    return mask | (ring & (depth > surface + behind))
+
+
+def test_a_segmenters_spilled_region_is_also_tried_as_its_depth_smooth_part(predictor, monkeypatch):
+    """The driller's visible mask spilled over the background behind it, given as the segmenter's
+    labels: the predictor also tries the region's largest depth-smooth part (the driller without
+    the spill), keeps the better-fitting pose, whose mask is that part, and the pose is right;
+    given masks, or a step of 0, use the region alone."""
+    rgb, depth, K, gt, masks = read_frame()
+    truth = {g["obj_id"]: (np.reshape(g["cam_R_m2c"], (3, 3)), np.asarray(g["cam_t_m2c"]) * 1e-3) for g in gt}
+    spilled = _spilled(masks[8], depth)
+    spill = spilled & ~masks[8]
+    assert spill.sum() > 0.2 * masks[8].sum()
+    labels = np.where(spilled, predictor.object_ids.index(8) + 1, 0).astype(np.int32)
+    step = predictor.verification.region_depth_step
+    assert step > 0  # on by default
+    alone = predictor.replace(verification=predictor.verification._replace(region_depth_step=0.0))
+    for p in (predictor, alone):
+        monkeypatch.setattr(p, "_label", lambda image: labels)
+    (d,) = predictor.predict(rgb, depth, K, object_ids=[8])
+    (whole,) = alone.predict(rgb, depth, K, object_ids=[8])
+    assert whole.score is not None and d.score is not None and d.score > whole.score
+    assert d.lost is None and not (d.mask & spill).any() and (d.mask & masks[8]).sum() > 0.8 * masks[8].sum()
+    assert np.array_equal(whole.mask, spilled)
+    R, t = truth[8]
+    points = checkpoints.load_model_points(RELEASE / "model")
+    assert float(metrics.add(d.R, d.t, R, t, points[8])) < 0.1 * predictor.diameters[8]
+    # Given masks are the caller's: used as they are.
+    (given,) = predictor.predict(rgb, depth, K, object_ids=[8], masks={8: spilled})
+    assert np.array_equal(given.mask, spilled)
+    smooth = depth_parts.largest_smooth_part(masks[5], depth, step)  # a region without a step to cut
+    regions = {8: (spilled, (0, 0, 1, 1)), 5: (smooth, (0, 0, 1, 1)), 6: "not found by the segmenter"}
+    tried = [(o, is_part) for o, _, is_part in predictor._candidates(regions, depth, segmented=True)]
+    assert tried == [(8, False), (8, True), (5, False), (6, False)]
+    assert [is_part for *_, is_part in predictor._candidates(regions, depth, segmented=False)] == [False] * 3
 
 
 @pytest.mark.slow

@@ -108,6 +108,10 @@ def main(argv=None):
                         "axes (0: the network's pose alone, unverified)")  # fmt: skip
     parser.add_argument("--min-score", type=float, default=VerificationConfig().min_score, help="detections whose "
                         "verified pose scores less are lost")  # fmt: skip
+    parser.add_argument("--region-depth-step", type=float, default=VerificationConfig().region_depth_step,
+                        metavar="M", help="with the segmenter's masks and verification, also try each region's "
+                        "largest part without a depth step over M metres between neighbouring pixels, keeping the "
+                        "better-fitting pose (0: the region alone)")  # fmt: skip
     parser.add_argument(
         "--min-visib",
         type=float,
@@ -167,7 +171,11 @@ def _run(args, parser):
         render_missing_masks=True,
     )
     verification = (
-        VerificationConfig(hypotheses=args.hypotheses, min_score=args.min_score) if args.hypotheses > 0 else None
+        VerificationConfig(
+            hypotheses=args.hypotheses, min_score=args.min_score, region_depth_step=args.region_depth_step
+        )
+        if args.hypotheses > 0
+        else None
     )
     model_points = sample_model_points(dataset.model_vertices, args.icp_points) if args.icp or verification else None
     predictor = predictor.replace(icp_iterations=args.icp, model_points=model_points, verification=verification)

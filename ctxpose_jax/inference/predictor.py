@@ -29,7 +29,7 @@ from ctxpose_jax.io import checkpoints
 from ctxpose_jax.lib3d import icp
 from ctxpose_jax.models import PoseBatch, pose_model
 from ctxpose_jax.pose import verification as verification_lib
-from ctxpose_jax.segmentation import semantic
+from ctxpose_jax.segmentation import depth_parts, semantic
 
 __all__ = ["Detection", "StageTimes", "Predictor", "sample_model_points"]
 
@@ -286,6 +286,21 @@ class Predictor:
             out[o] = found.get(o, "not found by the segmenter")
         return out
 
+    def _candidates(self, regions, depth, segmented: bool):
+        """``(obj_id, region or reason, is_part)`` per region, and for a segmenter's region under
+        verification also its largest depth-smooth part where that leaves out at least a tenth of
+        the region's measured pixels (the verification keeps the better-fitting of the two)."""
+        step = self.verification.region_depth_step if self.verification is not None and segmented else 0.0
+        for o, region in regions.items():
+            yield o, region, False
+            if isinstance(region, str) or not step:
+                continue
+            measured = region[0] & (depth > 0)
+            part = depth_parts.largest_smooth_part(measured, depth, step)
+            count = int(part.sum())
+            if self.min_pixels <= count < 0.9 * int(measured.sum()):
+                yield o, (part, largest_region_bbox(part)), True
+
     def predict(
         self,
         rgb,
@@ -326,7 +341,7 @@ class Predictor:
         frame = input_pipeline.Frame(rgb, depth, K, "predict")
         samples, order = [], []
         detections = {}
-        for o, region in regions.items():
+        for o, region, is_part in self._candidates(regions, depth, segmented=masks is None):
             if isinstance(region, str):
                 detections[o] = Detection(o, None, None, None, None, region)
                 continue
@@ -343,8 +358,9 @@ class Predictor:
                 np.random.default_rng([self.seed, o]),
             )
             if isinstance(sample, input_pipeline.Lost):
-                reason = sample.kind + (f" ({sample.detail})" if sample.detail else "")
-                detections[o] = Detection(o, None, None, None, bbox, reason, mask=mask)
+                if not is_part:
+                    reason = sample.kind + (f" ({sample.detail})" if sample.detail else "")
+                    detections[o] = Detection(o, None, None, None, bbox, reason, mask=mask)
                 continue
             samples.append(sample)
             order.append((o, bbox, mask))
@@ -388,6 +404,9 @@ class Predictor:
             for b, i in enumerate(group):
                 o, bbox, mask = order[i]
                 score = None if scores is None else float(scores[b])
+                if score is not None and o in detections and detections[o].score is not None:
+                    if score <= detections[o].score:  # the other candidate region of o fits better
+                        continue
                 if score is not None and score < v.min_score:
                     reason = f"no fit to depth (score {score:.2f} < {v.min_score:g})"
                     detections[o] = Detection(o, None, None, None, bbox, reason, score=score, mask=mask)

@@ -48,6 +48,10 @@ class VerificationConfig(NamedTuple):
     #: the chosen one gets the rest of the ICP iterations on all points, and its final pose is scored again
     coarse_icp: int = 10
     coarse_points: int = 500  #: model points of the coarse ICP
+    #: metres: a segmenter's region is also tried as its largest part without a depth step larger than
+    #: this between neighbouring pixels (:func:`ctxpose_jax.segmentation.depth_parts.largest_smooth_part`),
+    #: and the better-fitting pose kept: masks that spill over their object's outline; 0: the region alone
+    region_depth_step: float = 0.01
 
 
 class VerifiedPoses(NamedTuple):
