@@ -30,12 +30,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 RELEASE = ROOT / "models" / "lmo8_renders"
 FRAME = ROOT / "tests" / "data" / "lmo8_synth_frame"
 SYMMETRIC = {10, 11}  # eggbox and glue, as the release's metadata says (checked below)
-# What the release reaches on the frame (2026-12-24, 2 iterations, verified hypotheses, ICP 60 on
+# What the release reaches on the frame (2026-12-24/25, 2 iterations, verified hypotheses, ICP 60 on
 # the 2,000 model points it ships): the driller segmented with IoU 0.77 (can 0.12, eggbox 0.04, cat
 # and holepuncher 0); with GT masks cat, driller, eggbox and holepuncher within 0.1-0.6 cm (cat,
 # driller and eggbox within 3 degrees, the holepuncher turned end for end), the can's best hypothesis
-# 89 degrees off and rejected (fit score 0.18); with its own masks the driller within 1.1 cm, the
-# other four rejected.
+# 89 degrees off and rejected (fit score 0.18); with its own masks the driller within 1.1 cm, can and
+# eggbox rejected, cat and holepuncher kept with ADD 19 and 36 cm (from the depth-smooth parts of poor masks).
 MIN_SEGMENTED = 1  # objects with mask IoU >= 0.5
 GT_MASKS = (0.025, 4, 1)  # translation bound (m), objects within it, non-symmetric within 15 degrees
 PREDICTED_MASKS = (0.03, 1, 0)
