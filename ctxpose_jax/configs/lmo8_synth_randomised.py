@@ -22,15 +22,22 @@ real LM-O frames 16.9 % IoU and 22.7 % detection.
 """
 
 from ctxpose_jax.config import TrainConfig
-from ctxpose_jax.configs import lmo8_synth
+from ctxpose_jax.configs import apply_variants, lmo8_synth
+
+#: lever -> the config it gives
+VARIANTS = {
+    # half the training masks grown by 2-12 pixels over their surroundings, as a segmenter's spill
+    "spill": lambda c: c._replace(pipeline=c.pipeline._replace(spill_probability=0.5)),
+}
 
 
-def get_config() -> TrainConfig:
+def get_config(variant: str = "") -> TrainConfig:
     config = lmo8_synth.get_config()
-    return config._replace(
+    config = config._replace(
         data=config.data._replace(
             scene=config.data.scene._replace(appearance="randomised"), root="data/lmo8_synth_randomised"
         ),
         optim=config.optim._replace(steps=5400),
         segmenter=config.segmenter._replace(network=config.segmenter.network._replace(norm="group")),
     )
+    return apply_variants(config, variant, VARIANTS, "lmo8_synth_randomised")
