@@ -450,6 +450,27 @@ def test_evaluate_cli_on_a_checkpoint(trained, tmp_path):
             assert results["seconds_per_frame_median"]["segmentation"] == 0.0
 
 
+def test_evaluate_takes_the_segmenter_of_another_directory(trained, tmp_path, capsys):
+    """``--segmenter DIR``: pose networks without a segmenter beside them, evaluated with a segmenter
+    from elsewhere, score as the workdir holding both; without it the command says what is missing."""
+    from ctxpose_jax.cli import evaluate
+
+    workdir, data_dir = trained
+    poses_only = tmp_path / "poses_only"
+    shutil.copytree(workdir / "model", poses_only / "model")
+    common = ["--dataset", str(data_dir), "--masks", "predicted", "--iterations", "0", "--icp", "0",
+              "--hypotheses", "0", "--no-progress"]  # fmt: skip
+    evaluate.main(["--checkpoint", str(workdir), "--out", str(tmp_path / "both"), *common])
+    evaluate.main(["--checkpoint", str(poses_only), "--segmenter", str(workdir), "--out", str(tmp_path / "apart"),
+                   *common])  # fmt: skip
+    both, apart = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("both", "apart"))
+    assert apart["objects"] == both["objects"] and apart["lost_reasons"] == both["lost_reasons"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        evaluate.main(["--checkpoint", str(poses_only), "--out", str(tmp_path / "none"), *common])
+    assert "no segmenter for --masks predicted" in capsys.readouterr().err
+
+
 def test_icp_after_refinement_in_predictor_and_evaluate(trained, predictor, test_frame, tmp_path):
     from ctxpose_jax.inference.predictor import sample_model_points
 

@@ -1,7 +1,7 @@
 """The evaluation command (``python evaluate.py`` / ``ctxpose-evaluate``): evaluates a trained
 checkpoint on a dataset, or scores a BOP results file or a segmenter.
 
-    python evaluate.py --checkpoint DIR --dataset PATH [--split test] [--masks predicted|gt]
+    python evaluate.py --checkpoint DIR --dataset PATH [--split test] [--masks predicted|gt] [--segmenter DIR]
                        [--iterations 0 2 10] [--icp 60] [--icp-points 2000] [--hypotheses 2]
                        [--min-score 0.2] [--overlays 8] [--out DIR]
     python evaluate.py --results estimates.csv --dataset PATH [--split test] [--out DIR]
@@ -118,6 +118,8 @@ def main(argv=None):
         default=0.1,
         help="BOP: leave out GT instances less visible than this (BOP's protocol: 0.1)",
     )
+    parser.add_argument("--segmenter", default=None, help="with --masks predicted: a segmenter directory (or "
+                        "workdir) to use instead of the checkpoint's")  # fmt: skip
     parser.add_argument(
         "--all-regions",
         action="store_true",
@@ -162,7 +164,9 @@ def _run(args, parser):
         )
     from ctxpose_jax.inference.predictor import Predictor, sample_model_points
 
-    predictor = Predictor.load(args.checkpoint, iterations=max(args.iterations), one_region=not args.all_regions)
+    predictor = Predictor.load(
+        args.checkpoint, iterations=max(args.iterations), segmenter=args.segmenter, one_region=not args.all_regions
+    )
     dataset = readers.open_dataset(
         args.dataset,
         args.split,
@@ -180,6 +184,9 @@ def _run(args, parser):
     model_points = sample_model_points(dataset.model_vertices, args.icp_points) if args.icp or verification else None
     predictor = predictor.replace(icp_iterations=args.icp, model_points=model_points, verification=verification)
     masks = "gt" if isinstance(dataset, linemod.LinemodDataset) and args.split == "eval" else args.masks
+    if masks == "predicted" and predictor.segmenter is None:
+        raise ValueError(f"{args.checkpoint}: no segmenter for --masks predicted (train one with train.py --stage "
+                         "segmenter, give one with --segmenter DIR, or use --masks gt)")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     results = predictor_accuracy.evaluate_predictor(
         predictor,
