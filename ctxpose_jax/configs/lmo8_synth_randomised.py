@@ -2,6 +2,7 @@
 
     python train.py --config lmo8_synth_randomised                     # pose networks
     python train.py --config lmo8_synth_randomised --stage segmenter   # segmenter, same workdir
+    python train.py --config lmo8_synth_randomised:spill               # half the masks spilled
 
 The data of the sim-to-real recipes (randomised appearance, data/lmo8_synth_randomised:
 the same scenes, poses and views as ``lmo8_synth``, other colours, lights and camera
@@ -19,6 +20,11 @@ alone on the machine); on the 438 held-out randomised instances (``evaluate.py -
 depth), 57.1 % for the single pose. This config's own segmenter (from scratch, group
 normalisation; ``docs/records/scratch_segmenter_real.json``): 32.2 min of training, on the 40
 real LM-O frames 16.9 % IoU and 22.7 % detection.
+
+``spill`` (one seed, 2026-12-25, 42.9 training minutes, the first minutes beside other work): on the
+held-out scenes with the masks of ``models/lmo8_renders``'s segmenter 29.8 % verified
+(``evaluate.py --masks predicted --segmenter models/lmo8_renders``; the release's networks 33.3 %),
+with ground-truth masks 53.7 % verified (60.7 %); worse on LM-O's real RGB-D frame too (docs/sim_to_real.md).
 """
 
 from ctxpose_jax.config import TrainConfig
