@@ -2,7 +2,6 @@ import itertools
 import json
 import shutil
 
-import cv2
 import numpy as np
 import pytest
 
@@ -462,35 +461,3 @@ def test_largest_region_bbox_is_the_biggest_8_connected_region_in_frame_coordina
     tie[40:42, 3:5] = tie[10:12, 60:62] = True  # equal areas: the one met first row by row
     assert ip.largest_region_bbox(tie) == (60, 10, 2, 2)
     assert ip.largest_region_bbox(mask[20:22, 20:22]) == (0, 0, 2, 2)
-
-
-def test_spill_grows_the_mask_over_the_surroundings_by_its_radius():
-    """With ``spill_probability`` 1 the points come from the mask grown by 2-12 pixels (some from
-    the table around the object, none farther out than the radius), the box is the grown mask's;
-    with 0, or without augmentation, no random number is drawn for it (the samples are the same)."""
-    frame, inst = synthetic_frame()
-    grown_by = lambda pixels: cv2.dilate(inst.mask.astype(np.uint8), np.ones((2 * pixels + 1,) * 2, np.uint8)) > 0
-    cfg = ip.PipelineConfig(augment=True, occlusion_probability=0.0, translation_noise=0.0, num_points=500)
-    outside = 0
-    for seed in range(6):
-        s = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg._replace(spill_probability=1.0),
-                              np.random.default_rng(seed))  # fmt: skip
-        u, v = np.round(np.asarray(geometry.project_points(s.points, K))).astype(int).T
-        assert np.all(grown_by(12)[v, u])
-        outside += int((~inst.mask[v, u]).sum())
-    assert outside > 0
-    spilled = ip._spill(inst, np.random.default_rng(0), (5, 5))
-    assert spilled.mask.sum() > inst.mask.sum() and np.all(spilled.mask[inst.mask])
-    assert np.all(grown_by(5)[spilled.mask]) and not np.all(grown_by(4)[spilled.mask])
-    assert spilled.bbox == ip.largest_region_bbox(spilled.mask)
-    x, y, w, h = inst.bbox
-    assert spilled.bbox == (x - 5, y - 5, w + 10, h + 10)
-    plain = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(3))
-    same = ip.prepare_sample(
-        frame, inst, MODEL, 0, False, cfg._replace(spill_probability=0.0), np.random.default_rng(3)
-    )
-    np.testing.assert_array_equal(same.points, plain.points)
-    off = cfg._replace(augment=False, spill_probability=1.0)
-    s = ip.prepare_sample(frame, inst, MODEL, 0, False, off, np.random.default_rng(3))
-    u, v = np.round(np.asarray(geometry.project_points(s.points, K))).astype(int).T
-    assert np.all(inst.mask[v, u])

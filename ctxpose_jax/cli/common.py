@@ -1,5 +1,6 @@
 """What the package's commands share: the help layout (the module docstring as written, every
-option's default shown) and the one-line failure for input that cannot be used."""
+option's default shown), the one-line failure for input that cannot be used, options declared at
+their config fields, and the verification settings of the pose commands."""
 
 from __future__ import annotations
 
@@ -7,7 +8,18 @@ import argparse
 import inspect
 import re
 
-__all__ = ["HelpFormatter", "plain", "fail", "field_help", "add_field_options", "values_of"]
+from ctxpose_jax.pose.verification import VerificationConfig
+
+__all__ = [
+    "HelpFormatter",
+    "plain",
+    "fail",
+    "field_help",
+    "add_field_options",
+    "values_of",
+    "add_region_options",
+    "verification_of",
+]
 
 _ROLE = re.compile(r":(?:class|func|meth|mod|attr|data|obj):`(~?)([\w.]+)`")
 
@@ -84,3 +96,19 @@ def values_of(args: argparse.Namespace, cls, **given):
     with the fields of ``given`` set as given."""
     values = {name: getattr(args, name) for name in cls._fields if name not in given}
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}, **given)
+
+
+def add_region_options(parser: argparse.ArgumentParser) -> None:
+    """The verification's region option (``--region-depth-step``), declared and described at its
+    :class:`~ctxpose_jax.pose.verification.VerificationConfig` field."""
+    add_field_options(parser, VerificationConfig, skip=tuple(f for f in VerificationConfig._fields
+                                                             if f != "region_depth_step"))  # fmt: skip
+
+
+def verification_of(args: argparse.Namespace):
+    """The :class:`~ctxpose_jax.pose.verification.VerificationConfig` of ``--hypotheses``,
+    ``--min-score`` and ``--region-depth-step``; None for ``--hypotheses 0`` (no verification)."""
+    if args.hypotheses <= 0:
+        return None
+    return VerificationConfig(hypotheses=args.hypotheses, min_score=args.min_score,
+                              region_depth_step=args.region_depth_step)  # fmt: skip

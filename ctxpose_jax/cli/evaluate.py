@@ -108,10 +108,7 @@ def main(argv=None):
                         "axes (0: the network's pose alone, unverified)")  # fmt: skip
     parser.add_argument("--min-score", type=float, default=VerificationConfig().min_score, help="detections whose "
                         "verified pose scores less are lost")  # fmt: skip
-    parser.add_argument("--region-depth-step", type=float, default=VerificationConfig().region_depth_step,
-                        metavar="M", help="with the segmenter's masks and verification, also try each region's "
-                        "largest part without a depth step over M metres between neighbouring pixels, keeping the "
-                        "better-fitting pose (0: the region alone)")  # fmt: skip
+    common.add_region_options(parser)
     parser.add_argument(
         "--min-visib",
         type=float,
@@ -174,13 +171,7 @@ def _run(args, parser):
         min_visib_fract=args.min_visib,
         render_missing_masks=True,
     )
-    verification = (
-        VerificationConfig(
-            hypotheses=args.hypotheses, min_score=args.min_score, region_depth_step=args.region_depth_step
-        )
-        if args.hypotheses > 0
-        else None
-    )
+    verification = common.verification_of(args)
     model_points = sample_model_points(dataset.model_vertices, args.icp_points) if args.icp or verification else None
     predictor = predictor.replace(icp_iterations=args.icp, model_points=model_points, verification=verification)
     masks = "gt" if isinstance(dataset, linemod.LinemodDataset) and args.split == "eval" else args.masks

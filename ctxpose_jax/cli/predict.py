@@ -179,10 +179,7 @@ def main(argv=None):
                         "axes (0: the network's pose alone, unverified)")  # fmt: skip
     parser.add_argument("--min-score", type=float, default=VerificationConfig().min_score, help="objects whose "
                         "verified pose scores less are reported lost")  # fmt: skip
-    parser.add_argument("--region-depth-step", type=float, default=VerificationConfig().region_depth_step,
-                        metavar="M", help="with the segmenter's masks and verification, also try each region's "
-                        "largest part without a depth step over M metres between neighbouring pixels, keeping the "
-                        "better-fitting pose (0: the region alone)")  # fmt: skip
+    common.add_region_options(parser)
     parser.add_argument("--segmenter", default=None, help="segmenter directory to use instead of the checkpoint's")
     parser.add_argument(
         "--all-regions",
@@ -199,13 +196,7 @@ def main(argv=None):
             vertices = {o: bop.load_model_points(args.models, o) for o in info}
             model_points = sample_model_points(vertices, args.icp_points)
             extents = {o: visualization.box_extents(v) for o, v in vertices.items()}
-        verification = (
-            VerificationConfig(
-                hypotheses=args.hypotheses, min_score=args.min_score, region_depth_step=args.region_depth_step
-            )
-            if args.hypotheses > 0
-            else None
-        )
+        verification = common.verification_of(args)
         print(f"loading {args.checkpoint}; the first frame compiles the networks", file=sys.stderr)
         predictor = Predictor.load(
             args.checkpoint,

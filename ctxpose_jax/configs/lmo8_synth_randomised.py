@@ -2,7 +2,6 @@
 
     python train.py --config lmo8_synth_randomised                     # pose networks
     python train.py --config lmo8_synth_randomised --stage segmenter   # segmenter, same workdir
-    python train.py --config lmo8_synth_randomised:spill               # half the masks spilled
 
 The data of the sim-to-real recipes (randomised appearance, data/lmo8_synth_randomised:
 the same scenes, poses and views as ``lmo8_synth``, other colours, lights and camera
@@ -20,30 +19,18 @@ alone on the machine); on the 438 held-out randomised instances (``evaluate.py -
 depth), 57.1 % for the single pose. This config's own segmenter (from scratch, group
 normalisation; ``docs/records/scratch_segmenter_real.json``): 32.2 min of training, on the 40
 real LM-O frames 16.9 % IoU and 22.7 % detection.
-
-``spill`` (one seed, 2026-12-25, 42.9 training minutes, the first minutes beside other work): on the
-held-out scenes with the masks of ``models/lmo8_renders``'s segmenter 29.8 % verified
-(``evaluate.py --masks predicted --segmenter models/lmo8_renders``; the release's networks 33.3 %),
-with ground-truth masks 53.7 % verified (60.7 %); worse on LM-O's real RGB-D frame too (docs/sim_to_real.md).
 """
 
 from ctxpose_jax.config import TrainConfig
-from ctxpose_jax.configs import apply_variants, lmo8_synth
-
-#: lever -> the config it gives
-VARIANTS = {
-    # half the training masks grown by 2-12 pixels over their surroundings, as a segmenter's spill
-    "spill": lambda c: c._replace(pipeline=c.pipeline._replace(spill_probability=0.5)),
-}
+from ctxpose_jax.configs import lmo8_synth
 
 
-def get_config(variant: str = "") -> TrainConfig:
+def get_config() -> TrainConfig:
     config = lmo8_synth.get_config()
-    config = config._replace(
+    return config._replace(
         data=config.data._replace(
             scene=config.data.scene._replace(appearance="randomised"), root="data/lmo8_synth_randomised"
         ),
         optim=config.optim._replace(steps=5400),
         segmenter=config.segmenter._replace(network=config.segmenter.network._replace(norm="group")),
     )
-    return apply_variants(config, variant, VARIANTS, "lmo8_synth_randomised")

@@ -77,10 +77,6 @@ class PipelineConfig(NamedTuple):
     translation_noise: float = 0.03  #: metres, uniform per axis, added to cloud and target
     colour_jitter: tuple = (0.2, 0.2, 0.2, 0.05)  #: brightness, contrast, saturation, hue
     occlusion_probability: float = 0.3  #: chance of cutting a random box out of the mask
-    #: chance of growing the mask over what surrounds the object (a segmenter's mask that spills over
-    #: the object's outline onto the table and its neighbours), before the box and crop are taken
-    spill_probability: float = 0.0
-    spill_pixels: tuple = (2, 12)  #: the growth's radius in pixels, uniform between the two (inclusive)
     #: cells of the side of each sample's depth window (the crop window's depth and mask, for the fit
     #: score that verifies poses: :mod:`ctxpose_jax.lib3d.depth_fit`); 0: none
     fit_window: int = 0
@@ -241,15 +237,6 @@ def _cut_occluder(crop: np.ndarray, mask: np.ndarray, rng: np.random.Generator):
     return crop, mask
 
 
-def _spill(instance: Instance, rng: np.random.Generator, pixels: tuple) -> Instance:
-    """``instance`` with its mask grown by a disc of a random radius (``pixels``: least and most)
-    over whatever surrounds it, and the box of the grown mask's largest region."""
-    radius = int(rng.integers(pixels[0], pixels[1] + 1))
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    mask = cv2.dilate(instance.mask.astype(np.uint8), disc) > 0
-    return instance._replace(mask=mask, bbox=largest_region_bbox(mask))
-
-
 def prepare_sample(
     frame: Frame,
     instance: Instance,
@@ -273,8 +260,6 @@ def prepare_sample(
     x, y, w, h = instance.bbox
     if w <= 0 or h <= 0 or not instance.mask.any():
         return Lost(obj_index, "empty mask")
-    if config.augment and config.spill_probability > 0 and rng.random() < config.spill_probability:
-        instance = _spill(instance, rng, config.spill_pixels)
     rmin, rmax, cmin, cmax = crop_window(instance.bbox, height, width)
     crop = frame.rgb[rmin:rmax, cmin:cmax]
     mask = instance.mask[rmin:rmax, cmin:cmax]

@@ -299,7 +299,7 @@ class Predictor:
             part = depth_parts.largest_smooth_part(measured, depth, step)
             count = int(part.sum())
             if self.min_pixels <= count < 0.9 * int(measured.sum()):
-                yield o, (part, largest_region_bbox(part)), True
+                yield o, (part, input_pipeline.bbox_of(part)), True  # a part is one connected region
 
     def predict(
         self,
@@ -404,9 +404,9 @@ class Predictor:
             for b, i in enumerate(group):
                 o, bbox, mask = order[i]
                 score = None if scores is None else float(scores[b])
-                if score is not None and o in detections and detections[o].score is not None:
-                    if score <= detections[o].score:  # the other candidate region of o fits better
-                        continue
+                other = detections.get(o)  # o's other candidate region, scored before this one
+                if score is not None and other is not None and other.score is not None and score <= other.score:
+                    continue
                 if score is not None and score < v.min_score:
                     reason = f"no fit to depth (score {score:.2f} < {v.min_score:g})"
                     detections[o] = Detection(o, None, None, None, bbox, reason, score=score, mask=mask)

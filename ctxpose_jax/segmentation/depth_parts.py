@@ -31,32 +31,46 @@ def depth_steps(depth: np.ndarray, max_step: float) -> np.ndarray:
     return steps
 
 
-def smooth_parts(mask: np.ndarray, depth: np.ndarray, max_step: float = 0.02) -> list[np.ndarray]:
-    """The parts of ``mask`` ``(H, W)`` that are connected (4-neighbours) without a depth step
-    of more than ``max_step`` metres between neighbours, largest first; pixels without depth
-    and pixels on a step belong to none."""
+def _labelled(mask: np.ndarray, depth: np.ndarray, max_step: float):
+    """``(labels, sizes, (r0, r1, c0, c1))``: the 4-connected parts of ``mask`` without a step,
+    labelled inside its box grown by one pixel where it can be (the steps of its first row and
+    column are taken against the pixels before them); None for an empty mask."""
     mask, depth = np.asarray(mask, bool), np.asarray(depth)
     if mask.shape != np.shape(depth):
         raise ValueError(f"mask {mask.shape} and depth {np.shape(depth)} must have one shape")
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
     if len(rows) == 0:
-        return []
-    # Labelled inside the mask's box, one pixel wider where it can be (the steps of its first row
-    # and column are taken against the pixels before them).
+        return None
     r0, c0 = max(rows[0] - 1, 0), max(cols[0] - 1, 0)
     r1, c1 = rows[-1] + 1, cols[-1] + 1
     window = mask[r0:r1, c0:c1] & ~depth_steps(depth[r0:r1, c0:c1], max_step)
     count, labels = cv2.connectedComponents(window.astype(np.uint8), connectivity=4)
-    sizes = np.bincount(labels.ravel(), minlength=count)[1:]
-    parts = []
-    for label in 1 + np.argsort(-sizes, kind="stable"):
-        part = np.zeros_like(mask)
-        part[r0:r1, c0:c1] = labels == label
-        parts.append(part)
-    return parts
+    return labels, np.bincount(labels.ravel(), minlength=count)[1:], (r0, r1, c0, c1)
+
+
+def _part(shape, labels, label, box) -> np.ndarray:
+    r0, r1, c0, c1 = box
+    part = np.zeros(shape, bool)
+    part[r0:r1, c0:c1] = labels == label
+    return part
+
+
+def smooth_parts(mask: np.ndarray, depth: np.ndarray, max_step: float = 0.02) -> list[np.ndarray]:
+    """The parts of ``mask`` ``(H, W)`` that are connected (4-neighbours) without a depth step
+    of more than ``max_step`` metres between neighbours, largest first; pixels without depth
+    and pixels on a step belong to none."""
+    found = _labelled(mask, depth, max_step)
+    if found is None:
+        return []
+    labels, sizes, box = found
+    return [_part(np.shape(mask), labels, label, box) for label in 1 + np.argsort(-sizes, kind="stable")]
 
 
 def largest_smooth_part(mask: np.ndarray, depth: np.ndarray, max_step: float = 0.02) -> np.ndarray:
-    """The largest of :func:`smooth_parts` (an empty mask where there is none)."""
-    parts = smooth_parts(mask, depth, max_step)
-    return parts[0] if parts else np.zeros(np.shape(mask), bool)
+    """The largest of :func:`smooth_parts` (an empty mask where there is none), without making
+    the others."""
+    found = _labelled(mask, depth, max_step)
+    if found is None or not len(found[1]):
+        return np.zeros(np.shape(mask), bool)
+    labels, sizes, box = found
+    return _part(np.shape(mask), labels, 1 + int(np.argmax(sizes)), box)
