@@ -1,0 +1,176 @@
+"""``segmentation_accuracy.evaluate_segmentation`` on a hand-made two-frame dataset whose
+predicted labels overlap the truth by counted pixels: IoU, precision, recall, the detection
+rate at its IoU bound, the visibility bound, and COCO's mask AP worked out by hand."""
+
+import numpy as np
+import pytest
+
+from ctxpose_jax.data import input_pipeline
+from ctxpose_jax.data.dataset import PoseDataset
+from ctxpose_jax.evaluation import segmentation_accuracy
+
+H, W = 10, 12
+OBJECTS = [3, 7, 9]
+
+
+def _box(rows, cols):
+    mask = np.zeros((H, W), bool)
+    mask[rows[0] : rows[1], cols[0] : cols[1]] = True
+    return mask
+
+
+# (frame, obj_id, visible mask, visible fraction)
+TRUTH = [
+    (0, 3, _box((1, 5), (1, 6)), 0.8),  # 20 pixels
+    (0, 7, _box((5, 9), (6, 11)), 0.8),  # 20 pixels
+    (1, 3, _box((0, 3), (0, 4)), 0.05),  # 12 pixels, under the visibility bound of 0.1
+    (1, 9, _box((4, 10), (4, 10)), 0.5),  # 36 pixels
+]
+
+
+def _predicted(frame):
+    labels = np.zeros((H, W), np.int32)
+    if frame == 0:
+        labels[_box((0, 5), (1, 5))] = 1  # object 3: 16 of its 20 pixels and 4 above it
+        labels[_box((5, 9), (6, 8))] = 2  # object 7: 8 of its 20 pixels
+    else:
+        labels[_box((0, 3), (0, 4))] = 1  # object 3, barely visible: all of it
+        labels[_box((4, 7), (4, 10))] = 3  # object 9: 18 of its 36 pixels, IoU exactly 0.5
+        labels[_box((9, 10), (0, 3))] = 2  # object 7, not in this frame: 3 background pixels
+    return labels
+
+
+class _Boxes(PoseDataset):
+    object_ids = OBJECTS
+
+    def __len__(self):
+        return len(TRUTH)
+
+    def frame_key(self, i):
+        return (TRUTH[i][0],)
+
+    def visib_fract(self, i):
+        return TRUTH[i][3]
+
+    def instance(self, i):
+        frame, obj_id, mask, _ = TRUTH[i]
+        rgb = np.full((H, W, 3), frame, np.uint8)  # the frame's number, so that a segmenter can tell them apart
+        image = input_pipeline.Frame(rgb, np.zeros((H, W), np.float32), np.eye(3), f"frame{frame}")
+        return image, input_pipeline.Instance(obj_id, mask, (0, 0, W, H), np.eye(3), np.zeros(3))
+
+
+def _segment(rgb):
+    return _predicted(int(rgb[0, 0, 0]))
+
+
+def _evaluate(segment=_segment, **kwargs):
+    return segmentation_accuracy.evaluate_segmentation(segment, _Boxes(), progress=False, **kwargs)
+
+
+def test_pixel_scores_are_the_counted_overlaps_over_all_frames():
+    results = _evaluate()
+    objects = results["objects"]
+    assert list(objects) == OBJECTS and results["frames"] == 2
+    # Object 3: truth 20 + 12 pixels, predicted 20 + 12, of them 16 + 12 right.
+    assert objects[3]["iou"] == pytest.approx(28 / 36) and objects[3]["precision"] == pytest.approx(28 / 32)
+    assert objects[3]["recall"] == pytest.approx(28 / 32)
+    # Object 7: truth 20, predicted 8 + 3 (the 3 in a frame without it), 8 right.
+    assert objects[7]["iou"] == pytest.approx(8 / 23) and objects[7]["precision"] == pytest.approx(8 / 11)
+    assert objects[7]["recall"] == pytest.approx(8 / 20)
+    assert (objects[9]["iou"], objects[9]["precision"], objects[9]["recall"]) == pytest.approx((0.5, 1.0, 0.5))
+    assert results["mean"]["iou"] == pytest.approx((28 / 36 + 8 / 23 + 0.5) / 3)
+    assert results["mean"]["precision"] == pytest.approx((28 / 32 + 8 / 11 + 1.0) / 3)
+    assert results["mean"]["recall"] == pytest.approx((28 / 32 + 8 / 20 + 0.5) / 3)
+
+    truth_background = [~np.any([m for f, _, m, _ in TRUTH if f == frame], 0) for frame in (0, 1)]
+    predicted_background = [_predicted(frame) == 0 for frame in (0, 1)]
+    inter = sum(np.count_nonzero(t & p) for t, p in zip(truth_background, predicted_background, strict=True))
+    union = sum(np.count_nonzero(t | p) for t, p in zip(truth_background, predicted_background, strict=True))
+    assert results["background_iou"] == pytest.approx(inter / union)
+    per_class = [inter / union, 28 / 36, 8 / 23, 0.5]
+    assert results["mean_iou_with_background"] == pytest.approx(np.mean(per_class))
+    confusion = np.array(results["confusion"])  # rows true, columns predicted: background, 3, 7, 9
+    assert confusion.sum() == 2 * H * W and confusion[1, 1] == 28 and confusion[0, 1] == 4 and confusion[1, 0] == 4
+    assert confusion[2, 2] == 8 and confusion[2, 0] == 12 and confusion[0, 2] == 3 and confusion[3, 3] == 18
+
+
+def test_detection_counts_instances_over_the_visibility_bound_at_iou_at_least_the_bound():
+    results = _evaluate()
+    objects = results["objects"]
+    # The barely visible object 3 of the second frame is no instance; object 7's 8 of 20 pixels
+    # (IoU 0.4) miss; object 9's IoU of exactly 0.5 is a detection.
+    assert results["instances"] == 3 and results["min_visib_fract"] == 0.1 and results["iou_threshold"] == 0.5
+    assert [(objects[o]["instances"], objects[o]["detected"]) for o in OBJECTS] == [(1, 1), (1, 0), (1, 1)]
+    assert [objects[o]["detection_rate"] for o in OBJECTS] == [1.0, 0.0, 1.0]
+    assert results["mean"]["detection_rate"] == pytest.approx(2 / 3)
+
+    stricter = _evaluate(iou_threshold=0.6)["objects"]
+    assert [stricter[o]["detected"] for o in OBJECTS] == [1, 0, 0]
+    every = _evaluate(min_visib_fract=0.0)
+    assert every["instances"] == 4 and (every["objects"][3]["instances"], every["objects"][3]["detected"]) == (2, 2)
+    # The pixel scores do not depend on either bound.
+    assert every["objects"][3]["iou"] == _evaluate()["objects"][3]["iou"]
+
+
+def test_mask_ap_is_cocos_worked_out_by_hand():
+    # At IoU bound t (0.5, 0.55, ..., 0.95): object 3's one detection (IoU 2/3) is right for the 4
+    # bounds up to 0.65 and its detection on the barely visible instance is neither right nor
+    # wrong (a crowd region); object 7's two are wrong at every bound; object 9's (IoU 0.5) is
+    # right at 0.5 alone. A category's AP is 1 where its one instance is found first, else 0.
+    ap = _evaluate()["mask_ap"]
+    assert ap["ap"] == pytest.approx((4 / 10 + 0 + 1 / 10) / 3)
+    assert ap["ap50"] == pytest.approx((1 + 0 + 1) / 3) and ap["ap75"] == pytest.approx(0.0)
+
+
+def test_each_objects_region_is_one_detection_scored_by_its_mean_confidence():
+    # One detection per object and frame, scored by the mean confidence in its region (1 without).
+    def segment(rgb):
+        labels = _predicted(int(rgb[0, 0, 0]))
+        return labels, np.where(labels == 2, 0.9, 0.2).astype(np.float32)
+
+    coco = segmentation_accuracy._CocoMasks(OBJECTS)
+    labels, confidence = segment(np.zeros((H, W, 3), np.uint8))
+    coco.add_frame(0, labels, confidence)
+    assert [d["category_id"] for d in coco.detections] == [3, 7]
+    assert [d["score"] for d in coco.detections] == pytest.approx([0.2, 0.9])
+    coco.add_frame(1, labels, None)
+    assert [d["score"] for d in coco.detections[2:]] == [1.0, 1.0]
+    assert segmentation_accuracy._CocoMasks(OBJECTS).average_precision() == {"ap": None, "ap50": None, "ap75": None}
+
+
+def test_a_wrong_detection_scored_above_a_right_one_halves_the_precision():
+    # Object 9 in both frames: in frame 0 where it is not (12 background pixels), in frame 1 where it is.
+    def segment(rgb, wrong_score):
+        frame = int(rgb[0, 0, 0])
+        labels = np.zeros((H, W), np.int32)
+        if frame == 0:
+            labels[_box((0, 1), (0, 12))] = 3
+        else:
+            labels[TRUTH[3][2]] = 3
+        return labels, np.where(frame == 0, wrong_score, 0.5) * np.ones((H, W), np.float32)
+
+    first = _evaluate(lambda rgb: segment(rgb, 0.9))["mask_ap"]
+    last = _evaluate(lambda rgb: segment(rgb, 0.1))["mask_ap"]
+    # COCO's AP over 101 recall points: the wrong detection ranked first leaves precision 1/2 at
+    # recall 1 (every point); ranked last, precision 1. Objects 3 and 7 are not found: AP 0.
+    assert first["ap50"] == pytest.approx(0.5 / 3) and last["ap50"] == pytest.approx(1.0 / 3)
+    assert first["ap"] == pytest.approx(0.5 / 3) and last["ap"] == pytest.approx(1.0 / 3)
+
+
+def test_labels_of_another_shape_are_refused_naming_the_frame():
+    with pytest.raises(ValueError, match=r"frame0: segment gave labels \(10, 11\) for an image \(10, 12\)"):
+        _evaluate(lambda rgb: np.zeros((H, W - 1), np.int32))
+
+
+def test_an_object_never_in_the_truth_is_left_out_of_the_means():
+    results = segmentation_accuracy.evaluate_segmentation(_segment, _Only37(), progress=False)
+    assert list(results["objects"]) == [3, 7]
+    assert results["mean"]["iou"] == pytest.approx((16 / 24 + 8 / 20) / 2)
+    assert results["mean"]["precision"] == pytest.approx((16 / 20 + 8 / 8) / 2)
+
+
+class _Only37(_Boxes):
+    """The first frame alone: objects 3 and 7, none of 9."""
+
+    def __len__(self):
+        return 2
