@@ -269,3 +269,102 @@ def test_vsd_matches_the_formula_and_hand_made_cases():
     np.testing.assert_array_equal(metrics.vsd(np.zeros_like(gt), np.zeros_like(gt), scene, K, diameter), 1.0)
     with pytest.raises(ValueError, match="depth images must be one"):
         metrics.vsd(est[:-1], gt, scene, K, diameter)
+
+
+def test_distance_image_is_each_pixels_distance_from_the_camera_centre():
+    # fx != fy and the principal point off-centre, so that a swapped entry of K shows.
+    K = np.array([[40.0, 0, 5.5], [0, 60.0, 2.5], [0, 0, 1]])
+    depth = np.random.default_rng(1).uniform(0.4, 0.9, (7, 9))
+    rows, cols = np.mgrid[:7, :9]
+    x, y = (cols - 5.5) * depth / 40.0, (rows - 2.5) * depth / 60.0
+    with jax.enable_x64(True):
+        got = metrics._distance_image(jnp.asarray(depth), jnp.asarray(K))
+    np.testing.assert_allclose(got, np.sqrt(x * x + y * y + depth * depth), rtol=1e-12)
+
+
+def _one_pixel(value):
+    """A 3 x 3 depth image, ``value`` at its centre (the principal point of ``K_CENTRE``) and 0 elsewhere:
+    there the distance is the depth itself."""
+    image = np.zeros((3, 3))
+    image[1, 1] = value
+    return image
+
+
+K_CENTRE = np.array([[10.0, 0, 1], [0, 10.0, 1], [0, 0, 1]])
+
+
+def test_vsd_tolerances_are_inclusive_and_one_pixel_counts_once():
+    # Depths in binary fractions: the differences are exact, so the ties are ties.
+    gt, est = _one_pixel(0.5), _one_pixel(0.625)
+    # Misalignment of 0.125 m = 0.25 of a 0.5 m diameter: at tau = 0.25 the pixel is off, above it not.
+    e = metrics.vsd(est, gt, _one_pixel(0.5), K_CENTRE, 0.5, taus=(0.125, 0.25, 0.5))
+    np.testing.assert_array_equal(e, [1.0, 1.0, 0.0])
+    # One pixel, estimated right: error 0 (not the 1 of an empty union).
+    np.testing.assert_array_equal(metrics.vsd(gt, gt, gt, K_CENTRE, 0.5), np.zeros(len(metrics.VSD_TAUS)))
+    # The object 0.0625 m behind the measured surface is visible at delta = 0.0625, hidden above it: so
+    # the estimate in front, where the ground truth is hidden, is outside the intersection.
+    behind, front = _one_pixel(0.5625), _one_pixel(0.5)
+    assert float(metrics.vsd(front, behind, _one_pixel(0.5), K_CENTRE, 0.5, delta=0.0625, taus=(0.5,))[0]) == 0.0
+    assert float(metrics.vsd(front, behind, _one_pixel(0.5), K_CENTRE, 0.5, delta=0.05, taus=(0.5,))[0]) == 1.0
+    # Where nothing was measured both renderings are visible.
+    np.testing.assert_array_equal(metrics.vsd(est, gt, np.zeros((3, 3)), K_CENTRE, 0.5, taus=(0.5,)), [0.0])
+    # A visible ground-truth pixel the estimate does not cover is an error at any tolerance.
+    np.testing.assert_array_equal(metrics.vsd(np.zeros((3, 3)), gt, gt, K_CENTRE, 0.5, taus=(0.5, 20.0)), [1, 1])
+    with pytest.raises(ValueError, match=r"K must be \(\.\.\., 3, 3\), got \(3, 4\)"):
+        metrics.vsd(gt, gt, gt, K_CENTRE[:, :2].repeat(2, 1), 0.5)
+
+
+def test_rotation_error_from_a_single_pose_to_batches_and_at_180_degrees():
+    turn = np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0], [0, 0, 1]])
+    assert float(metrics.rotation_error(turn, np.eye(3))) == pytest.approx(np.degrees(0.7), rel=1e-5)
+    batch = np.broadcast_to(turn, (2, 4, 3, 3))
+    np.testing.assert_allclose(metrics.rotation_error(batch, np.eye(3)), np.full((2, 4), np.degrees(0.7)), rtol=1e-5)
+    # A half turn whose matrix is a little larger than a rotation: its cosine falls under -1.
+    half = np.diag([-1.0, -1.0, 1.0]) * (1 + 1e-5)
+    assert float(metrics.rotation_error(half, np.eye(3))) == pytest.approx(180.0)
+
+
+def test_projection_error_of_a_single_pose_and_the_pose_names_in_errors():
+    pts = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    K = np.array([[100.0, 0, 0], [0, 100.0, 0], [0, 0, 1]])
+    moved = float(metrics.projection_error(np.eye(3), [0.01, 0, 1], np.eye(3), [0.0, 0, 1], K, pts))
+    assert moved == pytest.approx(1.0, rel=1e-5)  # 1 cm at 1 m: one pixel at f = 100
+    for args, name in (((np.eye(3)[:2], [0, 0, 1], np.eye(3), [0, 0, 1]), "R_est"),
+                       ((np.eye(3), [0, 0, 1], np.eye(3), [0, 1]), "t_gt")):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            metrics.projection_error(*args, K, pts)
+
+
+def test_accuracy_counts_errors_strictly_below_the_threshold_and_auc_goes_to_10_cm():
+    assert float(metrics.accuracy(jnp.array([0.25, 0.5, 0.75]), 0.5)) == pytest.approx(1 / 3)
+    errors = jnp.array([0.0, 0.05, 0.2])
+    assert float(metrics.auc(errors)) == pytest.approx(float(metrics.auc(errors, 0.1))) == pytest.approx(0.5)
+
+
+_POSE_METRICS = {
+    "add": lambda R_e, t_e, R_g, t_g, pts: metrics.add(R_e, t_e, R_g, t_g, pts),
+    "adds": lambda R_e, t_e, R_g, t_g, pts: metrics.adds(R_e, t_e, R_g, t_g, pts),
+    "mssd": lambda R_e, t_e, R_g, t_g, pts: metrics.mssd(R_e, t_e, R_g, t_g, pts, np.eye(3)[None], np.zeros((1, 3))),
+    "mspd": lambda R_e, t_e, R_g, t_g, pts: metrics.mspd(
+        R_e, t_e, R_g, t_g, K_CENTRE, pts, np.eye(3)[None], np.zeros((1, 3))
+    ),  # fmt: skip
+    "projection_error": lambda R_e, t_e, R_g, t_g, pts: metrics.projection_error(R_e, t_e, R_g, t_g, K_CENTRE, pts),
+}
+
+
+@pytest.mark.parametrize("metric", list(_POSE_METRICS))
+@pytest.mark.parametrize("wrong", range(4))
+def test_a_pose_of_the_wrong_shape_is_refused_by_its_name(metric, wrong):
+    args = [np.eye(3), np.array([0, 0, 1.0]), np.eye(3), np.array([0, 0, 1.0])]
+    args[wrong] = args[wrong][..., :2]
+    name = ["R_est", "t_est", "R_gt", "t_gt"][wrong]
+    expected = r"\(\.\.\., 3, 3\), got \(3, 2\)" if wrong % 2 == 0 else r"\(\.\.\., 3\), got \(2,\)"
+    with pytest.raises(ValueError, match=f"{name} must have shape {expected}"):
+        _POSE_METRICS[metric](*args, np.zeros((4, 3)))
+
+
+@pytest.mark.parametrize("sym_R, sym_t", [(np.eye(3), np.zeros((3, 3))), (np.ones((2, 3, 4)), np.zeros((2, 3))),
+                                          (np.ones((2, 3, 3)), np.zeros((1, 3)))])  # fmt: skip
+def test_symmetries_of_the_wrong_shape_are_refused(sym_R, sym_t):
+    with pytest.raises(ValueError, match="sym_R must be"):
+        metrics.mssd(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros((4, 3)), sym_R, sym_t)
