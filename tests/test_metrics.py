@@ -368,3 +368,22 @@ def test_a_pose_of_the_wrong_shape_is_refused_by_its_name(metric, wrong):
 def test_symmetries_of_the_wrong_shape_are_refused(sym_R, sym_t):
     with pytest.raises(ValueError, match="sym_R must be"):
         metrics.mssd(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros((4, 3)), sym_R, sym_t)
+
+
+@pytest.mark.parametrize("batched", range(4))
+def test_mssd_and_mspd_broadcast_a_batch_carried_by_any_one_pose_argument(batched):
+    rng = np.random.default_rng(batched)
+    pts = rng.uniform(-0.05, 0.05, (20, 3))
+    turn = lambda a: np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    single = [turn(0.1), np.array([0.01, 0, 0.8]), np.eye(3), np.array([0, 0, 0.8])]
+    many = [np.stack([turn(a) for a in (0.2, 0.3, 0.5, 0.8, 1.3, 2.1)]).reshape(2, 3, 3, 3),
+            rng.uniform(-0.02, 0.02, (2, 3, 3)) + [0, 0, 0.8]] * 2  # fmt: skip
+    args = list(single)
+    args[batched] = many[batched]
+    sym = (np.stack([np.eye(3), np.diag([-1.0, -1, 1])]), np.zeros((2, 3)))
+    for name, metric, extra in (("mssd", metrics.mssd, ()), ("mspd", metrics.mspd, (K_CENTRE,))):
+        got = np.asarray(metric(*args, *extra, pts, *sym))
+        assert got.shape == (2, 3)
+        for i, j in np.ndindex(2, 3):
+            case = [a[i, j] if a.ndim == s.ndim + 2 else a for a, s in zip(args, single, strict=True)]
+            np.testing.assert_allclose(got[i, j], brute_force(name, *case, K_CENTRE, pts, *sym), rtol=1e-5)

@@ -8,6 +8,7 @@ import pytest
 
 from ctxpose_jax.evaluation import metrics
 from ctxpose_jax.evaluation.pose_accuracy import MSPD_PIXELS, MSSD_FRACTIONS, pose_scores
+from ctxpose_jax.evaluation.scores import POSE_SCORES, pose_score_keys
 
 # A box 0.2 x 0.1 x 0.06 m: symmetric under the turn by 180 degrees about z (its discrete symmetry).
 CORNERS = np.array([[x, y, z] for x in (-0.1, 0.1) for y in (-0.05, 0.05) for z in (-0.03, 0.03)], np.float64)
@@ -123,3 +124,18 @@ def test_the_tree_add_s_is_metrics_adds():
     expected = metrics.adds(jnp.asarray(R_est), jnp.asarray(t_est), jnp.asarray(R_gt), jnp.asarray(t_gt),
                             jnp.asarray(POINTS))  # fmt: skip
     np.testing.assert_allclose(_adds_by_tree(R_est, t_est, R_gt, t_gt, POINTS), expected, rtol=1e-5, atol=1e-7)
+
+
+def test_pose_scores_are_the_declared_scores_and_the_tables_show_each():
+    from ctxpose_jax.evaluation import tables
+
+    R, t = _truth(3)
+    lost = np.zeros(3, bool)
+    without = _scores(R, t, R, t, lost, False)
+    assert list(without) == [*pose_score_keys(with_depth=False), "median_error_m"]
+    n = len(metrics.VSD_TAUS)
+    with_vsd = pose_scores(R, t, R, t, np.broadcast_to(K, (3, 3, 3)), lost, POINTS, False, SYM_R, SYM_T, DIAMETER,
+                           vsd_errors=np.zeros((3, n)))  # fmt: skip
+    assert set(with_vsd) == {*pose_score_keys(), "median_error_m"} and with_vsd["ar"] == 1.0
+    header = tables.scores_table({"objects": {}, "mean": without, "all": without}).splitlines()[0]
+    assert header.endswith(" | ".join(s.title for s in POSE_SCORES if not s.needs_depth) + " |")

@@ -10,6 +10,7 @@ import numpy as np
 
 from ctxpose_jax.data import bop
 from ctxpose_jax.evaluation.pose_accuracy import pose_scores
+from ctxpose_jax.evaluation.scores import pose_score_keys
 
 __all__ = ["score_estimates"]
 
@@ -90,7 +91,7 @@ def score_estimates(
             "lost": int(np.sum(rows["lost"])),
             **scores,
         }
-    keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd"]
+    keys = pose_score_keys(with_depth=False)
     n = {o: v["instances"] for o, v in objects.items()}
     total = sum(n.values())
     mean = {key: float(np.mean([v[key] for v in objects.values()])) if objects else 0.0 for key in keys}

@@ -11,6 +11,7 @@ import numpy as np
 from ctxpose_jax.data import bop
 from ctxpose_jax.evaluation import metrics
 from ctxpose_jax.evaluation.pose_accuracy import pose_scores
+from ctxpose_jax.evaluation.scores import pose_score_keys
 from ctxpose_jax.lib3d import symmetry
 
 __all__ = ["evaluate_predictor"]
@@ -67,7 +68,7 @@ def _scores(rows, dataset, stages, k, image_width) -> dict:
             "lost": int(lost.sum()),
             "iterations": per_stage,
         }
-    keys = ["add_accuracy", "adds_auc", "ar_mssd", "ar_mspd", "ar_vsd", "ar"]
+    keys = pose_score_keys()
     mean = {
         str(it): {
             key: float(np.mean([v["iterations"][str(it)][key] for v in objects.values()]))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+from ctxpose_jax.evaluation.scores import POSE_SCORES
+
 __all__ = ["percent", "segmentation_table", "scores_table", "results_table"]
 
 
@@ -46,14 +48,15 @@ def segmentation_table(results: dict) -> str:
 
 def scores_table(scores: dict) -> str:
     """Table of :func:`~ctxpose_jax.evaluation.bop_results.score_estimates` output."""
+    columns = [s for s in POSE_SCORES if not s.needs_depth]
     lines = [
-        "| object | symmetric | instances | lost | ADD(-S) < 0.1 d | ADD-S AUC | AR MSSD | AR MSPD |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| object | symmetric | instances | lost | " + " | ".join(s.title for s in columns) + " |",
+        "|---|---|---:|---:|" + "---:|" * len(columns),
     ]
-    row = lambda name, s, v: (
-        f"| {name} | {s} | {v.get('instances', '')} | {v.get('lost', '')} | "
-        f"{100 * v['add_accuracy']:.1f} | {100 * v['adds_auc']:.1f} | "
-        f"{100 * v['ar_mssd']:.1f} | {100 * v['ar_mspd']:.1f} |"
+    row = lambda name, symmetric, v: (
+        f"| {name} | {symmetric} | {v.get('instances', '')} | {v.get('lost', '')} | "
+        + " | ".join(f"{100 * v[s.key]:.1f}" for s in columns)
+        + " |"
     )
     for obj_id, v in scores["objects"].items():
         lines.append(row(obj_id, "yes" if v["symmetric"] else "no", v))
@@ -79,11 +82,13 @@ def results_table(results: dict) -> str:
     its = results.get("stages", [str(i) for i in results["iterations"]])
     detail = its[-1] if its[-1].endswith("+icp") else "2" if "2" in its else its[-1]
     title = lambda stage: f"{stage[:-4]} it. + ICP" if stage.endswith("+icp") else f"{stage} it."
-    bop_keys = ["adds_auc", "ar_mssd", "ar_mspd"]
-    if all("ar_vsd" in v["iterations"][detail] for v in results["objects"].values()) and results["objects"]:
-        bop_keys += ["ar_vsd", "ar"]
-    names = {"adds_auc": f"ADD-S AUC ({title(detail)})", "ar_mssd": "AR MSSD", "ar_mspd": "AR MSPD",
-             "ar_vsd": "AR VSD", "ar": "AR (BOP)"}  # fmt: skip
+    # ADD(-S) for every stage, the other scores for the last (VSD and AR where measured)
+    measured = bool(results["objects"]) and all(
+        s.key in v["iterations"][detail] for s in POSE_SCORES for v in results["objects"].values()
+    )
+    bop_keys = [s.key for s in POSE_SCORES[1:] if measured or not s.needs_depth]
+    names = {s.key: s.title for s in POSE_SCORES}
+    names["adds_auc"] += f" ({title(detail)})"
     lines = [
         "| object | symmetric | instances | lost | "
         + " | ".join(f"ADD(-S), {title(i)}" for i in its)
