@@ -387,3 +387,12 @@ def test_mssd_and_mspd_broadcast_a_batch_carried_by_any_one_pose_argument(batche
         for i, j in np.ndindex(2, 3):
             case = [a[i, j] if a.ndim == s.ndim + 2 else a for a, s in zip(args, single, strict=True)]
             np.testing.assert_allclose(got[i, j], brute_force(name, *case, K_CENTRE, pts, *sym), rtol=1e-5)
+
+
+def test_symmetry_aware_errors_keep_the_inputs_precision_with_float64_enabled():
+    pts = np.random.default_rng(0).uniform(-0.05, 0.05, (10, 3)).astype(np.float32)
+    sym = (np.stack([np.eye(3), np.diag([-1.0, -1, 1])]), np.zeros((2, 3)))  # float64, as symmetry_transformations
+    pose = (np.eye(3, dtype=np.float32), np.array([0.01, 0, 0.8], np.float32))
+    with jax.enable_x64(True):
+        for error in (metrics.mssd(*pose, *pose, pts, *sym), metrics.mspd(*pose, *pose, K_CENTRE, pts, *sym)):
+            assert error.dtype == jnp.float32

@@ -101,7 +101,8 @@ def _over_symmetries(R_est, t_est, R_gt, t_gt, pts, sym_R, sym_t, point_error):
     def step(best, sym):
         R_s, t_s = geometry.compose_poses(R_gt, t_gt, sym[0], sym[1])
         gt = geometry.transform_points(R_s, t_s, pts)
-        return jnp.minimum(best, jnp.max(point_error(est, gt), axis=-1)), None
+        # In the poses' precision, whatever K's (a float64 camera with float64 enabled).
+        return jnp.minimum(best, jnp.max(point_error(est, gt), axis=-1).astype(best.dtype)), None
 
     init = jnp.full(batch, jnp.inf, dtype=est.dtype)
     # A scan keeps one symmetry's points in memory at a time (BOP's discretised
