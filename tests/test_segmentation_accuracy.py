@@ -2,6 +2,8 @@
 predicted labels overlap the truth by counted pixels: IoU, precision, recall, the detection
 rate at its IoU bound, the visibility bound, and COCO's mask AP worked out by hand."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -174,3 +176,31 @@ class _Only37(_Boxes):
 
     def __len__(self):
         return 2
+
+
+def test_pictures_are_spread_over_the_frames_and_the_confusion_matrix_is_drawn(tmp_path):
+    import cv2
+
+    results = _evaluate(picture_dir=tmp_path / "all", pictures=2)
+    names = [p.rsplit("/", 1)[-1] for p in results["pictures"]]
+    assert names == ["00000_frame0.png", "00001_frame1.png", "confusion.png"]
+    panel = cv2.imread(results["pictures"][0])
+    assert panel.shape[1] == 3 * W and panel.shape[0] > H  # image, truth, prediction side by side, a legend
+    one = _evaluate(picture_dir=tmp_path / "one", pictures=1)["pictures"]
+    assert [p.rsplit("/", 1)[-1] for p in one] == ["00000_frame0.png", "confusion.png"]
+    # Without a count only the confusion matrix; without a folder nothing.
+    assert [p.rsplit("/", 1)[-1] for p in _evaluate(picture_dir=str(tmp_path / "none"))["pictures"]] == [
+        "confusion.png"
+    ]
+    assert _evaluate(pictures=2)["pictures"] == [] and not (tmp_path / "elsewhere").exists()
+
+
+def test_the_confusion_matrix_counts_pixels_as_integers_and_the_progress_bar_names_its_unit(capsys):
+    results = segmentation_accuracy.evaluate_segmentation(_segment, _Boxes())
+    confusion = results["confusion"]
+    assert len(confusion) == len(OBJECTS) + 1 and all(len(row) == len(OBJECTS) + 1 for row in confusion)
+    assert all(type(x) is int for row in confusion for x in row)
+    err = capsys.readouterr().err
+    assert "segmentation: 100%" in err and "2/2" in err and re.search(r"[\d?]frame/s|s/frame\]", err)
+    _evaluate()
+    assert capsys.readouterr().err == ""
