@@ -204,3 +204,36 @@ def test_the_confusion_matrix_counts_pixels_as_integers_and_the_progress_bar_nam
     assert "segmentation: 100%" in err and "2/2" in err and re.search(r"[\d?]frame/s|s/frame\]", err)
     _evaluate()
     assert capsys.readouterr().err == ""
+
+
+def test_score_segmenter_reads_the_segmenter_and_the_split_and_records_both(tmp_path):
+    import jax
+    from test_real_frames import RED, _write_bop
+
+    from ctxpose_jax.data import bop
+    from ctxpose_jax.io import checkpoints
+    from ctxpose_jax.segmentation import semantic
+
+    root = _write_bop(tmp_path / "bop", "labelled", RED, images=(4, 9))
+    config = semantic.SegmenterConfig(num_objects=2, scale=1.0, widths=(4, 8))
+    params = semantic.init_params(config, jax.random.PRNGKey(0), (48, 96))
+    directory = checkpoints.save_segmenter(tmp_path / "seg", config, params, checkpoints.SegmenterMetadata((1, 2)))
+    results = segmentation_accuracy.score_segmenter(directory, root, "labelled", picture_dir=tmp_path / "pictures",
+                                                    progress=False)  # fmt: skip
+    dataset = bop.BopDataset(root, "labelled", render_missing_masks=True, depth_optional=True)
+    direct = segmentation_accuracy.evaluate_segmentation(
+        semantic.labeller(params, config, True, with_confidence=True), dataset, progress=False
+    )
+    assert results["objects"] == direct["objects"] and results["confusion"] == direct["confusion"]
+    assert results["mask_ap"] == direct["mask_ap"] and results["min_visib_fract"] == 0.1
+    assert results["frames"] == 2 and sum(v["instances"] for v in results["objects"].values()) == 4
+    assert (results["checkpoint"], results["dataset"], results["split"]) == (str(directory), str(root), "labelled")
+    assert results["one_region"] is True and len(results["pictures"]) == 3  # two frames of four, the confusion
+    every = segmentation_accuracy.score_segmenter(directory, root, "labelled", min_visib_fract=0.0, progress=False,
+                                                  one_region=False)  # fmt: skip
+    assert every["one_region"] is False and every["min_visib_fract"] == 0.0 and every["pictures"] == []
+    (tmp_path / "lm" / "data").mkdir(parents=True)
+    (tmp_path / "lm" / "models").mkdir()
+    (tmp_path / "lm" / "models" / "models_info.yml").write_text("")
+    with pytest.raises(ValueError, match="lm: LineMOD's preprocessed frames annotate one object each"):
+        segmentation_accuracy.score_segmenter(directory, tmp_path / "lm", "test")
