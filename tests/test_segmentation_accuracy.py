@@ -217,10 +217,11 @@ def test_score_segmenter_reads_the_segmenter_and_the_split_and_records_both(tmp_
     root = _write_bop(tmp_path / "bop", "labelled", RED, images=(4, 9))
     config = semantic.SegmenterConfig(num_objects=2, scale=1.0, widths=(4, 8))
     params = semantic.init_params(config, jax.random.PRNGKey(0), (48, 96))
-    directory = checkpoints.save_segmenter(tmp_path / "seg", config, params, checkpoints.SegmenterMetadata((1, 2)))
+    directory = checkpoints.save_segmenter(tmp_path / "seg", config, params, checkpoints.SegmenterMetadata((2, 1)))
     results = segmentation_accuracy.score_segmenter(directory, root, "labelled", picture_dir=tmp_path / "pictures",
                                                     progress=False)  # fmt: skip
-    dataset = bop.BopDataset(root, "labelled", render_missing_masks=True, depth_optional=True)
+    # Class 1 is object 2: the segmenter's order, not the dataset's.
+    dataset = bop.BopDataset(root, "labelled", object_ids=[2, 1], render_missing_masks=True, depth_optional=True)
     direct = segmentation_accuracy.evaluate_segmentation(
         semantic.labeller(params, config, True, with_confidence=True), dataset, progress=False
     )
