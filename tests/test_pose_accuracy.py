@@ -2,6 +2,8 @@
 estimates of known error: translations by set offsets (ADD, ADD-S and MSSD are then the
 offset), turns by an object's symmetry (ADD large, ADD-S and MSSD zero), lost instances."""
 
+import types
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -139,3 +141,66 @@ def test_pose_scores_are_the_declared_scores_and_the_tables_show_each():
     assert set(with_vsd) == {*pose_score_keys(), "median_error_m"} and with_vsd["ar"] == 1.0
     header = tables.scores_table({"objects": {}, "mean": without, "all": without}).splitlines()[0]
     assert header.endswith(" | ".join(s.title for s in POSE_SCORES if not s.needs_depth) + " |")
+
+
+class _KnownPoses:
+    """A pose model whose estimate after ``k`` refinements is the truth moved ``k`` cm along x, and
+    after the last one also turned by the box's symmetry (whatever the networks' inputs)."""
+
+    def __init__(self, R_gt, t_gt):
+        self.R_gt, self.t_gt = R_gt, t_gt
+
+    def estimate_pose(self, params, batch, iterations):
+        stages = np.arange(iterations + 1)
+        t = self.t_gt[None] + 0.01 * stages[:, None, None] * np.array([1.0, 0, 0])
+        R = np.broadcast_to(self.R_gt, (iterations + 1, *self.R_gt.shape)).copy()
+        R[-1] = R[-1] @ TURN_Z
+        return types.SimpleNamespace(rotations=jnp.asarray(R, jnp.float32), translations=jnp.asarray(t, jnp.float32))
+
+
+def _batch(R_gt, t_gt, symmetric):
+    from ctxpose_jax.data.input_pipeline import Batch
+
+    b, m = len(R_gt), len(POINTS)
+    target = np.einsum("bij,mj->bmi", R_gt, POINTS) + t_gt[:, None]
+    f32 = lambda x: np.asarray(x, np.float32)
+    return Batch(image=np.zeros((b, 8, 8, 3), np.float32), points=f32(target), choose=np.zeros((b, m), np.int32),
+                 model_points=f32(np.broadcast_to(POINTS, (b, m, 3))), target=f32(target), R_gt=f32(R_gt),
+                 t_gt=f32(t_gt), obj=np.zeros(b, np.int32), symmetric=np.asarray(symmetric),
+                 valid=np.ones(b, bool))  # fmt: skip
+
+
+def test_eval_step_scores_every_stage_of_known_poses_and_appends_icp():
+    from ctxpose_jax.evaluation.pose_accuracy import eval_step
+
+    R_gt, t_gt = _truth(2)
+    model, batch = _KnownPoses(R_gt, t_gt), _batch(R_gt, t_gt, [False, True])
+    out = eval_step(None, batch, model=model, iterations=2)
+    assert {k: v.shape for k, v in out.items()} == {"add": (3, 2), "adds": (3, 2), "train_distance": (3, 2),
+        "rotation_error": (3, 2), "translation_error": (3, 2), "R": (3, 2, 3, 3), "t": (3, 2, 3)}  # fmt: skip
+    # Stages 0 and 1: a translation of 0 and 1 cm, every error the offset (ADD-S less).
+    np.testing.assert_allclose(out["add"][:2], [[0, 0], [0.01, 0.01]], atol=1e-6)
+    np.testing.assert_allclose(out["translation_error"], [[0, 0], [0.01, 0.01], [0.02, 0.02]], atol=1e-6)
+    np.testing.assert_allclose(out["rotation_error"][:2], 0.0, atol=0.05)
+    assert np.all(np.asarray(out["adds"][1]) < 0.01)
+    # Stage 2 is also turned by the symmetry: 180 degrees, ADD far off, ADD-S 2 cm or less; the
+    # training distance is ADD for the non-symmetric row and the nearest-point one for the symmetric.
+    np.testing.assert_allclose(out["rotation_error"][2], 180.0, atol=0.05)
+    assert np.all(np.asarray(out["add"][2]) > 0.05) and np.all(np.asarray(out["adds"][2]) <= 0.02 + 1e-6)
+    np.testing.assert_allclose(out["train_distance"][:, 0], out["add"][:, 0], rtol=1e-5, atol=1e-6)
+    # (DenseFusion's direction: each estimated point to its nearest true one)
+    nearest = _adds_brute(R_gt[None, 1].repeat(3, 0), t_gt[None, 1].repeat(3, 0), np.asarray(out["R"][:, 1]),
+                          np.asarray(out["t"][:, 1]))  # fmt: skip
+    np.testing.assert_allclose(out["train_distance"][:, 1], nearest, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(out["adds"][2], _adds_brute(np.asarray(out["R"][2]), np.asarray(out["t"][2]), R_gt,
+                                                            t_gt), rtol=1e-4)  # fmt: skip
+    # ICP from stage 1 onto the object's own cloud takes the 1 cm back; it is one more stage.
+    fitted = eval_step(None, batch, model=model, iterations=2, icp_iterations=20, icp_from=1)
+    assert fitted["add"].shape == (4, 2) and np.all(np.asarray(fitted["add"][3]) < 1e-3)
+    np.testing.assert_array_equal(fitted["add"][:3], out["add"])
+    with pytest.raises(ValueError, match=r"icp_from must be a refinement count in 0..2, got 3"):
+        eval_step(None, batch, model=model, iterations=2, icp_iterations=5, icp_from=3)
+    with pytest.raises(ValueError, match="verification needs the batch's depth windows"):
+        from ctxpose_jax.pose.verification import VerificationConfig
+
+        eval_step(None, batch, model=model, iterations=2, verification=VerificationConfig())
