@@ -204,3 +204,58 @@ def test_eval_step_scores_every_stage_of_known_poses_and_appends_icp():
         from ctxpose_jax.pose.verification import VerificationConfig
 
         eval_step(None, batch, model=model, iterations=2, verification=VerificationConfig())
+
+
+class _CentroidPoses:
+    """A pose model that puts the model, unturned, at its cloud's centroid, moved ``k`` cm along x after
+    ``k`` refinements: for the instances of :class:`_Instances` the truth, then known offsets."""
+
+    def estimate_pose(self, params, batch, iterations):
+        stages = jnp.arange(iterations + 1, dtype=jnp.float32)
+        centre = jnp.mean(batch.points, axis=1) - jnp.asarray(POINTS.mean(0), jnp.float32)
+        t = centre[None] + 0.01 * stages[:, None, None] * jnp.array([1.0, 0, 0])
+        R = jnp.broadcast_to(jnp.eye(3), (iterations + 1, batch.points.shape[0], 3, 3))
+        return types.SimpleNamespace(rotations=R, translations=t)
+
+
+class _Instances:
+    """Five instances of the box, unturned, at known places; the fourth lost."""
+
+    object_ids = [4, 8]
+
+    def __len__(self):
+        return 5
+
+    def sample(self, i, pipeline, rng):
+        from ctxpose_jax.data.input_pipeline import Lost, Sample
+
+        if i == 3:
+            return Lost(1, "too few points")
+        t = np.array([0.02 * i, -0.01, 0.7 + 0.05 * i], np.float32)
+        target = (POINTS + t).astype(np.float32)
+        s = pipeline.crop_size
+        return Sample(np.zeros((s, s, 3), np.float32), target, np.zeros(len(POINTS), np.int32),
+                      POINTS.astype(np.float32), target, np.eye(3, dtype=np.float32), t, i % 2, False)  # fmt: skip
+
+
+def test_evaluate_split_scores_every_instance_once_in_order_with_the_lost_ones_marked():
+    from ctxpose_jax.data.input_pipeline import PipelineConfig
+    from ctxpose_jax.evaluation.pose_accuracy import evaluate_split, evaluation_batches
+
+    pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
+    batches = list(evaluation_batches(_Instances(), pipeline, batch_size=2, seed=0))
+    assert [idx for idx, _ in batches] == [[0, 1], [2, 3], [4]]
+    assert [b.valid.tolist() for _, b in batches] == [[True, True], [True, False], [True, False]]
+    assert batches[2][1].obj.tolist() == [0, 0] and batches[1][1].obj.tolist() == [0, 1]  # the lost keep theirs
+
+    res = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=2, batch_size=2)
+    assert res["obj_id"].tolist() == [4, 8, 4, 8, 4] and res["lost"].tolist() == [False, False, False, True, False]
+    found = ~res["lost"]
+    for key in ("add", "adds", "train_distance", "rotation_error", "translation_error"):
+        assert res[key].shape == (3, 5)
+    np.testing.assert_allclose(res["add"][:, found], np.array([[0.0], [0.01], [0.02]]).repeat(4, 1), atol=1e-5)
+    np.testing.assert_allclose(res["translation_error"][:, found], res["add"][:, found], atol=1e-5)
+    assert np.all(res["rotation_error"][:, found] < 0.05)
+    assert np.isfinite(res["seconds_per_instance"]) and res["seconds_per_instance"] > 0
+    one = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, batch_size=8)
+    assert one["add"].shape == (1, 5) and np.isnan(one["seconds_per_instance"])  # one batch: compiling, not timed
