@@ -110,6 +110,10 @@ def test_detection_counts_instances_over_the_visibility_bound_at_iou_at_least_th
     assert [stricter[o]["detected"] for o in OBJECTS] == [1, 0, 0]
     every = _evaluate(min_visib_fract=0.0)
     assert every["instances"] == 4 and (every["objects"][3]["instances"], every["objects"][3]["detected"]) == (2, 2)
+    # An instance exactly at the bound counts (object 9 is half visible), in the mask AP too.
+    half = _evaluate(min_visib_fract=0.5)
+    assert half["instances"] == 3 and half["objects"][9]["instances"] == 1
+    assert half["mask_ap"] == _evaluate()["mask_ap"]
     # The pixel scores do not depend on either bound.
     assert every["objects"][3]["iou"] == _evaluate()["objects"][3]["iou"]
 
@@ -233,6 +237,12 @@ def test_score_segmenter_reads_the_segmenter_and_the_split_and_records_both(tmp_
     every = segmentation_accuracy.score_segmenter(directory, root, "labelled", min_visib_fract=0.0, progress=False,
                                                   one_region=False)  # fmt: skip
     assert every["one_region"] is False and every["min_visib_fract"] == 0.0 and every["pictures"] == []
+    every_region = semantic.labeller(params, config, False, with_confidence=True)
+    assert (
+        every["confusion"]
+        == segmentation_accuracy.evaluate_segmentation(every_region, dataset, progress=False)["confusion"]
+    )
+    assert every["confusion"] != results["confusion"]  # the untrained network labels many regions a class
     (tmp_path / "lm" / "data").mkdir(parents=True)
     (tmp_path / "lm" / "models").mkdir()
     (tmp_path / "lm" / "models" / "models_info.yml").write_text("")
