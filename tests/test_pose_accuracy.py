@@ -223,12 +223,16 @@ class _Instances:
 
     object_ids = [4, 8]
 
+    def __init__(self, n=5):
+        self.n, self.draws = n, {}
+
     def __len__(self):
-        return 5
+        return self.n
 
     def sample(self, i, pipeline, rng):
         from ctxpose_jax.data.input_pipeline import Lost, Sample
 
+        self.draws[i] = int(rng.integers(1 << 30))
         if i == 3:
             return Lost(1, "too few points")
         t = np.array([0.02 * i, -0.01, 0.7 + 0.05 * i], np.float32)
@@ -259,3 +263,17 @@ def test_evaluate_split_scores_every_instance_once_in_order_with_the_lost_ones_m
     assert np.isfinite(res["seconds_per_instance"]) and res["seconds_per_instance"] > 0
     one = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, batch_size=8)
     assert one["add"].shape == (1, 5) and np.isnan(one["seconds_per_instance"])  # one batch: compiling, not timed
+    # By default 8 a batch, the points chosen by generators seeded with (0, instance).
+    nine = _Instances(9)
+    assert np.isfinite(evaluate_split(_CentroidPoses(), None, nine, pipeline, iterations=0)["seconds_per_instance"])
+    assert nine.draws == {i: int(np.random.default_rng([0, i]).integers(1 << 30)) for i in range(9)}
+    reseeded = _Instances()
+    evaluate_split(_CentroidPoses(), None, reseeded, pipeline, iterations=0, seed=3)
+    assert reseeded.draws == {i: int(np.random.default_rng([3, i]).integers(1 << 30)) for i in range(5)}
+    # ICP (from the refinement count icp_from, 0 by default) is one more stage; here it takes the offsets back.
+    fitted = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, icp_iterations=10)
+    assert fitted["add"].shape == (2, 5) and np.all(fitted["add"][1, found] < 1e-3)
+    later = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=2, icp_iterations=10,
+                           icp_from=2)  # fmt: skip
+    assert later["add"].shape == (4, 5) and np.all(later["add"][3, found] < 1e-3)
+    np.testing.assert_allclose(later["add"][:3], res["add"], atol=1e-6)
