@@ -57,7 +57,7 @@ class _Boxes(PoseDataset):
     def instance(self, i):
         frame, obj_id, mask, _ = TRUTH[i]
         rgb = np.full((H, W, 3), frame, np.uint8)  # the frame's number, so that a segmenter can tell them apart
-        image = input_pipeline.Frame(rgb, np.zeros((H, W), np.float32), np.eye(3), f"frame{frame}")
+        image = input_pipeline.Frame(rgb, np.zeros((H, W), np.float32), np.eye(3), f"data/scene/frame{frame}")
         return image, input_pipeline.Instance(obj_id, mask, (0, 0, W, H), np.eye(3), np.zeros(3))
 
 
@@ -110,6 +110,11 @@ def test_detection_counts_instances_over_the_visibility_bound_at_iou_at_least_th
     assert [stricter[o]["detected"] for o in OBJECTS] == [1, 0, 0]
     every = _evaluate(min_visib_fract=0.0)
     assert every["instances"] == 4 and (every["objects"][3]["instances"], every["objects"][3]["detected"]) == (2, 2)
+    assert every["objects"][3]["detection_rate"] == 1.0
+    # No instance as visible as the bound: no detection rate (None, not 0).
+    none = _evaluate(min_visib_fract=0.9)
+    assert none["instances"] == 0 and none["mean"]["detection_rate"] is None
+    assert all(v["detection_rate"] is None and v["instances"] == 0 for v in none["objects"].values())
     # An instance exactly at the bound counts (object 9 is half visible), in the mask AP too.
     half = _evaluate(min_visib_fract=0.5)
     assert half["instances"] == 3 and half["objects"][9]["instances"] == 1
@@ -185,13 +190,13 @@ class _Only37(_Boxes):
 def test_pictures_are_spread_over_the_frames_and_the_confusion_matrix_is_drawn(tmp_path):
     import cv2
 
-    results = _evaluate(picture_dir=tmp_path / "all", pictures=2)
+    results = _evaluate(picture_dir=tmp_path / "all" / "deeper", pictures=2)
     names = [p.rsplit("/", 1)[-1] for p in results["pictures"]]
-    assert names == ["00000_frame0.png", "00001_frame1.png", "confusion.png"]
+    assert names == ["00000_scene_frame0.png", "00001_scene_frame1.png", "confusion.png"]  # the source's last two parts
     panel = cv2.imread(results["pictures"][0])
     assert panel.shape[1] == 3 * W and panel.shape[0] > H  # image, truth, prediction side by side, a legend
     one = _evaluate(picture_dir=tmp_path / "one", pictures=1)["pictures"]
-    assert [p.rsplit("/", 1)[-1] for p in one] == ["00000_frame0.png", "confusion.png"]
+    assert [p.rsplit("/", 1)[-1] for p in one] == ["00000_scene_frame0.png", "confusion.png"]
     # Without a count only the confusion matrix; without a folder nothing.
     assert [p.rsplit("/", 1)[-1] for p in _evaluate(picture_dir=str(tmp_path / "none"))["pictures"]] == [
         "confusion.png"
@@ -248,3 +253,40 @@ def test_score_segmenter_reads_the_segmenter_and_the_split_and_records_both(tmp_
     (tmp_path / "lm" / "models" / "models_info.yml").write_text("")
     with pytest.raises(ValueError, match="lm: LineMOD's preprocessed frames annotate one object each"):
         segmentation_accuracy.score_segmenter(directory, tmp_path / "lm", "test")
+
+
+class _Subset(_Boxes):
+    """The instances ``indices`` of :data:`TRUTH` alone."""
+
+    def __init__(self, indices):
+        self.indices = list(indices)
+
+    def __len__(self):
+        return len(self.indices)
+
+    def frame_key(self, i):
+        return super().frame_key(self.indices[i])
+
+    def visib_fract(self, i):
+        return super().visib_fract(self.indices[i])
+
+    def instance(self, i):
+        return super().instance(self.indices[i])
+
+
+def test_objects_absent_from_the_truth_anywhere_in_the_order_and_an_empty_split():
+    # The second frame alone: objects 3 (barely visible) and 9; object 7 is predicted there, never true.
+    results = segmentation_accuracy.evaluate_segmentation(_segment, _Subset([2, 3]), progress=False)
+    assert list(results["objects"]) == [3, 9] and results["frames"] == 1
+    assert results["mean"]["iou"] == pytest.approx((1.0 + 0.5) / 2)
+    empty = segmentation_accuracy.evaluate_segmentation(_segment, _Subset([]), progress=False)
+    assert empty["objects"] == {} and empty["frames"] == 0 and empty["instances"] == 0
+    assert empty["mean"] == {"iou": None, "precision": None, "recall": None, "detection_rate": None}
+    assert empty["mask_ap"] == {"ap": None, "ap50": None, "ap75": None}
+    assert empty["background_iou"] is None and empty["mean_iou_with_background"] is None
+
+
+def test_nothing_predicted_scores_zero_and_an_ap_of_zero():
+    results = _evaluate(lambda rgb: np.zeros((H, W), np.int32))
+    assert all(v["precision"] == v["recall"] == v["iou"] == 0.0 for v in results["objects"].values())
+    assert results["mask_ap"] == {"ap": 0.0, "ap50": 0.0, "ap75": 0.0}

@@ -104,8 +104,8 @@ def evaluate_segmentation(
 
     Returns:
       ``{"objects": {obj_id: {"iou", "precision", "recall", "instances", "detected",
-      "detection_rate"}}, "mean": {"iou", "precision", "recall", "detection_rate"},
-      "background_iou", "mean_iou_with_background", "confusion" (rows true, columns
+      "detection_rate"}}, "mean": {"iou", "precision", "recall", "detection_rate"} (None without objects),
+      "background_iou", "mean_iou_with_background" (None without frames), "confusion" (rows true, columns
       predicted, class order background then ``object_ids``), "frames",
       "instances", "min_visib_fract", "iou_threshold", "mask_ap": {"ap", "ap50", "ap75"}
       (COCO's mask AP, pycocotools: one detection per object and frame; instances below
@@ -183,8 +183,8 @@ def evaluate_segmentation(
     return {
         "objects": objects,
         "mean": mean,
-        "background_iou": float(iou[0]),
-        "mean_iou_with_background": float(np.nanmean(iou)),
+        "background_iou": float(iou[0]) if groups else None,
+        "mean_iou_with_background": float(np.nanmean(iou)) if groups else None,
         "confusion": confusion.tolist(),
         "frames": len(groups),
         "instances": int(sum(instances.values())),
