@@ -290,3 +290,23 @@ def test_nothing_predicted_scores_zero_and_an_ap_of_zero():
     results = _evaluate(lambda rgb: np.zeros((H, W), np.int32))
     assert all(v["precision"] == v["recall"] == v["iou"] == 0.0 for v in results["objects"].values())
     assert results["mask_ap"] == {"ap": 0.0, "ap50": 0.0, "ap75": 0.0}
+
+
+def test_the_pictures_are_the_panels_and_the_confusion_picture_in_rgb_order(tmp_path):
+    import cv2
+
+    from ctxpose_jax.data import input_pipeline as pipeline
+    from ctxpose_jax.utils import visualization
+
+    results = _evaluate(picture_dir=tmp_path, pictures=2)
+    names = ["background", "3", "7", "9"]
+    for frame, path in enumerate(results["pictures"][:2]):
+        rgb = _Boxes().instance(2 * frame)[0].rgb
+        truth = pipeline.label_image((H, W), [(OBJECTS.index(o), m) for f, o, m, _ in TRUTH if f == frame])
+        expected = visualization.segmentation_panel(rgb, truth, _predicted(frame), names)
+        np.testing.assert_array_equal(cv2.imread(path)[..., ::-1], expected)
+    confusion = visualization.confusion_picture(np.array(results["confusion"]), names)
+    np.testing.assert_array_equal(cv2.imread(results["pictures"][2])[..., ::-1], confusion)
+    # The confusion matrix alone, in a folder not there yet.
+    alone = _evaluate(picture_dir=tmp_path / "a" / "b")["pictures"]
+    assert len(alone) == 1 and alone[0].endswith("a/b/confusion.png")
