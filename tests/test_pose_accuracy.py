@@ -158,16 +158,21 @@ class _KnownPoses:
         return types.SimpleNamespace(rotations=jnp.asarray(R, jnp.float32), translations=jnp.asarray(t, jnp.float32))
 
 
-def _batch(R_gt, t_gt, symmetric):
-    from ctxpose_jax.data.input_pipeline import Batch
+def _sample(R_gt, t_gt, obj, symmetric, crop_size=8):
+    """The box's sample at ``(R_gt, t_gt)``: its cloud is its model points there (no noise)."""
+    from ctxpose_jax.data.input_pipeline import Sample
 
-    b, m = len(R_gt), len(POINTS)
-    target = np.einsum("bij,mj->bmi", R_gt, POINTS) + t_gt[:, None]
-    f32 = lambda x: np.asarray(x, np.float32)
-    return Batch(image=np.zeros((b, 8, 8, 3), np.float32), points=f32(target), choose=np.zeros((b, m), np.int32),
-                 model_points=f32(np.broadcast_to(POINTS, (b, m, 3))), target=f32(target), R_gt=f32(R_gt),
-                 t_gt=f32(t_gt), obj=np.zeros(b, np.int32), symmetric=np.asarray(symmetric),
-                 valid=np.ones(b, bool))  # fmt: skip
+    target = (POINTS @ np.asarray(R_gt).T + t_gt).astype(np.float32)
+    return Sample(np.zeros((crop_size, crop_size, 3), np.float32), target, np.zeros(len(POINTS), np.int32),
+                  POINTS.astype(np.float32), target, np.asarray(R_gt, np.float32), np.asarray(t_gt, np.float32),
+                  obj, symmetric)  # fmt: skip
+
+
+def _batch(R_gt, t_gt, symmetric):
+    from ctxpose_jax.data.input_pipeline import PipelineConfig, stack_samples
+
+    pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
+    return stack_samples([_sample(R, t, 0, sym) for R, t, sym in zip(R_gt, t_gt, symmetric, strict=True)], pipeline)
 
 
 def test_eval_step_scores_every_stage_of_known_poses_and_appends_icp():
@@ -230,16 +235,12 @@ class _Instances:
         return self.n
 
     def sample(self, i, pipeline, rng):
-        from ctxpose_jax.data.input_pipeline import Lost, Sample
+        from ctxpose_jax.data.input_pipeline import Lost
 
         self.draws[i] = int(rng.integers(1 << 30))
         if i == 3:
             return Lost(1, "too few points")
-        t = np.array([0.02 * i, -0.01, 0.7 + 0.05 * i], np.float32)
-        target = (POINTS + t).astype(np.float32)
-        s = pipeline.crop_size
-        return Sample(np.zeros((s, s, 3), np.float32), target, np.zeros(len(POINTS), np.int32),
-                      POINTS.astype(np.float32), target, np.eye(3, dtype=np.float32), t, i % 2, False)  # fmt: skip
+        return _sample(np.eye(3), np.array([0.02 * i, -0.01, 0.7 + 0.05 * i]), i % 2, False, pipeline.crop_size)
 
 
 def test_evaluate_split_scores_every_instance_once_in_order_with_the_lost_ones_marked():
@@ -252,7 +253,8 @@ def test_evaluate_split_scores_every_instance_once_in_order_with_the_lost_ones_m
     assert [b.valid.tolist() for _, b in batches] == [[True, True], [True, False], [True, False]]
     assert batches[2][1].obj.tolist() == [0, 0] and batches[1][1].obj.tolist() == [0, 1]  # the lost keep theirs
 
-    res = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=2, batch_size=2)
+    model = _CentroidPoses()  # one instance: calls of one stage list and batch size reuse its compiled step
+    res = evaluate_split(model, None, _Instances(), pipeline, iterations=2, batch_size=2)
     assert res["obj_id"].tolist() == [4, 8, 4, 8, 4] and res["lost"].tolist() == [False, False, False, True, False]
     found = ~res["lost"]
     for key in ("add", "adds", "train_distance", "rotation_error", "translation_error"):
@@ -261,19 +263,19 @@ def test_evaluate_split_scores_every_instance_once_in_order_with_the_lost_ones_m
     np.testing.assert_allclose(res["translation_error"][:, found], res["add"][:, found], atol=1e-5)
     assert np.all(res["rotation_error"][:, found] < 0.05)
     assert np.isfinite(res["seconds_per_instance"]) and res["seconds_per_instance"] > 0
-    one = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, batch_size=8)
+    one = evaluate_split(model, None, _Instances(), pipeline, iterations=0, batch_size=8)
     assert one["add"].shape == (1, 5) and np.isnan(one["seconds_per_instance"])  # one batch: compiling, not timed
     # By default 8 a batch, the points chosen by generators seeded with (0, instance).
     nine = _Instances(9)
-    assert np.isfinite(evaluate_split(_CentroidPoses(), None, nine, pipeline, iterations=0)["seconds_per_instance"])
+    assert np.isfinite(evaluate_split(model, None, nine, pipeline, iterations=0)["seconds_per_instance"])
     assert nine.draws == {i: int(np.random.default_rng([0, i]).integers(1 << 30)) for i in range(9)}
     reseeded = _Instances()
-    evaluate_split(_CentroidPoses(), None, reseeded, pipeline, iterations=0, seed=3)
+    evaluate_split(model, None, reseeded, pipeline, iterations=0, seed=3)
     assert reseeded.draws == {i: int(np.random.default_rng([3, i]).integers(1 << 30)) for i in range(5)}
     # ICP (from the refinement count icp_from, 0 by default) is one more stage; here it takes the offsets back.
-    fitted = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, icp_iterations=10)
+    fitted = evaluate_split(model, None, _Instances(), pipeline, iterations=0, icp_iterations=10)
     assert fitted["add"].shape == (2, 5) and np.all(fitted["add"][1, found] < 1e-3)
-    later = evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=2, icp_iterations=10,
+    later = evaluate_split(model, None, _Instances(), pipeline, iterations=2, icp_iterations=10,
                            icp_from=2)  # fmt: skip
     assert later["add"].shape == (4, 5) and np.all(later["add"][3, found] < 1e-3)
     np.testing.assert_allclose(later["add"][:3], res["add"], atol=1e-6)

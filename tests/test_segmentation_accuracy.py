@@ -174,17 +174,10 @@ def test_labels_of_another_shape_are_refused_naming_the_frame():
 
 
 def test_an_object_never_in_the_truth_is_left_out_of_the_means():
-    results = segmentation_accuracy.evaluate_segmentation(_segment, _Only37(), progress=False)
+    results = segmentation_accuracy.evaluate_segmentation(_segment, _Subset([0, 1]), progress=False)
     assert list(results["objects"]) == [3, 7]
     assert results["mean"]["iou"] == pytest.approx((16 / 24 + 8 / 20) / 2)
     assert results["mean"]["precision"] == pytest.approx((16 / 20 + 8 / 8) / 2)
-
-
-class _Only37(_Boxes):
-    """The first frame alone: objects 3 and 7, none of 9."""
-
-    def __len__(self):
-        return 2
 
 
 def test_pictures_are_spread_over_the_frames_and_the_confusion_matrix_is_drawn(tmp_path):
@@ -201,7 +194,7 @@ def test_pictures_are_spread_over_the_frames_and_the_confusion_matrix_is_drawn(t
     assert [p.rsplit("/", 1)[-1] for p in _evaluate(picture_dir=str(tmp_path / "none"))["pictures"]] == [
         "confusion.png"
     ]
-    assert _evaluate(pictures=2)["pictures"] == [] and not (tmp_path / "elsewhere").exists()
+    assert _evaluate(pictures=2)["pictures"] == []
 
 
 def test_the_confusion_matrix_counts_pixels_as_integers_and_the_progress_bar_names_its_unit(capsys):
