@@ -104,3 +104,34 @@ def test_icp_stopped_at_its_fixed_point_returns_what_every_iteration_would(inlie
     np.testing.assert_allclose(got.losses, losses_all, rtol=1e-4)
     # The cases converge well before 80 iterations: the last ones repeat the fixed point.
     assert np.all(np.asarray(losses_all[:, -10:]) == np.asarray(losses_all[:, -1:]))
+
+
+@pytest.mark.parametrize("inlier_distance", [None, 0.01])
+def test_icp_each_returns_what_icp_returns_per_element(inlier_distance):
+    model, R, t, clouds, R0, t0 = make_cases(3, np.random.default_rng(6))
+    # The second element starts at its answer's fixed point; the others move: each must stop on its own.
+    R0, t0 = R0.at[1].set(R[1]), t0.at[1].set(t[1])
+    models = jnp.stack([model, model[::-1], model])  # every element its own model points
+    got = jax.jit(lambda a, b, c, m: icp.icp_each(a, b, c, m, 40, inlier_distance))(R0, t0, clouds, models)
+    assert got.rotation.shape == (3, 3, 3) and got.translation.shape == (3, 3) and got.losses.shape == (3, 40)
+    for k in range(3):
+        one = jax.jit(lambda a, b, c, m: icp.icp(a, b, c, m, 40, inlier_distance))(R0[k], t0[k], clouds[k], models[k])
+        # One computation per element against a loop over elements: float32 rounding of a metre-sized pose.
+        np.testing.assert_allclose(got.rotation[k], one.rotation, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got.translation[k], one.translation, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got.losses[k], one.losses, rtol=1e-4, atol=1e-9)
+    after = metrics.add(got.rotation, got.translation, R, t, model)
+    assert np.all(np.asarray(after) < 0.004), after
+
+
+def test_icp_each_rejects_unbatched_or_mismatched_inputs():
+    model, R, t, clouds, R0, t0 = make_cases(2, np.random.default_rng(7))
+    models = jnp.stack([model, model])
+    with pytest.raises(ValueError, match=r"R0 must be \(B, 3, 3\)"):
+        icp.icp_each(R0[0], t0, clouds, models)
+    with pytest.raises(ValueError, match=r"t0 must be \(B, 3\)"):
+        icp.icp_each(R0, t0[:, :2], clouds, models)
+    with pytest.raises(ValueError, match=r"cloud must be \(B=2, points, 3\)"):
+        icp.icp_each(R0, t0, clouds[0], models)
+    with pytest.raises(ValueError, match=r"model_points must be \(B=2, points, 3\)"):
+        icp.icp_each(R0, t0, clouds, models[:1])

@@ -196,7 +196,7 @@ def eval_step(
     points; ``rotation_error`` (degrees) and ``translation_error`` (metres) against
     the ground truth; and ``R``, ``t`` of the poses. Stage ``k <= iterations`` is
     the pose after ``k`` refinement steps; with ``icp_iterations > 0`` one more
-    stage follows: :func:`ctxpose_jax.lib3d.icp.icp` of the batch's model points onto
+    stage follows: :func:`ctxpose_jax.lib3d.icp.icp_each` of the batch's model points onto
     its cloud, started from stage ``icp_from``; with ``verification`` the last stage is the
     best of its hypotheses, each refined ``icp_from`` times and then fitted by
     ``icp_iterations`` of ICP, by their fit to the depth
@@ -209,8 +209,7 @@ def eval_step(
     if icp_iterations > 0:
         if not 0 <= icp_from <= iterations:
             raise ValueError(f"icp_from must be a refinement count in 0..{iterations}, got {icp_from}")
-        fit = jax.vmap(lambda R0, t0, cloud, model_points: icp.icp(R0, t0, cloud, model_points, icp_iterations))
-        fitted = fit(R[icp_from], t[icp_from], batch.points, mp)
+        fitted = icp.icp_each(R[icp_from], t[icp_from], batch.points, mp, icp_iterations)
         R = jnp.concatenate([R, fitted.rotation[None]])
         t = jnp.concatenate([t, fitted.translation[None]])
     extra = {}

@@ -104,7 +104,7 @@ class Predictor:
       segmenter: ``(SegmenterConfig, params, metadata)`` or None (then masks must be given).
       iterations: default refinement iterations.
       min_pixels: smallest segmented region taken as a detection.
-      icp_iterations: ICP iterations (:func:`ctxpose_jax.lib3d.icp.icp`) after the
+      icp_iterations: ICP iterations (:func:`ctxpose_jax.lib3d.icp.icp_each`) after the
         refinement, against the observed cloud (0: none).
       model_points: ``{obj_id: (M, 3)}`` model points in metres, the same ``M``
         for every object (needed for ICP; e.g. 1,000 vertices of each model).
@@ -174,7 +174,7 @@ class Predictor:
                 raise ValueError(f"model_points must be (M, 3) arrays of one M for every object, got {sorted(shapes)}")
             self._model_points = np.stack([np.asarray(model_points[o], np.float32) for o in self.object_ids])
             self._model_points_source = model_points
-            self._icp = jax.jit(jax.vmap(functools.partial(icp.icp, iterations=max(self.icp_iterations, 1))))
+            self._icp = jax.jit(functools.partial(icp.icp_each, iterations=max(self.icp_iterations, 1)))
         self._segmenter_source, self.one_region, self._verification_setting = segmenter, one_region, verification
         self.segmenter = None
         if segmenter is not None:

@@ -5,7 +5,7 @@ Two ways to move a pose until the posed model explains the observed cloud:
 * :func:`icp`, the classical closed-form ICP (Besl and McKay 1992): match each
   observed point to its nearest posed model point, solve the rigid fit of those
   pairs (weighted Kabsch), repeat. A network's pose refined this way is what
-  DenseFusion reports as "+ ICP" on YCB-Video.
+  DenseFusion reports as "+ ICP" on YCB-Video. :func:`icp_each` runs it on a batch.
 * :func:`fit_pose_to_cloud`, a differentiable ICP: Adam on the mean distance from
   each observed point to the nearest posed model point. Useful as a check that
   the losses' gradients point the right way.
@@ -24,7 +24,7 @@ import optax
 
 from ctxpose_jax.lib3d import geometry
 
-__all__ = ["FitResult", "cloud_to_model_distance", "fit_pose_to_cloud", "icp"]
+__all__ = ["FitResult", "cloud_to_model_distance", "fit_pose_to_cloud", "icp", "icp_each"]
 
 
 class FitResult(NamedTuple):
@@ -140,3 +140,32 @@ def icp(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: floa
         lambda state: (state[0] < iterations) & state[-1], lambda state: step(state[:-1]), start
     )
     return FitResult(rotation=R, translation=t, losses=history)
+
+
+def icp_each(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance: float | None = None) -> FitResult:
+    """:func:`icp` of each element of a batch, one after another in one computation.
+
+    ``vmap`` of :func:`icp` runs its loop for every element until the slowest one reaches its
+    fixed point; here (``lax.map``) each element stops at its own, with the same result. The
+    nearest-neighbour search inside takes one element at a time either way, so nothing is lost
+    to the sequence: on 8 objects of a 640 x 480 frame (500 observed and 2,000 model points,
+    60 iterations) it is the faster of the two (``benchmarks/frame_speed.py``). Jit it
+    (``iterations`` static).
+
+    Args:
+      R0, t0: ``(B, 3, 3)``, ``(B, 3)`` initial poses.
+      cloud: ``(B, N, 3)`` observed points of each element.
+      model_points: ``(B, M, 3)`` model points of each element.
+      iterations, inlier_distance: as :func:`icp`'s.
+
+    Returns:
+      :class:`FitResult` of ``(B, ...)`` arrays.
+    """
+    for name, x, tail in (("R0", R0, (3, 3)), ("t0", t0, (3,))):
+        if x.ndim != len(tail) + 1 or x.shape[1:] != tail:
+            raise ValueError(f"{name} must be (B, {', '.join(map(str, tail))}), got {x.shape}")
+    for name, x in (("cloud", cloud), ("model_points", model_points)):
+        if x.ndim != 3 or x.shape[-1] != 3 or x.shape[0] != R0.shape[0]:
+            raise ValueError(f"{name} must be (B={R0.shape[0]}, points, 3), got {x.shape}")
+    return jax.lax.map(lambda a: icp(*a, iterations=iterations, inlier_distance=inlier_distance),
+                       (R0, t0, cloud, model_points))  # fmt: skip

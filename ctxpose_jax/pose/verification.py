@@ -110,7 +110,7 @@ def refine_and_score(
         refine_fn, hypotheses.rotations.reshape(b * k, 3, 3), hypotheses.translations.reshape(b * k, 3), points,
         context, iterations,
     )  # fmt: skip
-    fit = jax.vmap(lambda R, t, c, m, n: icp.icp(R, t, c, m, n), in_axes=(0, 0, 0, 0, None))
+    fit = icp.icp_each
     score = jax.vmap(lambda R, t, m, c, w: depth_fit(R, t, m, c, w, config.tolerance))
     coarse = min(config.coarse_icp, icp_iterations)
     R_k, t_k = Rs[-1], ts[-1]
