@@ -50,6 +50,27 @@ def test_loss_jit_batched_and_shapes():
         semantic.segmentation_loss(logits, labels[:, :4])
 
 
+def test_loss_and_its_gradient_are_the_weighted_cross_entropy():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(0, 3, (2, 5, 7, 4))
+    labels = rng.integers(0, 4, (2, 5, 7))
+    weights = np.array([1.0, 5.0, 2.0, 0.5])
+    # float64 by hand: log-softmax, the label's term, weighted mean; its gradient (softmax - one-hot) w / sum w.
+    log_p = logits - logits.max(-1, keepdims=True)
+    log_p -= np.log(np.exp(log_p).sum(-1, keepdims=True))
+    w = weights[labels]
+    nll = -np.take_along_axis(log_p, labels[..., None], -1)[..., 0]
+    expected = (w * nll).sum() / w.sum()
+    one_hot = np.eye(4)[labels]
+    expected_grad = (np.exp(log_p) - one_hot) * (w / w.sum())[..., None]
+    class_weights = jnp.asarray(weights, jnp.float32)
+    loss_fn = jax.jit(lambda x: semantic.segmentation_loss(x, jnp.asarray(labels), class_weights=class_weights))
+    loss, grad = jax.value_and_grad(loss_fn)(jnp.asarray(logits, jnp.float32))
+    # float32 log-softmax of logits up to about 10: a few ulp of the terms, relative 1e-5 of the mean.
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(grad), expected_grad, rtol=0, atol=1e-6)
+
+
 def test_segmenter_shapes_and_network_size():
     net = Segmenter(num_classes=4, widths=(4, 8, 8, 8))
     image = jnp.zeros((2, 32, 48, 3))

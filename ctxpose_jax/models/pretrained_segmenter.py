@@ -27,7 +27,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from ctxpose_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
-from ctxpose_jax.models import layers
+from ctxpose_jax.models import layers, precision
 from ctxpose_jax.models.efficientnet import EfficientNetLite, PointwiseConv, block_specs
 
 __all__ = ["PretrainedSegmenter", "BACKBONES", "feature_blocks"]
@@ -76,7 +76,9 @@ class PretrainedSegmenter(nn.Module):
             return layers.resize_bilinear(x, *like.shape[1:3], align_corners=False)
 
         def conv3(x, features, name):
-            x = nn.Conv(features, (3, 3), padding="SAME", use_bias=False, name=name)(x)
+            # XLA's convolution forward; the kernel gradient as tap products (its CPU kernel-gradient
+            # convolution is the decoder's slow part in training).
+            x = precision.conv(features, (3, 3), padding="SAME", use_bias=False, name=name)(x)
             return nn.relu(nn.GroupNorm(num_groups=None, group_size=8, name=f"{name}_norm")(x))
 
         top = PointwiseConv(self.width, name="lateral32")(s32)

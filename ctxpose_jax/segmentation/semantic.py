@@ -40,6 +40,7 @@ __all__ = [
     "stored_params",
     "loaded_params",
     "network_size",
+    "resize_image",
     "prepare_image",
     "resize_labels",
     "segmentation_loss",
@@ -154,12 +155,18 @@ def network_size(height: int, width: int, scale: float, multiple: int = 16) -> t
     return tuple(max(multiple, int(round(n * scale / multiple)) * multiple) for n in (height, width))
 
 
+def resize_image(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The ``(H, W, 3)`` uint8 RGB image area-resized to ``size = (h, w)`` (itself at that size)."""
+    h, w = size
+    if rgb.shape[:2] == (h, w):
+        return rgb
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+
+
 def prepare_image(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """``(h, w, 3)`` float32 network input from an ``(H, W, 3)`` uint8 RGB image
-    (area resize, ImageNet mean and std)."""
-    h, w = size
-    small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-    return normalise_image(small)
+    (:func:`resize_image`, ImageNet mean and std)."""
+    return normalise_image(resize_image(rgb, size))
 
 
 def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -179,7 +186,10 @@ def segmentation_loss(
     if logits.shape[:-1] != labels.shape:
         raise ValueError(f"logits {logits.shape} do not match labels {labels.shape}")
     log_p = jax.nn.log_softmax(logits, axis=-1)
-    nll = -jnp.take_along_axis(log_p, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    # A one-hot product rather than a gather: the gradient is then a product too, where a
+    # gather's is a scatter into a zeroed full-size array (XLA's CPU backend runs it slowly).
+    one_hot = labels[..., None].astype(jnp.int32) == jnp.arange(logits.shape[-1], dtype=jnp.int32)
+    nll = -jnp.sum(jnp.where(one_hot, log_p, 0.0), axis=-1)
     if class_weights is None:
         weight = jnp.where(labels > 0, object_weight, 1.0)
     elif class_weights.shape != logits.shape[-1:]:
@@ -353,9 +363,10 @@ def ensemble_outputs(members: Sequence[tuple]):
     @functools.lru_cache(maxsize=4)
     def compiled(shape):
         def run(params, images):
-            mean = sum(probabilities(p, x, c, shape) for p, x, c in zip(params, images, configs, strict=True)) / len(
-                configs
-            )
+            # uint8 in: a quarter of the float input's transfer, the normalisation fused into the network.
+            mean = sum(
+                probabilities(p, normalise_image(x), c, shape) for p, x, c in zip(params, images, configs, strict=True)
+            ) / len(configs)
             return jnp.argmax(mean, axis=-1).astype(jnp.int32), jnp.max(mean, axis=-1)
 
         return jax.jit(run)
@@ -365,7 +376,7 @@ def ensemble_outputs(members: Sequence[tuple]):
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
         images = tuple(
-            prepare_image(rgb, network_size(*rgb.shape[:2], c.scale, m))[None]
+            resize_image(rgb, network_size(*rgb.shape[:2], c.scale, m))[None]
             for c, m in zip(configs, multiples, strict=True)
         )
         labels, confidence = compiled(rgb.shape[:2])(params, images)
