@@ -79,6 +79,9 @@ class RealFramesConfig(NamedTuple):
     test_ids: tuple = ()  # image ids held out: never trained on, scored after training beside the held-out renders
     count: int = 0  # train on this many of the training images, evenly spaced in id order (0: all of them)
     share: float = 0.5  # fraction of each batch's frames drawn from the real frames (the rest are renders)
+    #: probability that a training frame (real or render) gets up to 3 objects of a random training real frame
+    #: pasted over it, scaled and moved (augment.paste_instances; 0: none, and no random number is drawn for it)
+    paste: float = 0.0
 
 
 class SegmenterTrainConfig(NamedTuple):

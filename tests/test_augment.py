@@ -77,6 +77,64 @@ def _load_config(name):
     return load_config(name)
 
 
+def _donor():
+    rgb = np.zeros((20, 30, 3), np.uint8)
+    labels = np.zeros((20, 30), np.int32)
+    rgb[2:6, 3:8] = (200, 10, 10)  # class 1: a 4 x 5 block
+    labels[2:6, 3:8] = 1
+    rgb[10:13, 20:22] = (10, 200, 10)  # class 5: a 3 x 2 block, one pixel of it taken by class 1
+    labels[10:13, 20:22] = 5
+    labels[12, 21], rgb[12, 21] = 1, (200, 10, 10)
+    return rgb, labels
+
+
+def test_paste_instances_pastes_the_source_objects_with_their_labels_unscaled():
+    rgb, labels = _frame(1)
+    donor_rgb, donor_labels = _donor()
+    out, out_labels = augment.paste_instances(rgb, labels, donor_rgb, donor_labels, np.random.default_rng(0), 3, 0.0)
+    assert out.dtype == np.uint8 and out_labels.dtype == labels.dtype
+    # Both classes pasted (there are two), each object's pixels of its class only, unscaled.
+    assert (out_labels == 5).sum() == 5 and np.all(out[out_labels == 5] == (10, 200, 10))
+    # class 1: its block and the stray pixel, pasted within one box of the source's (4 x 19), at most
+    # covered by class 5 where the two boxes meet
+    ones = out_labels == 1
+    assert 20 <= ones.sum() <= 21 and np.all(out[ones] == (200, 10, 10))
+    # Every pixel that changed, in colour or label, now shows a pasted object.
+    changed = np.any(out != rgb, axis=-1) | (out_labels != labels)
+    assert np.all((out_labels[changed] == 5) | (out_labels[changed] == 1))
+    assert np.array_equal(rgb, _frame(1)[0]), "the input is not changed in place"
+    again = augment.paste_instances(rgb, labels, donor_rgb, donor_labels, np.random.default_rng(0), 3, 0.0)
+    assert np.array_equal(again[0], out) and np.array_equal(again[1], out_labels)
+
+
+def test_paste_instances_scales_counts_and_refuses_bad_input():
+    rgb, labels = _frame(2)
+    donor_rgb, donor_labels = _donor()
+    one, one_labels = augment.paste_instances(rgb, labels, donor_rgb, donor_labels, np.random.default_rng(3), 1, 0.0)
+    assert len(set(np.unique(one_labels)) - set(np.unique(labels))) == 1  # one object of the two
+    none = augment.paste_instances(rgb, labels, donor_rgb, donor_labels, np.random.default_rng(3), 0)
+    assert np.array_equal(none[0], rgb) and np.array_equal(none[1], labels)
+    empty = augment.paste_instances(rgb, labels, donor_rgb, np.zeros_like(donor_labels), np.random.default_rng(3))
+    assert np.array_equal(empty[0], rgb) and np.array_equal(empty[1], labels)
+    # Scaled: the 3 x 2 block of class 5 (less the pixel class 1 covers) by 1 / 2 to 2 per side.
+    sizes = []
+    for seed in range(40):
+        _, pasted = augment.paste_instances(rgb, np.zeros_like(labels), donor_rgb, donor_labels,
+                                            np.random.default_rng(seed), 2, 1.0)  # fmt: skip
+        sizes.append((pasted == 5).sum())
+    assert min(sizes) < 5 < max(sizes) and max(sizes) <= 6 * 4
+    # A source larger than the frame is cut to it.
+    big_rgb, big_labels = np.full((100, 120, 3), 7, np.uint8), np.full((100, 120), 2, np.int32)
+    out, out_labels = augment.paste_instances(rgb, labels, big_rgb, big_labels, np.random.default_rng(0), 1, 0.0)
+    assert np.all(out_labels == 2) and np.all(out == 7)
+    with pytest.raises(ValueError, match="rgb and"):
+        augment.paste_instances(rgb, labels[:10], donor_rgb, donor_labels, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="source_rgb"):
+        augment.paste_instances(rgb, labels, donor_rgb, donor_labels[:5], np.random.default_rng(0))
+    with pytest.raises(ValueError, match="count and scale"):
+        augment.paste_instances(rgb, labels, donor_rgb, donor_labels, np.random.default_rng(0), -1)
+
+
 def test_pretrained_config_variants_set_only_their_levers():
     base = _load_config("lmo8_synth_pretrained")
     both = _load_config("lmo8_synth_pretrained:background,photometric")

@@ -61,6 +61,7 @@ VARIANTS = {
     "wide": _network(decoder_width=160),  # a wider decoder (96 channels by default)
     "short": _segmenter(steps=1200),  # half the steps
     "share50": _real(share=0.5),  # half of each batch real frames (three quarters by default)
+    "paste": _real(paste=0.5),  # half the frames get objects of a real training frame pasted over them
 }
 
 

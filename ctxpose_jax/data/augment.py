@@ -9,6 +9,9 @@
 * :func:`photograph_background`: every pixel that shows no object (label 0) replaced by
   crops of real photographs (:mod:`ctxpose_jax.data.photographs`), the objects' edges
   blended over a pixel or two, so that the rendered objects appear on real clutter.
+* :func:`paste_instances`: objects cut from another labelled frame by their labels and
+  pasted, scaled and moved, over a frame (Ghiasi et al.'s copy-paste), labels with them, so
+  that a few labelled real frames show their objects in new places, sizes and overlaps.
 
 All take and return ``(H, W, 3)`` uint8 RGB and are deterministic given the rng.
 """
@@ -18,7 +21,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["colour_jitter", "photometric", "photograph_background"]
+__all__ = ["colour_jitter", "photometric", "photograph_background", "paste_instances"]
 
 
 def colour_jitter(image: np.ndarray, rng: np.random.Generator, strength) -> np.ndarray:
@@ -99,3 +102,42 @@ def photograph_background(rgb: np.ndarray, labels: np.ndarray, rng: np.random.Ge
         alpha = cv2.GaussianBlur(alpha, (0, 0), sigma)
     out = alpha[..., None] * rgb.astype(np.float32) + (1.0 - alpha[..., None]) * background
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def paste_instances(rgb, labels, source_rgb, source_labels, rng: np.random.Generator, count: int = 3,
+                    scale: float = 0.3):  # fmt: skip
+    """``(rgb, labels)`` with up to ``count`` of the objects of ``source_labels`` (their classes
+    drawn without replacement among the source's non-zero labels) pasted over them: each
+    object's pixels (all of its class in the source) scaled by a log-uniform factor in
+    ``[1 / (1 + scale), 1 + scale]`` (bilinear colour, nearest mask) and placed at a random
+    position where its box fits the frame (an object larger than the frame is cut to it), in
+    front of what was there; the labels there become the object's class. The images are
+    ``(H, W, 3)`` uint8 and the labels ``(H, W)`` ints, the source's of any size."""
+    if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.shape[:2] != labels.shape:
+        raise ValueError(f"paste_instances takes (H, W, 3) rgb and (H, W) labels, got {rgb.shape} and {labels.shape}")
+    if source_rgb.ndim != 3 or source_rgb.shape[-1] != 3 or source_rgb.shape[:2] != source_labels.shape:
+        raise ValueError(
+            f"paste_instances takes (H, W, 3) source_rgb and (H, W) source_labels, got {source_rgb.shape} and "
+            f"{source_labels.shape}"
+        )
+    if count < 0 or scale < 0:
+        raise ValueError(f"count and scale must be >= 0, got {count} and {scale}")
+    rgb, labels = rgb.copy(), labels.copy()
+    classes = np.unique(source_labels[source_labels > 0])
+    if count == 0 or classes.size == 0:
+        return rgb, labels
+    h, w = labels.shape
+    for c in rng.choice(classes, min(count, classes.size), replace=False):
+        rows, cols = np.nonzero(source_labels == c)
+        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        patch, mask = source_rgb[r0:r1, c0:c1], (source_labels[r0:r1, c0:c1] == c).astype(np.uint8)
+        factor = float(np.exp(rng.uniform(-np.log1p(scale), np.log1p(scale))))
+        ph, pw = max(1, round(patch.shape[0] * factor)), max(1, round(patch.shape[1] * factor))
+        patch = cv2.resize(patch, (pw, ph), interpolation=cv2.INTER_LINEAR)
+        mask = cv2.resize(mask, (pw, ph), interpolation=cv2.INTER_NEAREST).astype(bool)
+        patch, mask = patch[:h, :w], mask[:h, :w]
+        y, x = int(rng.integers(0, h - patch.shape[0] + 1)), int(rng.integers(0, w - patch.shape[1] + 1))
+        window = np.s_[y : y + patch.shape[0], x : x + patch.shape[1]]
+        rgb[window][mask] = patch[mask]
+        labels[window][mask] = c
+    return rgb, labels

@@ -100,6 +100,8 @@ def real_frames(real, object_ids) -> tuple[list, list]:
         raise ValueError(f"segmenter.real: images {sorted(train_ids & test_ids)} are in both train_ids and test_ids")
     if real.count < 0:
         raise ValueError(f"segmenter.real.count must be >= 0 (0: every training image), got {real.count}")
+    if not 0.0 <= real.paste <= 1.0:
+        raise ValueError(f"segmenter.real.paste must be a probability in [0, 1], got {real.paste}")
     if not real.splits:
         raise ValueError("segmenter.real.splits names no split")
     train, test = [], []
@@ -182,7 +184,8 @@ def _batch(renders, real, config: TrainConfig, size, step: int):
     """Frames and labels of step ``step``: :func:`real_frames_per_batch` of them drawn from ``real``
     (:func:`real_frames`' training list), the others from ``renders`` ``(dataset, frame groups)``;
     zoom, colour jitter, photometric chain, grey and crop apply to both, photograph backgrounds to
-    the renders only (a real frame's surroundings are what the segmenter must learn as background)."""
+    the renders only (a real frame's surroundings are what the segmenter must learn as background),
+    objects of a real training frame pasted over either (``segmenter.real.paste``) after the zoom."""
     rng = np.random.default_rng([config.seed, step])
     seg = config.segmenter
     dataset, groups = renders
@@ -197,6 +200,10 @@ def _batch(renders, real, config: TrainConfig, size, step: int):
         rgb, full = random_zoom(frame.rgb, full, rng, seg.zoom)
         if not is_real and seg.photograph_background > 0 and rng.uniform() < seg.photograph_background:
             rgb = augment.photograph_background(rgb, full, rng)
+        if real and seg.real.paste > 0 and rng.uniform() < seg.real.paste:
+            donor, donor_group, _ = real[int(rng.integers(len(real)))]
+            donor_frame, _, donor_labels = donor.frame_labels(donor_group)
+            rgb, full = augment.paste_instances(rgb, full, donor_frame.rgb, donor_labels, rng)
         if config.pipeline.augment:
             rgb = augment.colour_jitter(rgb, rng, seg.colour_jitter)
             if seg.photometric > 0 and rng.uniform() < seg.photometric:
