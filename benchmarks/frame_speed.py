@@ -34,7 +34,6 @@ from ctxpose_jax.inference.predictor import Predictor
 from ctxpose_jax.io.frames import read_frame as read_rgbd_frame
 from ctxpose_jax.io.frames import read_masks
 from ctxpose_jax.models import efficientnet
-from ctxpose_jax.models.pretrained_segmenter import feature_blocks
 from ctxpose_jax.segmentation import semantic
 
 import common
@@ -42,7 +41,7 @@ import common
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FRAME = ROOT / "tests" / "data" / "lmo8_synth_frame"
 RELEASE = ROOT / "models" / "lmo8_renders"
-BLOCKS = feature_blocks("lite0")
+BLOCKS = efficientnet.feature_blocks("lite0")
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -86,22 +85,20 @@ def read_frame():
 
 def segmenter_step(config, params):
     """One training step of the segmenter as the release trained it (frozen backbone, 4 crops
-    of 256 x 320, Adam), compiled: ``train_segmenter.segmenter_train_step``."""
+    of 256 x 320, Adam), compiled: ``segmentation.training_step.train_step``."""
     import functools
 
     import optax
 
-    from ctxpose_jax.training import train_segmenter
+    from ctxpose_jax.segmentation import training_step
 
-    trainable, frozen = train_segmenter.split_trainable(params, 0)
-    tx = optax.adam(1e-3)
-    state = {"step": jnp.zeros((), jnp.int32), "params": trainable, "opt_state": tx.init(trainable)}
+    trainable, frozen = training_step.split_trainable(params, 0)
+    state = training_step.init_state(trainable, optax.adam(1e-3))
     rng = np.random.default_rng(0)
     images = jnp.asarray(rng.standard_normal((4, 256, 320, 3)), jnp.float32)
     labels = jnp.asarray(rng.integers(0, config.num_objects + 1, (4, 256, 320)), jnp.int32)
     weights = jnp.ones(config.num_objects + 1, jnp.float32)
-    step = jax.jit(functools.partial(train_segmenter.segmenter_train_step, net=semantic.network(config), tx=tx,
-                                     class_weights=weights))  # fmt: skip
+    step = jax.jit(functools.partial(training_step.train_step, net=semantic.network(config), class_weights=weights))
     return lambda: jax.block_until_ready(step(state, images, labels, frozen))
 
 

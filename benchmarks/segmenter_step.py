@@ -6,8 +6,9 @@ rounds.
     python benchmarks/segmenter_step.py [--against PATH ...] [--rounds 3] [--repeats 10]
 
 ``--against PATH``: the root of another checkout (e.g. ``git worktree add PATH COMMIT``), run with
-``PATH`` first on ``PYTHONPATH`` and this tree's installed dependencies; its step must have the same
-interface (``train_segmenter.segmenter_train_step``, ``split_trainable``, ``semantic.init_params``).
+``PATH`` first on ``PYTHONPATH`` and this tree's installed dependencies; its step is
+``segmentation.training_step.train_step`` or, in versions before that module, the same step as
+``training.train_segmenter.segmenter_train_step`` on a dict state.
 """
 
 from __future__ import annotations
@@ -35,19 +36,27 @@ def worker(repeats: int) -> dict:
 
     import ctxpose_jax
     from ctxpose_jax.segmentation import semantic
-    from ctxpose_jax.training import train_segmenter
 
     config = semantic.SegmenterConfig(num_objects=8, scale=1.0, norm="group", backbone="efficientnet-lite0")
     params = semantic.init_params(config, jax.random.PRNGKey(0), (256, 320))
-    trainable, frozen = train_segmenter.split_trainable(params, 0)
     tx = optax.adam(1e-3)
-    state = {"step": jnp.zeros((), jnp.int32), "params": trainable, "opt_state": tx.init(trainable)}
+    net = semantic.network(config)
+    weights = jnp.ones(config.num_objects + 1, jnp.float32)
+    try:
+        from ctxpose_jax.segmentation import training_step
+
+        trainable, frozen = training_step.split_trainable(params, 0)
+        state = training_step.init_state(trainable, tx)
+        step = jax.jit(functools.partial(training_step.train_step, net=net, class_weights=weights))
+    except ImportError:  # a version before segmentation/training_step.py
+        from ctxpose_jax.training import train_segmenter
+
+        trainable, frozen = train_segmenter.split_trainable(params, 0)
+        state = {"step": jnp.zeros((), jnp.int32), "params": trainable, "opt_state": tx.init(trainable)}
+        step = jax.jit(functools.partial(train_segmenter.segmenter_train_step, net=net, tx=tx, class_weights=weights))
     rng = np.random.default_rng(0)
     images = jnp.asarray(rng.standard_normal((4, 256, 320, 3)), jnp.float32)
     labels = jnp.asarray(rng.integers(0, config.num_objects + 1, (4, 256, 320)), jnp.int32)
-    weights = jnp.ones(config.num_objects + 1, jnp.float32)
-    step = jax.jit(functools.partial(train_segmenter.segmenter_train_step, net=semantic.network(config), tx=tx,
-                                     class_weights=weights))  # fmt: skip
     _, loss = jax.block_until_ready(step(state, images, labels, frozen))
     times = []
     for _ in range(repeats):

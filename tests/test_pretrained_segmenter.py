@@ -11,10 +11,11 @@ from trees import assert_trees_close
 
 from ctxpose_jax.config import SegmenterTrainConfig
 from ctxpose_jax.io import checkpoints
-from ctxpose_jax.models import efficientnet
-from ctxpose_jax.models.pretrained_segmenter import PretrainedSegmenter, feature_blocks
+from ctxpose_jax.models import backbones, efficientnet
+from ctxpose_jax.models.pretrained_segmenter import PretrainedSegmenter
 from ctxpose_jax.segmentation import semantic
-from ctxpose_jax.training.train_segmenter import merge_params, optimiser, segmenter_train_step, split_trainable
+from ctxpose_jax.segmentation import training_step as step_lib
+from ctxpose_jax.training.train_segmenter import optimiser
 
 CONFIG = semantic.SegmenterConfig(3, scale=1.0, backbone="efficientnet-lite0", decoder_width=32)
 SIZE = (64, 96)
@@ -26,7 +27,7 @@ def params():
 
 
 def test_the_backbone_is_the_package_network_and_logits_have_the_image_size(params):
-    assert feature_blocks("lite0") == (2, 4, 10, 15)
+    assert efficientnet.feature_blocks("lite0") == (2, 4, 10, 15)
     pretrained = efficientnet.pretrained_params("lite0")["params"]
     backbone = params["params"]["backbone"]
     assert set(backbone) == set(pretrained) - {"head", "classifier"}
@@ -41,13 +42,33 @@ def test_the_backbone_is_the_package_network_and_logits_have_the_image_size(para
 
 
 def test_frozen_and_fine_tuned_parts(params):
-    trainable, frozen = split_trainable(params, 0)
+    trainable, frozen = step_lib.split_trainable(params, 0)
     assert "backbone" not in trainable["params"] and set(frozen["params"]) == {"backbone"}
-    assert_trees_close(merge_params(trainable, frozen), params)
-    trainable, frozen = split_trainable(params, 2)
+    assert_trees_close(step_lib.merge_params(trainable, frozen), params)
+    trainable, frozen = step_lib.split_trainable(params, 2, CONFIG.backbone)
     learning = [f"block{b}_{layer}" for b in (14, 15) for layer in ("depthwise", "expand", "project")]
     assert sorted(trainable["params"]["backbone"]) == learning
     assert "block13_project" in frozen["params"]["backbone"]
+    with pytest.raises(ValueError, match="backbone must be one of"):
+        step_lib.split_trainable(params, 2)  # which blocks are last is the backbone's to say
+
+
+def test_every_registered_backbone_is_complete():
+    for name, spec in backbones.BACKBONES.items():
+        assert set(spec) and spec.weights and callable(spec.network) and callable(spec.prepare), name
+    spec = backbones.backbone("efficientnet-lite0")
+    pretrained = spec.pretrained()
+    # the network's parameters are exactly what the package provides for it, in block order
+    shapes = jax.eval_shape(lambda: spec.network(name="backbone").init(jax.random.key(0), jnp.zeros((1, 64, 64, 3))))
+    assert jax.tree.map(lambda x: x.shape, shapes["params"]) == jax.tree.map(np.shape, pretrained)
+    assert [spec.block_of(k) for k in ("stem", "block0_depthwise", "block15_project")] == [-1, 0, 15]
+    # ImageNet-normalised RGB back to EfficientNet's (x - 127) / 128 of 0..255
+    rgb = np.array([[[[0, 127, 255]]]], np.uint8)
+    from ctxpose_jax.data.input_pipeline import normalise_image
+
+    np.testing.assert_allclose(spec.prepare(jnp.asarray(normalise_image(rgb))), (rgb - 127.0) / 128.0, atol=1e-5)
+    with pytest.raises(ValueError, match=r"backbone must be one of \['efficientnet-lite0'"):
+        backbones.backbone("resnet-18")
 
 
 def test_a_directory_stores_only_what_training_changed(params, tmp_path):
@@ -72,20 +93,20 @@ def test_a_directory_stores_only_what_training_changed(params, tmp_path):
 def test_training_steps_lower_the_loss_and_leave_frozen_layers(params, finetune_blocks):
     seg = SegmenterTrainConfig(steps=20, learning_rate=3e-3, finetune_blocks=finetune_blocks,
                                network=semantic.SegmenterConfig(0, backbone="efficientnet-lite0"))  # fmt: skip
-    trainable, frozen = split_trainable(params, finetune_blocks)
-    tx = optimiser(seg)
-    state = {"step": jnp.zeros((), jnp.int32), "params": trainable, "opt_state": tx.init(trainable)}
+    trainable, frozen = step_lib.split_trainable(params, finetune_blocks, CONFIG.backbone)
+    state = step_lib.init_state(trainable, optimiser(seg))
     rng = np.random.default_rng(1)
     images = jnp.asarray(rng.standard_normal((2, *SIZE, 3)), jnp.float32)
     labels = jnp.asarray((images[..., 0] > 0.5).astype(np.int32) * 2)
-    step = jax.jit(functools.partial(segmenter_train_step, net=semantic.network(CONFIG), tx=tx,
-                                     class_weights=jnp.ones(4)))  # fmt: skip
+    step = jax.jit(functools.partial(step_lib.train_step, net=semantic.network(CONFIG), class_weights=jnp.ones(4)),
+                   donate_argnums=0)  # fmt: skip
     losses = []
     for _ in range(8):
         state, loss = step(state, images, labels, frozen)
         losses.append(float(loss))
     assert losses[-1] < 0.8 * losses[0], losses
-    after = merge_params(state["params"], frozen)
+    assert int(state.step) == 8
+    after = step_lib.merge_params(state.params, frozen)
     assert_trees_close(after["params"]["backbone"]["block14_project"], params["params"]["backbone"]["block14_project"])
     changed = not np.allclose(after["params"]["backbone"]["block15_project"]["kernel"],
                               params["params"]["backbone"]["block15_project"]["kernel"])  # fmt: skip

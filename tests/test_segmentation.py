@@ -480,16 +480,18 @@ def test_learning_rate_warm_up_rises_linearly_then_decays_and_is_checked(tmp_pat
     import optax
 
     from ctxpose_jax import config as config_lib
-    from ctxpose_jax.training.train_segmenter import learning_rate_schedule, train_and_evaluate_segmenter
+    from ctxpose_jax.segmentation.training_step import learning_rate_schedule
+    from ctxpose_jax.training.train_segmenter import train_and_evaluate_segmenter
 
-    segmenter = config_lib.SegmenterTrainConfig(steps=1000, learning_rate=2e-3)
-    without = learning_rate_schedule(segmenter)
+    without = learning_rate_schedule(2e-3, 1000)
     cosine = optax.cosine_decay_schedule(2e-3, 1000)
     for step in (0, 1, 100, 500, 999, 1000):
         np.testing.assert_allclose(float(without(step)), float(cosine(step)), rtol=1e-6)  # the schedule of before
-    warm = jax.jit(learning_rate_schedule(segmenter._replace(warmup_steps=100)))
+    warm = jax.jit(learning_rate_schedule(2e-3, 1000, 100))
     rates = np.array([float(warm(step)) for step in (0, 25, 50, 100, 550, 1000)])
     np.testing.assert_allclose(rates, [0.0, 5e-4, 1e-3, 2e-3, 1e-3, 0.0], rtol=1e-5, atol=1e-9)
+    with pytest.raises(ValueError, match=r"warmup_steps must be in \[0, steps=1000\), got 1000"):
+        learning_rate_schedule(2e-3, 1000, 1000)
     config = config_lib.TrainConfig()
     for warmup in (-1, config.segmenter.steps):
         bad = config._replace(segmenter=config.segmenter._replace(warmup_steps=warmup))
@@ -510,3 +512,46 @@ def test_resize_logits_is_jax_image_resize_under_jit_and_batches(out_size):
     np.testing.assert_allclose(got, expected, rtol=0, atol=8 * 2.0**-24 * float(jnp.abs(x).max()))
     np.testing.assert_allclose(semantic.resize_logits(x[1:], out_size), got[1:], rtol=0,
                                atol=8 * 2.0**-24 * float(jnp.abs(x).max()))  # fmt: skip
+
+
+def test_segmenter_train_step_under_jit_and_its_checkpoint_tree():
+    import functools
+
+    import optax
+
+    from ctxpose_jax.segmentation import training_step as step_lib
+
+    config = semantic.SegmenterConfig(2, scale=1.0, widths=(4, 8))
+    net = semantic.network(config)
+    params = semantic.init_params(config, jax.random.key(0), (16, 24))
+    trainable, frozen = step_lib.split_trainable(params, 0)
+    assert frozen == {} and trainable == params  # nothing is frozen without a pretrained backbone
+    rng = np.random.default_rng(0)
+    images = jnp.asarray(rng.standard_normal((2, 16, 24, 3)), jnp.float32)
+    labels = jnp.asarray(rng.integers(0, 3, (2, 16, 24)), jnp.int32)
+    weights = jnp.array([1.0, 3.0, 2.0])
+    schedule = step_lib.learning_rate_schedule(1e-2, 10)
+    state = step_lib.init_state(trainable, step_lib.make_optimiser(schedule))
+    expected_loss = semantic.segmentation_loss(net.apply(params, images), labels, class_weights=weights)
+    step = jax.jit(functools.partial(step_lib.train_step, net=net, class_weights=weights))
+    after, loss = step(state, images, labels, frozen)
+    np.testing.assert_allclose(float(loss), float(expected_loss), rtol=1e-6)
+    assert int(after.step) == 1 and after.tx is state.tx
+    # Adam's first step moves each parameter by lr g / (|g| + 1e-8): the step size against the gradient's
+    # sign wherever the gradient is well above Adam's epsilon.
+    grads = jax.grad(lambda p: semantic.segmentation_loss(net.apply(p, images), labels, class_weights=weights))(params)
+    for a, b, g in zip(*(jax.tree.leaves(t) for t in (after.params, params, grads)), strict=True):
+        clear = np.abs(np.asarray(g)) > 1e-6
+        assert clear.mean() > 0.5
+        np.testing.assert_allclose(np.asarray(a - b)[clear], -1e-2 * np.sign(np.asarray(g))[clear], rtol=1e-2)
+    # A checkpoint stores the arrays; the optimiser comes back from the state it is restored into.
+    tree = step_lib.state_tree(after)
+    assert set(tree) == {"step", "params", "opt_state"}
+    again = step_lib.from_tree(state, tree)
+    assert int(again.step) == 1 and again.tx is state.tx
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), again.params, after.params))
+    two, _ = step(again, images, labels, frozen)
+    assert int(two.step) == 2
+    with pytest.raises(ValueError, match="do not match"):
+        step(state, images, labels[:, :8], frozen)
+    assert isinstance(step_lib.make_optimiser(schedule, 0.1), optax.GradientTransformation)

@@ -94,9 +94,11 @@ def _release_line(command: str) -> str:
 def _licence_lines(seg_config, data_line: str) -> list:
     lines = ["The code and these parameters: MIT (the ctxpose-jax licence)."]
     if seg_config is not None and seg_config.backbone != "none":
+        from ctxpose_jax.models import backbones
+
         lines.append(
             f"The frozen {seg_config.backbone} backbone's weights are read at load time from its PyPI package "
-            f"(`{seg_config.backbone}-pytorch-model`, Apache-2.0) and are not stored here."
+            f"({backbones.backbone(seg_config.backbone).weights}) and are not stored here."
         )
     return lines + [data_line]
 

@@ -16,6 +16,7 @@ ImageNet-trained ``efficientnet-liteN-*.pth`` inside their wheels, read here wit
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 import pathlib
@@ -41,6 +42,10 @@ __all__ = [
     "pretrained_params",
     "params_from_state_dict",
     "PretrainedWeightsError",
+    "feature_blocks",
+    "from_imagenet_normalised",
+    "feature_params",
+    "block_of",
 ]
 
 BN_EPSILON = 1e-3
@@ -302,3 +307,37 @@ def pretrained_params(variant: str = "lite0", classifier: bool = False) -> dict:
     from ctxpose_jax.utils import pth_reader
 
     return params_from_state_dict(pth_reader.read_state_dict(weights_file(variant)), variant, classifier)
+
+
+def feature_blocks(variant: str) -> tuple[int, int, int, int]:
+    """The last block of the stride-4, -8, -16 and -32 stages of ``variant`` (lite0: 2, 4, 10, 15)."""
+    stride, last = 2, {}
+    for i, spec in enumerate(block_specs(variant)):
+        stride *= spec.stride
+        last[stride] = i
+    return last[4], last[8], last[16], last[32]
+
+
+def from_imagenet_normalised(image: jax.Array) -> jax.Array:
+    """ImageNet-normalised RGB (mean and standard deviation of 0..1 values) -> :func:`normalise`'s scale."""
+    from ctxpose_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
+
+    rgb255 = (image * jnp.asarray(IMAGENET_STD, image.dtype) + jnp.asarray(IMAGENET_MEAN, image.dtype)) * 255.0
+    return (rgb255 - 127.0) / 128.0
+
+
+def block_of(name: str) -> int:
+    """The block of a layer of :class:`EfficientNetLite` by its name (``stem``: -1, ``block3_...``: 3)."""
+    return -1 if name == "stem" else int(name[5:].split("_")[0])
+
+
+@functools.cache
+def feature_params(variant: str) -> dict:
+    """:func:`pretrained_params` of ``variant`` up to its last feature block (:func:`feature_blocks`),
+    the layers of the network that returns those features; read once, the arrays read-only."""
+    used = max(feature_blocks(variant))
+    params = pretrained_params(variant)["params"]
+    for layer in params.values():
+        for array in layer.values():
+            array.setflags(write=False)
+    return {k: v for k, v in params.items() if block_of(k) <= used}

@@ -1,10 +1,10 @@
 """The segmentation stage: ``train_and_evaluate_segmenter(config, workdir)``.
 
-Trains :class:`~ctxpose_jax.models.segmenter.Segmenter` on the frames of the
-config's training split (every annotated object's visible mask; the synthetic
-data are generated first if missing), with per-pixel cross-entropy (object
-pixels weighted up), Adam and a
-cosine learning-rate decay (after an optional linear warm-up), then measures the IoU of every class on the
+Trains the segmenter (:mod:`ctxpose_jax.segmentation.training_step`: per-pixel cross-entropy
+with object pixels weighted up, Adam, a cosine learning-rate decay after an optional linear
+warm-up) on the frames of the config's training split (every annotated object's visible mask;
+the synthetic data are generated first if missing) and labelled real frames, augmented here,
+then measures the IoU of every class on the
 held-out split at full image resolution
 (:func:`~ctxpose_jax.evaluation.segmentation_accuracy.evaluate_segmentation`: IoU, precision, recall,
 detection rate). Writes into ``WORKDIR``:
@@ -27,7 +27,6 @@ import pathlib
 import time
 
 import cv2
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,16 +39,16 @@ from ctxpose_jax.evaluation import segmentation_accuracy
 from ctxpose_jax.io import checkpoints
 from ctxpose_jax.models.segmenter import STEMS
 from ctxpose_jax.segmentation import semantic
+from ctxpose_jax.segmentation import training_step as step_lib
 from ctxpose_jax.training import datasets, reports
 from ctxpose_jax.training.loop import TrainingLoop
 from ctxpose_jax.utils import files
 
 __all__ = [
     "train_and_evaluate_segmenter",
-    "segmenter_train_step",
     "real_frames",
     "real_frames_per_batch",
-    "learning_rate_schedule",
+    "optimiser",
     "random_zoom",
     "random_crop",
 ]
@@ -258,70 +257,12 @@ def _class_weights(dataset, groups, config: TrainConfig, size, num_classes: int)
     return semantic.balanced_class_weights(counts, config.segmenter.object_weight)
 
 
-def learning_rate_schedule(segmenter: SegmenterTrainConfig) -> optax.Schedule:
-    """The segmenter's step size at each step: a linear warm-up from 0 over
-    ``segmenter.warmup_steps``, then a cosine decay from ``segmenter.learning_rate``
-    to 0 at ``segmenter.steps`` (without warm-up the decay starts at step 0)."""
-    steps, warmup = max(segmenter.steps, 1), segmenter.warmup_steps
-    if not 0 <= warmup < steps:
-        raise ValueError(f"segmenter.warmup_steps must be in [0, segmenter.steps={steps}), got {warmup}")
-    if warmup == 0:
-        return optax.cosine_decay_schedule(segmenter.learning_rate, steps)
-    return optax.warmup_cosine_decay_schedule(0.0, segmenter.learning_rate, warmup, steps)
-
-
-def split_trainable(params: dict, finetune_blocks: int) -> tuple[dict, dict]:
-    """``(trainable, frozen)`` parts of a segmenter's parameters: everything but a pretrained
-    backbone learns, and of the backbone its last ``finetune_blocks`` layers' blocks (the stem
-    counts as a block before the first). :func:`merge_params` joins them again."""
-    flat = flax.traverse_util.flatten_dict(params)
-    block = {k: semantic.backbone_block(k[2]) for k in flat if k[:2] == ("params", "backbone")}
-    blocks = sorted(set(block.values()))
-    learning = set(blocks[len(blocks) - finetune_blocks :]) if finetune_blocks > 0 else set()
-    frozen = {k for k, b in block.items() if b not in learning}
-    unflatten = flax.traverse_util.unflatten_dict
-    return unflatten({k: v for k, v in flat.items() if k not in frozen}), unflatten({k: flat[k] for k in frozen})
-
-
-def merge_params(trainable: dict, frozen: dict) -> dict:
-    """The inverse of :func:`split_trainable`."""
-    flat = flax.traverse_util.flatten_dict
-    return flax.traverse_util.unflatten_dict({**flat(frozen), **flat(trainable)})
-
-
-def optimiser(segmenter: SegmenterTrainConfig) -> optax.GradientTransformation:
-    """Adam on :func:`learning_rate_schedule`; pretrained backbone layers that learn take
-    ``backbone_learning_rate`` times its step size."""
-    schedule = learning_rate_schedule(segmenter)
-    if segmenter.network.backbone == "none" or segmenter.finetune_blocks == 0:
-        return optax.adam(schedule)
-    labels = lambda params: jax.tree_util.tree_map_with_path(
-        lambda path, _: "backbone" if jax.tree_util.keystr(path).startswith("['params']['backbone']") else "decoder",
-        params,
-    )  # fmt: skip
-    backbone_schedule = lambda step: segmenter.backbone_learning_rate * schedule(step)
-    return optax.multi_transform({"decoder": optax.adam(schedule), "backbone": optax.adam(backbone_schedule)}, labels)
-
-
-def segmenter_train_step(state: dict, images, labels, frozen=None, *, net, tx, class_weights):
-    """One optimiser step of the segmenter: ``(state, loss)``, ``state`` a dict of
-    ``step``, ``params`` (the trainable ones) and ``opt_state``; ``images`` ``(B, h, w, 3)``
-    network-size, ``labels`` ``(B, h, w)``, ``frozen`` the parameters that do not learn
-    (:func:`split_trainable`; no gradient is computed for them), ``class_weights`` ``(C,)``
-    each class's pixel weight in :func:`~ctxpose_jax.segmentation.semantic.segmentation_loss`. Pure;
-    the caller jits it (the training loop donates ``state``)."""
-    frozen = {} if frozen is None else frozen
-    loss, grads = jax.value_and_grad(
-        lambda p: semantic.segmentation_loss(
-            net.apply(merge_params(p, frozen), images), labels, class_weights=class_weights
-        )
-    )(state["params"])
-    updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-    return {
-        "step": state["step"] + 1,
-        "params": optax.apply_updates(state["params"], updates),
-        "opt_state": opt_state,
-    }, loss
+def optimiser(seg: SegmenterTrainConfig) -> optax.GradientTransformation:
+    """The optimiser ``seg`` describes (:func:`~ctxpose_jax.segmentation.training_step.make_optimiser`
+    on its learning-rate schedule; the fine-tuned backbone layers at ``backbone_learning_rate``)."""
+    schedule = step_lib.learning_rate_schedule(seg.learning_rate, seg.steps, seg.warmup_steps)
+    tuned = seg.network.backbone != "none" and seg.finetune_blocks > 0
+    return step_lib.make_optimiser(schedule, seg.backbone_learning_rate if tuned else None)
 
 
 def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
@@ -346,7 +287,10 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             raise ValueError(f"segmenter.{name} must be a probability in [0, 1], got {getattr(config.segmenter, name)}")
     if config.segmenter.snapshot_every < 0:
         raise ValueError(f"segmenter.snapshot_every must be >= 0 (0: none), got {config.segmenter.snapshot_every}")
-    learning_rate_schedule(config.segmenter)  # refuses a bad warm-up before any data is read
+    if not 0 <= seg.warmup_steps < max(seg.steps, 1):  # refused before any data is read
+        raise ValueError(
+            f"segmenter.warmup_steps must be in [0, segmenter.steps={max(seg.steps, 1)}), got {seg.warmup_steps}"
+        )
     real_frames_per_batch(config.segmenter)  # and a bad share of real frames
     files.write_json_atomically(workdir / "segmenter_config.json", to_dict(config))
     train_ds, test_ds = _datasets(config)
@@ -357,38 +301,41 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
     _check_crop(config.segmenter.crop, multiple, size)
     seg_config = probe._replace(num_objects=len(train_ds.object_ids))
     net = semantic.network(seg_config)
-    params, frozen = split_trainable(
-        semantic.init_params(seg_config, jax.random.PRNGKey(config.seed), size), seg.finetune_blocks
-    )
-    tx = optimiser(seg)
-    state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params)}
+    params, frozen = step_lib.split_trainable(
+        semantic.init_params(seg_config, jax.random.PRNGKey(config.seed), size), seg.finetune_blocks,
+        seg_config.backbone,
+    )  # fmt: skip
+    state = step_lib.init_state(params, optimiser(seg))
     loop = TrainingLoop(workdir / "segmenter_checkpoints", workdir / "segmenter_metrics.jsonl", seg.steps,
                         config.checkpoint_every, config.max_train_minutes, config.progress, "segmenter",
                         workdir / "tensorboard" / "segmenter" if config.tensorboard else None)  # fmt: skip
     meta = {}
-    restored = loop.restore(state)
+    restored = loop.restore(step_lib.state_tree(state))
     if restored is not None:
-        state, meta = restored
-        print(f"resumed the segmenter from step {int(state['step'])} of {workdir}", flush=True)
+        tree, meta = restored
+        state = step_lib.from_tree(state, tree)
+        print(f"resumed the segmenter from step {int(state.step)} of {workdir}", flush=True)
 
     class_weights = _class_weights(train_ds, groups, config, size, seg_config.num_objects + 1)
     train_step = jax.jit(
-        functools.partial(segmenter_train_step, net=net, tx=tx, class_weights=jnp.asarray(class_weights)),
+        functools.partial(step_lib.train_step, net=net, class_weights=jnp.asarray(class_weights)),
         donate_argnums=0,
     )
 
     def save(step):
-        checkpoints.save_state(loop.manager, step, state, dict(meta, train_seconds=loop.train_seconds))
+        checkpoints.save_state(
+            loop.manager, step, step_lib.state_tree(state), dict(meta, train_seconds=loop.train_seconds)
+        )
 
     def export(directory, step):
         checkpoints.export_segmenter(
             directory,
             seg_config,
-            jax.device_get(merge_params(state["params"], frozen)),
+            jax.device_get(step_lib.merge_params(state.params, frozen)),
             checkpoints.SegmenterMetadata(tuple(train_ds.object_ids), tuple(first.depth.shape), step),
         )
 
-    start = int(state["step"])
+    start = int(state.step)
     every = seg.snapshot_every
     # The next batch is prepared in a thread while the step runs (a batch depends only on the seed and its step).
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as prefetch:
@@ -409,10 +356,12 @@ def train_and_evaluate_segmenter(config: TrainConfig, workdir) -> dict:
             if loop.checkpoint_due(step):
                 save(step)
     meta["train_seconds"] = loop.close()
-    step = int(state["step"])
+    step = int(state.step)
 
     eval_start = time.perf_counter()
-    label = semantic.labeller(merge_params(state["params"], frozen), seg_config, one_region=True, with_confidence=True)
+    label = semantic.labeller(
+        step_lib.merge_params(state.params, frozen), seg_config, one_region=True, with_confidence=True
+    )
     results = segmentation_accuracy.evaluate_segmentation(
         label, test_ds, picture_dir=workdir / "segmenter_pictures", pictures=4, progress=config.progress
     )
