@@ -773,7 +773,7 @@ def test_cameras_stay_in_the_distance_and_elevation_ranges_and_the_range_reaches
     camera = json.loads((tmp_path / "a" / "train" / "000000" / "scene_camera.json").read_text())["0"]
     writer._init_worker(config.objects)  # the frame's camera is the range's draw of its own random stream
     R_wc, t_wc = views.sample_camera(
-        writer._scene(config, 0), np.random.default_rng([3, 0, 0]), (0.7, 1.4), (40.0, 85.0)
+        writer._scene(writer.MAIN, config, 0), np.random.default_rng([3, 0, 0]), (0.7, 1.4), (40.0, 85.0)
     )
     np.testing.assert_allclose(np.reshape(camera["cam_R_w2c"], (3, 3)), R_wc, atol=1e-9)
     np.testing.assert_allclose(camera["cam_t_w2c"], t_wc * 1000.0, atol=1e-6)

@@ -31,19 +31,13 @@ from ``default_rng([seed, s, f])``; lengths are metres, poses map model to camer
 
 from __future__ import annotations
 
-import json
-import multiprocessing
-import os
-import pathlib
 from typing import NamedTuple
 
 import numpy as np
 import trimesh
-from tqdm import tqdm
 
 from ctxpose_jax.synth import catalogue as catalogue_lib
 from ctxpose_jax.synth import rasteriser, scenes, views, writer
-from ctxpose_jax.utils.files import write_json_atomically
 
 __all__ = ["CrossScene", "sample_cross_scene", "shadow_map", "render_cross_frame", "generate_crosscheck"]
 
@@ -371,54 +365,33 @@ def render_cross_frame(
     return views.RenderedFrame(rgb, depth, raster.depth, gt, visib, full, px_all, bbox_obj)
 
 
-_WORKER: dict = {}
+def _cross_scene(catalogue, rng: np.random.Generator, config: writer.GenerationConfig):
+    scene = sample_cross_scene(catalogue, rng)
+    return scene, shadow_map(scene)  # the light's shadow map, shared by the scene's frames
 
 
-def _render_scene(task) -> int:
-    out, objects, seed, scene_id, frames = task
-    if "catalogue" not in _WORKER:
-        _WORKER["catalogue"] = catalogue_lib.load_catalogue(objects)
-    d = pathlib.Path(out) / "test" / f"{scene_id:06d}"
-    scene = sample_cross_scene(_WORKER["catalogue"], np.random.default_rng([seed, scene_id]))
-    shadow = shadow_map(scene)
-    for im_id in range(frames):
-        if (d / ".frames" / f"{im_id:06d}.json").is_file():
-            continue
-        rng = np.random.default_rng([seed, scene_id, im_id])
-        camera = _sample_view(scene, rng)
-        writer.write_frame(d, im_id, render_cross_frame(scene, camera, rng, shadow=shadow), camera)
-    writer.assemble_scene(d, frames)
-    return scene_id
+def _cross_frame(scene_and_shadow, rng: np.random.Generator, config: writer.GenerationConfig, cache: dict):
+    scene, shadow = scene_and_shadow
+    camera = _sample_view(scene, rng)
+    return render_cross_frame(scene, camera, rng, shadow=shadow), camera
+
+
+def _cross_settings(config: writer.GenerationConfig) -> dict:
+    return {"renderer": "crosscheck", "objects": str(config.objects), "seed": config.seed,
+            "frames_per_scene": config.frames_per_scene}  # fmt: skip
+
+
+#: the second renderer, for :func:`ctxpose_jax.synth.writer.generate`
+CROSSCHECK = writer.Renderer(_cross_scene, _cross_frame, _cross_settings, ".crosscheck_settings.json")
 
 
 def generate_crosscheck(
     out, objects: str = "builtin", num_scenes: int = 8, frames_per_scene: int = 12, seed: int = 0, workers=None
 ) -> int:
-    """Renders the missing frames of a cross-check split ``OUT/test`` (and
-    ``OUT/models``); returns the number of scenes. Reruns keep complete frames; a
-    directory made with other settings is refused."""
-    out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    settings = {"renderer": "crosscheck", "objects": str(objects), "seed": seed, "frames_per_scene": frames_per_scene}
-    path = out / ".crosscheck_settings.json"
-    if path.is_file():
-        old = json.loads(path.read_text())
-        if old != settings:
-            raise ValueError(f"{out} was generated with {old}, not {settings}; use another directory")
-    else:
-        write_json_atomically(path, settings)
-    if not (out / "models" / "models_info.json").is_file():
-        catalogue_lib.write_bop_models(catalogue_lib.load_catalogue(objects), out / "models")
-    tasks = [(str(out), objects, seed, s, frames_per_scene) for s in range(num_scenes)]
-    workers = min(workers or len(os.sched_getaffinity(0)), len(tasks))
-    bar = tqdm(total=len(tasks), desc="rendering (cross-check)", unit="scene")
-    if workers <= 1:
-        for task in tasks:
-            _render_scene(task)
-            bar.update()
-    else:
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_render_scene, tasks):
-                bar.update()
-    bar.close()
-    return len(tasks)
+    """Renders the missing frames of a cross-check split ``OUT/test`` (and ``OUT/models``) with
+    :func:`ctxpose_jax.synth.writer.generate` and :data:`CROSSCHECK`; returns the number of
+    scenes. Reruns keep complete frames; a directory made with other settings is refused."""
+    config = writer.GenerationConfig(objects=str(objects), scenes=num_scenes, frames_per_scene=frames_per_scene,
+                                     seed=seed, split="test")  # fmt: skip
+    writer.generate(out, config, workers=workers, renderer=CROSSCHECK)
+    return num_scenes

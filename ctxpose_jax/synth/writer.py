@@ -14,6 +14,12 @@ and ``default_rng([seed, s, f])``: the output does not depend on the number of
 workers or on interruptions. Each frame's annotations are first written beside
 its images (``.frames/<im>.json``, last, atomically); a rerun keeps every
 complete frame and renders only the missing ones, then assembles the scene files.
+
+What the scenes and frames look like is the :class:`Renderer`'s: :data:`MAIN` (ray-cast
+scenes of :mod:`ctxpose_jax.synth.scenes` and :mod:`ctxpose_jax.synth.views`) by default,
+:data:`ctxpose_jax.synth.crosscheck.CROSSCHECK` for the independent second renderer; the
+settings check, the models, the worker processes, resuming and the progress are the same
+for both.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ import json
 import multiprocessing
 import os
 import pathlib
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -39,7 +46,7 @@ from ctxpose_jax.utils.files import write_json_atomically
 #: image border and BOP's box widths (x_max - x_min).
 ANNOTATION_VERSION = 2
 
-__all__ = ["GenerationConfig", "generate", "frame_dir", "write_frame", "assemble_scene"]
+__all__ = ["GenerationConfig", "Renderer", "MAIN", "generate", "frame_dir", "write_frame", "assemble_scene"]
 
 
 class GenerationConfig(NamedTuple):
@@ -56,21 +63,62 @@ def frame_dir(out, config: GenerationConfig, scene_id: int) -> pathlib.Path:
     return pathlib.Path(out) / config.split / f"{scene_id:06d}"
 
 
+class Renderer(NamedTuple):
+    """What draws a split's scenes and frames for :func:`generate`. Module-level functions (the
+    worker processes are spawned and receive it pickled)."""
+
+    #: ``(catalogue, rng, config)`` -> a scene, drawn once per scene from ``default_rng([seed, s])``
+    #: (anything the frames of the scene share, e.g. a shadow map, may come with it)
+    sample_scene: Callable[[Any, np.random.Generator, GenerationConfig], Any]
+    #: ``(scene, rng, config, cache)`` -> ``(views.RenderedFrame, (R_w2c, t_w2c))`` of one frame, drawn from
+    #: ``default_rng([seed, s, f])``; ``cache`` a dict the worker keeps across frames
+    render_frame: Callable[[Any, np.random.Generator, GenerationConfig, dict], tuple]
+    #: ``config`` -> the settings a directory records (``settings_file``); a rerun with others is refused
+    settings: Callable[[GenerationConfig], dict]
+    settings_file: str
+    #: settings added after directories were written, with the value those had
+    added_settings: tuple = ()
+
+
+def _main_scene(catalogue, rng: np.random.Generator, config: GenerationConfig) -> scenes.Scene:
+    return scenes.sample_scene(catalogue, rng, config.scene)
+
+
+def _main_frame(scene: scenes.Scene, rng: np.random.Generator, config: GenerationConfig, cache: dict):
+    camera = views.sample_camera(scene, rng, config.scene.camera_distance, config.scene.camera_elevation)
+    frame = views.render_frame(
+        scene,
+        camera,
+        rng,
+        width=config.scene.width,
+        height=config.scene.height,
+        intersectors=cache.setdefault("intersectors", {}),
+        shadows=config.scene.shadows,
+    )
+    return frame, camera
+
+
+def _main_settings(config: GenerationConfig) -> dict:
+    scene = {k: [float(x) for x in v] if isinstance(v, tuple) else v for k, v in config.scene._asdict().items()}
+    return {"objects": _objects(config.objects), "seed": config.seed, "annotation_version": ANNOTATION_VERSION,
+            **scene}  # fmt: skip
+
+
 _WORKER: dict = {}
 
 
 def _init_worker(objects: str) -> None:
     _WORKER["catalogue"] = catalogue_lib.load_catalogue(objects)
     _WORKER["scenes"] = {}
-    _WORKER["intersectors"] = {}
+    _WORKER["cache"] = {}
 
 
-def _scene(config: GenerationConfig, scene_id: int) -> scenes.Scene:
+def _scene(renderer: Renderer, config: GenerationConfig, scene_id: int):
     cache = _WORKER["scenes"]
     if scene_id not in cache:
         cache.clear()
         rng = np.random.default_rng([config.seed, scene_id])
-        cache[scene_id] = scenes.sample_scene(_WORKER["catalogue"], rng, config.scene)
+        cache[scene_id] = renderer.sample_scene(_WORKER["catalogue"], rng, config)
     return cache[scene_id]
 
 
@@ -83,19 +131,10 @@ def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
 
 
 def _render_task(task) -> tuple[int, int]:
-    out, config, scene_id, im_id = task
-    scene = _scene(config, scene_id)
+    out, renderer, config, scene_id, im_id = task
+    scene = _scene(renderer, config, scene_id)
     rng = np.random.default_rng([config.seed, scene_id, im_id])
-    camera = views.sample_camera(scene, rng, config.scene.camera_distance, config.scene.camera_elevation)
-    frame = views.render_frame(
-        scene,
-        camera,
-        rng,
-        width=config.scene.width,
-        height=config.scene.height,
-        intersectors=_WORKER["intersectors"],
-        shadows=config.scene.shadows,
-    )
+    frame, camera = renderer.render_frame(scene, rng, config, _WORKER["cache"])
     write_frame(frame_dir(out, config, scene_id), im_id, frame, camera)
     return scene_id, im_id
 
@@ -140,36 +179,18 @@ def assemble_scene(d: pathlib.Path, frames: int) -> None:
     write_json_atomically(d / "scene_gt_info.json", {str(im): r["gt_info"] for im, r in records.items()})
 
 
-#: settings added after directories were written, with the value those had
-_ADDED_SETTINGS = {
-    "appearance": "plain",
-    "object_coloured_distractors": 0.0,
-    "shadows": False,
-    "photographs": 0.0,
-    "clutter_saturation": 1.0,
-    "upright": 0.0,
-    "compound_distractors": 0.0,
-    "room": 0.0,
-    "camera_distance": list(CAMERA_DISTANCE),
-    "camera_elevation": list(CAMERA_ELEVATION),
-    "plain_distractors": PLAIN_DISTRACTORS,
-}
-
-
 def _objects(objects) -> str:
     """``"builtin"``, or the models directory as an absolute path with links resolved (the
     same directory however it is named)."""
     return str(objects) if str(objects) == "builtin" else str(pathlib.Path(objects).resolve())
 
 
-def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
+def _check_same_generator(out: pathlib.Path, config: GenerationConfig, renderer: Renderer) -> None:
     """Refuses to mix frames of different generator settings in one directory."""
-    path = out / ".synth_settings.json"
-    scene = {k: [float(x) for x in v] if isinstance(v, tuple) else v for k, v in config.scene._asdict().items()}
-    settings = {"objects": _objects(config.objects), "seed": config.seed, "annotation_version": ANNOTATION_VERSION,
-                **scene}  # fmt: skip
+    path = out / renderer.settings_file
+    settings = renderer.settings(config)
     if path.is_file():
-        old = {**_ADDED_SETTINGS, **json.loads(path.read_text())}
+        old = {**dict(renderer.added_settings), **json.loads(path.read_text())}
         old["objects"] = _objects(old["objects"])
         changed = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if changed:
@@ -181,14 +202,41 @@ def _check_same_generator(out: pathlib.Path, config: GenerationConfig) -> None:
         write_json_atomically(path, settings)
 
 
+#: the main generator: scenes of synth.scenes, frames ray-cast by synth.views
+MAIN = Renderer(
+    _main_scene,
+    _main_frame,
+    _main_settings,
+    ".synth_settings.json",
+    added_settings=(
+        ("appearance", "plain"),
+        ("object_coloured_distractors", 0.0),
+        ("shadows", False),
+        ("photographs", 0.0),
+        ("clutter_saturation", 1.0),
+        ("upright", 0.0),
+        ("compound_distractors", 0.0),
+        ("room", 0.0),
+        ("camera_distance", list(CAMERA_DISTANCE)),
+        ("camera_elevation", list(CAMERA_ELEVATION)),
+        ("plain_distractors", PLAIN_DISTRACTORS),
+    ),
+)
+
+
 def generate(
-    out, config: GenerationConfig = GenerationConfig(), workers: int | None = None, progress: bool = True
+    out,
+    config: GenerationConfig = GenerationConfig(),
+    workers: int | None = None,
+    progress: bool = True,
+    renderer: Renderer = MAIN,
 ) -> dict:
     """Renders the missing frames of ``config`` into ``out`` (see the module docstring).
 
     Args:
       workers: processes (default: one per available core; 1 renders in-process).
       progress: show a progress bar.
+      renderer: what draws the scenes and frames (:data:`MAIN`).
 
     Returns:
       ``{"rendered": frames rendered now, "kept": frames found complete}``.
@@ -196,7 +244,7 @@ def generate(
     scenes.check_scene_config(config.scene)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _check_same_generator(out, config)
+    _check_same_generator(out, config, renderer)
     models = out / "models"
     if not (models / "models_info.json").is_file():
         objects = catalogue_lib.load_catalogue(config.objects)
@@ -211,7 +259,7 @@ def generate(
             if (d / ".frames" / f"{im_id:06d}.json").is_file():
                 kept += 1
             else:
-                tasks.append((str(out), config, scene_id, im_id))
+                tasks.append((str(out), renderer, config, scene_id, im_id))
     workers = workers or len(os.sched_getaffinity(0))
     bar = tqdm(total=len(tasks), desc="rendering", unit="frame", disable=not progress or not tasks)
     if workers <= 1 or len(tasks) <= 1:
