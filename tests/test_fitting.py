@@ -135,3 +135,34 @@ def test_icp_each_rejects_unbatched_or_mismatched_inputs():
         icp.icp_each(R0, t0, clouds[0], models)
     with pytest.raises(ValueError, match=r"model_points must be \(B=2, points, 3\)"):
         icp.icp_each(R0, t0, clouds, models[:1])
+
+
+def test_fits_default_lengths_message_names_and_precision():
+    model, R, t, clouds, R0, t0 = make_cases(2, np.random.default_rng(8))
+    assert icp.icp(R0[0], t0[0], clouds[0], model).losses.shape == (30,)
+    assert icp.icp_each(R0, t0, clouds, jnp.stack([model, model])).losses.shape == (2, 30)
+    assert icp.fit_pose_to_cloud(R0[0], t0[0], clouds[0], model).losses.shape == (150,)
+    with pytest.raises(ValueError, match=r"t0 must be \(3,\)"):
+        icp.icp(R0[0], t0[0, :2], clouds[0], model)
+    # float32 inputs give float32 poses with float64 enabled too (the optimiser's parameters follow the cloud).
+    with jax.enable_x64(True):
+        fit = icp.fit_pose_to_cloud(R0[0], t0[0], clouds[0], model, 3)
+        assert fit.rotation.dtype == fit.translation.dtype == fit.losses.dtype == jnp.float32
+        fit = icp.icp(R0[0], t0[0], clouds[0], model, 3)
+        assert fit.rotation.dtype == fit.translation.dtype == fit.losses.dtype == jnp.float32
+
+
+def test_icp_runs_exactly_its_iterations_when_it_does_not_converge_and_each_checks_batching():
+    model, R, t, clouds, R0, t0 = make_cases(2, np.random.default_rng(9))
+    for iterations in (1, 2):
+        got = jax.jit(lambda a, b, c, n=iterations: icp.icp(a, b, c, model, n))(R0[0], t0[0], clouds[0])
+        R_all, t_all, losses = jax.jit(lambda a, b, c, n=iterations: every_iteration_icp(a, b, c, model, n))(
+            R0[0], t0[0], clouds[0]
+        )
+        assert not np.allclose(got.rotation, R0[0], atol=1e-4)  # it moved: the early stop did not end it
+        np.testing.assert_allclose(got.rotation, R_all, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got.translation, t_all, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got.losses, losses, rtol=1e-4)
+    models = jnp.stack([model, model])
+    with pytest.raises(ValueError, match=r"cloud must be \(B=2, points, 3\)"):
+        icp.icp_each(R0, t0, clouds[:, 0], models)  # (B, 3): one point per element, not batched clouds
