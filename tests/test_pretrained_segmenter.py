@@ -98,8 +98,8 @@ def test_training_steps_lower_the_loss_and_leave_frozen_layers(params, finetune_
     rng = np.random.default_rng(1)
     images = jnp.asarray(rng.standard_normal((2, *SIZE, 3)), jnp.float32)
     labels = jnp.asarray((images[..., 0] > 0.5).astype(np.int32) * 2)
-    step = jax.jit(functools.partial(step_lib.train_step, net=semantic.network(CONFIG), class_weights=jnp.ones(4)),
-                   donate_argnums=0)  # fmt: skip
+    # Not donated: the state's arrays are the module fixture's, which the other tests read.
+    step = jax.jit(functools.partial(step_lib.train_step, net=semantic.network(CONFIG), class_weights=jnp.ones(4)))
     losses = []
     for _ in range(8):
         state, loss = step(state, images, labels, frozen)
