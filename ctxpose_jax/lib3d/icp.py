@@ -148,9 +148,7 @@ def icp_each(R0, t0, cloud, model_points, iterations: int = 30, inlier_distance:
     ``vmap`` of :func:`icp` runs its loop for every element until the slowest one reaches its
     fixed point; here (``lax.map``) each element stops at its own, with the same result. The
     nearest-neighbour search inside takes one element at a time either way, so nothing is lost
-    to the sequence: on 8 objects of a 640 x 480 frame (500 observed and 2,000 model points,
-    60 iterations) it is the faster of the two (``benchmarks/frame_speed.py``). Jit it
-    (``iterations`` static).
+    to the sequence. Jit it (``iterations`` static).
 
     Args:
       R0, t0: ``(B, 3, 3)``, ``(B, 3)`` initial poses.

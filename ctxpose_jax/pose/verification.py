@@ -110,20 +110,19 @@ def refine_and_score(
         refine_fn, hypotheses.rotations.reshape(b * k, 3, 3), hypotheses.translations.reshape(b * k, 3), points,
         context, iterations,
     )  # fmt: skip
-    fit = icp.icp_each
     score = jax.vmap(lambda R, t, m, c, w: depth_fit(R, t, m, c, w, config.tolerance))
     coarse = min(config.coarse_icp, icp_iterations)
     R_k, t_k = Rs[-1], ts[-1]
     mp = _repeat(model_points, k)
     if coarse:
-        fitted = fit(R_k, t_k, points, mp[:, : config.coarse_points], coarse)
+        fitted = icp.icp_each(R_k, t_k, points, mp[:, : config.coarse_points], coarse)
         R_k, t_k = fitted.rotation, fitted.translation
     scores = score(R_k, t_k, mp, points, jax.tree.map(lambda x: _repeat(x, k), window)).score.reshape(b, k)
     chosen = jnp.argmax(scores, axis=1).astype(jnp.int32)
     flat = jnp.arange(b) * k + chosen
     Rs, ts, R_best, t_best = Rs[:, flat], ts[:, flat], R_k[flat], t_k[flat]
     if icp_iterations > coarse:
-        fitted = fit(R_best, t_best, batch.points, model_points, icp_iterations - coarse)
+        fitted = icp.icp_each(R_best, t_best, batch.points, model_points, icp_iterations - coarse)
         R_best, t_best = fitted.rotation, fitted.translation
     if icp_iterations:
         Rs, ts = jnp.concatenate([Rs, R_best[None]]), jnp.concatenate([ts, t_best[None]])
