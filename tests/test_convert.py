@@ -1,7 +1,5 @@
 import json
-import subprocess
-import sys
-
+import jax
 import numpy as np
 import pytest
 
@@ -27,32 +25,15 @@ def test_convert_cli_from_npz_round_trips(reference_weights, tmp_path, mode):
     np.savez(tmp_path / "est.npz", **estimator_state)
     np.savez(tmp_path / "ref.npz", **refiner_state)
     out = tmp_path / "model"
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ctxpose_jax.cli.convert",
-            "--estimator",
-            str(tmp_path / "est.npz"),
-            "--refiner",
-            str(tmp_path / "ref.npz"),
-            "--out",
-            str(out),
-            "--mode",
-            mode,
-        ],
-        capture_output=True,
-        timeout=600,
-        text=True,
-    )
-    assert run.returncode == 0, run.stderr
+    argv = ["--estimator", str(tmp_path / "est.npz"), "--refiner", str(tmp_path / "ref.npz"), "--out", str(out)]
+    assert convert_command.main([*argv, "--mode", mode]) == 0
     config, params, metadata = checkpoints.load_model(out)
     assert config.mode == mode and config.num_objects == 13 and metadata.image_normalisation == "reference"
     # The loaded model computes what the directly converted densefusion model does.
     df_config, df_params = densefusion_import.from_densefusion(estimator_state, refiner_state)
     batch = small_batch()
-    ours = pose_model(config).estimate_pose(params, batch, 2)
-    reference = pose_model(df_config).estimate_pose(df_params, batch, 2)
+    ours = jax.jit(pose_model(config).estimate_pose, static_argnums=2)(params, batch, 2)
+    reference = jax.jit(pose_model(df_config).estimate_pose, static_argnums=2)(df_params, batch, 2)
     np.testing.assert_allclose(ours.rotations, reference.rotations, atol=1e-5)
     np.testing.assert_allclose(ours.translations, reference.translations, atol=1e-5)
     with pytest.raises(FileExistsError):

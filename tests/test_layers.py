@@ -162,7 +162,7 @@ def test_encoder_at_pixels_equals_the_full_map_there(name):
     image = jnp.asarray(rng.standard_normal((2, 16, 24, 3)), jnp.float32)
     pixels = jnp.asarray(rng.integers(0, 16 * 24, (2, 30)), jnp.int32).at[:, :2].set(jnp.array([0, 16 * 24 - 1]))
     encoder = colour_encoder.ENCODERS[name]()
-    params = encoder.init(jax.random.key(0), image)
+    params = jax.jit(encoder.init)(jax.random.key(0), image)
     at = jax.jit(lambda p: encoder.apply(p, image, pixels=pixels))
     full = jax.jit(lambda p: colour_encoder.embedding_at_pixels(encoder.apply(p, image), pixels))
     assert at(params).shape == (2, 30, colour_encoder.EMBEDDING_CHANNELS)

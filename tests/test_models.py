@@ -57,6 +57,7 @@ def test_reference_parity(parity_vectors, reference_weights, mode):
     estimate = jax.jit(model.estimate)
     estimate_pose = jax.jit(model.estimate_pose, static_argnums=2)
     encoder = jax.jit(colour_encoder.PSPNetEncoder().apply)
+    refine = jax.jit(model.refine)
     for case in ("nonsym", "sym"):
         g = lambda key: parity_vectors[f"{case}_{key}"]
         batch = PoseBatch(
@@ -74,7 +75,7 @@ def test_reference_parity(parity_vectors, reference_weights, mode):
         np.testing.assert_allclose(out.pred_t[0], g("pred_t"), atol=1e-4)
         np.testing.assert_allclose(out.pred_c[0], g("pred_c")[:, 0], atol=1e-4)
         for i in range(4):
-            q, t = model.refine(params, jnp.asarray(g("refiner_in")[i])[None], out.colour, batch.obj, batch.symmetric)
+            q, t = refine(params, jnp.asarray(g("refiner_in")[i])[None], out.colour, batch.obj, batch.symmetric)
             np.testing.assert_allclose(q[0] / jnp.linalg.norm(q[0]), g("refiner_r")[i], atol=1e-4)
             np.testing.assert_allclose(t[0], g("refiner_t")[i], atol=1e-4)
         poses = estimate_pose(params, batch, 4)
@@ -97,26 +98,27 @@ def light_model():
 def test_mixed_batch_routes_each_sample_through_its_head(light_model):
     model, params = light_model
     batch = random_batch()
-    out = jax.jit(model.estimate)(params, batch)
+    estimate = jax.jit(model.estimate)
+    out = estimate(params, batch)
     assert out.pred_r.shape == (3, 64, 4) and out.pred_c.shape == (3, 64) and out.colour.shape == (3, 64, 32)
     # Each sample alone gives the same result as inside the mixed batch.
     for i in range(3):
-        single = model.estimate(params, jax.tree.map(lambda x: x[i : i + 1], batch))
+        single = estimate(params, jax.tree.map(lambda x: x[i : i + 1], batch))
         np.testing.assert_allclose(single.pred_r[0], out.pred_r[i], atol=1e-5)
     # Changing the non-symmetric head changes only the non-symmetric samples.
     p2 = jax.tree.map(lambda x: x, params)
     head = p2["heads"]["nonsymmetric"]["params"]
     head["r_out"] = dict(head["r_out"], bias=head["r_out"]["bias"] + 1.0)
-    out2 = model.estimate(p2, batch)
+    out2 = estimate(p2, batch)
     sym = np.asarray(batch.symmetric)
     np.testing.assert_allclose(out2.pred_r[sym], out.pred_r[sym], atol=1e-6)
     assert np.all(np.abs(np.asarray(out2.pred_r[~sym] - out.pred_r[~sym])) > 0.5)
     # A batch of one type runs through its head whole, with the same result.
     for kind in (True, False):
         same = batch._replace(symmetric=jnp.full(3, kind))
-        whole = jax.jit(model.estimate)(params, same)
+        whole = estimate(params, same)
         for i in range(3):
-            single = model.estimate(params, jax.tree.map(lambda x: x[i : i + 1], same))
+            single = estimate(params, jax.tree.map(lambda x: x[i : i + 1], same))
             np.testing.assert_allclose(whole.pred_r[i], single.pred_r[0], atol=1e-5)
     # The non-symmetric head is deeper: two more layers per branch.
     assert "r_hidden4" in head and "r_hidden3" not in params["heads"]["symmetric"]["params"]
@@ -134,7 +136,7 @@ def test_estimate_pose_scans_refinement(light_model, iterations):
 
 def test_untrained_refiner_is_the_identity(light_model):
     model, params = light_model
-    poses = model.estimate_pose(params, random_batch(), 3)
+    poses = jax.jit(model.estimate_pose, static_argnums=2)(params, random_batch(), 3)
     for k in range(1, 4):
         np.testing.assert_allclose(poses.rotations[k], poses.rotations[0], atol=1e-6)
         np.testing.assert_allclose(poses.translations[k], poses.translations[0], atol=1e-6)
@@ -149,11 +151,11 @@ def test_refinement_composes_on_the_right(light_model):
         head["r_out"] = dict(head["r_out"], kernel=head["r_out"]["kernel"] + 0.01)
         head["t_out"] = dict(head["t_out"], bias=head["t_out"]["bias"] + 0.01)
     batch = random_batch()
-    poses = model.estimate_pose(params, batch, 1)
-    out = model.estimate(params, batch)
+    poses = jax.jit(model.estimate_pose, static_argnums=2)(params, batch, 1)
+    out = jax.jit(model.estimate)(params, batch)
     R0, t0 = poses.rotations[0], poses.translations[0]
     local = (batch.points - t0[:, None]) @ R0
-    dq, dt = model.refine(params, local, out.colour, batch.obj, batch.symmetric)
+    dq, dt = jax.jit(model.refine)(params, local, out.colour, batch.obj, batch.symmetric)
     R1, t1 = geometry.compose_poses(R0, t0, geometry.quaternion_to_matrix(dq), dt)
     np.testing.assert_allclose(poses.rotations[1], R1, atol=1e-5)
     np.testing.assert_allclose(poses.translations[1], t1, atol=1e-5)
@@ -199,7 +201,7 @@ def test_refiner_colour_context_computed_once_gives_the_same_residual(light_mode
         head = params["refiners"][name]["params"]["head"]
         head["t_out"] = dict(head["t_out"], kernel=head["t_out"]["kernel"] + 0.01)
     batch = random_batch()  # mixed: samples 0 and 2 non-symmetric, 1 symmetric
-    colour = model.estimate(params, batch).colour
+    colour = jax.jit(model.estimate)(params, batch).colour
     context = jax.jit(model.refiner_context)(params, colour, batch.symmetric)
     assert context.shape == batch.points.shape[:2] + (512,)
     whole = jax.jit(model.refine)(params, batch.points, colour, batch.obj, batch.symmetric)
@@ -256,10 +258,11 @@ def test_dropout_needs_an_explicit_rng(light_model):
     batch = random_batch()
     with pytest.raises(ValueError, match="explicit rng"):
         model.estimate(params, batch, train=True)
-    a = model.estimate(params, batch, train=True, rng=jax.random.key(1))
-    b = model.estimate(params, batch, train=True, rng=jax.random.key(2))
-    c = model.estimate(params, batch)
-    d = model.estimate(params, batch)
+    estimate = jax.jit(model.estimate, static_argnames="train")
+    a = estimate(params, batch, train=True, rng=jax.random.key(1))
+    b = estimate(params, batch, train=True, rng=jax.random.key(2))
+    c = estimate(params, batch)
+    d = estimate(params, batch)
     assert not np.allclose(a.pred_t, b.pred_t)
     np.testing.assert_array_equal(c.pred_t, d.pred_t)
 
@@ -333,8 +336,9 @@ def test_centred_cloud_makes_the_estimate_follow_a_shift(coordinate_model):
     model, params = coordinate_model
     batch = random_batch()
     shift = jnp.array([0.3, -0.2, 0.5])
-    a = model.estimate_pose(params, batch, 2)
-    b = model.estimate_pose(params, batch._replace(points=batch.points + shift), 2)
+    estimate_pose = jax.jit(model.estimate_pose, static_argnums=2)
+    a = estimate_pose(params, batch, 2)
+    b = estimate_pose(params, batch._replace(points=batch.points + shift), 2)
     np.testing.assert_allclose(b.rotations, a.rotations, atol=1e-4)
     np.testing.assert_allclose(b.translations, a.translations + shift, atol=1e-4)
 

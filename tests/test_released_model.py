@@ -93,6 +93,7 @@ def test_release_segments_the_held_out_frame(predictor):
     assert stray < 0.01 * labels.size, f"{stray} pixels labelled as objects that are not in the frame"
 
 
+@pytest.mark.slow
 def test_release_estimates_poses_with_gt_and_predicted_masks(predictor):
     rgb, depth, K, gt, masks = read_frame()
     truth = {g["obj_id"]: (np.reshape(g["cam_R_m2c"], (3, 3)), np.asarray(g["cam_t_m2c"]) * 1e-3) for g in gt}

@@ -299,6 +299,7 @@ def test_generation_is_deterministic_and_resumable(generated, tmp_path):
         writer.generate(tmp_path, small_config(seed=4), workers=1, progress=False)
 
 
+@pytest.mark.slow
 def test_cli_with_two_workers(tmp_path):
     import subprocess
     import sys

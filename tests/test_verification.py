@@ -113,9 +113,9 @@ def test_one_hypothesis_is_the_networks_pose_scored(coordinate_model):
     model, params, batch = coordinate_model
     windows = _windows(batch)
     model_points = batch.points - jnp.mean(batch.points, axis=1, keepdims=True)
-    one = verification.verified_poses(model, params, batch, windows, model_points,
-                                      verification.VerificationConfig(hypotheses=1), 2)  # fmt: skip
-    plain = model.estimate_pose(params, batch, 2)
+    run = jax.jit(functools.partial(verification.verified_poses, model), static_argnums=(4, 5))
+    one = run(params, batch, windows, model_points, verification.VerificationConfig(hypotheses=1), 2)
+    plain = jax.jit(model.estimate_pose, static_argnums=2)(params, batch, 2)
     np.testing.assert_allclose(one.rotations, plain.rotations, atol=1e-5)
     np.testing.assert_allclose(one.translations, plain.translations, atol=1e-6)
     np.testing.assert_array_equal(one.chosen, 0)
@@ -146,7 +146,8 @@ def test_the_candidates_are_the_distinct_poses_and_with_turns_their_turns(coordi
     plain = verification.VerificationConfig(hypotheses=2, turns=False)
     run = jax.jit(functools.partial(verification.candidate_hypotheses, model), static_argnames=("config",))
     distinct = run(params, batch, config=plain)
-    expected = model.initial_hypotheses(params, batch, 2, plain.candidates, plain.min_angle, plain.min_distance)
+    hypotheses = jax.jit(model.initial_hypotheses, static_argnums=(2, 3, 4, 5))
+    expected = hypotheses(params, batch, 2, plain.candidates, plain.min_angle, plain.min_distance)
     np.testing.assert_allclose(distinct.rotations, expected.rotations, atol=1e-6)
     turned = run(params, batch, config=plain._replace(turns=True))  # the Predictor's default, turns on
     assert turned.rotations.shape == (batch.points.shape[0], 8, 3, 3)

@@ -52,7 +52,8 @@ def _pretrained_backbone(config: SegmenterConfig) -> dict:
 def init_params(config: SegmenterConfig, rng: jax.Array, size: tuple[int, int]) -> dict:
     """The network's parameters for images of ``size = (h, w)``: random, with a backbone's
     pretrained ones in place (``params["backbone"]``)."""
-    params = network(config).init(rng, jnp.zeros((1, *size, 3), jnp.float32))
+    # Compiled: Flax's eager init runs the forward pass op by op (3x slower for EfficientNet).
+    params = jax.jit(network(config).init)(rng, jnp.zeros((1, *size, 3), jnp.float32))
     if config.backbone == "none":
         return params
     backbone = _pretrained_backbone(config)
