@@ -71,6 +71,8 @@ def test_frames_are_grouped_in_dataset_order_and_labelled_by_object_index():
     assert data.frame_groups() == [[0, 2], [1, 3]]
     frame, instances = data.frame_instances([1, 3])
     assert frame.source == "frame b" and [i.obj_id for i in instances] == [7, 9]
+    frame, instances = data.frame_instances([3])  # a frame of one instance
+    assert frame.source == "frame b" and [i.obj_id for i in instances] == [9]
     frame, instances, labels = data.frame_labels([0, 2])
     assert frame.source == "frame a" and [i.obj_id for i in instances] == [5, 7]
     assert labels.dtype == np.int32 and labels.shape == (H, W)

@@ -279,3 +279,99 @@ def test_evaluate_split_scores_every_instance_once_in_order_with_the_lost_ones_m
                            icp_from=2)  # fmt: skip
     assert later["add"].shape == (4, 5) and np.all(later["add"][3, found] < 1e-3)
     np.testing.assert_allclose(later["add"][:3], res["add"], atol=1e-6)
+
+
+def _with_window(sample, fill, size):
+    from ctxpose_jax.lib3d.depth_fit import DepthWindow
+
+    cells = np.full((size, size), fill, np.float32)
+    window = DepthWindow(cells, cells, cells, cells, np.array([0, 0, 8, 8], np.float32), K.astype(np.float32))
+    return sample._replace(depth_window=window)
+
+
+def _stub_verification(monkeypatch):
+    """Replaces the verification by a stub that records its arguments and returns the truth moved
+    5 mm along y as the verified pose, each row's depth window's mean as its score."""
+    from ctxpose_jax.evaluation import pose_accuracy
+
+    calls = []
+
+    def verified_poses(model, params, batch, window, model_points, config, iterations, icp_iterations):
+        calls.append(dict(model=model, params=params, points=batch.points, window=window, model_points=model_points,
+                          config=config, iterations=iterations, icp_iterations=icp_iterations))  # fmt: skip
+        R = jnp.broadcast_to(batch_truth[0], (iterations + 2, *batch_truth[0].shape))
+        t = jnp.broadcast_to(batch_truth[1] + jnp.array([0.0, 0.005, 0.0]), (iterations + 2, *batch_truth[1].shape))
+        return types.SimpleNamespace(rotations=R, translations=t, score=jnp.mean(window.depth, axis=(1, 2)))
+
+    batch_truth = []
+    monkeypatch.setattr(pose_accuracy.verification_lib, "verified_poses", verified_poses)
+    return calls, batch_truth
+
+
+def test_eval_step_appends_the_verified_pose_and_its_score(monkeypatch):
+    from ctxpose_jax.data.input_pipeline import PipelineConfig, stack_samples
+    from ctxpose_jax.evaluation.pose_accuracy import eval_step
+    from ctxpose_jax.pose.verification import VerificationConfig
+
+    calls, batch_truth = _stub_verification(monkeypatch)
+    R_gt, t_gt = _truth(2)
+    batch_truth += [jnp.asarray(R_gt, jnp.float32), jnp.asarray(t_gt, jnp.float32)]
+    model, config = _KnownPoses(R_gt, t_gt), VerificationConfig(window=4)
+    pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8, fit_window=4)
+    samples = [
+        _with_window(_sample(R, t, 0, False), 0.3 + 0.2 * i, 4) for i, (R, t) in enumerate(zip(R_gt, t_gt, strict=True))
+    ]
+    batch = stack_samples(samples, pipeline)
+    params = {"weights": jnp.ones(2)}
+    out = eval_step(params, batch, model=model, iterations=2, icp_iterations=20, icp_from=1, verification=config)
+    # Stages 0..2, ICP, then the verified pose; its score beside the errors.
+    assert out["add"].shape == (5, 2) and out["R"].shape == (5, 2, 3, 3) and out["score"].shape == (2,)
+    np.testing.assert_allclose(out["score"], [0.3, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(out["add"][4], 0.005, atol=1e-6)
+    np.testing.assert_allclose(out["translation_error"][4], 0.005, atol=1e-6)
+    np.testing.assert_allclose(out["t"][4], np.asarray(t_gt) + [0, 0.005, 0], atol=1e-6)
+    np.testing.assert_allclose(out["rotation_error"][4], 0.0, atol=0.05)
+    plain = eval_step(params, batch, model=model, iterations=2, icp_iterations=20, icp_from=1)
+    np.testing.assert_array_equal(out["add"][:4], plain["add"])
+    # The verification gets the model, its parameters, the batch's cloud, windows and model points,
+    # and refines each hypothesis icp_from times before the ICP iterations.
+    (call,) = calls
+    assert call["model"] is model and call["params"] is params and call["config"] is config
+    assert (call["iterations"], call["icp_iterations"]) == (1, 20)
+    np.testing.assert_array_equal(call["points"], batch.points)
+    np.testing.assert_array_equal(call["model_points"], batch.model_points)
+    np.testing.assert_array_equal(call["window"].depth, batch.depth_window.depth)
+    # Without ICP an icp_from past the refinements is the last refinement.
+    eval_step(params, batch, model=model, iterations=2, icp_from=5, verification=config)
+    assert (calls[-1]["iterations"], calls[-1]["icp_iterations"]) == (2, 0)
+
+
+class _WindowedInstances(_Instances):
+    """:class:`_Instances` with depth windows (instance ``i``'s depth ``0.1 i``) when the pipeline asks."""
+
+    def sample(self, i, pipeline, rng):
+        from ctxpose_jax.data.input_pipeline import Lost
+
+        self.windows = pipeline.fit_window
+        sample = super().sample(i, pipeline, rng)
+        if pipeline.fit_window and not isinstance(sample, Lost):
+            return _with_window(sample, 0.1 * i, pipeline.fit_window)
+        return sample
+
+
+def test_evaluate_split_with_verification_asks_for_windows_and_reports_the_scores(monkeypatch):
+    from ctxpose_jax.data.input_pipeline import PipelineConfig
+    from ctxpose_jax.evaluation.pose_accuracy import evaluate_split
+    from ctxpose_jax.pose.verification import VerificationConfig
+
+    calls, batch_truth = _stub_verification(monkeypatch)
+    batch_truth += [jnp.broadcast_to(jnp.eye(3), (2, 3, 3)), jnp.zeros((2, 3))]  # a batch of 2
+    pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
+    instances = _WindowedInstances()
+    res = evaluate_split(_CentroidPoses(), None, instances, pipeline, iterations=1, batch_size=2,
+                         verification=VerificationConfig(window=6))  # fmt: skip
+    assert instances.windows == 6 and calls[0]["window"].depth.shape == (2, 6, 6)
+    assert res["add"].shape == (3, 5) and res["score"].shape == (5,)
+    found = ~res["lost"]
+    np.testing.assert_allclose(res["score"][found], [0.0, 0.1, 0.2, 0.4], atol=1e-6)
+    assert "score" not in evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=1, batch_size=2)
