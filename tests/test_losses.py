@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from ctxpose_jax.lib3d import geometry
 from ctxpose_jax.pose import losses
@@ -210,7 +211,7 @@ def numpy_distance(R, t, model_points, target, symmetric):
     """ADD, or for a symmetric object each posed model point's distance to its nearest target point, averaged."""
     pred = model_points @ R.T + t
     if symmetric:
-        return np.mean([np.min(np.linalg.norm(target - p, axis=1)) for p in pred])
+        return np.mean(cKDTree(target).query(pred)[0])  # exact nearest neighbours
     return np.mean(np.linalg.norm(pred - target, axis=1))
 
 

@@ -368,9 +368,10 @@ def test_evaluate_split_with_verification_asks_for_windows_and_reports_the_score
     batch_truth += [jnp.broadcast_to(jnp.eye(3), (2, 3, 3)), jnp.zeros((2, 3))]  # a batch of 2
     pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
     instances = _WindowedInstances()
-    res = evaluate_split(_CentroidPoses(), None, instances, pipeline, iterations=1, batch_size=2,
+    res = evaluate_split(_CentroidPoses(), {"shift": jnp.zeros(3)}, instances, pipeline, iterations=1, batch_size=2,
                          verification=VerificationConfig(window=6))  # fmt: skip
     assert instances.windows == 6 and calls[0]["window"].depth.shape == (2, 6, 6)
+    assert set(calls[0]["params"]) == {"shift"}  # the parameters reach the verification
     assert res["add"].shape == (3, 5) and res["score"].shape == (5,)
     found = ~res["lost"]
     np.testing.assert_allclose(res["score"][found], [0.0, 0.1, 0.2, 0.4], atol=1e-6)
