@@ -308,3 +308,42 @@ def test_symmetry_aware_add_and_coordinate_loss_match_numpy():
         min(per_symmetry),
         rtol=2e-5,
     )
+
+
+def test_symmetry_aware_add_broadcasts_targets_over_one_pose_and_breaks_ties_by_the_first():
+    s = random_sample(np.random.default_rng(12))
+    sym_R = jnp.stack([jnp.eye(3), jnp.diag(jnp.array([-1.0, -1.0, 1.0]))])
+    targets = losses.symmetric_targets(s["R_gt"], s["t_gt"], s["model_points"], sym_R, jnp.zeros((2, 3)))
+    # One pose against a batch of two target sets (the second moved 1 cm): a distance per set.
+    moved = jnp.stack([targets, targets + jnp.array([0.01, 0.0, 0.0])])
+    got = jax.jit(losses.symmetry_aware_add_distance)(s["R_gt"], s["t_gt"], s["model_points"], moved)
+    assert got.shape == (2,)
+    np.testing.assert_allclose(got, [0.0, 0.01], atol=1e-6)
+    # Two symmetries at the same distance (the point halfway between its targets): the first one's gradient.
+    point, ties = jnp.zeros((1, 3)), jnp.array([[[0.01, 0.0, 0.0]], [[-0.01, 0.0, 0.0]]])
+    grad = jax.grad(lambda t: losses.symmetry_aware_add_distance(jnp.eye(3), t, point, ties))(jnp.zeros(3))
+    np.testing.assert_allclose(grad, [-1.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_coordinate_loss_without_symmetries_is_per_sample():
+    s = random_sample(np.random.default_rng(13))
+    truth = losses.model_coordinates(s["R_gt"], s["t_gt"], s["points"])
+    pred = jnp.stack([truth, truth + jnp.array([0.0, 0.02, 0.0])])
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), (s["points"], s["R_gt"], s["t_gt"]))
+    got = jax.jit(losses.coordinate_loss)(pred, *batch)
+    assert got.shape == (2,)
+    np.testing.assert_allclose(got, [0.0, 0.02], atol=1e-6)
+
+
+def test_refiner_loss_of_a_symmetric_object_uses_the_given_symmetries():
+    s = random_sample(np.random.default_rng(14))
+    sym_R = jnp.stack([jnp.eye(3), jnp.diag(jnp.array([-1.0, -1.0, 1.0]))])
+    targets = losses.symmetric_targets(jnp.eye(3), jnp.zeros(3), s["model_points"], sym_R, jnp.zeros((2, 3)))
+    # A residual pose of a half turn about z: the symmetric twin (distance 0 with the symmetries).
+    half_turn = jnp.array([0.0, 0.0, 0.0, 1.0])
+    twin = losses.refiner_loss(half_turn, jnp.zeros(3), s["points"], s["model_points"], s["model_points"], True,
+                               targets)  # fmt: skip
+    assert float(twin.distance) < 1e-6
+    nearest = losses.refiner_loss(half_turn, jnp.zeros(3), s["points"], s["model_points"], s["model_points"], True)
+    plain = losses.refiner_loss(half_turn, jnp.zeros(3), s["points"], s["model_points"], s["model_points"], False)
+    assert float(plain.distance) > 0.01 and float(nearest.distance) > 1e-4  # the sampled points are not symmetric

@@ -123,8 +123,8 @@ def symmetry_aware_add_distance(R, t, model_points, sym_targets) -> jax.Array:
     Exact for objects with known symmetries, where the nearest-point distance is
     only a proxy (it also rewards poses that no symmetry explains), and O(S M)
     instead of O(M^2). Symmetries are scanned one at a time without gradient to
-    find the best one, so memory does not grow with ``S``; the gradient is that
-    of the chosen symmetry's ADD.
+    find the best one (the first of equally good ones), so memory does not grow
+    with ``S``; the gradient is that of the chosen symmetry's ADD.
 
     Args:
       R, t, model_points: as :func:`add_distance`.
