@@ -194,3 +194,55 @@ def test_fit_rigid_transform_rejects_wrong_shapes():
         geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((5, 3)), jnp.ones(4))
     with pytest.raises(ValueError):
         geometry.fit_rigid_transform(jnp.zeros((5, 2)), jnp.zeros((5, 2)))
+
+
+def test_depth_to_points_of_every_pixel_of_an_unbatched_crop_and_its_shape_message():
+    depth = jnp.asarray(np.random.default_rng(2).uniform(0.5, 1.5, (3, 5)), jnp.float32)
+    pts = jax.jit(geometry.depth_to_points, static_argnums=2)(depth, K, (7, 30))
+    assert pts.shape == (3, 5, 3)
+    rows, cols = np.mgrid[7:10, 30:35]
+    expected = geometry.backproject(depth.reshape(-1), jnp.asarray(rows.reshape(-1)), jnp.asarray(cols.reshape(-1)), K)
+    np.testing.assert_allclose(pts.reshape(-1, 3), expected, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"depth must have shape \(\.\.\., H, W\), got \(5,\)"):
+        geometry.depth_to_points(depth[0], K)
+
+
+def test_project_points_batched_with_a_camera_each_and_its_shape_message():
+    rng = np.random.default_rng(3)
+    pts = jnp.asarray(rng.uniform(-0.2, 0.2, (2, 4, 3)) + [0, 0, 1.0], jnp.float32)
+    Ks = jnp.stack([jnp.asarray(K), jnp.asarray(K).at[0, 2].add(10.0)])
+    uv = jax.jit(geometry.project_points)(pts, Ks)
+    assert uv.shape == (2, 4, 2)
+    for b in range(2):
+        x, y, z = np.asarray(pts[b]).T
+        Kb = np.asarray(Ks[b])
+        np.testing.assert_allclose(uv[b], np.stack([Kb[0, 0] * x / z + Kb[0, 2], Kb[1, 1] * y / z + Kb[1, 2]], -1),
+                                   rtol=1e-5)  # fmt: skip
+    with pytest.raises(ValueError, match=r"points must have shape \(\.\.\., 3\), got \(4, 2\)"):
+        geometry.project_points(pts[0, :, :2], K)
+
+
+def test_pose_functions_name_the_argument_of_a_wrong_shape():
+    R, t = jnp.eye(3), jnp.zeros(3)
+    with pytest.raises(ValueError, match=r"^R must have shape \(\.\.\., 3, 3\), got \(3, 4\)$"):
+        geometry.matrix_to_quaternion(jnp.zeros((3, 4)))
+    with pytest.raises(ValueError, match=r"^R1 must have shape \(\.\.\., 3, 3\), got \(3,\)$"):
+        geometry.compose_poses(t, t, R, t)
+    with pytest.raises(ValueError, match=r"^R2 must have shape \(\.\.\., 3, 3\), got \(4, 4\)$"):
+        geometry.compose_poses(R, t, jnp.eye(4), t)
+    with pytest.raises(ValueError, match=r"^R must have shape \(\.\.\., 3, 3\), got \(2, 3\)$"):
+        geometry.invert_pose(jnp.zeros((2, 3)), t)
+    for bad in (jnp.zeros((3, 4)), jnp.zeros(9)):
+        with pytest.raises(ValueError, match=rf"^K must have shape \(\.\.\., 3, 3\), got \({bad.shape[0]},"):
+            geometry.project_points(jnp.ones((2, 3)), bad)
+
+
+def test_backproject_keeps_the_depths_precision_with_float64_enabled():
+    rows, cols = jnp.array([0, 5]), jnp.array([3, 9])
+    with jax.enable_x64(True):
+        pts = geometry.backproject(jnp.array([0.5, 1.0], jnp.float32), rows, cols, jnp.asarray(K))
+        assert pts.dtype == jnp.float32
+        wide = geometry.backproject(jnp.array([0.5, 1.0], jnp.float64), rows, cols, jnp.asarray(K, jnp.float64))
+        assert wide.dtype == jnp.float64
+    np.testing.assert_allclose(pts, wide, rtol=1e-6)
+    np.testing.assert_allclose(wide[:, 1], (np.array([0, 5]) - K[1, 2]) * np.array([0.5, 1.0]) / K[1, 1], rtol=1e-6)
