@@ -192,8 +192,12 @@ def test_fit_rigid_transform_rejects_wrong_shapes():
         geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((6, 3)))
     with pytest.raises(ValueError, match="weights"):
         geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((5, 3)), jnp.ones(4))
-    with pytest.raises(ValueError):
-        geometry.fit_rigid_transform(jnp.zeros((5, 2)), jnp.zeros((5, 2)))
+    with pytest.raises(ValueError, match=r"^source must have shape \(\.\.\., 3\), got \(5, 2\)$"):
+        geometry.fit_rigid_transform(jnp.zeros((5, 2)), jnp.zeros((5, 3)))
+    with pytest.raises(ValueError, match=r"^target must have shape \(\.\.\., 3\), got \(5, 4\)$"):
+        geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((5, 4)))
+    with pytest.raises(ValueError, match=r"weights must be \(\.\.\., 5\), got \(4,\)"):
+        geometry.fit_rigid_transform(jnp.zeros((5, 3)), jnp.zeros((5, 3)), jnp.ones(4))
 
 
 def test_depth_to_points_of_every_pixel_of_an_unbatched_crop_and_its_shape_message():
@@ -246,3 +250,23 @@ def test_backproject_keeps_the_depths_precision_with_float64_enabled():
         assert wide.dtype == jnp.float64
     np.testing.assert_allclose(pts, wide, rtol=1e-6)
     np.testing.assert_allclose(wide[:, 1], (np.array([0, 5]) - K[1, 2]) * np.array([0.5, 1.0]) / K[1, 1], rtol=1e-6)
+
+
+def test_axis_angle_is_scipys_rotation_vector_for_unnormalised_batched_axes():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    axes = rng.standard_normal((2, 3, 3)) * [[[0.1]], [[5.0]]]  # any length
+    angles = rng.uniform(-np.pi, np.pi, (2, 3))
+    R = jax.jit(geometry.axis_angle_to_matrix)(jnp.asarray(axes, jnp.float32), jnp.asarray(angles, jnp.float32))
+    assert R.shape == (2, 3, 3, 3)
+    unit = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
+    expected = Rotation.from_rotvec((unit * angles[..., None]).reshape(-1, 3)).as_matrix().reshape(2, 3, 3, 3)
+    np.testing.assert_allclose(R, expected, atol=1e-5)
+    # One angle for every axis broadcasts; float32 axes stay float32 with float64 enabled.
+    np.testing.assert_allclose(geometry.axis_angle_to_matrix(jnp.asarray(axes[0], jnp.float32), 0.7),
+                               Rotation.from_rotvec(unit[0] * 0.7).as_matrix(), atol=1e-5)  # fmt: skip
+    with jax.enable_x64(True):
+        assert geometry.axis_angle_to_matrix(jnp.ones(3, jnp.float32), np.float64(0.3)).dtype == jnp.float32
+    with pytest.raises(ValueError, match=r"^axis must have shape \(\.\.\., 3\), got \(2,\)$"):
+        geometry.axis_angle_to_matrix(jnp.ones(2), 0.1)

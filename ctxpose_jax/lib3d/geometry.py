@@ -150,6 +150,8 @@ def axis_angle_to_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
     _check_last_dim("axis", axis, 3)
     axis = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
     angle = jnp.asarray(angle, dtype=axis.dtype)
+    batch = jnp.broadcast_shapes(axis.shape[:-1], angle.shape)
+    axis, angle = jnp.broadcast_to(axis, (*batch, 3)), jnp.broadcast_to(angle, batch)
     half = 0.5 * angle
     q = jnp.concatenate([jnp.cos(half)[..., None], jnp.sin(half)[..., None] * axis], axis=-1)
     return quaternion_to_matrix(q)
