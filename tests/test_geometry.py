@@ -270,3 +270,27 @@ def test_axis_angle_is_scipys_rotation_vector_for_unnormalised_batched_axes():
         assert geometry.axis_angle_to_matrix(jnp.ones(3, jnp.float32), np.float64(0.3)).dtype == jnp.float32
     with pytest.raises(ValueError, match=r"^axis must have shape \(\.\.\., 3\), got \(2,\)$"):
         geometry.axis_angle_to_matrix(jnp.ones(2), 0.1)
+
+
+def test_rigid_fit_weights_scale_free_zero_means_equal_and_float32_stays_float32():
+    rng = np.random.default_rng(5)
+    source = jnp.asarray(rng.standard_normal((12, 3)), jnp.float32)
+    target = jnp.asarray(rng.standard_normal((12, 3)), jnp.float32)  # no exact fit: the weights matter
+    weights = jnp.asarray(rng.uniform(0.1, 1.0, 12), jnp.float32)
+    fit = jax.jit(geometry.fit_rigid_transform)
+    R, t = fit(source, target, weights)
+    for scale in (1e-3, 0.5, 40.0):
+        R_s, t_s = fit(source, target, weights * scale)
+        np.testing.assert_allclose(R_s, R, atol=2e-5)
+        np.testing.assert_allclose(t_s, t, atol=2e-5)
+    R_1, t_1 = fit(source, target)
+    R_0, t_0 = fit(source, target, jnp.zeros(12))
+    np.testing.assert_allclose(R_0, R_1, atol=1e-6)
+    np.testing.assert_allclose(t_0, t_1, atol=1e-6)
+    assert not np.allclose(R_1, R, atol=1e-3)
+    with jax.enable_x64(True):
+        R_64, t_64 = geometry.fit_rigid_transform(source, target)
+        assert R_64.dtype == jnp.float32 and t_64.dtype == jnp.float32
+        assert geometry.quaternion_to_matrix(jnp.zeros(4, jnp.float32)).dtype == jnp.float32
+    with pytest.raises(ValueError, match=r"^t must have shape \(\.\.\., 3\), got \(2,\)$"):
+        geometry.transform_points(jnp.eye(3), jnp.zeros(2), jnp.zeros((4, 3)))
