@@ -294,3 +294,14 @@ def test_rigid_fit_weights_scale_free_zero_means_equal_and_float32_stays_float32
         assert geometry.quaternion_to_matrix(jnp.zeros(4, jnp.float32)).dtype == jnp.float32
     with pytest.raises(ValueError, match=r"^t must have shape \(\.\.\., 3\), got \(2,\)$"):
         geometry.transform_points(jnp.eye(3), jnp.zeros(2), jnp.zeros((4, 3)))
+
+
+def test_one_axis_turned_by_several_angles_and_the_neighbour_searchs_shape_messages():
+    R = geometry.axis_angle_to_matrix(jnp.array([0.0, 0.0, 2.0]), jnp.array([0.0, np.pi / 2, np.pi]))
+    assert R.shape == (3, 3, 3)
+    np.testing.assert_allclose(R[1], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)
+    np.testing.assert_allclose(R[2], np.diag([-1.0, -1.0, 1.0]), atol=1e-6)
+    with pytest.raises(ValueError, match=r"^query must have shape \(\.\.\., 3\), got \(4, 2\)$"):
+        geometry.nearest_neighbor_indices(jnp.zeros((4, 2)), jnp.zeros((5, 3)))
+    with pytest.raises(ValueError, match=r"^ref must have shape \(\.\.\., 3\), got \(5, 4\)$"):
+        geometry.nearest_neighbor_indices(jnp.zeros((4, 3)), jnp.zeros((5, 4)))
