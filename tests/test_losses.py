@@ -347,3 +347,55 @@ def test_refiner_loss_of_a_symmetric_object_uses_the_given_symmetries():
     nearest = losses.refiner_loss(half_turn, jnp.zeros(3), s["points"], s["model_points"], s["model_points"], True)
     plain = losses.refiner_loss(half_turn, jnp.zeros(3), s["points"], s["model_points"], s["model_points"], False)
     assert float(plain.distance) > 0.01 and float(nearest.distance) > 1e-4  # the sampled points are not symmetric
+
+
+def test_estimator_loss_with_symmetries_is_the_objective_of_the_symmetry_aware_distances():
+    s = random_sample(np.random.default_rng(15))
+    sym_R = jnp.stack([jnp.eye(3), jnp.diag(jnp.array([-1.0, -1.0, 1.0]))])
+    targets = losses.symmetric_targets(s["R_gt"], s["t_gt"], s["model_points"], sym_R, jnp.zeros((2, 3)))
+    out = jax.jit(losses.estimator_loss, static_argnums=7)(
+        s["pred_r"], s["pred_t"], s["pred_c"], s["points"], s["model_points"], s["target"], 0.015, True, targets
+    )
+    R, t = losses.hypothesis_poses(s["pred_r"], s["pred_t"], s["points"])
+    distances = losses.symmetry_aware_add_distance(R, t, s["model_points"][None], targets[None])
+    np.testing.assert_allclose(out.loss, losses.confidence_weighted_objective(distances, s["pred_c"], 0.015),
+                               rtol=1e-6)  # fmt: skip
+    best = int(np.argmax(s["pred_c"]))
+    np.testing.assert_allclose(out.distance, distances[best], rtol=1e-6)
+    nearest = losses.estimator_loss(
+        s["pred_r"], s["pred_t"], s["pred_c"], s["points"], s["model_points"], s["target"], 0.015, True
+    )
+    assert abs(float(nearest.loss) - float(out.loss)) > 1e-4  # not the nearest-point distance
+    # The reported pose is the most confident hypothesis, without gradient.
+    np.testing.assert_allclose(out.rotation, R[best], atol=1e-6)
+    np.testing.assert_allclose(out.translation, t[best], atol=1e-7)
+    grads = jax.grad(lambda r: jnp.sum(losses.estimator_loss(r, s["pred_t"], s["pred_c"], s["points"],
+                     s["model_points"], s["target"], 0.015, False).rotation))(s["pred_r"])  # fmt: skip
+    np.testing.assert_array_equal(grads, 0.0)
+    with pytest.raises(ValueError, match=r"pred_c must have shape \(64,\), got \(64, 1\)"):
+        losses.estimator_loss(s["pred_r"], s["pred_t"], s["pred_c"][:, None], s["points"], s["model_points"],
+                              s["target"], 0.015, False)  # fmt: skip
+
+
+def test_hypothesis_poses_of_a_batch_and_its_shape_checks():
+    a, b = random_sample(np.random.default_rng(16)), random_sample(np.random.default_rng(17))
+    stacked = {k: jnp.stack([a[k], b[k]]) for k in ("pred_r", "pred_t", "points")}
+    R, t = jax.jit(losses.hypothesis_poses)(stacked["pred_r"], stacked["pred_t"], stacked["points"])
+    assert R.shape == (2, 64, 3, 3) and t.shape == (2, 64, 3)
+    R_b, t_b = losses.hypothesis_poses(b["pred_r"], b["pred_t"], b["points"])
+    np.testing.assert_allclose(R[1], R_b, atol=1e-6)
+    np.testing.assert_allclose(t[1], t_b, atol=1e-7)
+    with pytest.raises(ValueError, match="pred_r, pred_t and points"):
+        losses.hypothesis_poses(stacked["pred_r"][:1], stacked["pred_t"], stacked["points"])
+    with pytest.raises(ValueError, match="pred_r, pred_t and points"):
+        losses.hypothesis_poses(stacked["pred_r"][..., :3], stacked["pred_t"], stacked["points"])
+    with pytest.raises(ValueError, match="pred_r, pred_t and points"):
+        losses.hypothesis_poses(stacked["pred_r"], stacked["pred_t"][:, :10], stacked["points"][:, :10])
+
+
+def test_symmetry_aware_add_keeps_float32_with_float64_enabled():
+    s = random_sample(np.random.default_rng(18))
+    targets = losses.symmetric_targets(s["R_gt"], s["t_gt"], s["model_points"], jnp.eye(3)[None], jnp.zeros((1, 3)))
+    with jax.enable_x64(True):
+        d = losses.symmetry_aware_add_distance(s["R_gt"], s["t_gt"], s["model_points"], targets)
+        assert d.dtype == jnp.float32 and float(d) < 1e-6
