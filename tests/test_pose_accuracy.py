@@ -376,3 +376,36 @@ def test_evaluate_split_with_verification_asks_for_windows_and_reports_the_score
     found = ~res["lost"]
     np.testing.assert_allclose(res["score"][found], [0.0, 0.1, 0.2, 0.4], atol=1e-6)
     assert "score" not in evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=1, batch_size=2)
+
+
+def test_add_accuracy_is_strictly_below_the_threshold_and_counts_the_lost():
+    from ctxpose_jax.evaluation.pose_accuracy import add_accuracy
+
+    errors = np.array([0.01, 0.05, 0.049, 0.2])  # 0.05 is exactly 0.1 of the diameter 0.5: not below it
+    assert add_accuracy(errors, np.zeros(4, bool), 0.5) == 0.5
+    assert add_accuracy(errors, [True, False, False, False], 0.5) == 0.25  # a lost instance fails whatever its error
+    assert add_accuracy(errors, np.zeros(4, bool), 0.5, k=0.3) == 0.75
+    assert add_accuracy([], [], 0.5) == 0.0
+
+
+def test_mspd_thresholds_scale_with_the_image_width():
+    # A translation along x moves the nearest point most: MSPD is linear in it.
+    R_gt, t_gt = _truth(1)
+    one_mm = _mspd_brute(R_gt, t_gt + [0.001, 0, 0], R_gt, t_gt)[0]
+    t_est = t_gt + [0.001 * 5.003 / one_mm, 0, 0]  # 5.003 px: just over the 5 px threshold
+    assert _mspd_brute(R_gt, t_est, R_gt, t_gt)[0] == pytest.approx(5.003, abs=1e-6)
+    args = (R_gt, t_est, R_gt, t_gt, K[None], np.zeros(1, bool), POINTS, False, SYM_R, SYM_T, DIAMETER)
+    assert pose_scores(*args)["ar_mspd"] == pytest.approx(0.9)  # all thresholds but 5 px
+    assert pose_scores(*args, image_width=641)["ar_mspd"] == pytest.approx(1.0)  # 5 px * 641 / 640 > 5.003
+    assert pose_scores(*args, image_width=1280)["ar_mspd"] == pytest.approx(1.0)
+
+
+def test_evaluate_split_times_the_batches_after_the_first(monkeypatch):
+    from ctxpose_jax.data.input_pipeline import PipelineConfig
+    from ctxpose_jax.evaluation import pose_accuracy
+
+    ticks = iter(range(0, 1000, 2))  # each reading of the clock 2 s after the last
+    monkeypatch.setattr(pose_accuracy, "time", types.SimpleNamespace(perf_counter=lambda: float(next(ticks))))
+    pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
+    res = pose_accuracy.evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, batch_size=2)
+    assert res["seconds_per_instance"] == pytest.approx(1.0)  # batches 2 and 3: 2 s each for 2 rows each
