@@ -409,3 +409,18 @@ def test_evaluate_split_times_the_batches_after_the_first(monkeypatch):
     pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
     res = pose_accuracy.evaluate_split(_CentroidPoses(), None, _Instances(), pipeline, iterations=0, batch_size=2)
     assert res["seconds_per_instance"] == pytest.approx(1.0)  # batches 2 and 3: 2 s each for 2 rows each
+
+
+def test_the_threshold_k_reaches_the_accuracy_and_vsd_counts_strictly_below_each_threshold():
+    from ctxpose_jax.evaluation.pose_accuracy import VSD_THRESHOLDS
+
+    n = len(OFFSETS)
+    R_gt, t_gt = _truth(n)
+    t_est = t_gt + OFFSETS[:, None] * [1.0, 0, 0]
+    args = (R_gt, t_est, R_gt, t_gt, np.broadcast_to(K, (n, 3, 3)), np.zeros(n, bool), POINTS, False, SYM_R, SYM_T,
+            DIAMETER)  # fmt: skip
+    for k in (0.05, 0.1, 0.3):
+        assert pose_scores(*args, k=k)["add_accuracy"] == pytest.approx(np.mean(OFFSETS < k * DIAMETER))
+    # VSD errors exactly at the first threshold are not below it.
+    vsd = np.broadcast_to(VSD_THRESHOLDS[0], (n, len(metrics.VSD_TAUS)))
+    assert pose_scores(*args, vsd_errors=vsd)["ar_vsd"] == pytest.approx(0.9)
