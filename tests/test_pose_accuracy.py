@@ -205,7 +205,9 @@ def test_eval_step_scores_every_stage_of_known_poses_and_appends_icp():
     np.testing.assert_array_equal(fitted["add"][:3], out["add"])
     with pytest.raises(ValueError, match=r"icp_from must be a refinement count in 0..2, got 3"):
         eval_step(None, batch, model=model, iterations=2, icp_iterations=5, icp_from=3)
-    with pytest.raises(ValueError, match="verification needs the batch's depth windows"):
+    with pytest.raises(
+        ValueError, match=r"^verification needs the batch's depth windows \(PipelineConfig.fit_window\)$"
+    ):
         from ctxpose_jax.pose.verification import VerificationConfig
 
         eval_step(None, batch, model=model, iterations=2, verification=VerificationConfig())
@@ -291,7 +293,7 @@ def _with_window(sample, fill, size):
 
 def _stub_verification(monkeypatch):
     """Replaces the verification by a stub that records its arguments and returns the truth moved
-    5 mm along y as the verified pose, each row's depth window's mean as its score."""
+    5 mm along y as the verified pose (its last stage), each row's depth window's mean as its score."""
     from ctxpose_jax.evaluation import pose_accuracy
 
     calls = []
@@ -299,8 +301,10 @@ def _stub_verification(monkeypatch):
     def verified_poses(model, params, batch, window, model_points, config, iterations, icp_iterations):
         calls.append(dict(model=model, params=params, points=batch.points, window=window, model_points=model_points,
                           config=config, iterations=iterations, icp_iterations=icp_iterations))  # fmt: skip
-        R = jnp.broadcast_to(batch_truth[0], (iterations + 2, *batch_truth[0].shape))
-        t = jnp.broadcast_to(batch_truth[1] + jnp.array([0.0, 0.005, 0.0]), (iterations + 2, *batch_truth[1].shape))
+        # The stages before the last: turned by the box's symmetry and 0.5 m off.
+        last = (jnp.arange(iterations + 2) == iterations + 1)[:, None, None]
+        R = jnp.where(last[..., None], batch_truth[0][None], (batch_truth[0] @ TURN_Z)[None])
+        t = batch_truth[1][None] + jnp.where(last, jnp.array([0.0, 0.005, 0.0]), jnp.array([0.0, 0.5, 0.0]))
         return types.SimpleNamespace(rotations=R, translations=t, score=jnp.mean(window.depth, axis=(1, 2)))
 
     batch_truth = []
@@ -424,3 +428,31 @@ def test_the_threshold_k_reaches_the_accuracy_and_vsd_counts_strictly_below_each
     # VSD errors exactly at the first threshold are not below it.
     vsd = np.broadcast_to(VSD_THRESHOLDS[0], (n, len(metrics.VSD_TAUS)))
     assert pose_scores(*args, vsd_errors=vsd)["ar_vsd"] == pytest.approx(0.9)
+
+
+class _ParamsChecked(_KnownPoses):
+    def estimate_pose(self, params, batch, iterations):
+        assert params is self.params
+        return super().estimate_pose(params, batch, iterations)
+
+
+def test_eval_step_passes_the_parameters_and_fits_icp_from_the_network_pose_by_default():
+    from ctxpose_jax.evaluation.pose_accuracy import eval_step
+    from ctxpose_jax.lib3d import icp
+
+    R_gt, t_gt = _truth(2)
+    model, batch = _ParamsChecked(R_gt, t_gt), _batch(R_gt, t_gt, [False, False])
+    model.params = {"w": 1.0}
+    out = eval_step(model.params, batch, model=model, iterations=2, icp_iterations=1)
+    assert out["R"].shape == (4, 2, 3, 3)  # one ICP iteration is a stage too
+    # From stage 0 (the network's pose), one iteration: what icp_each gives for one iteration from there.
+    start = np.asarray(out["t"][0]) + [0.004, 0.0, 0.0]
+    model.t_gt = start.astype(np.float32)
+    moved = eval_step(model.params, batch, model=model, iterations=2, icp_iterations=1)
+    one = icp.icp_each(moved["R"][0], moved["t"][0], jnp.asarray(batch.points), jnp.asarray(batch.model_points), 1)
+    np.testing.assert_allclose(moved["t"][3], one.translation, atol=1e-6)
+    later = icp.icp_each(moved["R"][1], moved["t"][1], jnp.asarray(batch.points), jnp.asarray(batch.model_points), 1)
+    assert not np.allclose(one.translation, later.translation, atol=1e-4)
+    thirty = icp.icp_each(moved["R"][0], moved["t"][0], jnp.asarray(batch.points), jnp.asarray(batch.model_points),
+                          30)  # fmt: skip
+    assert not np.allclose(one.translation, thirty.translation, atol=1e-5)
