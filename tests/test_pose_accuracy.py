@@ -291,9 +291,10 @@ def _with_window(sample, fill, size):
     return sample._replace(depth_window=window)
 
 
-def _stub_verification(monkeypatch):
-    """Replaces the verification by a stub that records its arguments and returns the truth moved
-    5 mm along y as the verified pose (its last stage), each row's depth window's mean as its score."""
+def _stub_verification(monkeypatch, R_true, t_true):
+    """Replaces the verification by a stub that records its arguments and returns the truth
+    ``(B, 3, 3)``, ``(B, 3)`` moved 5 mm along y as the verified pose (its last stage), each row's
+    depth window's mean as its score."""
     from ctxpose_jax.evaluation import pose_accuracy
 
     calls = []
@@ -303,13 +304,12 @@ def _stub_verification(monkeypatch):
                           config=config, iterations=iterations, icp_iterations=icp_iterations))  # fmt: skip
         # The stages before the last: turned by the box's symmetry and 0.5 m off.
         last = (jnp.arange(iterations + 2) == iterations + 1)[:, None, None]
-        R = jnp.where(last[..., None], batch_truth[0][None], (batch_truth[0] @ TURN_Z)[None])
-        t = batch_truth[1][None] + jnp.where(last, jnp.array([0.0, 0.005, 0.0]), jnp.array([0.0, 0.5, 0.0]))
+        R = jnp.where(last[..., None], R_true[None], (R_true @ TURN_Z)[None])
+        t = t_true[None] + jnp.where(last, jnp.array([0.0, 0.005, 0.0]), jnp.array([0.0, 0.5, 0.0]))
         return types.SimpleNamespace(rotations=R, translations=t, score=jnp.mean(window.depth, axis=(1, 2)))
 
-    batch_truth = []
     monkeypatch.setattr(pose_accuracy.verification_lib, "verified_poses", verified_poses)
-    return calls, batch_truth
+    return calls
 
 
 def test_eval_step_appends_the_verified_pose_and_its_score(monkeypatch):
@@ -317,9 +317,8 @@ def test_eval_step_appends_the_verified_pose_and_its_score(monkeypatch):
     from ctxpose_jax.evaluation.pose_accuracy import eval_step
     from ctxpose_jax.pose.verification import VerificationConfig
 
-    calls, batch_truth = _stub_verification(monkeypatch)
     R_gt, t_gt = _truth(2)
-    batch_truth += [jnp.asarray(R_gt, jnp.float32), jnp.asarray(t_gt, jnp.float32)]
+    calls = _stub_verification(monkeypatch, jnp.asarray(R_gt, jnp.float32), jnp.asarray(t_gt, jnp.float32))
     model, config = _KnownPoses(R_gt, t_gt), VerificationConfig(window=4)
     pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8, fit_window=4)
     samples = [
@@ -368,8 +367,7 @@ def test_evaluate_split_with_verification_asks_for_windows_and_reports_the_score
     from ctxpose_jax.evaluation.pose_accuracy import evaluate_split
     from ctxpose_jax.pose.verification import VerificationConfig
 
-    calls, batch_truth = _stub_verification(monkeypatch)
-    batch_truth += [jnp.broadcast_to(jnp.eye(3), (2, 3, 3)), jnp.zeros((2, 3))]  # a batch of 2
+    calls = _stub_verification(monkeypatch, jnp.broadcast_to(jnp.eye(3), (2, 3, 3)), jnp.zeros((2, 3)))  # batches of 2
     pipeline = PipelineConfig(num_points=len(POINTS), num_model_points=len(POINTS), crop_size=8)
     instances = _WindowedInstances()
     res = evaluate_split(_CentroidPoses(), {"shift": jnp.zeros(3)}, instances, pipeline, iterations=1, batch_size=2,
