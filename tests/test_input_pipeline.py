@@ -461,3 +461,227 @@ def test_largest_region_bbox_is_the_biggest_8_connected_region_in_frame_coordina
     tie[40:42, 3:5] = tie[10:12, 60:62] = True  # equal areas: the one met first row by row
     assert ip.largest_region_bbox(tie) == (60, 10, 2, 2)
     assert ip.largest_region_bbox(mask[20:22, 20:22]) == (0, 0, 2, 2)
+
+
+def test_check_frame_messages_name_the_frame_and_the_values():
+    frame, _ = synthetic_frame()
+    ip.check_frame(frame)  # a good frame passes
+    with pytest.raises(ValueError) as e:
+        ip.check_frame(frame._replace(rgb=frame.rgb[..., :2]))
+    assert str(e.value) == "synthetic: colour image must be (H, W, 3) uint8, got (480, 640, 2) uint8"
+    with pytest.raises(ValueError, match=r"^synthetic: colour image must be .* got \(480, 640\) uint8$"):
+        ip.check_frame(frame._replace(rgb=frame.rgb[..., 0]))
+    with pytest.raises(ValueError) as e:
+        ip.check_frame(frame._replace(depth=frame.depth[:, :-1]))
+    assert str(e.value) == "synthetic: depth image (480, 639) and colour image (480, 640) differ in size"
+    for bad in (np.eye(4), np.diag([0.0, 1.0, 1.0]), np.diag([1.0, -1.0, 1.0]), np.diag([1.0, 1.0, np.inf])):
+        with pytest.raises(ValueError) as e:
+            ip.check_frame(frame._replace(K=bad))
+        assert str(e.value) == (
+            f"synthetic: camera matrix K must be a finite (3, 3) with positive focal lengths, got {bad.tolist()}"
+        )
+    with pytest.raises(ValueError) as e:
+        ip.check_frame(frame._replace(depth=np.full_like(frame.depth, -1.0)))
+    assert str(e.value) == "synthetic: depth image has no valid (non-zero) measurement"
+    one = np.zeros_like(frame.depth)
+    one[479, 639] = 0.5
+    ip.check_frame(frame._replace(depth=one))  # one measurement is enough
+
+
+def test_boxes_of_masks_count_pixels():
+    mask = np.zeros((40, 60), bool)
+    assert ip.bbox_of(mask) == (0, 0, 0, 0) and ip.largest_region_bbox(mask) == (0, 0, 0, 0)
+    mask[7, 11] = True
+    assert ip.bbox_of(mask) == (11, 7, 1, 1) and ip.largest_region_bbox(mask) == (11, 7, 1, 1)
+    mask[5:9, 20:30] = True  # the larger region, 10 wide and 4 high
+    assert ip.bbox_of(mask) == (11, 5, 19, 4)
+    assert ip.largest_region_bbox(mask) == (20, 5, 10, 4)
+    mask[30:40, 50:60] = True  # larger still, at the mask's far corner
+    assert ip.bbox_of(mask) == (11, 5, 49, 35)
+    assert ip.largest_region_bbox(mask) == (50, 30, 10, 10)
+    diagonal = np.eye(6, dtype=bool)  # 8-connected: one region
+    assert ip.largest_region_bbox(np.pad(diagonal, ((3, 0), (2, 0)))) == (2, 3, 6, 6)
+    assert all(type(v) is int for v in ip.bbox_of(mask) + ip.largest_region_bbox(mask))
+
+
+def test_normalise_image_values():
+    image = np.array([[[0, 128, 255]]], np.uint8)
+    expected = (np.array([0, 128, 255]) / 255 - ip.IMAGENET_MEAN) / ip.IMAGENET_STD
+    out = ip.normalise_image(image)
+    assert out.dtype == np.float32 and out.shape == (1, 1, 3)
+    np.testing.assert_allclose(out[0, 0], expected, rtol=1e-6)
+    reference = ip.normalise_image(image, reference=True)
+    np.testing.assert_allclose(reference[0, 0], (np.array([0, 128, 255]) - ip.IMAGENET_MEAN) / ip.IMAGENET_STD)
+
+
+def test_cut_occluder_boxes_part_of_the_object_in_one_colour():
+    crop = np.full((60, 80, 3), 7, np.uint8)
+    mask = np.zeros((60, 80), bool)
+    mask[10:50, 20:60] = True  # the object: 40 x 40 pixels
+    heights, widths, tops, lefts = [], [], [], []
+    for seed in range(300):
+        out, out_mask = ip._cut_occluder(crop, mask, np.random.default_rng(seed))
+        assert crop.max() == 7 and mask.sum() == 1600  # the inputs are left alone
+        changed = np.any(out != crop, -1) | (mask & ~out_mask)
+        rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        assert changed[box].all()  # one box
+        assert not out_mask[box].any() and np.array_equal(out_mask | changed, mask | changed)
+        colours = out[box].reshape(-1, 3)
+        assert (colours == colours[0]).all() and out_mask.any()
+        heights.append(len(rows))
+        widths.append(len(cols))
+        tops.append(rows[0])
+        lefts.append(cols[0])
+    # Sides of 0.2 to 0.5 of the object's, plus one pixel; the box reaches into the object.
+    for sides in (heights, widths):
+        assert 9 <= min(sides) <= 10 and 20 <= max(sides) <= 21
+    assert min(tops) < 10 - 3 and max(tops) > 40 and min(lefts) < 20 - 3 and max(lefts) > 50
+    for top, height in zip(tops, heights, strict=True):
+        assert 10 - height // 2 <= top < 50 - height // 2
+    empty = np.zeros_like(mask)
+    same_crop, same_mask = ip._cut_occluder(crop, empty, np.random.default_rng(0))
+    assert same_crop is crop and same_mask is empty
+
+
+def test_cut_occluder_is_clipped_at_the_crop_edge():
+    crop = np.zeros((30, 30, 3), np.uint8)
+    mask = np.zeros((30, 30), bool)
+    mask[0:10, 0:10] = True  # the object in the crop's corner: boxes often start above or left of it
+    for seed in range(50):
+        _, out_mask = ip._cut_occluder(crop, mask, np.random.default_rng(seed))
+        removed = mask & ~out_mask
+        rows, cols = np.flatnonzero(removed.any(1)), np.flatnonzero(removed.any(0))
+        assert len(rows) >= 3 and len(cols) >= 3, seed  # sides of at least 0.2 * 10 + 1 pixels, none cut away
+        assert removed[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].all()
+
+
+def test_occlusion_is_drawn_with_its_probability():
+    frame, inst = synthetic_frame()  # 4,800 mask pixels
+    cfg = ip.PipelineConfig(num_points=6000, augment=True, occlusion_probability=0.5, colour_jitter=(0, 0, 0, 0))
+    # More points than pixels: every chosen pixel is kept, so an occluder shows as fewer distinct points.
+    distinct = [
+        len(np.unique(ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(seed)).points, axis=0))
+        for seed in range(40)
+    ]
+    occluded = sum(n < 4800 for n in distinct)
+    assert 10 <= occluded <= 30 and set(distinct) - {4800}
+    never = ip.PipelineConfig(augment=True, occlusion_probability=0.0)
+    always = ip.PipelineConfig(augment=True, occlusion_probability=1.0)
+    small = synthetic_frame(np.ravel_multi_index(np.mgrid[220:230, 330:340].reshape(2, -1), (480, 640)))
+    for seed in range(5):
+        s = ip.prepare_sample(*small, MODEL, 0, False, never._replace(min_points=100), np.random.default_rng(seed))
+        assert isinstance(s, ip.Sample)  # 100 pixels, all kept
+        s = ip.prepare_sample(*small, MODEL, 0, False, always._replace(min_points=100), np.random.default_rng(seed))
+        assert isinstance(s, ip.Lost) and s.kind == "too few points"
+
+
+def test_prepare_sample_maps_each_pixel_into_the_resized_crop_and_draws_model_points():
+    frame, inst = synthetic_frame()  # the mask: rows 200-259, columns 300-379
+    rmin, rmax, cmin, cmax = ip.crop_window(inst.bbox)
+    cfg = ip.PipelineConfig(num_points=500, crop_size=40, num_model_points=300)
+    s = ip.prepare_sample(frame, inst, MODEL, 4, True, cfg, np.random.default_rng(3))
+    u, v = np.asarray(geometry.project_points(s.points, K)).T
+    r, c = np.round(v).astype(int) - rmin, np.round(u).astype(int) - cmin
+    hc, wc = rmax - rmin, cmax - cmin
+    expected = np.floor((r + 0.5) * 40 / hc).astype(int) * 40 + np.floor((c + 0.5) * 40 / wc).astype(int)
+    np.testing.assert_array_equal(s.choose, expected)
+    assert s.choose.dtype == np.int32 and s.obj == 4 and s.symmetric is True
+    # The image is the crop resized to 40 x 40.
+    resized = cv2_resize(frame.rgb[rmin:rmax, cmin:cmax], 40)
+    np.testing.assert_allclose(s.image, ip.normalise_image(resized), atol=1e-6)
+    # 300 distinct model vertices (more vertices than asked: no repetition), under the pose.
+    assert len(np.unique(s.model_points, axis=0)) == 300
+    assert all(np.any(np.all(np.isclose(MODEL, p, atol=1e-7), 1)) for p in s.model_points[:20])
+    few = MODEL[:100]
+    s = ip.prepare_sample(frame, inst, few, 4, True, cfg, np.random.default_rng(3))
+    assert len(np.unique(s.model_points, axis=0)) <= 100 and s.model_points.shape == (300, 3)
+    for field in ("image", "points", "model_points", "target", "R_gt", "t_gt"):
+        assert getattr(s, field).dtype == np.float32, field
+    # Without model vertices (inference) the model points and target are zeros at the pose's origin.
+    s = ip.prepare_sample(frame, inst, None, 4, True, cfg, np.random.default_rng(3))
+    np.testing.assert_array_equal(s.model_points, np.zeros((300, 3)))
+    np.testing.assert_allclose(s.target, np.tile([0, 0, 0.8], (300, 1)), atol=1e-7)
+    assert s.depth_window is None
+
+
+def cv2_resize(image, size):
+    import cv2
+
+    return cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+def test_prepare_sample_lost_reasons_and_threshold():
+    frame, inst = synthetic_frame()  # 4,800 mask pixels
+    cfg = ip.PipelineConfig(min_points=4800)
+    assert isinstance(ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(0)), ip.Sample)
+    lost = ip.prepare_sample(frame, inst, MODEL, 5, False, cfg._replace(min_points=4801), np.random.default_rng(0))
+    assert lost == ip.Lost(5, "too few points", "4800 valid points, fewer than 4801")
+    for bbox in ((300, 200, 0, 60), (300, 200, 80, 0), (300, 200, -1, 60)):
+        assert ip.prepare_sample(
+            frame, inst._replace(bbox=bbox), MODEL, 5, False, cfg, np.random.default_rng(0)
+        ) == ip.Lost(5, "empty mask")
+
+
+def test_prepare_sample_translation_noise_setting():
+    frame, inst = synthetic_frame()
+    cfg = ip.PipelineConfig(augment=True, occlusion_probability=0.0, translation_noise=0.0)
+    s = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(0))
+    np.testing.assert_array_equal(s.t_gt, np.float32([0, 0, 0.8]))
+    np.testing.assert_allclose(s.points[:, 2], 0.8, atol=1e-7)
+    shifts = []
+    for seed in range(30):
+        s = ip.prepare_sample(
+            frame, inst, MODEL, 0, False, cfg._replace(translation_noise=0.01), np.random.default_rng(seed)
+        )
+        shifts.append(s.t_gt - [0, 0, 0.8])
+    shifts = np.array(shifts)
+    assert np.abs(shifts).max() <= 0.01 and shifts.min() < -0.005 and shifts.max() > 0.005
+
+
+def test_prepare_sample_depth_window_is_the_crop_windows():
+    from ctxpose_jax.lib3d.depth_fit import depth_window
+
+    frame, inst = synthetic_frame()
+    cfg = ip.PipelineConfig(fit_window=12)
+    s = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(0))
+    expected = depth_window(frame.depth, inst.mask, K, ip.crop_window(inst.bbox), 12)
+    for got, want in zip(s.depth_window, expected, strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_stack_samples_fills_lost_rows_with_neutral_values():
+    frame, inst = synthetic_frame()
+    cfg = ip.PipelineConfig(num_points=64, num_model_points=32, crop_size=16, fit_window=8)
+    a = ip.prepare_sample(frame, inst, MODEL, 1, True, cfg, np.random.default_rng(0))
+    b = ip.prepare_sample(frame, inst, MODEL, 2, False, cfg, np.random.default_rng(1))
+    batch = ip.stack_samples([a, ip.Lost(6, "empty mask"), b], cfg)
+    for field in ip.Sample._fields[:-1]:
+        got = getattr(batch, field)
+        np.testing.assert_array_equal(got[0], getattr(a, field), err_msg=field)
+        np.testing.assert_array_equal(got[2], getattr(b, field), err_msg=field)
+    np.testing.assert_array_equal(batch.valid, [True, False, True])
+    np.testing.assert_array_equal(batch.obj, [1, 6, 2])
+    np.testing.assert_array_equal(batch.symmetric, [True, False, False])
+    assert batch.obj.dtype == np.int32 and batch.symmetric.dtype == bool and batch.valid.dtype == bool
+    shapes = {"image": (16, 16, 3), "points": (64, 3), "choose": (64,), "model_points": (32, 3), "target": (32, 3)}
+    for field, shape in shapes.items():
+        row = getattr(batch, field)[1]
+        assert row.shape == shape and not row.any(), field
+        assert row.dtype == (np.int32 if field == "choose" else np.float32), field
+    np.testing.assert_array_equal(batch.R_gt[1], np.eye(3))
+    np.testing.assert_array_equal(batch.t_gt[1], np.zeros(3))
+    assert batch.R_gt.dtype == batch.t_gt.dtype == np.float32
+    windows = batch.depth_window
+    for field in windows._fields:
+        np.testing.assert_array_equal(getattr(windows, field)[0], getattr(a.depth_window, field), err_msg=field)
+        np.testing.assert_array_equal(getattr(windows, field)[2], getattr(b.depth_window, field), err_msg=field)
+    for field in ("depth", "near", "mask", "near_mask"):
+        row = getattr(windows, field)[1]
+        assert row.shape == (8, 8) and row.dtype == np.float32 and not row.any(), field
+    np.testing.assert_array_equal(windows.window[1], [0, 0, 1, 1])
+    np.testing.assert_array_equal(windows.K[1], np.eye(3))
+    assert windows.window.dtype == windows.K.dtype == np.float32
+    plain = ip.PipelineConfig(num_points=64, num_model_points=32, crop_size=16)
+    batch = ip.stack_samples([ip.Lost(0, "empty mask")], plain)
+    assert batch.depth_window is None and batch.image.shape == (1, 16, 16, 3) and batch.obj.tolist() == [0]
