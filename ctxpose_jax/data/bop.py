@@ -70,8 +70,12 @@ def _field(entry: dict, key: str, path: pathlib.Path, where: str, size: int | No
             raise BopFormatError(f"{path}: {where} field '{key}' must be an integer, got {value!r}")
         return value
     if size is not None:
-        value = np.asarray(value, dtype=np.float64)
-        if value.size != size or not np.all(np.isfinite(value)):
+        try:
+            value = np.asarray(value, dtype=np.float64)
+            numbers = value.size == size and bool(np.all(np.isfinite(value)))
+        except (TypeError, ValueError):  # text, or nested objects
+            numbers = False
+        if not numbers:
             raise BopFormatError(f"{path}: {where} field '{key}' must be {size} finite numbers, got {entry[key]!r}")
     return value
 
