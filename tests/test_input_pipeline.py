@@ -13,6 +13,21 @@ from ctxpose_jax.lib3d import geometry
 K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
 
 
+def test_crop_window_at_the_image_edges():
+    # Boxes end at most at row 479 and column 639 (the reference's clipping), then round up.
+    assert ip.crop_window((100, 401, 50, 79)) == (400, 480, 85, 165)  # 401..479: 78 rows -> 80
+    assert ip.crop_window((100, 400, 50, 80)) == (399, 479, 85, 165)  # 400..479: 79 rows -> 80
+    assert ip.crop_window((561, 100, 79, 50)) == (85, 165, 560, 640)
+    assert ip.crop_window((560, 100, 80, 50)) == (85, 165, 559, 639)
+    assert ip.crop_window((620, 100, 19, 50)) == (85, 165, 600, 640)  # shifted back left
+    assert ip.crop_window((100, 461, 50, 18)) == (440, 480, 85, 165)  # shifted back up
+    assert ip.crop_window((0, 0, 41, 41)) == (0, 80, 0, 80)  # shifted back right and down
+    assert ip.crop_window((-5, -3, 46, 44)) == (0, 80, 0, 80)  # starts clipped at 0
+    assert ip.crop_window((10, 20, 40, 40)) == (20, 60, 10, 50)  # sizes on the list stay
+    assert ip.crop_window((10, 200, 100, 30), height=240, width=320) == (195, 235, 0, 120)
+    assert ip.crop_window((300, 230, 15, 9), height=240, width=320) == (200, 240, 280, 320)
+
+
 def test_crop_window_follows_the_reference():
     assert ip.crop_window((100, 50, 45, 70)) == (45, 125, 82, 162)
     assert ip.crop_window((100, 50, 80, 80)) == (50, 130, 100, 180)  # on the list: unchanged
@@ -474,7 +489,10 @@ def test_check_frame_messages_name_the_frame_and_the_values():
     with pytest.raises(ValueError) as e:
         ip.check_frame(frame._replace(depth=frame.depth[:, :-1]))
     assert str(e.value) == "synthetic: depth image (480, 639) and colour image (480, 640) differ in size"
-    for bad in (np.eye(4), np.diag([0.0, 1.0, 1.0]), np.diag([1.0, -1.0, 1.0]), np.diag([1.0, 1.0, np.inf])):
+    ip.check_frame(frame._replace(K=np.array([[0.5, 0, 320], [0, 0.5, 240], [0, 0, 1.0]])))  # small but positive
+    fy_zero = np.array([[500.0, 0, 320], [0, 0, 240], [0, 0, 1]])
+    fy_negative = np.array([[500.0, 0, 320], [0, -500, 240], [0, 0, 1]])
+    for bad in (np.eye(4), np.diag([0.0, 1.0, 1.0]), fy_zero, fy_negative, np.diag([1.0, 1.0, np.inf])):
         with pytest.raises(ValueError) as e:
             ip.check_frame(frame._replace(K=bad))
         assert str(e.value) == (
@@ -499,6 +517,10 @@ def test_boxes_of_masks_count_pixels():
     mask[30:40, 50:60] = True  # larger still, at the mask's far corner
     assert ip.bbox_of(mask) == (11, 5, 49, 35)
     assert ip.largest_region_bbox(mask) == (50, 30, 10, 10)
+    middle = np.zeros((20, 20), bool)
+    middle[0, 0] = middle[3, 2:5] = middle[18, 18] = True
+    middle[1:6, 10:16] = True  # the largest, the second region in raster order
+    assert ip.largest_region_bbox(middle) == (10, 1, 6, 5)
     diagonal = np.eye(6, dtype=bool)  # 8-connected: one region
     assert ip.largest_region_bbox(np.pad(diagonal, ((3, 0), (2, 0)))) == (2, 3, 6, 6)
     assert all(type(v) is int for v in ip.bbox_of(mask) + ip.largest_region_bbox(mask))
@@ -518,8 +540,8 @@ def test_cut_occluder_boxes_part_of_the_object_in_one_colour():
     crop = np.full((60, 80, 3), 7, np.uint8)
     mask = np.zeros((60, 80), bool)
     mask[10:50, 20:60] = True  # the object: 40 x 40 pixels
-    heights, widths, tops, lefts = [], [], [], []
-    for seed in range(300):
+    heights, widths, tops, lefts, colours_seen = [], [], [], [], []
+    for seed in range(1000):
         out, out_mask = ip._cut_occluder(crop, mask, np.random.default_rng(seed))
         assert crop.max() == 7 and mask.sum() == 1600  # the inputs are left alone
         changed = np.any(out != crop, -1) | (mask & ~out_mask)
@@ -529,16 +551,24 @@ def test_cut_occluder_boxes_part_of_the_object_in_one_colour():
         assert not out_mask[box].any() and np.array_equal(out_mask | changed, mask | changed)
         colours = out[box].reshape(-1, 3)
         assert (colours == colours[0]).all() and out_mask.any()
+        colours_seen.append(colours[0])
         heights.append(len(rows))
         widths.append(len(cols))
         tops.append(rows[0])
         lefts.append(cols[0])
     # Sides of 0.2 to 0.5 of the object's, plus one pixel; the box reaches into the object.
     for sides in (heights, widths):
-        assert 9 <= min(sides) <= 10 and 20 <= max(sides) <= 21
-    assert min(tops) < 10 - 3 and max(tops) > 40 and min(lefts) < 20 - 3 and max(lefts) > 50
-    for top, height in zip(tops, heights, strict=True):
-        assert 10 - height // 2 <= top < 50 - height // 2
+        assert min(sides) == 9 and max(sides) == 20  # int(0.2 * 40) + 1 and int(0.5 * 40 - eps) + 1
+    # The box's first row (column) is uniform in [first - side // 2, end - side // 2): both ends drawn.
+    for starts, sides, first, end in ((tops, heights, 10, 50), (lefts, widths, 20, 60)):
+        low = [start - (first - side // 2) for start, side in zip(starts, sides, strict=True)]
+        high = [(end - side // 2 - 1) - start for start, side in zip(starts, sides, strict=True)]
+        assert min(low) == 0 and min(high) == 0
+        assert min(h for h, side in zip(high, sides, strict=True) if side % 2) == 0
+        assert min(lo for lo, side in zip(low, sides, strict=True) if side % 2) == 0
+    # One colour, its channels drawn apart, scaled by 0.6-1: a mean of about 127.5 * 0.8.
+    colours_seen = np.array(colours_seen, float)
+    assert 95 < colours_seen.mean() < 110 and np.mean(np.ptp(colours_seen, 1) > 0) > 0.9
     empty = np.zeros_like(mask)
     same_crop, same_mask = ip._cut_occluder(crop, empty, np.random.default_rng(0))
     assert same_crop is crop and same_mask is empty
@@ -548,12 +578,16 @@ def test_cut_occluder_is_clipped_at_the_crop_edge():
     crop = np.zeros((30, 30, 3), np.uint8)
     mask = np.zeros((30, 30), bool)
     mask[0:10, 0:10] = True  # the object in the crop's corner: boxes often start above or left of it
+    first_rows, first_cols = [], []
     for seed in range(50):
         _, out_mask = ip._cut_occluder(crop, mask, np.random.default_rng(seed))
         removed = mask & ~out_mask
         rows, cols = np.flatnonzero(removed.any(1)), np.flatnonzero(removed.any(0))
         assert len(rows) >= 3 and len(cols) >= 3, seed  # sides of at least 0.2 * 10 + 1 pixels, none cut away
         assert removed[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].all()
+        first_rows.append(rows[0])
+        first_cols.append(cols[0])
+    assert min(first_rows) == 0 and min(first_cols) == 0  # boxes starting above or left start at the edge
 
 
 def test_occlusion_is_drawn_with_its_probability():
@@ -637,6 +671,7 @@ def test_prepare_sample_translation_noise_setting():
         shifts.append(s.t_gt - [0, 0, 0.8])
     shifts = np.array(shifts)
     assert np.abs(shifts).max() <= 0.01 and shifts.min() < -0.005 and shifts.max() > 0.005
+    assert np.all(np.ptp(shifts, axis=1) > 0)  # drawn per axis
 
 
 def test_prepare_sample_depth_window_is_the_crop_windows():
@@ -685,3 +720,40 @@ def test_stack_samples_fills_lost_rows_with_neutral_values():
     plain = ip.PipelineConfig(num_points=64, num_model_points=32, crop_size=16)
     batch = ip.stack_samples([ip.Lost(0, "empty mask")], plain)
     assert batch.depth_window is None and batch.image.shape == (1, 16, 16, 3) and batch.obj.tolist() == [0]
+
+
+def test_prepare_sample_thin_masks_small_frames_and_whole_windows():
+    # A mask one column wide is an object (a box of width 1).
+    pixels = np.ravel_multi_index((np.arange(200, 260), np.full(60, 330)), (480, 640))
+    frame, inst = synthetic_frame(pixels)
+    assert inst.bbox == (330, 200, 1, 60)
+    s = ip.prepare_sample(frame, inst, MODEL, 0, False, ip.PipelineConfig(num_points=60), np.random.default_rng(0))
+    assert isinstance(s, ip.Sample) and len(np.unique(s.points, axis=0)) == 60
+    # A mask filling its crop window: the last row and column of the crop reach the image's last cells.
+    frame, inst = synthetic_frame(np.ravel_multi_index(np.mgrid[200:280, 300:380].reshape(2, -1), (480, 640)))
+    assert ip.crop_window(inst.bbox) == (200, 280, 300, 380)
+    cfg = ip.PipelineConfig(num_points=6400, crop_size=40)
+    s = ip.prepare_sample(frame, inst, MODEL, 0, False, cfg, np.random.default_rng(0))
+    np.testing.assert_array_equal(np.sort(s.choose), np.repeat(np.arange(1600), 4))
+    # A 240 x 320 frame: the window is the frame's, not a 480 x 640 one's.
+    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3)).astype(np.uint8)
+    mask = np.zeros((240, 320), bool)
+    mask[225:240, 300:320] = True
+    small = ip.Frame(rgb, np.full((240, 320), 0.5, np.float32), K, "small")
+    inst = ip.Instance(1, mask, (300, 225, 20, 15), np.eye(3), np.array([0.0, 0.0, 0.5]))
+    cfg = ip.PipelineConfig(num_points=300, crop_size=40)
+    s = ip.prepare_sample(small, inst, MODEL, 0, False, cfg, np.random.default_rng(0))
+    rmin, rmax, cmin, cmax = ip.crop_window(inst.bbox, 240, 320)
+    np.testing.assert_allclose(s.image, ip.normalise_image(cv2_resize(rgb[rmin:rmax, cmin:cmax], 40)), atol=1e-6)
+    u, v = np.asarray(geometry.project_points(s.points, K)).T
+    r, c = np.round(v).astype(int) - rmin, np.round(u).astype(int) - cmin
+    expected = np.floor((r + 0.5) * 40 / (rmax - rmin)).astype(int) * 40 + np.floor((c + 0.5) * 40 / (cmax - cmin))
+    np.testing.assert_array_equal(s.choose, expected.astype(int))
+
+
+def test_as_many_model_vertices_as_model_points_are_each_drawn_once():
+    frame, inst = synthetic_frame()
+    cfg = ip.PipelineConfig(num_model_points=200)
+    for seed in range(3):
+        s = ip.prepare_sample(frame, inst, MODEL[:200], 0, False, cfg, np.random.default_rng(seed))
+        assert len(np.unique(s.model_points, axis=0)) == 200
