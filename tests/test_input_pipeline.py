@@ -566,9 +566,11 @@ def test_cut_occluder_boxes_part_of_the_object_in_one_colour():
         assert min(low) == 0 and min(high) == 0
         assert min(h for h, side in zip(high, sides, strict=True) if side % 2) == 0
         assert min(lo for lo, side in zip(low, sides, strict=True) if side % 2) == 0
-    # One colour, its channels drawn apart, scaled by 0.6-1: a mean of about 127.5 * 0.8.
+    # One colour, its channels drawn apart in 0-255, scaled by 0.6-1: a mean of 127.5 * 0.8, and few
+    # channels above 0.8 * 255 (about 4 % of them; 13 % were the scale drawn in 0.6-2).
     colours_seen = np.array(colours_seen, float)
-    assert 95 < colours_seen.mean() < 110 and np.mean(np.ptp(colours_seen, 1) > 0) > 0.9
+    assert 95 < colours_seen.mean() < 104 and np.mean(np.ptp(colours_seen, 1) > 0) > 0.9
+    assert np.mean(colours_seen > 204) < 0.07
     empty = np.zeros_like(mask)
     same_crop, same_mask = ip._cut_occluder(crop, empty, np.random.default_rng(0))
     assert same_crop is crop and same_mask is empty
@@ -671,7 +673,7 @@ def test_prepare_sample_translation_noise_setting():
         shifts.append(s.t_gt - [0, 0, 0.8])
     shifts = np.array(shifts)
     assert np.abs(shifts).max() <= 0.01 and shifts.min() < -0.005 and shifts.max() > 0.005
-    assert np.all(np.ptp(shifts, axis=1) > 0)  # drawn per axis
+    assert np.all(np.ptp(shifts, axis=1) > 1e-4)  # drawn per axis (float32 rounding is below 1e-7)
 
 
 def test_prepare_sample_depth_window_is_the_crop_windows():
