@@ -378,3 +378,79 @@ def test_rendered_masks_keep_what_the_depth_does_not_hide(dataset):
     mesh = ds.model_mesh(1)
     np.testing.assert_allclose(mesh.extents, [0.04] * 3, rtol=1e-12)
     assert ds.model_mesh(1) is mesh
+
+
+def test_each_numeric_field_names_its_file_and_entry(dataset):
+    scene = dataset / "test/000002"
+    cases = [
+        (dataset / "models/models_info.json", lambda d: d["2"].update(diameter=[61, 1]),
+         "object 2 field 'diameter' must be 1 finite numbers, got [61, 1]"),
+        (scene / "scene_camera.json", lambda d: d["3"].update(cam_K=K[:8]),
+         f"image 3 field 'cam_K' must be 9 finite numbers, got {K[:8]}"),
+        (scene / "scene_camera.json", lambda d: d["3"].update(depth_scale=[0.1, 0.1]),
+         "image 3 field 'depth_scale' must be 1 finite numbers, got [0.1, 0.1]"),
+        (scene / "scene_gt.json", lambda d: d["3"][1].update(obj_id="2"),
+         "image 3 instance 1 field 'obj_id' must be an integer, got '2'"),
+        (scene / "scene_gt.json", lambda d: d["3"][1].update(cam_R_m2c=R_X90 + [0]),
+         f"image 3 instance 1 field 'cam_R_m2c' must be 9 finite numbers, got {R_X90 + [0]}"),
+        (scene / "scene_gt.json", lambda d: d["3"][1].update(cam_t_m2c=[1, 2]),
+         "image 3 instance 1 field 'cam_t_m2c' must be 3 finite numbers, got [1, 2]"),
+        (scene / "scene_gt_info.json", lambda d: d["3"][1].update(bbox_visib=[1, 2, 3]),
+         "image 3 instance 1 field 'bbox_visib' must be 4 finite numbers, got [1, 2, 3]"),
+        (scene / "scene_gt_info.json", lambda d: d["3"][1].update(px_count_visib=[5, 6]),
+         "image 3 instance 1 field 'px_count_visib' must be 1 finite numbers, got [5, 6]"),
+        (scene / "scene_gt_info.json", lambda d: d["3"][1].update(visib_fract=[0.5, 1]),
+         "image 3 instance 1 field 'visib_fract' must be 1 finite numbers, got [0.5, 1]"),
+    ]  # fmt: skip
+    for path, edit, message in cases:
+        original = path.read_text()
+        data = json.loads(original)
+        edit(data)
+        path.write_text(json.dumps(data))
+        with pytest.raises(bop.BopFormatError) as e:
+            bop.BopDataset(dataset)
+        assert str(e.value) == f"{path}: {message}"
+        path.write_text(original)
+    assert len(bop.BopDataset(dataset)) == 4
+
+
+def test_models_keep_the_files_vertices(tmp_path):
+    """Model points are the PLY's vertices as stored (the BOP toolkit's), duplicates included:
+    a mesh with a vertex per face corner is not merged."""
+    box = trimesh.creation.box(extents=(10.0, 20.0, 30.0))
+    corners = box.vertices[box.faces.ravel()]  # 36 vertices, each corner six times
+    unmerged = trimesh.Trimesh(corners, np.arange(len(corners)).reshape(-1, 3), process=False)
+    models = tmp_path / "models"
+    models.mkdir()
+    unmerged.export(models / "obj_000003.ply")
+    points = bop.load_model_points(models, 3)
+    assert points.shape == (36, 3)
+    np.testing.assert_allclose(points, corners * 1e-3, rtol=1e-6)
+
+
+def test_results_file_takes_column_translations_and_row_major_rotations(tmp_path):
+    R = np.array(R_X90).reshape(3, 3)
+    flat = bop.Estimate(2, 3, 1, 0.5, R, np.array([0.01, -0.005, 0.5]), 1.0)
+    column = flat._replace(R=R.ravel().tolist(), t=np.array([[0.01], [-0.005], [0.5]]))
+    bop.write_results_csv(tmp_path / "a.csv", [flat])
+    bop.write_results_csv(tmp_path / "b.csv", [column])
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+
+
+def test_mask_files_of_ones_and_frames_kept_while_cached(dataset):
+    scene = dataset / "test/000002"
+    mask = box_mask((10, -5, 500), BOX_MM[1])
+    cv2.imwrite(str(scene / "mask_visib/000003_000000.png"), mask.astype(np.uint8))  # 0 and 1, not 255
+    np.testing.assert_array_equal(bop.BopDataset(dataset).instance(1)[1].mask, mask)
+    # A frame is decoded once while it stays among the last `cached_frames`: an edited file is seen
+    # only after the frame has left the cache.
+    for cached, seen in ((1, 99), (2, 200)):
+        ds = bop.BopDataset(dataset, cached_frames=cached)
+        assert ds.instance(0)[0].rgb[5, 5, 0] == 200
+        bgr = cv2.imread(str(scene / "rgb/000000.png"))
+        bgr[..., 2] = 99
+        cv2.imwrite(str(scene / "rgb/000000.png"), bgr)
+        ds.instance(1)  # another frame
+        assert ds.instance(0)[0].rgb[5, 5, 0] == seen
+        bgr[..., 2] = 200
+        cv2.imwrite(str(scene / "rgb/000000.png"), bgr)
