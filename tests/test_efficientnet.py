@@ -76,7 +76,7 @@ def test_features_have_the_stage_strides_and_work_under_jit_and_batches():
     x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 96, 128, 3)), jnp.float32)
     features = jax.jit(net.apply)(params, x)
     assert [f.shape for f in features] == [(3, 24, 32, 24), (3, 12, 16, 40), (3, 6, 8, 112), (3, 3, 4, 320)]
-    single = net.apply(params, x[1:2])
+    single = jax.jit(net.apply)(params, x[1:2])
     for a, b in zip(features, single, strict=True):
         np.testing.assert_allclose(a[1:2], b, atol=1e-4)
     with pytest.raises(ValueError, match="x must be"):

@@ -136,6 +136,7 @@ def _spilled(mask, depth, width=8, behind=0.05):
     return mask | (ring & (depth > surface + behind))
 
 
+@pytest.mark.slow
 def test_a_segmenters_spilled_region_is_also_tried_as_its_depth_smooth_part(predictor, monkeypatch):
     """The driller's visible mask spilled over the background behind it, given as the segmenter's
     labels: the predictor also tries the region's largest depth-smooth part (the driller without

@@ -35,7 +35,11 @@ def test_distinct_poses_skips_near_duplicates_and_fills_with_the_first():
         distinct_poses(R[0], t[0], 2, 10.0, 0.01)
 
 
-@pytest.fixture(scope="module", params=[False, True], ids=["per-point", "dense-coordinates"])
+# The dense-coordinates variant compiles a second pose model: the fast suite checks the per-point one.
+@pytest.fixture(
+    scope="module",
+    params=[pytest.param(False, id="per-point"), pytest.param(True, id="dense-coordinates", marks=pytest.mark.slow)],
+)
 def coordinate_model(request):
     config = ModelConfig(5, "light", "context-aware", centre_points=True, dense_coordinates=request.param)
     model = pose_model(config)
