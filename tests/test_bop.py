@@ -1,6 +1,7 @@
 """The BOP reader and results file on a small hand-made dataset: units, ids, orders and messages."""
 
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -321,10 +322,7 @@ def test_images_other_formats_and_missing_parts(dataset):
     depth.unlink()
     cv2.imwrite(str(png), np.zeros((H, W, 3), np.uint8))
     assert bop.BopDataset(dataset).instance(3)[0].depth[5, 5] == pytest.approx(0.73)
-    for sub in ("depth",):
-        for f in (scene / sub).iterdir():
-            f.unlink()
-        (scene / sub).rmdir()
+    shutil.rmtree(scene / "depth")
     with pytest.raises(FileNotFoundError, match="depth/000003.png: missing image"):
         bop.BopDataset(dataset).instance(3)
     optional = bop.BopDataset(dataset, depth_optional=True)
@@ -338,9 +336,7 @@ def test_images_other_formats_and_missing_parts(dataset):
     assert (
         str(e.value) == f"{scene}/mask_visib/000003_000000.png: mask ({H}, {W - 1}) and frame ({H}, {W}) differ in size"
     )
-    for f in (scene / "mask_visib").iterdir():
-        f.unlink()
-    (scene / "mask_visib").rmdir()
+    shutil.rmtree(scene / "mask_visib")
     with pytest.raises(FileNotFoundError) as e:
         bop.BopDataset(dataset, depth_optional=True).instance(3)
     assert str(e.value) == (
@@ -354,9 +350,7 @@ def test_rendered_masks_keep_what_the_depth_does_not_hide(dataset):
     scene = dataset / "test/000002"
     given = bop.BopDataset(dataset)
     truth = [given.instance(i)[1].mask for i in (1, 2)]
-    for f in (scene / "mask_visib").iterdir():
-        f.unlink()
-    (scene / "mask_visib").rmdir()
+    shutil.rmtree(scene / "mask_visib")
     # Box 1's front face lies at 480 mm. Measured: 470 mm on its left columns (10 mm in front: visible),
     # 460 mm on its top rows (20 mm in front: hidden), none at one pixel (visible).
     rows, cols = np.nonzero(truth[0])
