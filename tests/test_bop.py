@@ -30,8 +30,9 @@ def box_mask(t_mm, size_mm):
     """The image pixels a box at ``t_mm`` covers, its front face projected (K above)."""
     x, y, z = t_mm
     half = np.array(size_mm) / 2
-    u0, u1 = (x - half[0]) / (z - half[2]) * 100 + 31, (x + half[0]) / (z - half[2]) * 100 + 31
-    v0, v1 = (y - half[1]) / (z - half[2]) * 101 + 23, (y + half[1]) / (z - half[2]) * 101 + 23
+    fx, cx, fy, cy = K[0], K[2], K[4], K[5]
+    u0, u1 = ((x - half[0]) / (z - half[2])) * fx + cx, ((x + half[0]) / (z - half[2])) * fx + cx
+    v0, v1 = ((y - half[1]) / (z - half[2])) * fy + cy, ((y + half[1]) / (z - half[2])) * fy + cy
     mask = np.zeros((H, W), bool)
     mask[int(np.ceil(v0)) : int(np.floor(v1)) + 1, int(np.ceil(u0)) : int(np.floor(u1)) + 1] = True
     return mask
@@ -320,7 +321,7 @@ def test_images_other_formats_and_missing_parts(dataset):
     depth = scene / "depth/000003.png"
     cv2.imwrite(str(scene / "depth/000003.tif"), cv2.imread(str(depth), cv2.IMREAD_UNCHANGED))
     depth.unlink()
-    cv2.imwrite(str(png), np.zeros((H, W, 3), np.uint8))
+    cv2.imwrite(str(png), np.zeros((H, W, 3), np.uint8))  # a colour image again
     assert bop.BopDataset(dataset).instance(3)[0].depth[5, 5] == pytest.approx(0.73)
     shutil.rmtree(scene / "depth")
     with pytest.raises(FileNotFoundError, match="depth/000003.png: missing image"):
@@ -422,7 +423,7 @@ def test_models_keep_the_files_vertices(tmp_path):
     np.testing.assert_allclose(points, corners * 1e-3, rtol=1e-6)
 
 
-def test_results_file_takes_column_translations_and_row_major_rotations(tmp_path):
+def test_results_file_takes_column_translations_and_flat_rotations(tmp_path):
     R = np.array(R_X90).reshape(3, 3)
     flat = bop.Estimate(2, 3, 1, 0.5, R, np.array([0.01, -0.005, 0.5]), 1.0)
     column = flat._replace(R=R.ravel().tolist(), t=np.array([[0.01], [-0.005], [0.5]]))

@@ -57,6 +57,23 @@ def synthetic_frame(mask_pixels=None, depth_value=0.8):
 MODEL = np.random.default_rng(1).standard_normal((800, 3)) * 0.03
 
 
+def cv2_resize(image, size):
+    import cv2
+
+    return cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+def crop_cells(points, window, size):
+    """The cell of the ``size x size`` network crop that each point's pixel falls in (pixel centres
+    scaled from the crop window ``(rmin, rmax, cmin, cmax)``)."""
+    rmin, rmax, cmin, cmax = window
+    u, v = np.asarray(geometry.project_points(points, K)).T
+    r, c = np.round(v).astype(int) - rmin, np.round(u).astype(int) - cmin
+    return np.floor((r + 0.5) * size / (rmax - rmin)).astype(int) * size + np.floor(
+        (c + 0.5) * size / (cmax - cmin)
+    ).astype(int)
+
+
 def test_prepare_sample_geometry_and_shapes():
     frame, inst = synthetic_frame()
     cfg = ip.PipelineConfig(num_points=500, crop_size=80)
@@ -131,18 +148,6 @@ def test_augmentation_moves_cloud_and_target_together():
         np.random.default_rng(5),
     )
     assert isinstance(occluded, ip.Sample)
-
-
-def test_check_frame_rejects_bad_frames():
-    frame, _ = synthetic_frame()
-    with pytest.raises(ValueError, match="differ in size"):
-        ip.check_frame(frame._replace(depth=frame.depth[:-1]))
-    with pytest.raises(ValueError, match="camera matrix K"):
-        ip.check_frame(frame._replace(K=np.full((3, 3), np.nan)))
-    with pytest.raises(ValueError, match="no valid"):
-        ip.check_frame(frame._replace(depth=np.zeros_like(frame.depth)))
-    with pytest.raises(ValueError, match="uint8"):
-        ip.check_frame(frame._replace(rgb=frame.rgb.astype(np.float32)))
 
 
 def test_bop_dataset_reads_synthetic_output(synthetic_dataset):
@@ -476,6 +481,11 @@ def test_largest_region_bbox_is_the_biggest_8_connected_region_in_frame_coordina
     tie[40:42, 3:5] = tie[10:12, 60:62] = True  # equal areas: the one met first row by row
     assert ip.largest_region_bbox(tie) == (60, 10, 2, 2)
     assert ip.largest_region_bbox(mask[20:22, 20:22]) == (0, 0, 2, 2)
+    second = np.zeros((20, 20), bool)
+    second[0, 0] = second[3, 2:5] = second[18, 18] = True
+    second[1:6, 10:16] = True  # the largest, the second region in raster order
+    assert ip.largest_region_bbox(second) == (10, 1, 6, 5)
+    assert ip.largest_region_bbox(np.pad(np.eye(6, dtype=bool), ((3, 0), (2, 0)))) == (2, 3, 6, 6)
 
 
 def test_check_frame_messages_name_the_frame_and_the_values():
@@ -486,43 +496,41 @@ def test_check_frame_messages_name_the_frame_and_the_values():
     assert str(e.value) == "synthetic: colour image must be (H, W, 3) uint8, got (480, 640, 2) uint8"
     with pytest.raises(ValueError, match=r"^synthetic: colour image must be .* got \(480, 640\) uint8$"):
         ip.check_frame(frame._replace(rgb=frame.rgb[..., 0]))
+    with pytest.raises(ValueError, match=r"^synthetic: colour image must be .* got \(480, 640, 3\) float32$"):
+        ip.check_frame(frame._replace(rgb=frame.rgb.astype(np.float32)))
+    with pytest.raises(ValueError, match=r"^synthetic: depth image \(479, 640\) and colour image .* differ in size$"):
+        ip.check_frame(frame._replace(depth=frame.depth[:-1]))
     with pytest.raises(ValueError) as e:
         ip.check_frame(frame._replace(depth=frame.depth[:, :-1]))
     assert str(e.value) == "synthetic: depth image (480, 639) and colour image (480, 640) differ in size"
     ip.check_frame(frame._replace(K=np.array([[0.5, 0, 320], [0, 0.5, 240], [0, 0, 1.0]])))  # small but positive
     fy_zero = np.array([[500.0, 0, 320], [0, 0, 240], [0, 0, 1]])
     fy_negative = np.array([[500.0, 0, 320], [0, -500, 240], [0, 0, 1]])
-    for bad in (np.eye(4), np.diag([0.0, 1.0, 1.0]), fy_zero, fy_negative, np.diag([1.0, 1.0, np.inf])):
+    for bad in (np.eye(4), np.diag([0.0, 1.0, 1.0]), fy_zero, fy_negative, np.diag([1.0, 1.0, np.inf]),
+                np.full((3, 3), np.nan)):  # fmt: skip
         with pytest.raises(ValueError) as e:
             ip.check_frame(frame._replace(K=bad))
         assert str(e.value) == (
             f"synthetic: camera matrix K must be a finite (3, 3) with positive focal lengths, got {bad.tolist()}"
         )
-    with pytest.raises(ValueError) as e:
-        ip.check_frame(frame._replace(depth=np.full_like(frame.depth, -1.0)))
-    assert str(e.value) == "synthetic: depth image has no valid (non-zero) measurement"
+    for no_depth in (np.zeros_like(frame.depth), np.full_like(frame.depth, -1.0)):
+        with pytest.raises(ValueError) as e:
+            ip.check_frame(frame._replace(depth=no_depth))
+        assert str(e.value) == "synthetic: depth image has no valid (non-zero) measurement"
     one = np.zeros_like(frame.depth)
     one[479, 639] = 0.5
     ip.check_frame(frame._replace(depth=one))  # one measurement is enough
 
 
-def test_boxes_of_masks_count_pixels():
+def test_bbox_of_counts_pixels():
     mask = np.zeros((40, 60), bool)
-    assert ip.bbox_of(mask) == (0, 0, 0, 0) and ip.largest_region_bbox(mask) == (0, 0, 0, 0)
+    assert ip.bbox_of(mask) == (0, 0, 0, 0)
     mask[7, 11] = True
     assert ip.bbox_of(mask) == (11, 7, 1, 1) and ip.largest_region_bbox(mask) == (11, 7, 1, 1)
-    mask[5:9, 20:30] = True  # the larger region, 10 wide and 4 high
+    mask[5:9, 20:30] = True
     assert ip.bbox_of(mask) == (11, 5, 19, 4)
-    assert ip.largest_region_bbox(mask) == (20, 5, 10, 4)
-    mask[30:40, 50:60] = True  # larger still, at the mask's far corner
+    mask[30:40, 50:60] = True
     assert ip.bbox_of(mask) == (11, 5, 49, 35)
-    assert ip.largest_region_bbox(mask) == (50, 30, 10, 10)
-    middle = np.zeros((20, 20), bool)
-    middle[0, 0] = middle[3, 2:5] = middle[18, 18] = True
-    middle[1:6, 10:16] = True  # the largest, the second region in raster order
-    assert ip.largest_region_bbox(middle) == (10, 1, 6, 5)
-    diagonal = np.eye(6, dtype=bool)  # 8-connected: one region
-    assert ip.largest_region_bbox(np.pad(diagonal, ((3, 0), (2, 0)))) == (2, 3, 6, 6)
     assert all(type(v) is int for v in ip.bbox_of(mask) + ip.largest_region_bbox(mask))
 
 
@@ -601,7 +609,7 @@ def test_occlusion_is_drawn_with_its_probability():
         for seed in range(40)
     ]
     occluded = sum(n < 4800 for n in distinct)
-    assert 10 <= occluded <= 30 and set(distinct) - {4800}
+    assert 10 <= occluded <= 30
     never = ip.PipelineConfig(augment=True, occlusion_probability=0.0)
     always = ip.PipelineConfig(augment=True, occlusion_probability=1.0)
     small = synthetic_frame(np.ravel_multi_index(np.mgrid[220:230, 330:340].reshape(2, -1), (480, 640)))
@@ -617,16 +625,12 @@ def test_prepare_sample_maps_each_pixel_into_the_resized_crop_and_draws_model_po
     rmin, rmax, cmin, cmax = ip.crop_window(inst.bbox)
     cfg = ip.PipelineConfig(num_points=500, crop_size=40, num_model_points=300)
     s = ip.prepare_sample(frame, inst, MODEL, 4, True, cfg, np.random.default_rng(3))
-    u, v = np.asarray(geometry.project_points(s.points, K)).T
-    r, c = np.round(v).astype(int) - rmin, np.round(u).astype(int) - cmin
-    hc, wc = rmax - rmin, cmax - cmin
-    expected = np.floor((r + 0.5) * 40 / hc).astype(int) * 40 + np.floor((c + 0.5) * 40 / wc).astype(int)
-    np.testing.assert_array_equal(s.choose, expected)
+    np.testing.assert_array_equal(s.choose, crop_cells(s.points, (rmin, rmax, cmin, cmax), 40))
     assert s.choose.dtype == np.int32 and s.obj == 4 and s.symmetric is True
     # The image is the crop resized to 40 x 40.
     resized = cv2_resize(frame.rgb[rmin:rmax, cmin:cmax], 40)
     np.testing.assert_allclose(s.image, ip.normalise_image(resized), atol=1e-6)
-    # 300 distinct model vertices (more vertices than asked: no repetition), under the pose.
+    # 300 distinct model vertices (more vertices than asked: no repetition).
     assert len(np.unique(s.model_points, axis=0)) == 300
     assert all(np.any(np.all(np.isclose(MODEL, p, atol=1e-7), 1)) for p in s.model_points[:20])
     few = MODEL[:100]
@@ -639,12 +643,6 @@ def test_prepare_sample_maps_each_pixel_into_the_resized_crop_and_draws_model_po
     np.testing.assert_array_equal(s.model_points, np.zeros((300, 3)))
     np.testing.assert_allclose(s.target, np.tile([0, 0, 0.8], (300, 1)), atol=1e-7)
     assert s.depth_window is None
-
-
-def cv2_resize(image, size):
-    import cv2
-
-    return cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_LINEAR)
 
 
 def test_prepare_sample_lost_reasons_and_threshold():
@@ -747,10 +745,7 @@ def test_prepare_sample_thin_masks_small_frames_and_whole_windows():
     s = ip.prepare_sample(small, inst, MODEL, 0, False, cfg, np.random.default_rng(0))
     rmin, rmax, cmin, cmax = ip.crop_window(inst.bbox, 240, 320)
     np.testing.assert_allclose(s.image, ip.normalise_image(cv2_resize(rgb[rmin:rmax, cmin:cmax], 40)), atol=1e-6)
-    u, v = np.asarray(geometry.project_points(s.points, K)).T
-    r, c = np.round(v).astype(int) - rmin, np.round(u).astype(int) - cmin
-    expected = np.floor((r + 0.5) * 40 / (rmax - rmin)).astype(int) * 40 + np.floor((c + 0.5) * 40 / (cmax - cmin))
-    np.testing.assert_array_equal(s.choose, expected.astype(int))
+    np.testing.assert_array_equal(s.choose, crop_cells(s.points, (rmin, rmax, cmin, cmax), 40))
 
 
 def test_as_many_model_vertices_as_model_points_are_each_drawn_once():
